@@ -1,0 +1,113 @@
+"""The PyBullet world: a client, a flat road plane, tyre friction and low-friction patches."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as pb
+
+from snowlane.sim.car import CarParams, CarState, JetRacerBody
+
+
+@dataclass(frozen=True)
+class FrictionPatch:
+    """A disc of lower friction on the road (ice, oil)."""
+
+    x: float
+    y: float
+    radius_m: float
+    mu: float
+    kind: str = "ice"
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    physics_dt_s: float = 1.0 / 120.0
+    """PyBullet step (s)."""
+    control_dt_s: float = 1.0 / 30.0
+    """Control period (s): the camera rate; a whole multiple of ``physics_dt_s``."""
+    solver_iterations: int = 10
+    """PyBullet constraint-solver iterations per step."""
+
+    def substeps(self) -> int:
+        """Physics steps per control step; raises ``ValueError`` unless it is a whole number."""
+        if self.physics_dt_s <= 0 or self.control_dt_s <= 0:
+            raise ValueError(f"physics_dt_s and control_dt_s must be positive, got "
+                             f"{self.physics_dt_s} and {self.control_dt_s}")
+        n = self.control_dt_s / self.physics_dt_s
+        if abs(n - round(n)) > 1e-6 or round(n) < 1:
+            raise ValueError(f"control_dt_s ({self.control_dt_s}) must be a whole multiple of "
+                             f"physics_dt_s ({self.physics_dt_s})")
+        return int(round(n))
+
+
+class World:
+    """One PyBullet client with the ground and one car. Use as a context manager."""
+
+    def __init__(self, physics: PhysicsConfig = PhysicsConfig(), car: CarParams = CarParams()):
+        self.physics = physics
+        self.substeps = physics.substeps()
+        self.client = pb.connect(pb.DIRECT)
+        pb.setGravity(0, 0, -9.81, physicsClientId=self.client)
+        pb.setPhysicsEngineParameter(fixedTimeStep=physics.physics_dt_s,
+                                     numSolverIterations=physics.solver_iterations,
+                                     physicsClientId=self.client)
+        plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=self.client)
+        self.ground = pb.createMultiBody(0, plane, physicsClientId=self.client)
+        pb.changeDynamics(self.ground, -1, lateralFriction=1.0, restitution=0.0, physicsClientId=self.client)
+        self.car = JetRacerBody(self.client, car)
+        self.mu = 0.6
+        self.patches: list[FrictionPatch] = []
+        self.time_s = 0.0
+
+    def close(self) -> None:
+        if self.client is not None and pb.isConnected(self.client):
+            pb.disconnect(self.client)
+        self.client = None
+
+    def __enter__(self) -> World:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def configure_road(self, mu: float, patches: list[FrictionPatch] = ()) -> None:
+        if not (math.isfinite(mu) and mu > 0):
+            raise ValueError(f"friction must be a positive number, got {mu}")
+        self.mu = float(mu)
+        self.patches = list(patches)
+        self._patch_arr = np.array([[q.x, q.y, q.radius_m, q.mu] for q in self.patches]) \
+            if self.patches else None
+
+    def friction_at(self, xy: np.ndarray) -> np.ndarray:
+        """Road friction at each (x, y): the base ``mu`` or the lowest patch covering it."""
+        mu = np.full(len(xy), self.mu)
+        if self._patch_arr is not None:
+            d = np.hypot(xy[:, None, 0] - self._patch_arr[None, :, 0], xy[:, None, 1] - self._patch_arr[None, :, 1])
+            inside = d < self._patch_arr[None, :, 2]
+            pm = np.where(inside, self._patch_arr[None, :, 3], np.inf).min(axis=1)
+            mu = np.minimum(mu, pm)
+        return mu
+
+    def reset_car(self, x: float, y: float, yaw: float, speed: float = 0.0) -> CarState:
+        self.car.reset(x, y, yaw, speed)
+        self.time_s = 0.0
+        st = self.car.state()
+        self.car.set_friction(tuple(self.friction_at(self.car.wheel_positions(st))))
+        return st
+
+    def step(self, steering: float, throttle: float) -> CarState:
+        """Advance one control period with constant commands."""
+        # motor and servo targets are set once per control period: the motor's speed time
+        # constant (~1 s) and the servo's slew are far slower than the 33 ms period
+        self.car.apply(steering, throttle, self.physics.control_dt_s)
+        for _ in range(self.substeps):
+            self.car.hold()
+            pb.stepSimulation(physicsClientId=self.client)
+        self.time_s += self.physics.control_dt_s
+        st = self.car.state()
+        # tyre friction follows the patch under each wheel (updated once per control period)
+        self.car.set_friction(tuple(self.friction_at(self.car.wheel_positions(st))))
+        return st
