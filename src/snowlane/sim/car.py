@@ -102,6 +102,8 @@ class JetRacerBody:
         self._steer_target = 0.0
         self._torques = None
         self._mu = None
+        hl, ht = params.wheelbase_m / 2, params.track_m / 2
+        self._wheel_local = np.array([[hl, ht], [hl, -ht], [-hl, ht], [-hl, -ht]])
 
     def _build(self) -> int:
         p, c = self.p, self.client
@@ -167,18 +169,16 @@ class JetRacerBody:
     def wheel_positions(self, state: CarState) -> np.ndarray:
         """World (x, y) of the four tyre contact points, FL, FR, RL, RR."""
         p = self.p
-        local = np.array([[p.wheelbase_m / 2, p.track_m / 2], [p.wheelbase_m / 2, -p.track_m / 2],
-                          [-p.wheelbase_m / 2, p.track_m / 2], [-p.wheelbase_m / 2, -p.track_m / 2]])
         c, s = math.cos(state.yaw), math.sin(state.yaw)
-        return np.array([state.x, state.y]) + local @ np.array([[c, s], [-s, c]])
+        return np.array([state.x, state.y]) + self._wheel_local @ np.array([[c, s], [-s, c]])
 
     def apply(self, steering: float, throttle: float, dt: float) -> None:
         """Set joint targets and motor torques held for the next ``dt`` seconds."""
         p, c, b = self.p, self.client, self.body
         # servo: slew-rate-limited road-wheel angle, Ackermann split between the knuckles
-        target = float(np.clip(steering, -1, 1)) * p.max_steer_rad
+        target = min(max(steering, -1.0), 1.0) * p.max_steer_rad
         step = p.steer_rate_rad_s * dt
-        self._steer_target += float(np.clip(target - self._steer_target, -step, step))
+        self._steer_target += min(max(target - self._steer_target, -step), step)
         delta = self._steer_target
         # JetRacer: steering +1 is full right, i.e. a negative (clockwise) road-wheel angle
         left, right = _ackermann(-delta, p.wheelbase_m, p.track_m)
@@ -189,18 +189,18 @@ class JetRacerBody:
         wheels = pb.getJointStates(b, [_WHEEL_RL, _WHEEL_RR], physicsClientId=c)
         # wheel joint axis is body -y after the +90 deg roll, so forward rolling is a negative rate
         rear_speed = -0.5 * (wheels[0][1] + wheels[1][1]) * p.wheel_radius_m
-        throttle = float(np.clip(throttle, -1, 1))
+        throttle = min(max(throttle, -1.0), 1.0)
         r = p.wheel_radius_m
         if throttle >= 0.0:
             force = p.stall_force_n * (throttle - rear_speed / p.max_speed_mps)
-            force = float(np.clip(force, -p.stall_force_n, p.stall_force_n))
+            force = min(max(force, -p.stall_force_n), p.stall_force_n)
             brake = 0.0
         elif rear_speed > 0.05:  # negative throttle while moving forward brakes
             force, brake = 0.0, -throttle * p.brake_force_n
         else:  # ... and reverses when stopped
             force = p.stall_force_n * (throttle * p.reverse_speed_mps / p.max_speed_mps
                                        - rear_speed / p.max_speed_mps)
-            force = float(np.clip(force, -p.stall_force_n, p.stall_force_n))
+            force = min(max(force, -p.stall_force_n), p.stall_force_n)
             brake = 0.0
         driven = [_WHEEL_RL, _WHEEL_RR] if p.drive == "rear" else list(WHEELS)
         self._torques = None

@@ -189,7 +189,8 @@ def rounded_polyline(points: list[tuple[float, float]], radii: list[float],
     return integrate_curvature(pts[0, 0], pts[0, 1], heading[0], pieces)
 
 
-def connector(start: tuple[float, float, float], end: tuple[float, float, float]) -> Path:
+def connector(start: tuple[float, float, float], end: tuple[float, float, float],
+              min_radius_m: float = 0.0) -> Path:
     """A tangent-continuous path from pose ``start`` to pose ``end`` (lanes through a junction).
 
     Straight when the poses are aligned, otherwise line-arc-line meeting at the
@@ -209,6 +210,8 @@ def connector(start: tuple[float, float, float], end: tuple[float, float, float]
         raise ValueError("junction lanes do not meet ahead of each other")
     tan_len = min(l_in, l_out)
     radius = tan_len / math.tan(abs(defl) / 2.0)
+    if radius < min_radius_m:
+        raise ValueError(f"junction turn radius {radius:.2f} m is below {min_radius_m:.2f} m")
     k = math.copysign(1.0 / radius, defl)
     pieces = [(l_in - tan_len, 0.0, 0.0), (radius * abs(defl), k, k), (l_out - tan_len, 0.0, 0.0)]
     return integrate_curvature(x0, y0, h0, pieces)

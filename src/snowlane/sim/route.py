@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import heapq
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from snowlane.sim.geometry import Path, concatenate, wrap_angle
 from snowlane.sim.town import Town
+
+
+_POWERS = np.arange(4)
 
 
 @dataclass(frozen=True)
@@ -37,13 +40,14 @@ class Route:
     """Lane ids in driving order (connectors between them)."""
     marked: np.ndarray
     """Per dense sample: True on a lane (markings on both sides), False inside junctions."""
+    _ahead: dict = field(default_factory=dict, repr=False)
 
     @property
     def length(self) -> float:
         return self.path.length
 
     def project(self, x: float, y: float, yaw: float, hint: int | None = None,
-                window: int = 400) -> Projection:
+                window: int = 160) -> Projection:
         """Project a pose onto the route. ``hint`` (a previous index) makes it a local search."""
         p = self.path
         if hint is None:
@@ -70,21 +74,29 @@ class Route:
         centreline is extended straight.
         """
         p = self.path
-        s0 = p.s[index]
-        s = s0 + np.linspace(0.0, lookahead_m, samples)
-        px = np.interp(s, p.s, p.x)
-        py = np.interp(s, p.s, p.y)
-        over = s - p.s[-1]
-        if over[-1] > 0:  # straight extension past the goal
-            th = p.theta[-1]
-            px = px + np.maximum(over, 0) * math.cos(th)
-            py = py + np.maximum(over, 0) * math.sin(th)
+        key = (lookahead_m, samples)
+        if key not in self._ahead:  # dense samples are evenly spaced: points ahead are index offsets
+            step = p.s[-1] / max(len(p.s) - 1, 1)
+            self._ahead[key] = (np.rint(np.linspace(0.0, lookahead_m, samples) / step).astype(np.intp), step)
+        offsets, step = self._ahead[key]
+        idx = index + offsets
+        last = len(p.s) - 1
+        if idx[-1] > last:  # straight extension past the goal
+            over = np.maximum(idx - last, 0) * step
+            idx = np.minimum(idx, last)
+            px = p.x[idx] + over * math.cos(p.theta[-1])
+            py = p.y[idx] + over * math.sin(p.theta[-1])
+        else:
+            px, py = p.x[idx], p.y[idx]
         c, sn = math.cos(yaw), math.sin(yaw)
-        vx = (px - x) * c + (py - y) * sn
-        vy = -(px - x) * sn + (py - y) * c
-        a = np.vander(vx, 4, increasing=True)
-        coef, *_ = np.linalg.lstsq(a, vy, rcond=None)
-        return coef
+        dx, dy = px - x, py - y
+        vx = dx * c + dy * sn
+        vy = dy * c - dx * sn
+        a = vx[:, None] ** _POWERS
+        try:
+            return np.linalg.solve(a.T @ a, a.T @ vy)
+        except np.linalg.LinAlgError:  # degenerate view (e.g. car across the lane)
+            return np.linalg.lstsq(a, vy, rcond=None)[0]
 
     def curvature_ahead(self, index: int, distance_m: float) -> float:
         """Largest |curvature| within ``distance_m`` ahead (1/m), signed."""

@@ -19,6 +19,8 @@ import numpy as np
 from snowlane.sim.geometry import Path, connector, rounded_polyline, wrap_angle
 
 TOWN_NAMES = ("maple", "birch", "cedar", "alder")
+MIN_TURN_RADIUS_M = 0.75
+"""Tightest junction turn in the lane graph (m); the car's own limit is ~0.59 m."""
 """The four fixed towns (the paper uses four CARLA towns)."""
 
 
@@ -217,7 +219,7 @@ def load_town(name: str) -> Town:
 def build_town(spec: TownSpec) -> Town:
     """Lay out roads, lanes and junction connectors; check that roads do not overlap."""
     w = spec.lane_width_m
-    r_junction = 1.6 * w  # a road stops this far from its junction's centre
+    r_junction = 2.6 * w  # a road stops this far from its junction's centre (room for turns)
     nodes = np.asarray(spec.nodes, float)
     road_paths, lanes = [], []
     for k, road in enumerate(spec.roads):
@@ -240,9 +242,9 @@ def build_town(spec: TownSpec) -> Town:
             if dst.start_node != src.end_node or dst.road == src.road:
                 continue
             try:
-                path = connector(src.path.end, dst.path.start)
+                path = connector(src.path.end, dst.path.start, min_radius_m=MIN_TURN_RADIUS_M)
             except (ValueError, np.linalg.LinAlgError):
-                continue
+                continue  # a turn the car cannot make: not part of the lane graph
             connectors.append(Connector(src.id, dst.id, src.end_node, path))
     allp = np.concatenate([p.points() for p in road_paths] + [nodes])
     margin = 2.0

@@ -50,17 +50,28 @@ class World:
         self.physics = physics
         self.substeps = physics.substeps()
         self.client = pb.connect(pb.DIRECT)
-        pb.setGravity(0, 0, -9.81, physicsClientId=self.client)
-        pb.setPhysicsEngineParameter(fixedTimeStep=physics.physics_dt_s,
-                                     numSolverIterations=physics.solver_iterations,
-                                     physicsClientId=self.client)
-        plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=self.client)
-        self.ground = pb.createMultiBody(0, plane, physicsClientId=self.client)
-        pb.changeDynamics(self.ground, -1, lateralFriction=1.0, restitution=0.0, physicsClientId=self.client)
-        self.car = JetRacerBody(self.client, car)
+        self.car_params = car
+        self._populate()
         self.mu = 0.6
         self.patches: list[FrictionPatch] = []
+        self._patch_arr = None
         self.time_s = 0.0
+
+    def _populate(self) -> None:
+        c = self.client
+        pb.setGravity(0, 0, -9.81, physicsClientId=c)
+        pb.setPhysicsEngineParameter(fixedTimeStep=self.physics.physics_dt_s,
+                                     numSolverIterations=self.physics.solver_iterations,
+                                     deterministicOverlappingPairs=1, physicsClientId=c)
+        plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c)
+        self.ground = pb.createMultiBody(0, plane, physicsClientId=c)
+        pb.changeDynamics(self.ground, -1, lateralFriction=1.0, restitution=0.0, physicsClientId=c)
+        self.car = JetRacerBody(c, self.car_params)
+
+    def rebuild(self) -> None:
+        """Empty the PyBullet world and build it again (no state survives from before)."""
+        pb.resetSimulation(physicsClientId=self.client)
+        self._populate()
 
     def close(self) -> None:
         if self.client is not None and pb.isConnected(self.client):
@@ -78,6 +89,9 @@ class World:
             raise ValueError(f"friction must be a positive number, got {mu}")
         self.mu = float(mu)
         self.patches = list(patches)
+        for q in self.patches:
+            if not (q.mu > 0 and q.radius_m > 0):
+                raise ValueError(f"friction patch needs positive mu and radius, got {q}")
         self._patch_arr = np.array([[q.x, q.y, q.radius_m, q.mu] for q in self.patches]) \
             if self.patches else None
 
@@ -95,8 +109,13 @@ class World:
         self.car.reset(x, y, yaw, speed)
         self.time_s = 0.0
         st = self.car.state()
-        self.car.set_friction(tuple(self.friction_at(self.car.wheel_positions(st))))
+        self._update_tyres(st)
         return st
+
+    def _update_tyres(self, st: CarState) -> None:
+        self.wheel_mu = self.friction_at(self.car.wheel_positions(st)) if self._patch_arr is not None \
+            else np.full(4, self.mu)
+        self.car.set_friction(tuple(self.wheel_mu.tolist()))
 
     def step(self, steering: float, throttle: float) -> CarState:
         """Advance one control period with constant commands."""
@@ -108,6 +127,5 @@ class World:
             pb.stepSimulation(physicsClientId=self.client)
         self.time_s += self.physics.control_dt_s
         st = self.car.state()
-        # tyre friction follows the patch under each wheel (updated once per control period)
-        self.car.set_friction(tuple(self.friction_at(self.car.wheel_positions(st))))
+        self._update_tyres(st)  # tyre friction follows the patch under each wheel, once per period
         return st

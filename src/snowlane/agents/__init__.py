@@ -1,0 +1,1 @@
+"""Controllers: the RL agents (DDPG family) and classical baselines."""

@@ -1,0 +1,202 @@
+"""The car's front camera and two renderers behind one interface.
+
+* :class:`FastRenderer` warps the top-down road texture with the ground-plane
+  homography of the camera (the road is flat), one warp per mip level of a Gaussian
+  pyramid so distant markings are pre-filtered instead of aliasing.
+* :class:`PyBulletRenderer` is the reference: PyBullet's TinyRenderer looking at a
+  textured ground quad (and at the car and any other body in the world).
+
+Both use the same pinhole model built from :class:`CameraConfig`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from typing import Protocol
+
+import cv2
+import numpy as np
+import pybullet as pb
+
+from snowlane.sim.texture import TextureFrame
+
+SKY_RGB = (176, 188, 204)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Front wide-angle camera as mounted on a JetRacer."""
+
+    width: int = 84
+    """Image width (px)."""
+    height: int = 84
+    """Image height (px)."""
+    hfov_deg: float = 100.0
+    """Horizontal field of view (deg)."""
+    mount_height_m: float = 0.14
+    """Lens height above the road (m)."""
+    mount_forward_m: float = 0.12
+    """Lens ahead of the car's reference point (mid-axles) (m)."""
+    pitch_deg: float = 22.0
+    """Downward tilt (deg)."""
+    far_m: float = 12.0
+    """Farthest rendered ground distance (m); beyond it is sky/fog."""
+
+    def validate(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"camera resolution must be positive, got {self.width}x{self.height}")
+        if not 10.0 <= self.hfov_deg <= 170.0:
+            raise ValueError(f"camera hfov_deg must be in [10, 170], got {self.hfov_deg}")
+        if self.mount_height_m <= 0:
+            raise ValueError(f"camera mount_height_m must be positive, got {self.mount_height_m}")
+
+    @property
+    def fx(self) -> float:
+        return (self.width / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+
+    @property
+    def vfov_deg(self) -> float:
+        return math.degrees(2.0 * math.atan((self.height / 2.0) / self.fx))
+
+    def intrinsics(self) -> np.ndarray:
+        f = self.fx
+        return np.array([[f, 0, self.width / 2.0 - 0.5], [0, f, self.height / 2.0 - 0.5], [0, 0, 1.0]])
+
+    def pose(self, x: float, y: float, yaw: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Eye position, forward and up unit vectors in the world for a car pose."""
+        p = math.radians(self.pitch_deg)
+        c, s = math.cos(yaw), math.sin(yaw)
+        eye = np.array([x + self.mount_forward_m * c, y + self.mount_forward_m * s, self.mount_height_m])
+        fwd = np.array([math.cos(p) * c, math.cos(p) * s, -math.sin(p)])
+        up = np.array([math.sin(p) * c, math.sin(p) * s, math.cos(p)])
+        return eye, fwd, up
+
+    def world_to_camera(self, x: float, y: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+        """Rotation (rows: right, down, forward) and eye, OpenCV camera convention."""
+        eye, fwd, up = self.pose(x, y, yaw)
+        right = np.cross(fwd, up)
+        return np.stack([right, -up, fwd]), eye
+
+    def ground_homography(self, x: float, y: float, yaw: float) -> np.ndarray:
+        """3x3 map from world ground (X, Y, 1) to image pixels (u, v, 1)."""
+        rot, eye = self.world_to_camera(x, y, yaw)
+        m = np.stack([rot[:, 0], rot[:, 1], -rot @ eye], axis=1)
+        return self.intrinsics() @ m
+
+    def row_ground_depth(self) -> np.ndarray:
+        """Optical-axis depth of the ground seen by each image row (m; inf above the horizon)."""
+        v = np.arange(self.height, dtype=float)
+        p = math.radians(self.pitch_deg)
+        drop = math.sin(p) + math.cos(p) * (v - (self.height / 2.0 - 0.5)) / self.fx
+        with np.errstate(divide="ignore"):
+            depth = np.where(drop > 1e-6, self.mount_height_m / drop, np.inf)
+        return depth
+
+    def row_ground_range(self) -> np.ndarray:
+        """Horizontal distance to the ground seen by each row's centre pixel (m)."""
+        depth = self.row_ground_depth()
+        v = np.arange(self.height, dtype=float)
+        p = math.radians(self.pitch_deg)
+        along = math.cos(p) - math.sin(p) * (v - (self.height / 2.0 - 0.5)) / self.fx
+        return depth * along
+
+
+class Renderer(Protocol):
+    camera: CameraConfig
+
+    def render(self, x: float, y: float, yaw: float) -> np.ndarray:
+        """RGB uint8 image (H, W, 3) seen from the car at pose ``(x, y, yaw)``."""
+
+
+class FastRenderer:
+    """Ground-plane homography of a pre-filtered texture pyramid (see module doc)."""
+
+    def __init__(self, camera: CameraConfig, texture: np.ndarray, frame: TextureFrame, levels: int = 6):
+        camera.validate()
+        self.camera = camera
+        self.frame = frame
+        self.set_texture(texture, levels)
+        rng = camera.row_ground_range()
+        self.sky_rows = int(np.count_nonzero(~(rng < camera.far_m)))  # leading rows beyond far_m
+        if np.any(~(rng[self.sky_rows:] < camera.far_m)):
+            raise ValueError("camera has ground rows beyond far_m below the horizon (roll?)")
+        footprint = camera.row_ground_depth()[self.sky_rows:] / camera.fx  # m per pixel, lateral
+        with np.errstate(divide="ignore"):
+            lvl = np.round(np.log2(np.maximum(footprint / frame.texel_m, 1.0))).astype(int)
+        lvl = np.clip(lvl, 0, len(self.pyramid) - 1)
+        self.bands: list[tuple[int, int, int]] = []  # (row0, row1, level)
+        start = self.sky_rows
+        for i in range(1, len(lvl) + 1):
+            if i == len(lvl) or lvl[i] != lvl[i - 1]:
+                self.bands.append((start, self.sky_rows + i, int(lvl[i - 1])))
+                start = self.sky_rows + i
+
+    def set_texture(self, texture: np.ndarray, levels: int = 6) -> None:
+        """Replace the ground texture (e.g. per-episode snow cover); rebuilds the pyramid."""
+        pyr = [np.ascontiguousarray(texture)]
+        for _ in range(levels - 1):
+            if min(pyr[-1].shape[:2]) < 16:
+                break
+            pyr.append(cv2.pyrDown(pyr[-1]))
+        self.pyramid = pyr
+        self.ground_rgb = tuple(int(v) for v in texture[0, 0])
+
+    def render(self, x: float, y: float, yaw: float) -> np.ndarray:
+        cam = self.camera
+        out = np.empty((cam.height, cam.width, 3), np.uint8)
+        out[:self.sky_rows] = SKY_RGB
+        h_img = cam.ground_homography(x, y, yaw) @ self.frame.world_from_pixel()
+        for r0, r1, k in self.bands:
+            scale = np.diag([2.0 ** k, 2.0 ** k, 1.0])  # pyrDown pixel i sits on level-0 pixel 2i
+            shift = np.array([[1, 0, 0], [0, 1, -r0], [0, 0, 1.0]])
+            m = shift @ h_img @ scale
+            out[r0:r1] = cv2.warpPerspective(self.pyramid[k], m, (cam.width, r1 - r0), flags=cv2.INTER_LINEAR,
+                                             borderMode=cv2.BORDER_CONSTANT, borderValue=self.ground_rgb)
+        return out
+
+
+class PyBulletRenderer:
+    """PyBullet's TinyRenderer on a textured ground quad in an existing client."""
+
+    def __init__(self, camera: CameraConfig, texture: np.ndarray, frame: TextureFrame, client: int):
+        camera.validate()
+        self.camera = camera
+        self.client = client
+        self.frame = frame
+        rows, cols = frame.shape
+        x0, y1 = frame.xmin, frame.ymax
+        x1, y0 = x0 + cols * frame.texel_m, y1 - rows * frame.texel_m
+        verts = [[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]]
+        uvs = [[0, 0], [1, 0], [1, 1], [0, 1]]
+        vis = pb.createVisualShape(pb.GEOM_MESH, vertices=verts, indices=[0, 1, 2, 0, 2, 3], uvs=uvs,
+                                   normals=[[0, 0, 1]] * 4, physicsClientId=client)
+        self.body = pb.createMultiBody(0, -1, vis, basePosition=[0, 0, 0.0005], physicsClientId=client)
+        self.set_texture(texture)
+        self.proj = pb.computeProjectionMatrixFOV(camera.vfov_deg, camera.width / camera.height, 0.01,
+                                                  camera.far_m * 3, physicsClientId=client)
+
+    def set_texture(self, texture: np.ndarray) -> None:
+        fd, path = tempfile.mkstemp(suffix=".png", prefix="snowlane_tex_")
+        os.close(fd)
+        try:
+            # with the quad's UVs above, image row 0 lands on the world's ymax edge (as in TextureFrame)
+            cv2.imwrite(path, cv2.cvtColor(texture, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+            tex = pb.loadTexture(path, physicsClientId=self.client)
+        finally:
+            os.unlink(path)
+        pb.changeVisualShape(self.body, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1],
+                             physicsClientId=self.client)
+
+    def render(self, x: float, y: float, yaw: float) -> np.ndarray:
+        cam = self.camera
+        eye, fwd, up = cam.pose(x, y, yaw)
+        view = pb.computeViewMatrix(eye.tolist(), (eye + fwd).tolist(), up.tolist(), physicsClientId=self.client)
+        _, _, rgba, _, _ = pb.getCameraImage(cam.width, cam.height, view, self.proj,
+                                             renderer=pb.ER_TINY_RENDERER, lightDirection=[0, 0, 1],
+                                             lightAmbientCoeff=1.0, lightDiffuseCoeff=0.0,
+                                             lightSpecularCoeff=0.0, shadow=0, physicsClientId=self.client)
+        img = np.reshape(np.asarray(rgba, np.uint8), (cam.height, cam.width, 4))[..., :3]
+        return np.ascontiguousarray(img)

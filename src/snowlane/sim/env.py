@@ -1,0 +1,304 @@
+"""``snowlane/LaneKeeping-v0``: the Gymnasium env that joins world, route, camera, snow and task."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from snowlane.sim.camera import CameraConfig, FastRenderer, PyBulletRenderer
+from snowlane.sim.car import CarParams
+from snowlane.sim.route import Route, random_route
+from snowlane.sim.snow import SNOW_LEVELS, SnowConfig, Snowfall, cover_road, hide_markers, snow_preset
+from snowlane.sim.task import LaneKeepingTask, RewardConfig
+from snowlane.sim.texture import town_texture
+from snowlane.sim.town import TOWN_NAMES, load_town
+from snowlane.sim.world import FrictionPatch, PhysicsConfig, World
+
+OBSERVATIONS = ("state", "image")
+STATE_FIELDS = ("d", "phi", "v", "c0", "c1", "c2", "c3")
+_STATE_LOW = np.array([-1.0, -math.pi, -2.0, -2.0, -10.0, -20.0, -50.0], np.float32)
+_STATE_HIGH = -_STATE_LOW
+_STATE_HIGH[2] = 6.0
+
+
+@dataclass(frozen=True)
+class LaneKeepingConfig:
+    """Everything that defines an episode; every field is a ``gymnasium.make`` keyword."""
+
+    observation: str = "state"
+    """'state' ([d, phi, v, c0..c3]) or 'image' (Dict of camera image and [v, d, phi])."""
+    town: str = "maple"
+    """A town name, 'random:<seed>', 'random' (a new town per episode), or a comma list to draw from."""
+    friction: float = 0.6
+    """Tyre-road friction coefficient (paper: 0.6 training, 0.5 validation)."""
+    snow: str = "heavy"
+    """Snow level: 'none', 'light' or 'heavy'."""
+    hidden_markers: int | None = None
+    """Lane markers removed per episode (0-2); None takes the snow level's value."""
+    width: int = 84
+    """Camera image width (px)."""
+    height: int = 84
+    """Camera image height (px)."""
+    renderer: str = "fast"
+    """'fast' (homography) or 'pybullet' (TinyRenderer reference)."""
+    low_friction_patches: int = 2
+    """Ice/oil discs laid on each route."""
+    patch_friction: float = 0.25
+    """Friction on a patch."""
+    max_episode_s: float = 60.0
+    """Time limit (s): the episode is truncated after it."""
+    min_route_m: float = 20.0
+    """Shortest route the planner returns (m)."""
+    lookahead_m: float = 1.5
+    """Span of the centreline cubic fit ahead of the car (m)."""
+    departure_m: float | None = None
+    """|d| that ends the episode as a lane departure (m); None: half the lane width."""
+    start_noise: bool = True
+    """Start with a small random lateral and heading offset."""
+    texel_m: float = 0.01
+    """Road texture resolution (m per texel)."""
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    """Physics and control time steps."""
+    car: CarParams = field(default_factory=CarParams)
+    """The car body."""
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    """Reward weights."""
+    camera_mount: CameraConfig = field(default_factory=CameraConfig)
+    """Camera mount and lens (its width/height are replaced by ``width``/``height``)."""
+
+    def validate(self) -> None:
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
+        if not (isinstance(self.friction, (int, float)) and math.isfinite(self.friction) and self.friction > 0):
+            raise ValueError(f"friction must be a positive number, got {self.friction!r}")
+        if self.snow not in SNOW_LEVELS:
+            raise ValueError(f"snow must be one of {SNOW_LEVELS}, got {self.snow!r}")
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"width and height must be positive, got {self.width}x{self.height}")
+        if self.renderer not in ("fast", "pybullet"):
+            raise ValueError(f"renderer must be 'fast' or 'pybullet', got {self.renderer!r}")
+        if self.hidden_markers not in (None, 0, 1, 2):
+            raise ValueError(f"hidden_markers must be None, 0, 1 or 2, got {self.hidden_markers!r}")
+        if self.max_episode_s <= 0 or self.min_route_m <= 0 or self.lookahead_m <= 0:
+            raise ValueError("max_episode_s, min_route_m and lookahead_m must be positive")
+        if not 0 < self.patch_friction or self.low_friction_patches < 0:
+            raise ValueError("patch_friction must be positive and low_friction_patches >= 0")
+        for name in self.town_choices():
+            if name != "random":
+                load_town(name)  # raises ValueError naming the town
+        self.physics.substeps()
+        self.camera().validate()
+
+    def town_choices(self) -> list[str]:
+        if not isinstance(self.town, str) or not self.town.strip():
+            raise ValueError(f"town must be a non-empty string, got {self.town!r}")
+        if self.town == "all":
+            return list(TOWN_NAMES)
+        return [t.strip() for t in self.town.split(",")]
+
+    def camera(self) -> CameraConfig:
+        return dataclasses.replace(self.camera_mount, width=self.width, height=self.height)
+
+    def snow_config(self) -> SnowConfig:
+        cfg = snow_preset(self.snow)
+        if self.hidden_markers is not None:
+            cfg = dataclasses.replace(cfg, hidden_markers=self.hidden_markers)
+        return cfg
+
+
+class LaneKeepingEnv(gym.Env):
+    """Lane keeping on a snowy town route with the JetRacer twin.
+
+    Action: Box(-1, 1, (2,)) = [steering, throttle] (JetRacer: -1 full left / full
+    brake). Observation: see :class:`LaneKeepingConfig`. An episode terminates on a
+    lane departure, a collision or reaching the goal, and is truncated at
+    ``max_episode_s``. The reward is documented in :mod:`snowlane.sim.task`.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(self, render_mode: str | None = None, config: LaneKeepingConfig | None = None, **kwargs):
+        if config is not None and kwargs:
+            raise TypeError("pass either config= or keyword fields, not both")
+        if config is None:
+            names = {f.name for f in dataclasses.fields(LaneKeepingConfig)}
+            unknown = sorted(set(kwargs) - names)
+            if unknown:
+                raise TypeError(f"unknown LaneKeeping option(s) {unknown}; known: {sorted(names)}")
+            config = LaneKeepingConfig(**kwargs)
+        config.validate()
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.config = config
+        self.render_mode = render_mode
+        self.snow_cfg = config.snow_config()
+        self.cam = config.camera()
+        self.world = World(config.physics, config.car)
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        kin = spaces.Box(_STATE_LOW[[2, 0, 1]], _STATE_HIGH[[2, 0, 1]], dtype=np.float32)
+        if config.observation == "state":
+            self.observation_space = spaces.Box(_STATE_LOW, _STATE_HIGH, dtype=np.float32)
+        else:
+            self.observation_space = spaces.Dict({
+                "image": spaces.Box(0, 255, (self.cam.height, self.cam.width, 3), np.uint8),
+                "kinematics": kin})
+        self.route: Route | None = None
+        self._renderer = None
+        self._texture = None
+
+    # ---------------------------------------------------------------- episode
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        rng = self.np_random
+        cfg = self.config
+        choices = cfg.town_choices()
+        name = choices[int(rng.integers(len(choices)))]
+        if name == "random":
+            name = f"random:{int(rng.integers(2**31))}"
+        self.town = load_town(name)
+        self.route = random_route(self.town, rng, cfg.min_route_m)
+        w = self.town.lane_width_m
+        self.task = LaneKeepingTask(cfg.reward, w, cfg.car.width_m,
+                                    cfg.departure_m if cfg.departure_m is not None else w / 2,
+                                    cfg.physics.control_dt_s)
+        patches = []
+        for _ in range(cfg.low_friction_patches):
+            s = float(rng.uniform(0.2, 0.9) * self.route.length)
+            x, y, _ = self.route.path.at(s)
+            kind = "ice" if rng.random() < 0.5 else "oil"
+            patches.append(FrictionPatch(x, y, float(rng.uniform(0.15, 0.35)), cfg.patch_friction, kind))
+        self.patches = patches
+        self.world.rebuild()  # fresh PyBullet state: the same seed gives the same episode bit for bit
+        self.world.configure_road(cfg.friction, patches)
+        x, y, yaw = self.route.path.at(0.0)
+        if cfg.start_noise:
+            off, dyaw = float(rng.uniform(-0.04, 0.04)), float(rng.uniform(-0.05, 0.05))
+            x, y, yaw = x - off * math.sin(yaw), y + off * math.cos(yaw), yaw + dyaw
+        self.state = self.world.reset_car(x, y, yaw)
+        self.proj = self.route.project(self.state.x, self.state.y, self.state.yaw)
+        self.prev_action = np.zeros(2, np.float32)
+        self.steps = 0
+        self.max_steps = int(round(cfg.max_episode_s / cfg.physics.control_dt_s))
+        self.scene_seed = int(rng.integers(2**31))
+        self._texture = None  # snowy road texture, built on first use
+        self._renderer = None
+        self.snowfall = None
+        self.hidden = []
+        obs = self._observation()
+        return obs, self._info(None, {})
+
+    def step(self, action):
+        if self.route is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (2,):
+            raise ValueError(f"action must have 2 values [steering, throttle], got shape {np.shape(action)}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        a = np.clip(a, -1.0, 1.0).astype(np.float32)
+        self.state = self.world.step(float(a[0]), float(a[1]))
+        prev_s = self.proj.progress_m
+        self.proj = self.route.project(self.state.x, self.state.y, self.state.yaw, hint=self.proj.index)
+        at_goal = self.proj.progress_m >= self.route.length - 0.05
+        out = self.task.outcome(self.proj, self.state, self.proj.progress_m - prev_s, a, self.prev_action, at_goal)
+        self.prev_action = a
+        self.steps += 1
+        truncated = not out.terminated and self.steps >= self.max_steps
+        obs = self._observation()
+        return obs, out.reward, out.terminated, truncated, self._info(out.event, out.terms, a)
+
+    def close(self):
+        self.world.close()
+
+    # ---------------------------------------------------------------- observation
+    def coefficients(self) -> np.ndarray:
+        st = self.state
+        return self.route.centerline_coefficients(st.x, st.y, st.yaw, self.proj.index, self.config.lookahead_m)
+
+    def _observation(self):
+        st, pr = self.state, self.proj
+        if self.config.observation == "state":
+            obs = np.concatenate([[pr.lateral_m, pr.heading_rad, st.vx], self.coefficients()])
+            return np.clip(obs.astype(np.float32), _STATE_LOW, _STATE_HIGH)
+        kin = np.clip(np.array([st.vx, pr.lateral_m, pr.heading_rad], np.float32),
+                      _STATE_LOW[[2, 0, 1]], _STATE_HIGH[[2, 0, 1]])
+        return {"image": self.camera_image(snowy=True), "kinematics": kin}
+
+    def _info(self, event, terms, action=None) -> dict:
+        st, pr = self.state, self.proj
+        info = {
+            "lateral_error_m": pr.lateral_m, "heading_error_rad": pr.heading_rad, "speed_mps": st.vx,
+            "lane_width_m": self.town.lane_width_m, "friction": float(self.world.wheel_mu.min()),
+            "progress_m": pr.progress_m, "route_length_m": self.route.length, "curvature": pr.curvature,
+            "slip_angle_rad": st.slip_angle, "event": event, "time_s": self.world.time_s,
+            "x": st.x, "y": st.y, "yaw": st.yaw, "town": self.town.name,
+        }
+        if action is not None:
+            info["steering"], info["throttle"] = float(action[0]), float(action[1])
+        for k, v in terms.items():
+            info[f"reward_{k}"] = v
+        return info
+
+    # ---------------------------------------------------------------- camera
+    def road_texture(self) -> np.ndarray:
+        """This episode's road texture: the town's, with snow cover and hidden markers."""
+        if self._texture is None:
+            base, frame = town_texture(self.town.name, self.config.texel_m, winter=self.config.snow != "none")
+            tex = base.copy()
+            rng = np.random.default_rng(self.scene_seed)
+            self.hidden = hide_markers(tex, frame, self.route, self.town, self.snow_cfg, rng)
+            cover_road(tex, frame, self.route, self.town, self.snow_cfg, rng)
+            self._texture, self._frame = tex, frame
+            self.snowfall = Snowfall(self.snow_cfg, self.cam, self.scene_seed)
+        return self._texture
+
+    def renderer(self):
+        if self._renderer is None:
+            tex = self.road_texture()
+            if self.config.renderer == "fast":
+                self._renderer = FastRenderer(self.cam, tex, self._frame)
+            else:
+                self._renderer = PyBulletRenderer(self.cam, tex, self._frame, self.world.client)
+        return self._renderer
+
+    def camera_image(self, snowy: bool = True) -> np.ndarray:
+        """The front camera's RGB frame now; ``snowy=False`` gives the same frame without snowfall."""
+        st = self.state
+        img = self.renderer().render(st.x, st.y, st.yaw)
+        return self.snowfall.apply(img, self.steps) if snowy else img
+
+    def render(self):
+        """A top-down chase view (heading up, 4 m across) beside the camera image."""
+        if self.render_mode != "rgb_array":
+            return None
+        tex = self.road_texture()
+        frame = self._frame
+        st = self.state
+        size, span = 320, 4.0
+        scale = size / span  # px per m
+        c = frame.to_pixels(np.array([st.x, st.y]))
+        k = scale * frame.texel_m
+        ang = math.degrees(st.yaw) - 90.0  # rotate so the heading points up
+        m = cv2.getRotationMatrix2D((float(c[0]), float(c[1])), -ang, k)
+        m[:, 2] += np.array([size / 2, size * 0.7]) - c
+        top = cv2.warpAffine(tex, m, (size, size), flags=cv2.INTER_AREA, borderValue=(40, 40, 40))
+        route_px = frame.to_pixels(self.route.path.points()[::10])
+        pts = (route_px @ m[:, :2].T + m[:, 2]).astype(np.int32)
+        cv2.polylines(top, [pts], False, (40, 120, 255), 1, cv2.LINE_AA)
+        for q in self.patches:
+            pc = frame.to_pixels(np.array([q.x, q.y])) @ m[:, :2].T + m[:, 2]
+            cv2.circle(top, tuple(int(v) for v in pc), int(q.radius_m * scale), (150, 60, 200), 1, cv2.LINE_AA)
+        L, W = self.config.car.length_m * scale, self.config.car.width_m * scale
+        cx, cy = size / 2, size * 0.7
+        cv2.rectangle(top, (int(cx - W / 2), int(cy - L / 2)), (int(cx + W / 2), int(cy + L / 2)), (220, 40, 40), 2)
+        cam = cv2.resize(self.camera_image(snowy=True), (size, size), interpolation=cv2.INTER_NEAREST)
+        img = np.concatenate([top, cam], axis=1)
+        text = f"d={self.proj.lateral_m:+.3f} m  phi={self.proj.heading_rad:+.2f}  v={st.vx:.2f} m/s"
+        cv2.putText(img, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        return img

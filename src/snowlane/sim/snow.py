@@ -1,0 +1,206 @@
+"""Snow, in three independent seeded parts.
+
+* :class:`Snowfall`: falling flakes composited into the camera image Snow100K-style,
+  ``x = a * z + y * (1 - z)`` (``z`` the flake mask, ``a`` the flake brightness), over
+  haze ``I = K * T + A * (1 - T)`` with transmission ``T = exp(-beta * range)``.
+  Flake layers follow the imgaug recipe: sparse noise, blur, motion blur along the
+  fall direction, threshold.
+* :func:`cover_road`: snow on the road texture: drifts, tyre tracks, snow over
+  stretches of edge line.
+* :func:`hide_markers`: one or two lane markers removed on one or both sides of the
+  route at random (the paper's training perturbation).
+
+The same frame can therefore be rendered clean (no flakes, no haze) and snowy.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+from snowlane.sim.camera import CameraConfig
+from snowlane.sim.route import Route
+from snowlane.sim.texture import ASPHALT_RGB, LINE_WIDTH_M, TextureFrame, draw_polyline
+from snowlane.sim.town import Town
+
+SNOW_RGB = (232, 235, 240)
+SNOW_LEVELS = ("none", "light", "heavy")
+
+
+@dataclass(frozen=True)
+class SnowConfig:
+    """All snow parameters; :func:`snow_preset` gives the named levels."""
+
+    flake_layers: int = 0
+    """Number of falling-flake layers (0: no snowfall)."""
+    flake_density: float = 0.0
+    """Fraction of pixels seeding a flake in the nearest layer."""
+    flake_size_px: float = 1.5
+    """Blur sigma of the nearest layer's flakes at 84 px width (scaled with the image)."""
+    flake_brightness: float = 0.9
+    """Flake intensity ``a`` (0..1 of white)."""
+    fall_angle_deg: float = 15.0
+    """Fall direction from vertical (deg); motion blur follows it."""
+    motion_blur_px: int = 5
+    """Motion-blur length of the nearest layer at 84 px width."""
+    fall_speed_px: float = 6.0
+    """Downward shift of the nearest layer per frame at 84 px width."""
+    haze_beta: float = 0.0
+    """Haze extinction (1/m); 0 is clear."""
+    haze_rgb: tuple[int, int, int] = (205, 210, 218)
+    """Airlight colour ``A``."""
+    cover: float = 0.0
+    """Snow cover on the road, 0 (bare) to 1 (white except tyre tracks)."""
+    drifts: int = 0
+    """Number of snow drifts (patches) laid on the route."""
+    buried_edge_m: float = 0.0
+    """Total length of edge line buried under snow along the route (m)."""
+    hidden_markers: int = 0
+    """Lane markers removed along the route (0, 1 or 2), on one or both sides."""
+
+    def validate(self) -> None:
+        if self.flake_layers < 0 or not 0.0 <= self.flake_density <= 0.2:
+            raise ValueError("snow flake_layers must be >= 0 and flake_density in [0, 0.2]")
+        if not 0.0 <= self.cover <= 1.0:
+            raise ValueError(f"snow cover must be in [0, 1], got {self.cover}")
+        if self.haze_beta < 0:
+            raise ValueError(f"snow haze_beta must be >= 0, got {self.haze_beta}")
+        if self.hidden_markers not in (0, 1, 2):
+            raise ValueError(f"snow hidden_markers must be 0, 1 or 2, got {self.hidden_markers}")
+
+
+def snow_preset(level: str) -> SnowConfig:
+    """``none``, ``light`` or ``heavy``."""
+    if level == "none":
+        return SnowConfig()
+    if level == "light":
+        return SnowConfig(flake_layers=2, flake_density=0.004, haze_beta=0.06, cover=0.25, drifts=4,
+                          buried_edge_m=2.0, hidden_markers=1)
+    if level == "heavy":
+        return SnowConfig(flake_layers=3, flake_density=0.012, flake_size_px=1.8, motion_blur_px=7,
+                          haze_beta=0.22, cover=0.6, drifts=10, buried_edge_m=6.0, hidden_markers=2)
+    raise ValueError(f"unknown snow level {level!r}: choose one of {', '.join(SNOW_LEVELS)}")
+
+
+class Snowfall:
+    """Falling flakes and haze for one camera; layers are drawn once per episode from a seed."""
+
+    def __init__(self, cfg: SnowConfig, camera: CameraConfig, seed: int):
+        cfg.validate()
+        self.cfg = cfg
+        self.camera = camera
+        h, w = camera.height, camera.width
+        scale = w / 84.0
+        rng = np.random.default_rng(seed)
+        self.layers = []  # (mask tile of 2H x W float32, fall speed px/frame, horizontal drift)
+        for k in range(cfg.flake_layers):
+            depth = 1.0 / (1 + k)  # farther layers: smaller, sparser, slower
+            tile = (rng.random((2 * h, w)) < cfg.flake_density * (0.6 + 0.4 * depth)).astype(np.float32)
+            sigma = max(0.3, cfg.flake_size_px * scale * depth)
+            tile = cv2.GaussianBlur(tile, (0, 0), sigma)
+            length = max(1, int(round(cfg.motion_blur_px * scale * depth)))
+            tile = cv2.filter2D(tile, -1, _motion_kernel(length, cfg.fall_angle_deg))
+            peak = float(tile.max()) or 1.0
+            tile = np.clip(tile / (0.35 * peak), 0.0, 1.0)  # threshold-like: solid flake cores
+            speed = cfg.fall_speed_px * scale * depth
+            drift = speed * math.tan(math.radians(cfg.fall_angle_deg))
+            self.layers.append((tile, speed, drift))
+        rng_m = camera.row_ground_range()
+        trans = np.exp(-cfg.haze_beta * np.where(np.isfinite(rng_m), rng_m, 1e3))
+        trans[: int(np.count_nonzero(~(rng_m < camera.far_m)))] = math.exp(-cfg.haze_beta * camera.far_m)
+        self.transmission = trans.astype(np.float32)[:, None, None]
+
+    @property
+    def active(self) -> bool:
+        return bool(self.layers) or self.cfg.haze_beta > 0
+
+    def apply(self, image: np.ndarray, frame_index: int) -> np.ndarray:
+        """The snowy version of a clean RGB uint8 image at a given frame number."""
+        if not self.active:
+            return image
+        img = image.astype(np.float32)
+        if self.cfg.haze_beta > 0:
+            img = img * self.transmission + np.asarray(self.cfg.haze_rgb, np.float32) * (1 - self.transmission)
+        h, w = self.camera.height, self.camera.width
+        if self.layers:
+            z = np.zeros((h, w), np.float32)
+            for tile, speed, drift in self.layers:
+                r0 = int(round(-frame_index * speed)) % h  # the tile repeats every H rows
+                c0 = int(round(-frame_index * drift)) % w
+                rolled = np.roll(tile, c0, axis=1)[h - r0: 2 * h - r0] if r0 else tile[h:]
+                np.maximum(z, rolled[:h], out=z)
+            z = z[..., None]
+            img = 255.0 * self.cfg.flake_brightness * z + img * (1 - z)
+        return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _motion_kernel(length: int, angle_deg: float) -> np.ndarray:
+    k = np.zeros((2 * length + 1, 2 * length + 1), np.float32)
+    a = math.radians(angle_deg)
+    for t in np.linspace(-length, length, 4 * length + 1):
+        k[int(round(length + t * math.cos(a))), int(round(length + t * math.sin(a)))] = 1.0
+    return k / k.sum()
+
+
+def _route_stretch(route: Route, rng: np.random.Generator, length_m: float) -> tuple[float, float]:
+    s0 = float(rng.uniform(0.0, max(route.length - length_m, 0.0)))
+    return s0, s0 + length_m
+
+
+def hide_markers(img: np.ndarray, frame: TextureFrame, route: Route, town: Town, cfg: SnowConfig,
+                 rng: np.random.Generator) -> list[dict]:
+    """Paint over ``cfg.hidden_markers`` stretches of lane marking along the route.
+
+    Each removal takes the left, the right or both boundaries of the route's lane
+    over 0.6-2.0 m. Returns what was removed (side, start and end arc length).
+    """
+    removed = []
+    w = town.lane_width_m
+    for _ in range(cfg.hidden_markers):
+        side = ("left", "right", "both")[int(rng.integers(3))]
+        s0, s1 = _route_stretch(route, rng, float(rng.uniform(0.6, 2.0)))
+        part = route.path.slice(s0, s1)
+        for name, off in (("left", w / 2), ("right", -w / 2)):
+            if side in (name, "both"):
+                draw_polyline(img, frame, part.offset(off).points(), ASPHALT_RGB, 2.2 * LINE_WIDTH_M)
+        removed.append({"side": side, "s0": s0, "s1": s1})
+    return removed
+
+
+def cover_road(img: np.ndarray, frame: TextureFrame, route: Route, town: Town, cfg: SnowConfig,
+               rng: np.random.Generator) -> None:
+    """Lay snow on the texture in place: an even cover with tyre tracks, drifts, buried edges."""
+    if cfg.cover <= 0 and cfg.drifts == 0 and cfg.buried_edge_m <= 0:
+        return
+    rows, cols = img.shape[:2]
+    q = 4  # the cover mask is built at 1/4 resolution and smoothed up
+    small = replace(frame, texel_m=frame.texel_m * q, shape=(rows // q + 1, cols // q + 1))
+    mask = np.full(small.shape, cfg.cover, np.float32)
+    noise = cv2.GaussianBlur(rng.random(small.shape).astype(np.float32), (0, 0), 3)
+    mask *= np.clip(0.5 + 2.0 * (noise - noise.mean()) / (noise.std() + 1e-6) * 0.25, 0, 1.3)
+    w = town.lane_width_m
+    track = 0.16  # wheel track of passing cars (m)
+    for lane in town.lanes:  # tyre tracks: bare asphalt where wheels run
+        for side in (track / 2, -track / 2):
+            pts = lane.path.offset(side).points()[::4]
+            draw_polyline(mask, small, pts, 0.15 * cfg.cover, 0.05)
+    for _ in range(cfg.drifts):
+        s = float(rng.uniform(0, route.length))
+        x, y, th = route.path.at(s)
+        off = float(rng.uniform(-w, w))
+        cx, cy = x - off * math.sin(th), y + off * math.cos(th)
+        c = small.to_pixels(np.array([cx, cy]))
+        axes = (max(1, int(rng.uniform(0.2, 0.6) / small.texel_m)), max(1, int(rng.uniform(0.1, 0.3) / small.texel_m)))
+        cv2.ellipse(mask, (int(c[0]), int(c[1])), axes, math.degrees(-th), 0, 360, 1.0, -1)
+    mask = cv2.GaussianBlur(mask, (0, 0), 1.5)
+    alpha = cv2.resize(mask, (cols, rows), interpolation=cv2.INTER_LINEAR)[:rows, :cols, None].clip(0, 1)
+    img[:] = (img * (1 - alpha) + np.asarray(SNOW_RGB, np.float32) * alpha).astype(np.uint8)
+    remaining = cfg.buried_edge_m
+    while remaining > 0.05:  # edge lines buried under windrows
+        length = min(remaining, float(rng.uniform(0.5, 2.0)))
+        s0, s1 = _route_stretch(route, rng, length)
+        draw_polyline(img, frame, route.path.slice(s0, s1).offset(-w / 2).points(), SNOW_RGB, 3 * LINE_WIDTH_M)
+        remaining -= length

@@ -1,0 +1,100 @@
+"""The lane-keeping task: reward terms and termination, from car state and route projection.
+
+Reward per control step (every term is also reported in ``info`` as ``reward_<name>``)::
+
+    r = w_progress * ds / (v_ref * dt)                      progress along the route
+      - w_lateral * (d / (W/2))^2                           lateral deviation
+      - w_heading * (1 - cos(phi))                          heading error
+      - lambda1 * ||a_t - a_{t-1}||^2                       jerky control (smoothness, paper)
+      - lambda2 * throttle_t^2                              excessive throttle (paper)
+      - w_edge * clip((|d| - d_safe) / (W/2 - d_safe), 0, 1)  unsafe: a wheel on the marking
+      - w_slip * min(|beta| / beta_max, 1)                  unsafe: the car slides
+      - w_failure * [lane departure or collision]           terminal
+
+with ``d`` the lateral error, ``phi`` the heading error, ``W`` the lane width,
+``d_safe = W/2 - car_width/2`` and ``beta`` the body side-slip angle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import math
+
+import numpy as np
+
+from snowlane.sim.car import CarState
+from snowlane.sim.route import Projection
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    w_progress: float = 1.0
+    """Weight of progress, normalised so driving at ``v_ref_mps`` earns 1 per step."""
+    v_ref_mps: float = 1.0
+    """Reference speed (m/s) (1:10 of 36 km/h)."""
+    w_lateral: float = 1.0
+    """Weight of the squared normalised lateral error."""
+    w_heading: float = 0.5
+    """Weight of 1 - cos(heading error)."""
+    smoothness: float = 0.1
+    """lambda1 of the paper: weight of the squared action change."""
+    throttle: float = 0.05
+    """lambda2 of the paper: weight of the squared throttle."""
+    w_edge: float = 1.0
+    """Weight of driving with a wheel on the lane marking."""
+    w_slip: float = 0.5
+    """Weight of side-slip."""
+    slip_max_rad: float = 0.3
+    """Side-slip at which the slip penalty saturates (rad)."""
+    w_failure: float = 10.0
+    """Penalty on a lane departure or collision."""
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    reward: float
+    terms: dict[str, float]
+    terminated: bool
+    event: str | None
+    """'departure', 'collision', 'goal' or None."""
+
+
+class LaneKeepingTask:
+    """Computes reward and termination; knows nothing of PyBullet."""
+
+    def __init__(self, reward: RewardConfig, lane_width_m: float, car_width_m: float,
+                 departure_m: float, control_dt_s: float):
+        self.cfg = reward
+        self.half = lane_width_m / 2
+        self.safe = self.half - car_width_m / 2
+        self.departure_m = departure_m
+        self.dt = control_dt_s
+
+    def outcome(self, proj: Projection, state: CarState, progress_delta_m: float, action: np.ndarray,
+                prev_action: np.ndarray, at_goal: bool) -> StepOutcome:
+        c = self.cfg
+        d, phi = proj.lateral_m, proj.heading_rad
+        event = None
+        if state.up_z < 0.5:
+            event = "collision"  # tipped over / hit something hard
+        elif abs(d) > self.departure_m:
+            event = "departure"
+        elif at_goal:
+            event = "goal"
+        failed = event in ("collision", "departure")
+        da = action - prev_action
+        terms = {
+            "progress": c.w_progress * progress_delta_m / (c.v_ref_mps * self.dt),
+            "lateral": -c.w_lateral * (d / self.half) ** 2,
+            "heading": -c.w_heading * (1.0 - math.cos(phi)),
+            "smoothness": -c.smoothness * float(da[0] * da[0] + da[1] * da[1]),
+            "throttle": -c.throttle * float(action[1]) ** 2,
+            "edge": -c.w_edge * min(max((abs(d) - self.safe) / (self.half - self.safe), 0.0), 1.0),
+            "slip": -c.w_slip * min(abs(state.slip_angle) / c.slip_max_rad, 1.0),
+            "failure": -c.w_failure if failed else 0.0,
+        }
+        return StepOutcome(float(sum(terms.values())), terms, event is not None, event)
+
+    def config_dict(self) -> dict:
+        return asdict(self.cfg)
