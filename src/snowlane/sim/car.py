@@ -102,6 +102,7 @@ class JetRacerBody:
         self._steer_target = 0.0
         self._torques = None
         self._mu = None
+        self._braking = False
         hl, ht = params.wheelbase_m / 2, params.track_m / 2
         self._wheel_local = np.array([[hl, ht], [hl, -ht], [-hl, ht], [-hl, -ht]])
 
@@ -166,6 +167,13 @@ class JetRacerBody:
             pb.resetJointState(self.body, j, 0.0, wv, physicsClientId=c)
         self._steer_target = 0.0
 
+    def reset_commands(self) -> None:
+        """Forget servo position, drive torques and tyre friction (after a state restore)."""
+        self._steer_target = 0.0
+        self._torques = None
+        self._mu = None
+        self._braking = False
+
     def wheel_positions(self, state: CarState) -> np.ndarray:
         """World (x, y) of the four tyre contact points, FL, FR, RL, RR."""
         p = self.p
@@ -213,9 +221,11 @@ class JetRacerBody:
         if brake > 0.0:  # brakes on all wheels: velocity motors towards zero with limited torque
             pb.setJointMotorControlArray(b, list(WHEELS), pb.VELOCITY_CONTROL, targetVelocities=[0.0] * 4,
                                          forces=[brake * r / 4] * 4, physicsClientId=c)
-        elif p.drive == "rear":
-            pb.setJointMotorControlArray(b, [_WHEEL_FL, _WHEEL_FR], pb.VELOCITY_CONTROL,
-                                         targetVelocities=[0.0, 0.0], forces=[0.0, 0.0], physicsClientId=c)
+            self._braking = True
+        elif self._braking and p.drive == "rear":  # release the brakes once
+            pb.setJointMotorControlArray(b, list(WHEELS), pb.VELOCITY_CONTROL, targetVelocities=[0.0] * 4,
+                                         forces=[0.0] * 4, physicsClientId=c)
+            self._braking = False
 
     def hold(self) -> None:
         """Re-apply the drive torques before each physics step (PyBullet clears them)."""

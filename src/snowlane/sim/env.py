@@ -174,7 +174,7 @@ class LaneKeepingEnv(gym.Env):
             kind = "ice" if rng.random() < 0.5 else "oil"
             patches.append(FrictionPatch(x, y, float(rng.uniform(0.15, 0.35)), cfg.patch_friction, kind))
         self.patches = patches
-        self.world.rebuild()  # fresh PyBullet state: the same seed gives the same episode bit for bit
+        self.world.restore()  # fresh PyBullet state: the same seed gives the same episode bit for bit
         self.world.configure_road(cfg.friction, patches)
         x, y, yaw = self.route.path.at(0.0)
         if cfg.start_noise:
@@ -201,7 +201,7 @@ class LaneKeepingEnv(gym.Env):
             raise ValueError(f"action must have 2 values [steering, throttle], got shape {np.shape(action)}")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action must be finite, got {a.tolist()}")
-        a = np.clip(a, -1.0, 1.0).astype(np.float32)
+        a = np.minimum(np.maximum(a, -1.0), 1.0).astype(np.float32)
         self.state = self.world.step(float(a[0]), float(a[1]))
         prev_s = self.proj.progress_m
         self.proj = self.route.project(self.state.x, self.state.y, self.state.yaw, hint=self.proj.index)
@@ -224,8 +224,8 @@ class LaneKeepingEnv(gym.Env):
     def _observation(self):
         st, pr = self.state, self.proj
         if self.config.observation == "state":
-            obs = np.concatenate([[pr.lateral_m, pr.heading_rad, st.vx], self.coefficients()])
-            return np.clip(obs.astype(np.float32), _STATE_LOW, _STATE_HIGH)
+            obs = np.concatenate([[pr.lateral_m, pr.heading_rad, st.vx], self.coefficients()]).astype(np.float32)
+            return np.minimum(np.maximum(obs, _STATE_LOW, out=obs), _STATE_HIGH, out=obs)
         kin = np.clip(np.array([st.vx, pr.lateral_m, pr.heading_rad], np.float32),
                       _STATE_LOW[[2, 0, 1]], _STATE_HIGH[[2, 0, 1]])
         return {"image": self.camera_image(snowy=True), "kinematics": kin}

@@ -47,13 +47,13 @@ class Route:
         return self.path.length
 
     def project(self, x: float, y: float, yaw: float, hint: int | None = None,
-                window: int = 160) -> Projection:
+                window: int = 100) -> Projection:
         """Project a pose onto the route. ``hint`` (a previous index) makes it a local search."""
         p = self.path
         if hint is None:
             lo, hi = 0, len(p.s)
         else:
-            lo, hi = max(hint - window // 4, 0), min(hint + window, len(p.s))
+            lo, hi = max(hint - window // 5, 0), min(hint + window, len(p.s))
         dx = p.x[lo:hi] - x
         dy = p.y[lo:hi] - y
         i = lo + int(np.argmin(dx * dx + dy * dy))

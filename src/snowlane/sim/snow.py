@@ -38,13 +38,13 @@ class SnowConfig:
     """Number of falling-flake layers (0: no snowfall)."""
     flake_density: float = 0.0
     """Fraction of pixels seeding a flake in the nearest layer."""
-    flake_size_px: float = 1.5
+    flake_size_px: float = 0.6
     """Blur sigma of the nearest layer's flakes at 84 px width (scaled with the image)."""
     flake_brightness: float = 0.9
     """Flake intensity ``a`` (0..1 of white)."""
     fall_angle_deg: float = 15.0
     """Fall direction from vertical (deg); motion blur follows it."""
-    motion_blur_px: int = 5
+    motion_blur_px: int = 3
     """Motion-blur length of the nearest layer at 84 px width."""
     fall_speed_px: float = 6.0
     """Downward shift of the nearest layer per frame at 84 px width."""
@@ -77,11 +77,11 @@ def snow_preset(level: str) -> SnowConfig:
     if level == "none":
         return SnowConfig()
     if level == "light":
-        return SnowConfig(flake_layers=2, flake_density=0.004, haze_beta=0.06, cover=0.25, drifts=4,
-                          buried_edge_m=2.0, hidden_markers=1)
+        return SnowConfig(flake_layers=2, flake_density=0.0025, flake_size_px=0.5, motion_blur_px=2,
+                          haze_beta=0.06, cover=0.25, drifts=4, buried_edge_m=2.0, hidden_markers=1)
     if level == "heavy":
-        return SnowConfig(flake_layers=3, flake_density=0.012, flake_size_px=1.8, motion_blur_px=7,
-                          haze_beta=0.22, cover=0.6, drifts=10, buried_edge_m=6.0, hidden_markers=2)
+        return SnowConfig(flake_layers=3, flake_density=0.006, flake_size_px=0.7, motion_blur_px=3,
+                          haze_beta=0.18, cover=0.55, drifts=10, buried_edge_m=6.0, hidden_markers=2)
     raise ValueError(f"unknown snow level {level!r}: choose one of {', '.join(SNOW_LEVELS)}")
 
 
@@ -98,13 +98,16 @@ class Snowfall:
         self.layers = []  # (mask tile of 2H x W float32, fall speed px/frame, horizontal drift)
         for k in range(cfg.flake_layers):
             depth = 1.0 / (1 + k)  # farther layers: smaller, sparser, slower
-            tile = (rng.random((2 * h, w)) < cfg.flake_density * (0.6 + 0.4 * depth)).astype(np.float32)
-            sigma = max(0.3, cfg.flake_size_px * scale * depth)
+            # density is per 84x84-equivalent pixel, so a frame holds the same flakes at any resolution
+            seed_p = cfg.flake_density * (0.6 + 0.4 * depth) / scale ** 2
+            tile = (rng.random((2 * h, w)) < seed_p).astype(np.float32)
+            sigma = max(0.35, cfg.flake_size_px * scale * depth)
             tile = cv2.GaussianBlur(tile, (0, 0), sigma)
             length = max(1, int(round(cfg.motion_blur_px * scale * depth)))
             tile = cv2.filter2D(tile, -1, _motion_kernel(length, cfg.fall_angle_deg))
-            peak = float(tile.max()) or 1.0
-            tile = np.clip(tile / (0.35 * peak), 0.0, 1.0)  # threshold-like: solid flake cores
+            one = cv2.filter2D(cv2.GaussianBlur(_dot(sigma, length), (0, 0), sigma), -1,
+                               _motion_kernel(length, cfg.fall_angle_deg))
+            tile = np.clip(tile / (0.8 * float(one.max())), 0.0, 1.0)  # opaque cores, soft rims
             speed = cfg.fall_speed_px * scale * depth
             drift = speed * math.tan(math.radians(cfg.fall_angle_deg))
             self.layers.append((tile, speed, drift))
@@ -135,6 +138,13 @@ class Snowfall:
             z = z[..., None]
             img = 255.0 * self.cfg.flake_brightness * z + img * (1 - z)
         return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _dot(sigma: float, length: int) -> np.ndarray:
+    n = 2 * int(3 * sigma + length) + 3
+    img = np.zeros((n, n), np.float32)
+    img[n // 2, n // 2] = 1.0
+    return img
 
 
 def _motion_kernel(length: int, angle_deg: float) -> np.ndarray:
@@ -176,17 +186,17 @@ def cover_road(img: np.ndarray, frame: TextureFrame, route: Route, town: Town, c
     if cfg.cover <= 0 and cfg.drifts == 0 and cfg.buried_edge_m <= 0:
         return
     rows, cols = img.shape[:2]
-    q = 4  # the cover mask is built at 1/4 resolution and smoothed up
+    q = 2  # the cover mask is built at half resolution and smoothed up
     small = replace(frame, texel_m=frame.texel_m * q, shape=(rows // q + 1, cols // q + 1))
     mask = np.full(small.shape, cfg.cover, np.float32)
-    noise = cv2.GaussianBlur(rng.random(small.shape).astype(np.float32), (0, 0), 3)
-    mask *= np.clip(0.5 + 2.0 * (noise - noise.mean()) / (noise.std() + 1e-6) * 0.25, 0, 1.3)
+    noise = cv2.GaussianBlur(rng.random(small.shape).astype(np.float32), (0, 0), 6)
+    mask *= np.clip(1.0 + 0.6 * (noise - noise.mean()) / (noise.std() + 1e-6), 0.2, 1.4)
     w = town.lane_width_m
     track = 0.16  # wheel track of passing cars (m)
     for lane in town.lanes:  # tyre tracks: bare asphalt where wheels run
         for side in (track / 2, -track / 2):
             pts = lane.path.offset(side).points()[::4]
-            draw_polyline(mask, small, pts, 0.15 * cfg.cover, 0.05)
+            draw_polyline(mask, small, pts, 0.1 * cfg.cover, 0.055)
     for _ in range(cfg.drifts):
         s = float(rng.uniform(0, route.length))
         x, y, th = route.path.at(s)
@@ -195,7 +205,7 @@ def cover_road(img: np.ndarray, frame: TextureFrame, route: Route, town: Town, c
         c = small.to_pixels(np.array([cx, cy]))
         axes = (max(1, int(rng.uniform(0.2, 0.6) / small.texel_m)), max(1, int(rng.uniform(0.1, 0.3) / small.texel_m)))
         cv2.ellipse(mask, (int(c[0]), int(c[1])), axes, math.degrees(-th), 0, 360, 1.0, -1)
-    mask = cv2.GaussianBlur(mask, (0, 0), 1.5)
+    mask = cv2.GaussianBlur(mask, (0, 0), 1.0)
     alpha = cv2.resize(mask, (cols, rows), interpolation=cv2.INTER_LINEAR)[:rows, :cols, None].clip(0, 1)
     img[:] = (img * (1 - alpha) + np.asarray(SNOW_RGB, np.float32) * alpha).astype(np.uint8)
     remaining = cfg.buried_edge_m

@@ -24,8 +24,9 @@ class FrictionPatch:
 
 @dataclass(frozen=True)
 class PhysicsConfig:
-    physics_dt_s: float = 1.0 / 120.0
-    """PyBullet step (s)."""
+    physics_dt_s: float = 1.0 / 90.0
+    """PyBullet step (s). 90 Hz turns the same circles as 240 Hz within 1 % at mu = 0.9
+    and 6 % at mu = 0.3 (README), at 3 steps per control period instead of 8."""
     control_dt_s: float = 1.0 / 30.0
     """Control period (s): the camera rate; a whole multiple of ``physics_dt_s``."""
     solver_iterations: int = 10
@@ -52,9 +53,12 @@ class World:
         self.client = pb.connect(pb.DIRECT)
         self.car_params = car
         self._populate()
+        self._initial_state = None
         self.mu = 0.6
         self.patches: list[FrictionPatch] = []
         self._patch_arr = None
+        self._patch_reach = []
+        self.wheel_mu = None
         self.time_s = 0.0
 
     def _populate(self) -> None:
@@ -68,10 +72,18 @@ class World:
         pb.changeDynamics(self.ground, -1, lateralFriction=1.0, restitution=0.0, physicsClientId=c)
         self.car = JetRacerBody(c, self.car_params)
 
-    def rebuild(self) -> None:
-        """Empty the PyBullet world and build it again (no state survives from before)."""
-        pb.resetSimulation(physicsClientId=self.client)
-        self._populate()
+    def restore(self) -> None:
+        """Return PyBullet to the state right after construction (bodies, contacts, solver caches).
+
+        Restoring a saved state is ~10x cheaper than rebuilding the bodies and, like a
+        rebuild, leaves nothing of the previous episode behind (a test checks bit-for-bit
+        equality with a fresh world).
+        """
+        if self._initial_state is None:
+            self._initial_state = pb.saveState(physicsClientId=self.client)
+        else:
+            pb.restoreState(stateId=self._initial_state, physicsClientId=self.client)
+        self.car.reset_commands()
 
     def close(self) -> None:
         if self.client is not None and pb.isConnected(self.client):
@@ -88,10 +100,14 @@ class World:
         if not (math.isfinite(mu) and mu > 0):
             raise ValueError(f"friction must be a positive number, got {mu}")
         self.mu = float(mu)
+        self._base_mu = np.full(4, self.mu)
         self.patches = list(patches)
         for q in self.patches:
             if not (q.mu > 0 and q.radius_m > 0):
                 raise ValueError(f"friction patch needs positive mu and radius, got {q}")
+        reach = 0.5 * math.hypot(self.car.p.wheelbase_m, self.car.p.track_m)
+        self._patch_reach = [(q.x, q.y, (q.radius_m + reach) ** 2) for q in self.patches]
+        self.wheel_mu = None
         self._patch_arr = np.array([[q.x, q.y, q.radius_m, q.mu] for q in self.patches]) \
             if self.patches else None
 
@@ -113,9 +129,17 @@ class World:
         return st
 
     def _update_tyres(self, st: CarState) -> None:
-        self.wheel_mu = self.friction_at(self.car.wheel_positions(st)) if self._patch_arr is not None \
-            else np.full(4, self.mu)
-        self.car.set_friction(tuple(self.wheel_mu.tolist()))
+        near = False
+        for px, py, reach2 in self._patch_reach:
+            if (st.x - px) ** 2 + (st.y - py) ** 2 < reach2:
+                near = True
+                break
+        if near:
+            self.wheel_mu = self.friction_at(self.car.wheel_positions(st))
+            self.car.set_friction(tuple(self.wheel_mu.tolist()))
+        elif self.wheel_mu is not self._base_mu:  # no patch within reach of any wheel
+            self.wheel_mu = self._base_mu
+            self.car.set_friction(self.mu)
 
     def step(self, steering: float, throttle: float) -> CarState:
         """Advance one control period with constant commands."""

@@ -1,0 +1,90 @@
+"""The ``snowlane`` command: thin argument parsing over library functions."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+
+
+def _add_fields(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = ()) -> None:
+    """One ``--flag`` per dataclass field, typed from its default, help from its docstring."""
+    docs = _field_docs(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default
+        kind = type(default) if default is not None else str
+        parser.add_argument(flag, type=kind, default=default, dest=f.name,
+                            help=f"{docs.get(f.name, '')} (default: {default})")
+
+
+def _field_docs(cls) -> dict[str, str]:
+    import ast
+    import inspect
+    import textwrap
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    docs = {}
+    for a, b in zip(body, body[1:]):
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+            docs[a.target.id] = str(b.value.value).strip().replace("%", "%%")
+    return docs
+
+
+def _build(cls, ns: argparse.Namespace):
+    return cls(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(cls) if hasattr(ns, f.name)})
+
+
+def main(argv: list[str] | None = None) -> int:
+    from snowlane.eval.drive import DriveConfig
+    from snowlane.sim.bench import EnvBenchConfig
+
+    parser = argparse.ArgumentParser(prog="snowlane", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p_drive = sub.add_parser("drive", help="drive a classical controller through a snowy town; "
+                                           "writes a picture and prints the lateral RMSE")
+    _add_fields(p_drive, DriveConfig)
+    p_drive.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p_towns = sub.add_parser("towns", help="draw the named towns and their lane graphs to a PNG")
+    p_towns.add_argument("--out", default="runs/towns.png", help="output PNG (default: runs/towns.png)")
+    p_bench = sub.add_parser("bench", help="benchmarks that print JSON")
+    bsub = p_bench.add_subparsers(dest="target", required=True)
+    p_benv = bsub.add_parser("env", help="env steps/s (state and 84x84 image) and renderer ms")
+    _add_fields(p_benv, EnvBenchConfig)
+    p_benv.add_argument("--json", action="store_true", help="print JSON (the default output too)")
+
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "drive":
+            from snowlane.eval.drive import drive
+
+            summary = drive(_build(DriveConfig, args))
+            if args.json:
+                print(json.dumps(summary))
+            else:
+                print(f"{summary['controller']} in {summary['town']} (snow {summary['snow']}, "
+                      f"mu {summary['friction']}, seed {summary['seed']}): {summary['steps']} steps, "
+                      f"{summary['distance_m']:.1f} of {summary['route_length_m']:.1f} m, end: {summary['event']}")
+                print(f"lateral RMSE {summary['rmse_m']:.4f} m  nRMSE {summary['nrmse']:.4f}  "
+                      f"sigma {summary['std_m']:.4f} m  mean speed {summary['mean_speed_mps']:.2f} m/s")
+                print(f"picture: {summary['picture']}")
+        elif args.command == "towns":
+            from snowlane.sim.towns_figure import draw_towns
+
+            print(draw_towns(args.out))
+        elif args.command == "bench" and args.target == "env":
+            from snowlane.sim.bench import bench_env
+
+            print(json.dumps(bench_env(_build(EnvBenchConfig, args))))
+    except ValueError as e:
+        print(f"snowlane {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Evaluation: metrics, rollouts, the 50-route protocol, tables and figures."""
