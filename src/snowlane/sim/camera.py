@@ -86,6 +86,7 @@ class CameraConfig:
         m = np.stack([rot[:, 0], rot[:, 1], -rot @ eye], axis=1)
         return self.intrinsics() @ m
 
+
     def row_ground_depth(self) -> np.ndarray:
         """Optical-axis depth of the ground seen by each image row (m; inf above the horizon)."""
         v = np.arange(self.height, dtype=float)
@@ -103,6 +104,26 @@ class CameraConfig:
         along = math.cos(p) - math.sin(p) * (v - (self.height / 2.0 - 0.5)) / self.fx
         return depth * along
 
+
+class GroundHomography:
+    """:meth:`CameraConfig.ground_homography` with the pose-independent part precomputed.
+
+    For ground points, camera = R0 (Rz(-yaw) ([X, Y] - [x, y]), 0) - R0 e_c, with R0 the
+    camera rotation and e_c the lens position in the car frame, so
+    H = [M Rz | b - M Rz [x, y]] with M = K R0[:, :2] and b = -K R0 e_c fixed.
+    """
+
+    def __init__(self, camera: CameraConfig):
+        rot, eye = camera.world_to_camera(0.0, 0.0, 0.0)
+        k = camera.intrinsics()
+        self.m = k @ rot[:, :2]
+        self.b = -(k @ rot @ eye)
+
+    def __call__(self, x: float, y: float, yaw: float) -> np.ndarray:
+        c, s = math.cos(yaw), math.sin(yaw)
+        rz = np.array([[c, s], [-s, c]])  # world offsets -> car frame
+        mr = self.m @ rz
+        return np.concatenate([mr, (self.b - mr @ np.array([x, y]))[:, None]], axis=1)
 
 class Renderer(Protocol):
     camera: CameraConfig
@@ -127,11 +148,22 @@ class FastRenderer:
         with np.errstate(divide="ignore"):
             lvl = np.round(np.log2(np.maximum(footprint / frame.texel_m, 1.0))).astype(int)
         lvl = np.clip(lvl, 0, len(self.pyramid) - 1)
-        self.bands: list[tuple[int, int, int]] = []  # (row0, row1, level)
+        # bands of rows sharing a level; slivers under 4 rows join the blurrier band above them
+        for i in range(len(lvl) - 1, 0, -1):
+            run = int(np.count_nonzero(lvl == lvl[i]))
+            if run < 4 and lvl[i] < lvl.max():
+                lvl[lvl == lvl[i]] = lvl[i] + 1
+        lvl = np.maximum.accumulate(lvl[::-1])[::-1]  # levels never rise towards the car
+        self.homography = GroundHomography(camera)
+        tex_from_world = frame.world_from_pixel()
+        self.bands = []  # (row0, row1, level, matrix right of H, matrix left of H)
         start = self.sky_rows
         for i in range(1, len(lvl) + 1):
             if i == len(lvl) or lvl[i] != lvl[i - 1]:
-                self.bands.append((start, self.sky_rows + i, int(lvl[i - 1])))
+                k, r0 = int(lvl[i - 1]), start
+                scale = np.diag([2.0 ** k, 2.0 ** k, 1.0])  # pyrDown pixel i sits on level-0 pixel 2i
+                shift = np.array([[1, 0, 0], [0, 1, -r0], [0, 0, 1.0]])
+                self.bands.append((r0, self.sky_rows + i, k, tex_from_world @ scale, shift))
                 start = self.sky_rows + i
 
     def set_texture(self, texture: np.ndarray, levels: int = 6) -> None:
@@ -148,11 +180,9 @@ class FastRenderer:
         cam = self.camera
         out = np.empty((cam.height, cam.width, 3), np.uint8)
         out[:self.sky_rows] = SKY_RGB
-        h_img = cam.ground_homography(x, y, yaw) @ self.frame.world_from_pixel()
-        for r0, r1, k in self.bands:
-            scale = np.diag([2.0 ** k, 2.0 ** k, 1.0])  # pyrDown pixel i sits on level-0 pixel 2i
-            shift = np.array([[1, 0, 0], [0, 1, -r0], [0, 0, 1.0]])
-            m = shift @ h_img @ scale
+        h = self.homography(x, y, yaw)
+        for r0, r1, k, right, left in self.bands:
+            m = left @ h @ right
             out[r0:r1] = cv2.warpPerspective(self.pyramid[k], m, (cam.width, r1 - r0), flags=cv2.INTER_LINEAR,
                                              borderMode=cv2.BORDER_CONSTANT, borderValue=self.ground_rgb)
         return out

@@ -110,11 +110,15 @@ class Snowfall:
             tile = np.clip(tile / (0.8 * float(one.max())), 0.0, 1.0)  # opaque cores, soft rims
             speed = cfg.fall_speed_px * scale * depth
             drift = speed * math.tan(math.radians(cfg.fall_angle_deg))
+            tile = np.ascontiguousarray(np.tile(tile, (1, 2)))  # 2H x 2W: any shift is a plain slice
             self.layers.append((tile, speed, drift))
         rng_m = camera.row_ground_range()
         trans = np.exp(-cfg.haze_beta * np.where(np.isfinite(rng_m), rng_m, 1e3))
         trans[: int(np.count_nonzero(~(rng_m < camera.far_m)))] = math.exp(-cfg.haze_beta * camera.far_m)
-        self.transmission = trans.astype(np.float32)[:, None, None]
+        self.transmission = np.ascontiguousarray(np.repeat(trans.astype(np.float32)[:, None], w, axis=1))
+        self._haze = np.empty((h, w, 3), np.uint8)
+        self._haze[:] = cfg.haze_rgb
+        self._flake = np.full((h, w, 3), int(round(255 * cfg.flake_brightness)), np.uint8)
 
     @property
     def active(self) -> bool:
@@ -124,20 +128,19 @@ class Snowfall:
         """The snowy version of a clean RGB uint8 image at a given frame number."""
         if not self.active:
             return image
-        img = image.astype(np.float32)
-        if self.cfg.haze_beta > 0:
-            img = img * self.transmission + np.asarray(self.cfg.haze_rgb, np.float32) * (1 - self.transmission)
-        h, w = self.camera.height, self.camera.width
+        img = image
+        if self.cfg.haze_beta > 0:  # I = K T + A (1 - T)
+            img = cv2.blendLinear(img, self._haze, self.transmission, 1.0 - self.transmission)
         if self.layers:
-            z = np.zeros((h, w), np.float32)
+            h, w = self.camera.height, self.camera.width
+            z = None
             for tile, speed, drift in self.layers:
-                r0 = int(round(-frame_index * speed)) % h  # the tile repeats every H rows
-                c0 = int(round(-frame_index * drift)) % w
-                rolled = np.roll(tile, c0, axis=1)[h - r0: 2 * h - r0] if r0 else tile[h:]
-                np.maximum(z, rolled[:h], out=z)
-            z = z[..., None]
-            img = 255.0 * self.cfg.flake_brightness * z + img * (1 - z)
-        return np.clip(img, 0, 255).astype(np.uint8)
+                r0 = int(round(frame_index * speed)) % h  # flakes fall: the window slides up the tile
+                c0 = int(round(frame_index * drift)) % w
+                win = tile[h - r0: 2 * h - r0, c0: c0 + w]
+                z = win.copy() if z is None else np.maximum(z, win, out=z)
+            img = cv2.blendLinear(self._flake, img, z, 1.0 - z)  # x = a z + y (1 - z)
+        return img
 
 
 def _dot(sigma: float, length: int) -> np.ndarray:
@@ -206,8 +209,11 @@ def cover_road(img: np.ndarray, frame: TextureFrame, route: Route, town: Town, c
         axes = (max(1, int(rng.uniform(0.2, 0.6) / small.texel_m)), max(1, int(rng.uniform(0.1, 0.3) / small.texel_m)))
         cv2.ellipse(mask, (int(c[0]), int(c[1])), axes, math.degrees(-th), 0, 360, 1.0, -1)
     mask = cv2.GaussianBlur(mask, (0, 0), 1.0)
-    alpha = cv2.resize(mask, (cols, rows), interpolation=cv2.INTER_LINEAR)[:rows, :cols, None].clip(0, 1)
-    img[:] = (img * (1 - alpha) + np.asarray(SNOW_RGB, np.float32) * alpha).astype(np.uint8)
+    alpha = cv2.resize(mask, (small.shape[1] * q, small.shape[0] * q), interpolation=cv2.INTER_LINEAR)
+    alpha = np.ascontiguousarray(np.clip(alpha[:rows, :cols], 0.0, 1.0))
+    snow = np.empty_like(img)
+    snow[:] = SNOW_RGB
+    img[:] = cv2.blendLinear(img, snow, 1.0 - alpha, alpha)
     remaining = cfg.buried_edge_m
     while remaining > 0.05:  # edge lines buried under windrows
         length = min(remaining, float(rng.uniform(0.5, 2.0)))

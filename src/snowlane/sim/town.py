@@ -100,14 +100,15 @@ def _named_specs() -> dict[str, TownSpec]:
         roads=(r(0, 1, ((12, 0),), (1.0,)), r(1, 2, ((12, 12),), (2.0,)),
                r(2, 3, ((0, 12),), (3.0,)), r(3, 0, ((0, 0),), (1.5,)),
                r(0, 4), r(4, 2), r(3, 4), r(4, 1)))
-    birch = TownSpec(  # a wavy outer loop and two diagonals crossing at a skewed 4-way
+    birch = TownSpec(  # a wavy loop with four T-junctions and two roads crossing at 48 degrees
         "birch",
-        nodes=((0, 0), (14, 0), (14, 10), (0, 10), (7, 5)),
-        roads=(r(0, 1, ((4, 0), (7, 1.2), (10, 0)), (2.0, 2.0, 2.0)),
-               r(1, 2, ((15.5, 5),), (4.0,)),
-               r(2, 3, ((10, 11.8), (4, 11.8)), (2.5, 2.5)),
-               r(3, 0, ((-1.5, 5),), (3.0,)),
-               r(0, 4), r(4, 2), r(1, 4), r(4, 3)))
+        nodes=((7, 5), (0, 5), (14, 5), (4.5, 0), (9.5, 10)),
+        roads=(r(1, 3, ((0, 0),), (2.5,)),
+               r(3, 2, ((9, 0.8), (14, 0)), (3.0, 2.0)),
+               r(2, 4, ((14, 10),), (2.0,)),
+               r(4, 1, ((4, 11.5), (0, 10)), (3.0, 2.5)),
+               r(1, 0), r(0, 2),
+               r(3, 0, ((4.5, 2.2),), (1.5,)), r(0, 4, ((9.5, 7.8),), (1.5,))))
     cedar = TownSpec(  # a winding mountain loop of tight and wide bends, split by a chord
         "cedar",
         nodes=((8, 0), (8, 9)),
@@ -246,11 +247,31 @@ def build_town(spec: TownSpec) -> Town:
             except (ValueError, np.linalg.LinAlgError):
                 continue  # a turn the car cannot make: not part of the lane graph
             connectors.append(Connector(src.id, dst.id, src.end_node, path))
+    _check_connected(spec, lanes, connectors)
     allp = np.concatenate([p.points() for p in road_paths] + [nodes])
     margin = 2.0
     bounds = (float(allp[:, 0].min() - margin), float(allp[:, 1].min() - margin),
               float(allp[:, 0].max() + margin), float(allp[:, 1].max() + margin))
     return Town(spec, road_paths, lanes, connectors, r_junction, bounds)
+
+
+def _check_connected(spec: TownSpec, lanes: list[Lane], connectors: list[Connector]) -> None:
+    """Every lane must reach every other (the lane graph is strongly connected)."""
+    fwd: dict[int, set[int]] = {l.id: set() for l in lanes}
+    back: dict[int, set[int]] = {l.id: set() for l in lanes}
+    for c in connectors:
+        fwd[c.src].add(c.dst)
+        back[c.dst].add(c.src)
+    for graph in (fwd, back):
+        seen, todo = {lanes[0].id}, [lanes[0].id]
+        while todo:
+            for n in graph[todo.pop()] - seen:
+                seen.add(n)
+                todo.append(n)
+        if len(seen) != len(lanes):
+            cut = sorted(set(fwd) - seen)
+            raise ValueError(f"town {spec.name!r}: lanes {cut} are cut off (the lane graph is not "
+                             f"strongly connected; junction turns may be too tight)")
 
 
 def _check_clearance(spec: TownSpec, paths: list[Path], r_junction: float) -> None:
