@@ -1,0 +1,26 @@
+# Set-up is part of every target: a fresh machine needs only Python 3.11 and make.
+VENV := .venv
+PY := $(VENV)/bin/python
+
+.PHONY: demo test bench towns clean
+
+$(VENV)/.installed: pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[dev]"
+	touch $@
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/snowlane drive --out runs/drive
+
+test: $(VENV)/.installed
+	$(PY) -m pytest -q
+
+bench: $(VENV)/.installed
+	$(VENV)/bin/snowlane bench env --json
+
+towns: $(VENV)/.installed
+	$(VENV)/bin/snowlane towns --out runs/towns.png
+
+clean:
+	rm -rf $(VENV) runs
