@@ -236,6 +236,7 @@ class LaneKeepingEnv(gym.Env):
             "lateral_error_m": pr.lateral_m, "heading_error_rad": pr.heading_rad, "speed_mps": st.vx,
             "lane_width_m": self.town.lane_width_m, "friction": float(self.world.wheel_mu.min()),
             "progress_m": pr.progress_m, "route_length_m": self.route.length, "curvature": pr.curvature,
+            "curvature_ahead": self.route.curvature_ahead(pr.index, self.config.lookahead_m),
             "slip_angle_rad": st.slip_angle, "event": event, "time_s": self.world.time_s,
             "x": st.x, "y": st.y, "yaw": st.yaw, "town": self.town.name,
         }
@@ -287,7 +288,8 @@ class LaneKeepingEnv(gym.Env):
         ang = math.degrees(st.yaw) - 90.0  # rotate so the heading points up
         m = cv2.getRotationMatrix2D((float(c[0]), float(c[1])), -ang, k)
         m[:, 2] += np.array([size / 2, size * 0.7]) - c
-        top = cv2.warpAffine(tex, m, (size, size), flags=cv2.INTER_AREA, borderValue=(40, 40, 40))
+        ground = tuple(int(v) for v in tex[0, 0])  # beyond the town's texture: more of the same ground
+        top = cv2.warpAffine(tex, m, (size, size), flags=cv2.INTER_AREA, borderValue=ground)
         route_px = frame.to_pixels(self.route.path.points()[::10])
         pts = (route_px @ m[:, :2].T + m[:, 2]).astype(np.int32)
         cv2.polylines(top, [pts], False, (40, 120, 255), 1, cv2.LINE_AA)
