@@ -40,6 +40,9 @@ def _build(cls, ns: argparse.Namespace):
 
 
 def main(argv: list[str] | None = None) -> int:
+    from snowlane.agents.bench import TrainBenchConfig
+    from snowlane.agents.config import ALGORITHMS
+    from snowlane.agents.train import TrainConfig
     from snowlane.eval.drive import DriveConfig
     from snowlane.sim.bench import EnvBenchConfig
 
@@ -51,11 +54,21 @@ def main(argv: list[str] | None = None) -> int:
     p_drive.add_argument("--json", action="store_true", help="print the summary as JSON")
     p_towns = sub.add_parser("towns", help="draw the named towns and their lane graphs to a PNG")
     p_towns.add_argument("--out", default="runs/towns.png", help="output PNG (default: runs/towns.png)")
+    p_train = sub.add_parser("train", help="train DDPG, AR-DDPG, AR-RDPG or AR-CADPG")
+    p_train.add_argument("algo", choices=ALGORITHMS, help="the algorithm")
+    _add_fields(p_train, TrainConfig, skip=("algo", "progress"))
+    p_train.add_argument("--no-progress", dest="progress", action="store_false", help="hide the progress bar")
+    p_curves = sub.add_parser("curves", help="overlay the training curves of several runs")
+    p_curves.add_argument("runs", nargs="+", help="run folders written by 'snowlane train'")
+    p_curves.add_argument("--out", default="runs/training.png", help="output PNG (default: runs/training.png)")
     p_bench = sub.add_parser("bench", help="benchmarks that print JSON")
     bsub = p_bench.add_subparsers(dest="target", required=True)
     p_benv = bsub.add_parser("env", help="env steps/s (state and 84x84 image) and renderer ms")
     _add_fields(p_benv, EnvBenchConfig)
     p_benv.add_argument("--json", action="store_true", help="print JSON (the default output too)")
+    p_btrain = bsub.add_parser("train", help="updates/s and policy forward ms per algorithm, one core")
+    _add_fields(p_btrain, TrainBenchConfig)
+    p_btrain.add_argument("--json", action="store_true", help="print JSON (the default output too)")
 
     args = parser.parse_args(argv)
     try:
@@ -76,6 +89,23 @@ def main(argv: list[str] | None = None) -> int:
             from snowlane.sim.towns_figure import draw_towns
 
             print(draw_towns(args.out))
+        elif args.command == "train":
+            from snowlane.agents.train import train
+
+            print(json.dumps(train(_build(TrainConfig, args))))
+        elif args.command == "curves":
+            from pathlib import Path
+
+            from snowlane.agents.curves import plot_training
+
+            missing = [r for r in args.runs if not (Path(r) / "metrics.csv").exists()]
+            if missing:
+                raise ValueError(f"not training runs (no metrics.csv): {', '.join(missing)}")
+            print(plot_training([Path(r) for r in args.runs], Path(args.out)))
+        elif args.command == "bench" and args.target == "train":
+            from snowlane.agents.bench import bench_train
+
+            print(json.dumps(bench_train(_build(TrainBenchConfig, args))))
         elif args.command == "bench" and args.target == "env":
             from snowlane.sim.bench import bench_env
 

@@ -2,7 +2,7 @@
 
 Reward per control step (every term is also reported in ``info`` as ``reward_<name>``)::
 
-    r = w_progress * ds / (v_ref * dt)                      progress along the route
+    r = w_progress * min(ds / (v_ref * dt), 1)              progress along the route, capped at v_ref
       - w_lateral * (d / (W/2))^2                           lateral deviation
       - w_heading * (1 - cos(phi))                          heading error
       - lambda1 * ||a_t - a_{t-1}||^2                       jerky control (smoothness, paper)
@@ -30,7 +30,8 @@ from snowlane.sim.route import Projection
 @dataclass(frozen=True)
 class RewardConfig:
     w_progress: float = 1.0
-    """Weight of progress, normalised so driving at ``v_ref_mps`` earns 1 per step."""
+    """Weight of progress, normalised so driving at ``v_ref_mps`` earns 1 per step; faster earns no more
+    (otherwise the agent learns to race and accept the departure penalty)."""
     v_ref_mps: float = 1.0
     """Reference speed (m/s) (1:10 of 36 km/h)."""
     w_lateral: float = 1.0
@@ -47,7 +48,7 @@ class RewardConfig:
     """Weight of side-slip."""
     slip_max_rad: float = 0.3
     """Side-slip at which the slip penalty saturates (rad)."""
-    w_failure: float = 10.0
+    w_failure: float = 20.0
     """Penalty on a lane departure or collision."""
 
 
@@ -85,7 +86,7 @@ class LaneKeepingTask:
         failed = event in ("collision", "departure")
         da = action - prev_action
         terms = {
-            "progress": c.w_progress * progress_delta_m / (c.v_ref_mps * self.dt),
+            "progress": c.w_progress * min(progress_delta_m / (c.v_ref_mps * self.dt), 1.0),
             "lateral": -c.w_lateral * (d / self.half) ** 2,
             "heading": -c.w_heading * (1.0 - math.cos(phi)),
             "smoothness": -c.smoothness * float(da[0] * da[0] + da[1] * da[1]),

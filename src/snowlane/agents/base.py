@@ -1,0 +1,103 @@
+"""What every agent shares: action scaling, the observation normaliser, optimisers, (de)serialisation."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from snowlane.agents.common import Normalizer, ObsSpec, ReplayBuffer, make_noise
+from snowlane.agents.config import AgentConfig
+
+
+class AgentBase:
+    """Subclasses build ``self.nets`` (name -> module) and ``self.optims`` and define act/update."""
+
+    def __init__(self, cfg: AgentConfig, observation_space: gym.Space, action_space: gym.spaces.Box,
+                 seed: int, device: str):
+        self.cfg = cfg
+        self.spec = ObsSpec.from_space(observation_space)
+        self.low = np.asarray(action_space.low, np.float32)
+        self.high = np.asarray(action_space.high, np.float32)
+        if not (np.all(np.isfinite(self.low)) and np.all(np.isfinite(self.high))):
+            raise ValueError("agents need a bounded action space")
+        self.action_dim = int(action_space.shape[0])
+        self.device = torch.device(device)
+        self.rng = np.random.default_rng(seed)
+        torch.manual_seed(seed)
+        self.norm = Normalizer(self.spec.vector_dim)
+        self.noise = make_noise(cfg.noise, self.action_dim, cfg.noise_sigma, self.rng)
+        self.updates = 0
+        self.nets: dict[str, nn.Module] = {}
+        self.optims: dict[str, torch.optim.Optimizer] = {}
+
+    # ------------------------------------------------------------------ actions
+    def to_env(self, a: np.ndarray) -> np.ndarray:
+        """[-1, 1] agent units -> the env's action bounds."""
+        return (self.low + (np.clip(a, -1.0, 1.0) + 1.0) * 0.5 * (self.high - self.low)).astype(np.float32)
+
+    def _explore(self, a: np.ndarray) -> np.ndarray:
+        return np.clip(a + self.noise(), -1.0, 1.0)
+
+    def _tensors(self, obs) -> tuple[torch.Tensor | None, torch.Tensor]:
+        img, vec = self.spec.split(obs)
+        timg = torch.as_tensor(np.ascontiguousarray(img), device=self.device).permute(2, 0, 1)[None] \
+            if img is not None else None
+        tvec = self.norm(torch.as_tensor(vec, device=self.device)[None])
+        return timg, tvec
+
+    def fit_normalizer(self, replay: ReplayBuffer) -> None:
+        """Freeze the vector scaling from what the warm-up collected."""
+        self.norm.fit(replay.vector[: replay.size])
+
+    def reset_noise(self) -> None:
+        self.noise.reset()
+
+    # ------------------------------------------------------------------ optimisation
+    def _step(self, name: str, loss: torch.Tensor, params) -> None:
+        opt = self.optims[name]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+        opt.step()
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self, with_training: bool = True) -> dict:
+        """Tensors and plain values only (loads with ``weights_only=True``)."""
+        keep = self.nets if with_training else {k: v for k, v in self.nets.items() if k in self.policy_nets}
+        d = {"config": json.dumps(dataclasses.asdict(self.cfg)), "nets": {k: m.state_dict() for k, m in keep.items()},
+             "norm": self.norm.state_dict(), "updates": self.updates,
+             "action_low": torch.as_tensor(self.low), "action_high": torch.as_tensor(self.high)}
+        if with_training:
+            d["optims"] = {k: o.state_dict() for k, o in self.optims.items()}
+        return d
+
+    def load_state_dict(self, d: dict) -> None:
+        for k, sd in d["nets"].items():
+            if k not in self.nets:
+                raise ValueError(f"checkpoint has a network {k!r} this agent does not")
+            self.nets[k].load_state_dict(sd)
+        missing = set(self.policy_nets) - set(d["nets"])
+        if missing:
+            raise ValueError(f"checkpoint lacks the policy network(s) {sorted(missing)}")
+        self.norm.load_state_dict(d["norm"])
+        self.updates = int(d.get("updates", 0))
+        for k, sd in d.get("optims", {}).items():
+            self.optims[k].load_state_dict(sd)
+
+    policy_nets: tuple[str, ...] = ("encoder", "actor")
+    """Networks needed to act; the rest (critic, adversary, targets) only train."""
+
+    def train_mode(self, on: bool) -> None:
+        for m in self.nets.values():
+            m.train(on)
+
+
+def config_from_checkpoint(d: dict) -> AgentConfig:
+    raw = json.loads(d["config"])
+    raw["hidden"] = tuple(raw["hidden"])
+    return AgentConfig(**raw)

@@ -1,0 +1,71 @@
+"""``snowlane bench train``: gradient updates per second and policy forward latency, per algorithm."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import snowlane  # noqa: F401
+from snowlane.agents.common import ReplayBuffer
+from snowlane.agents.config import ALGORITHMS, make_agent, preset
+from snowlane.agents.networks import conv_flops, count_parameters
+
+
+@dataclass(frozen=True)
+class TrainBenchConfig:
+    """Arguments of ``snowlane bench train``."""
+
+    seconds: float = 3.0
+    """Wall time of the update loop per algorithm (s)."""
+    image_size: int = 64
+    """Camera image side for ar-cadpg (px)."""
+    forward_calls: int = 200
+    """Policy calls timed for the forward latency."""
+
+
+def bench_train(cfg: TrainBenchConfig) -> dict:
+    torch.set_num_threads(1)
+    result = {}
+    for algo in ALGORITHMS:
+        image = algo == "ar-cadpg"
+        env = gym.make("snowlane/LaneKeeping-v0", observation="image" if image else "state",
+                       width=cfg.image_size, height=cfg.image_size)
+        acfg = preset(algo)
+        agent = make_agent(acfg, env.observation_space, env.action_space, seed=0)
+        replay = ReplayBuffer(4000, agent.spec, agent.action_dim, seed=0)
+        rng = np.random.default_rng(0)
+        obs, _ = env.reset(seed=0)
+        for k in range(1500):
+            a = rng.uniform(-1, 1, 2).astype(np.float32)
+            nxt, r, term, trunc, _ = env.step(a)
+            replay.add(obs, a, r, nxt, term, trunc)
+            obs = nxt if not (term or trunc) else env.reset(seed=k)[0]
+        agent.fit_normalizer(replay)
+        agent.update(replay)
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < cfg.seconds:
+            agent.update(replay)
+            n += 1
+        ups = n / (time.perf_counter() - t0)
+        state = agent.initial_state()
+        agent.act(obs, state)
+        t0 = time.perf_counter()
+        for _ in range(cfg.forward_calls):
+            _, state = agent.act(obs, state)
+        fwd = (time.perf_counter() - t0) / cfg.forward_calls * 1e3
+        policy_params = sum(count_parameters(agent.nets[k]) for k in agent.policy_nets)
+        entry = {"updates_per_s": round(ups, 1), "forward_ms": round(fwd, 3), "batch": acfg.batch_size,
+                 "policy_parameters": policy_params}
+        if acfg.encoder == "recurrent":
+            entry["window_steps"] = acfg.burn_in + acfg.sequence_length
+        if image:
+            entry["image"] = f"{cfg.image_size}x{cfg.image_size}"
+            entry["encoder_flops_per_frame"] = conv_flops(agent.nets["encoder"], agent.spec.image_shape)
+        result[algo] = entry
+        env.close()
+    result["threads"] = 1
+    return result

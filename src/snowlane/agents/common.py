@@ -1,0 +1,266 @@
+"""Shared plumbing of the DDPG family: observation specs, replay, noise, Polyak updates, checkpoints.
+
+Replay stores every observation once: row ``t`` holds the observation, the action taken
+from it and the reward; the next observation is row ``t + 1``. When an episode ends, its
+final observation is written as an extra row with ``is_final = True`` (no action), so
+the frames of an 8x10^5-transition image replay are stored once, as uint8.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+
+# ---------------------------------------------------------------------------- observations
+@dataclass(frozen=True)
+class ObsSpec:
+    """How an env's observation splits into an optional uint8 image and a float vector."""
+
+    image_key: str | None
+    """Key of the HxWx3 uint8 image in a Dict observation, or None."""
+    image_shape: tuple[int, int, int] | None
+    """(H, W, C) of the image."""
+    vector_keys: tuple[str, ...]
+    """Dict keys flattened into the vector, in order; () for a Box observation."""
+    vector_dim: int
+
+    @staticmethod
+    def from_space(space: gym.Space) -> ObsSpec:
+        if isinstance(space, gym.spaces.Box):
+            if space.dtype == np.uint8 and len(space.shape) == 3:
+                return ObsSpec(None, tuple(space.shape), (), 0)  # a bare image observation
+            return ObsSpec(None, None, (), int(np.prod(space.shape)))
+        if isinstance(space, gym.spaces.Dict):
+            image_key, image_shape, keys, dim = None, None, [], 0
+            for k, sub in space.spaces.items():
+                if not isinstance(sub, gym.spaces.Box):
+                    raise ValueError(f"observation key {k!r}: only Box sub-spaces are supported, got {sub}")
+                if sub.dtype == np.uint8 and len(sub.shape) == 3:
+                    if image_key is not None:
+                        raise ValueError("observation has more than one image; only one is supported")
+                    image_key, image_shape = k, tuple(sub.shape)
+                else:
+                    keys.append(k)
+                    dim += int(np.prod(sub.shape))
+            return ObsSpec(image_key, image_shape, tuple(keys), dim)
+        raise ValueError(f"unsupported observation space {space}: use a Box or a Dict of Boxes")
+
+    def split(self, obs) -> tuple[np.ndarray | None, np.ndarray]:
+        """(image uint8 HxWxC or None, float32 vector) of one observation."""
+        if isinstance(obs, dict):
+            img = obs[self.image_key] if self.image_key else None
+            vec = np.concatenate([np.asarray(obs[k], np.float32).ravel() for k in self.vector_keys]) \
+                if self.vector_keys else np.zeros(0, np.float32)
+            return img, vec
+        if self.image_shape is not None:
+            return np.asarray(obs), np.zeros(0, np.float32)
+        return None, np.asarray(obs, np.float32).ravel()
+
+
+class Normalizer:
+    """Fixed affine scaling of vector observations, estimated once from warm-up data."""
+
+    def __init__(self, dim: int):
+        self.mean = np.zeros(dim, np.float32)
+        self.std = np.ones(dim, np.float32)
+
+    def fit(self, data: np.ndarray) -> None:
+        if len(data) > 1:
+            self.mean = data.mean(axis=0).astype(np.float32)
+            self.std = np.maximum(data.std(axis=0), 1e-3).astype(np.float32)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - torch.as_tensor(self.mean, device=x.device)) / torch.as_tensor(self.std, device=x.device)
+
+    def state_dict(self) -> dict:
+        return {"mean": torch.as_tensor(self.mean), "std": torch.as_tensor(self.std)}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.mean = d["mean"].numpy().astype(np.float32)
+        self.std = d["std"].numpy().astype(np.float32)
+
+
+# ---------------------------------------------------------------------------- replay
+class Batch(NamedTuple):
+    """A batch of transitions (images uint8 NCHW on the device, or None)."""
+
+    image: torch.Tensor | None
+    vector: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    next_image: torch.Tensor | None
+    next_vector: torch.Tensor
+    terminated: torch.Tensor
+
+
+class SequenceBatch(NamedTuple):
+    """Windows of T steps: observations have T + 1 entries (the last is the next observation)."""
+
+    image: torch.Tensor | None
+    """(B, T+1, C, H, W) uint8 or None."""
+    vector: torch.Tensor
+    """(B, T+1, D)."""
+    action: torch.Tensor
+    """(B, T, A)."""
+    reward: torch.Tensor
+    """(B, T)."""
+    terminated: torch.Tensor
+    """(B, T): 1 where the step ended the episode by termination."""
+    mask: torch.Tensor
+    """(B, T): 1 for real steps, 0 for padding past the episode's end."""
+
+
+class ReplayBuffer:
+    """Circular replay of observation rows (see module doc)."""
+
+    def __init__(self, capacity: int, spec: ObsSpec, action_dim: int, seed: int = 0):
+        if capacity < 2:
+            raise ValueError(f"replay capacity must be at least 2, got {capacity}")
+        self.capacity = capacity
+        self.spec = spec
+        # np.zeros maps pages lazily: an 8e5-frame buffer only costs what is filled
+        self.image = np.zeros((capacity, *spec.image_shape), np.uint8) if spec.image_shape else None
+        self.vector = np.zeros((capacity, spec.vector_dim), np.float32)
+        self.action = np.zeros((capacity, action_dim), np.float32)
+        self.reward = np.zeros(capacity, np.float32)
+        self.terminated = np.zeros(capacity, bool)
+        self.is_final = np.zeros(capacity, bool)  # rows holding an episode's final observation
+        self.episode = np.full(capacity, -1, np.int64)
+        self.ptr = 0
+        self.size = 0
+        self.episode_id = 0
+        self.rng = np.random.default_rng(seed)
+
+    @property
+    def bytes_per_transition(self) -> int:
+        per = self.vector.itemsize * self.vector.shape[1] + self.action.itemsize * self.action.shape[1] + 4 + 1 + 1 + 8
+        if self.image is not None:
+            per += int(np.prod(self.image.shape[1:]))
+        return per
+
+    def _write(self, image, vector, action, reward, terminated, final: bool) -> None:
+        i = self.ptr
+        if self.image is not None:
+            self.image[i] = image
+        self.vector[i] = vector
+        self.action[i] = action
+        self.reward[i] = reward
+        self.terminated[i] = terminated
+        self.is_final[i] = final
+        self.episode[i] = self.episode_id
+        self.ptr = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def add(self, obs, action, reward: float, next_obs, terminated: bool, truncated: bool) -> None:
+        """Add one step; ``next_obs`` is stored only when the episode ends here."""
+        img, vec = self.spec.split(obs)
+        self._write(img, vec, action, reward, terminated, False)
+        if terminated or truncated:
+            nimg, nvec = self.spec.split(next_obs)
+            self._write(nimg, nvec, np.zeros_like(action), 0.0, False, True)
+            self.episode_id += 1
+
+    def valid_indices(self) -> np.ndarray:
+        """Rows whose successor row (the next observation) is written and from the same episode."""
+        i = np.arange(self.size)
+        j = (i + 1) % self.capacity
+        return np.flatnonzero(~self.is_final[i] & (self.episode[j] == self.episode[i]))
+
+    def sample(self, batch_size: int, device: torch.device) -> Batch:
+        valid = self.valid_indices()
+        if len(valid) == 0:
+            raise ValueError("replay has no complete transition yet")
+        i = valid[self.rng.integers(len(valid), size=batch_size)]
+        j = (i + 1) % self.capacity
+        t = lambda a, dt=torch.float32: torch.as_tensor(a, dtype=dt, device=device)  # noqa: E731
+        img = nimg = None
+        if self.image is not None:
+            img = t(self.image[i], torch.uint8).permute(0, 3, 1, 2)
+            nimg = t(self.image[j], torch.uint8).permute(0, 3, 1, 2)
+        return Batch(img, t(self.vector[i]), t(self.action[i]), t(self.reward[i]), nimg, t(self.vector[j]),
+                     t(self.terminated[i]))
+
+    def sample_sequences(self, batch_size: int, length: int, device: torch.device) -> SequenceBatch:
+        """Windows of ``length`` steps from one episode each; steps past its end are masked."""
+        valid = self.valid_indices()
+        if len(valid) == 0:
+            raise ValueError("replay has no complete transition yet")
+        start = valid[self.rng.integers(len(valid), size=batch_size)]
+        offs = np.arange(length + 1)
+        rows = (start[:, None] + offs[None, :]) % self.capacity  # (B, T+1)
+        same_ep = self.episode[rows] == self.episode[start][:, None]
+        real = ~self.is_final[rows[:, :-1]] & same_ep[:, :-1] & same_ep[:, 1:]
+        real = np.cumprod(real, axis=1).astype(bool)  # a step is real only if all before it are
+        # observation k is needed while step k-1 is real; clamp padded rows to the last needed one
+        need = np.concatenate([np.ones((batch_size, 1), bool), real], axis=1)
+        last = need.sum(axis=1) - 1
+        rows = np.where(need, rows, rows[np.arange(batch_size), last][:, None])
+        steps = rows[:, :-1]
+        t = lambda a, dt=torch.float32: torch.as_tensor(a, dtype=dt, device=device)  # noqa: E731
+        img = t(self.image[rows], torch.uint8).permute(0, 1, 4, 2, 3) if self.image is not None else None
+        return SequenceBatch(img, t(self.vector[rows]), t(self.action[steps]), t(self.reward[steps] * real),
+                             t(self.terminated[steps] & real), t(real))
+
+
+# ---------------------------------------------------------------------------- noise
+class GaussianNoise:
+    def __init__(self, dim: int, sigma: float, rng: np.random.Generator):
+        self.dim, self.sigma, self.rng = dim, sigma, rng
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self) -> np.ndarray:
+        return self.rng.normal(0.0, self.sigma, self.dim).astype(np.float32)
+
+
+class OUNoise:
+    """Ornstein-Uhlenbeck: x += theta (mu - x) dt + sigma sqrt(dt) N(0, 1) (Tessler: sigma 0.2, theta 0.15)."""
+
+    def __init__(self, dim: int, sigma: float, rng: np.random.Generator, theta: float = 0.15, dt: float = 1.0):
+        self.dim, self.sigma, self.theta, self.dt, self.rng = dim, sigma, theta, dt, rng
+        self.x = np.zeros(dim)
+
+    def reset(self) -> None:
+        self.x = np.zeros(self.dim)
+
+    def __call__(self) -> np.ndarray:
+        self.x = self.x - self.theta * self.x * self.dt + self.sigma * math.sqrt(self.dt) * self.rng.normal(size=self.dim)
+        return self.x.astype(np.float32)
+
+
+def make_noise(kind: str, dim: int, sigma: float, rng: np.random.Generator):
+    if kind == "gaussian":
+        return GaussianNoise(dim, sigma, rng)
+    if kind == "ou":
+        return OUNoise(dim, sigma, rng)
+    raise ValueError(f"unknown exploration noise {kind!r}: use 'gaussian' or 'ou'")
+
+
+# ---------------------------------------------------------------------------- targets, checkpoints
+@torch.no_grad()
+def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
+    """Polyak: theta' <- tau theta + (1 - tau) theta'."""
+    for tp, sp in zip(target.parameters(), source.parameters()):
+        tp.mul_(1.0 - tau).add_(sp, alpha=tau)
+
+
+def save_checkpoint(path, tensors: dict) -> None:
+    """A nested dict of tensors and plain numbers, loadable with ``weights_only=True``."""
+    torch.save(tensors, path)
+
+
+def load_checkpoint(path, device: str | torch.device = "cpu") -> dict:
+    """Load without executing code (``torch.load(weights_only=True)``); clear error on bad files."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise ValueError(f"checkpoint {path} does not exist") from None
+    except Exception as e:  # noqa: BLE001 - a corrupt or foreign file
+        raise ValueError(f"checkpoint {path} is not a snowlane checkpoint ({type(e).__name__}: {e})") from None

@@ -1,0 +1,109 @@
+"""One config for the four controllers; the variants are parameters (STYLE: no class towers).
+
+* ``ddpg``: vector encoder, no adversary.
+* ``ar-ddpg``: DDPG with an adversary and action-robust mixing (alpha = 0.1).
+* ``ar-rdpg``: AR-DDPG with a recurrent encoder (the paper's tanh unit) and sequence replay.
+* ``ar-cadpg``: AR-DDPG with a CNN + CBAM spatial-attention encoder on the camera image.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import gymnasium as gym
+
+from snowlane.agents.robust import MIXINGS
+
+ALGORITHMS = ("ddpg", "ar-ddpg", "ar-rdpg", "ar-cadpg")
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    algo: str = "ddpg"
+    """Name of the variant (one of ALGORITHMS)."""
+    adversary: bool = False
+    """Train an adversary policy and mix its action in."""
+    mixing: str = "nr"
+    """'nr' (noisy robust: mixed action) or 'pr' (probabilistic robust: adversary acts w.p. alpha)."""
+    alpha: float = 0.1
+    """Adversary strength (paper Table I)."""
+    adversary_every: int = 1
+    """Agent updates per adversary update (Tessler: 1 for NR, 10 for PR)."""
+    encoder: str = "vector"
+    """'vector', 'recurrent' or 'cnn-attention'."""
+    recurrent_cell: str = "elman"
+    """'elman' (the paper's h = tanh(W_h h + W_o o + b)), 'gru' or 'lstm'."""
+    recurrent_hidden: int = 64
+    """Recurrent state size."""
+    sequence_length: int = 16
+    """Steps per replayed window that get gradients."""
+    burn_in: int = 8
+    """Steps before each window that only warm up the hidden state (no gradient)."""
+    channel_attention: bool = False
+    """Add CBAM channel attention before the spatial attention."""
+    augment_shift_px: int = 4
+    """Random-shift augmentation of replayed images (pixels, 0 = off)."""
+    gamma: float = 0.95
+    """Discount (paper Table I)."""
+    actor_lr: float = 2e-5
+    """Actor and adversary learning rate (paper Table I)."""
+    critic_lr: float = 2e-4
+    """Critic learning rate (paper Table I)."""
+    tau: float = 0.005
+    """Polyak factor of the target networks."""
+    batch_size: int = 128
+    """Transitions (or windows, recurrent) per update."""
+    hidden: tuple[int, ...] = (128, 128)
+    """Hidden layers of actor, adversary and critic heads."""
+    noise: str = "gaussian"
+    """Exploration noise: 'gaussian' or 'ou' (Ornstein-Uhlenbeck, theta 0.15)."""
+    noise_sigma: float = 0.1
+    """Exploration noise scale (in the [-1, 1] action units)."""
+    grad_clip: float = 10.0
+    """Gradient-norm clip of every update."""
+
+    def validate(self) -> None:
+        if self.algo not in ALGORITHMS:
+            raise ValueError(f"unknown algorithm {self.algo!r}: choose one of {', '.join(ALGORITHMS)}")
+        if self.mixing not in MIXINGS:
+            raise ValueError(f"mixing must be one of {MIXINGS}, got {self.mixing!r}")
+        if not 0.0 <= self.alpha <= 1.0:
+            raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
+        if self.encoder not in ("vector", "recurrent", "cnn-attention"):
+            raise ValueError(f"unknown encoder {self.encoder!r}")
+        if self.adversary_every < 1 or self.batch_size < 1 or self.sequence_length < 1 or self.burn_in < 0:
+            raise ValueError("adversary_every, batch_size and sequence_length must be >= 1, burn_in >= 0")
+        if not 0 < self.gamma < 1 or not 0 < self.tau <= 1:
+            raise ValueError("gamma must be in (0, 1) and tau in (0, 1]")
+
+
+PRESETS = {
+    "ddpg": AgentConfig(algo="ddpg"),
+    "ar-ddpg": AgentConfig(algo="ar-ddpg", adversary=True),
+    "ar-rdpg": AgentConfig(algo="ar-rdpg", adversary=True, encoder="recurrent", batch_size=16),
+    "ar-cadpg": AgentConfig(algo="ar-cadpg", adversary=True, encoder="cnn-attention", batch_size=64),
+}
+
+
+def preset(algo: str, **overrides) -> AgentConfig:
+    if algo not in PRESETS:
+        raise ValueError(f"unknown algorithm {algo!r}: choose one of {', '.join(ALGORITHMS)}")
+    cfg = dataclasses.replace(PRESETS[algo], **overrides)
+    cfg.validate()
+    return cfg
+
+
+def make_agent(cfg: AgentConfig, observation_space: gym.Space, action_space: gym.Space, seed: int = 0,
+               device: str = "cpu"):
+    """The agent for ``cfg`` on any env with a Box action space and a Box or Dict observation."""
+    cfg.validate()
+    if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
+        raise ValueError(f"agents need a 1-D Box action space, got {action_space}")
+    if cfg.encoder == "recurrent":
+        from snowlane.agents.rdpg import RecurrentAgent
+
+        return RecurrentAgent(cfg, observation_space, action_space, seed, device)
+    from snowlane.agents.ddpg import FeedForwardAgent
+
+    return FeedForwardAgent(cfg, observation_space, action_space, seed, device)

@@ -1,0 +1,131 @@
+"""DDPG, AR-DDPG and AR-CADPG: one feed-forward update rule, read top to bottom.
+
+The encoder (identity for vectors, CNN + CBAM spatial attention for images) belongs to the
+critic and is trained by the critic's TD loss; the actor and the adversary read its
+features detached (the encoder is shared, as in the paper, without letting the policy
+losses pull it). Update:
+
+1. y = r + gamma (1 - terminated) Q'(z', mix(mu'(z'), mu_bar'(z')))     (robust.bootstrap_q)
+2. critic + encoder: minimise (Q(z, a) - y)^2
+3. actor: minimise actor_loss(z)          (on the same s as the adversary)
+4. adversary, every ``adversary_every`` updates: minimise Q under its action
+5. Polyak-average every target network.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from snowlane.agents import robust
+from snowlane.agents.base import AgentBase
+from snowlane.agents.common import ReplayBuffer, soft_update
+from snowlane.agents.config import AgentConfig
+from snowlane.agents.networks import Actor, CNNAttentionEncoder, Critic, VectorEncoder
+
+
+def random_shift(img: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
+    """DrQ-style augmentation: replicate-pad by ``pad`` and crop back at a random offset per image."""
+    if pad <= 0:
+        return img
+    n, c, h, w = img.shape
+    padded = F.pad(img.float(), (pad, pad, pad, pad), mode="replicate")
+    off = torch.randint(0, 2 * pad + 1, (n, 2), generator=gen)
+    return torch.stack([padded[i, :, y:y + h, x:x + w] for i, (y, x) in enumerate(off.tolist())])
+
+
+class FeedForwardAgent(AgentBase):
+    def __init__(self, cfg: AgentConfig, observation_space: gym.Space, action_space: gym.spaces.Box,
+                 seed: int = 0, device: str = "cpu"):
+        super().__init__(cfg, observation_space, action_space, seed, device)
+        spec = self.spec
+        if cfg.encoder == "cnn-attention":
+            if spec.image_shape is None:
+                raise ValueError("the cnn-attention encoder needs an image in the observation")
+            encoder = CNNAttentionEncoder(spec.image_shape, spec.vector_dim,
+                                          channel_attention=cfg.channel_attention)
+        elif cfg.encoder == "vector":
+            if spec.image_shape is not None:
+                raise ValueError("the vector encoder cannot read an image observation; use cnn-attention")
+            encoder = VectorEncoder(spec.vector_dim)
+        else:
+            raise ValueError(f"FeedForwardAgent does not take the {cfg.encoder!r} encoder")
+        feat, act = encoder.out_dim, self.action_dim
+        self.nets = {"encoder": encoder, "critic": Critic(feat, act, cfg.hidden), "actor": Actor(feat, act, cfg.hidden)}
+        if cfg.adversary:
+            self.nets["adversary"] = Actor(feat, act, cfg.hidden)
+        for k in list(self.nets):
+            self.nets[k].to(self.device)
+            self.nets[f"target_{k}"] = copy.deepcopy(self.nets[k]).requires_grad_(False)
+        n = self.nets
+        self.optims = {
+            "critic": torch.optim.Adam([*n["encoder"].parameters(), *n["critic"].parameters()], lr=cfg.critic_lr),
+            "actor": torch.optim.Adam(n["actor"].parameters(), lr=cfg.actor_lr)}
+        if cfg.adversary:
+            self.optims["adversary"] = torch.optim.Adam(n["adversary"].parameters(), lr=cfg.actor_lr)
+        self.gen = torch.Generator().manual_seed(seed)
+
+    def initial_state(self):
+        return None
+
+    @torch.no_grad()
+    def act(self, obs, state=None, explore: bool = False) -> tuple[np.ndarray, None]:
+        """Action in [-1, 1]: the actor's (evaluation) or the executed mix with noise (training)."""
+        img, vec = self._tensors(obs)
+        z = self.nets["encoder"](img, vec)
+        a = self.nets["actor"](z)[0].cpu().numpy()
+        if not explore:
+            return a, None
+        a = self._explore(a)
+        abar = self.nets["adversary"](z)[0].cpu().numpy() if self.cfg.adversary else None
+        return robust.executed_action(a, abar, self.cfg.alpha, self.cfg.mixing, self.rng), None
+
+    def attention_map(self) -> np.ndarray | None:
+        """The latest CBAM spatial attention map (H', W') in [0, 1], or None."""
+        m = getattr(self.nets["encoder"], "last_attention", None)
+        return None if m is None else m[0].cpu().numpy()
+
+    def _features(self, encoder, image, vector, augment: bool):
+        if image is not None and augment:
+            image = random_shift(image, self.cfg.augment_shift_px, self.gen)
+        return encoder(image, self.norm(vector))
+
+    def update(self, replay: ReplayBuffer) -> dict[str, float]:
+        cfg, n = self.cfg, self.nets
+        b = replay.sample(cfg.batch_size, self.device)
+        adv = cfg.adversary
+        # 1. target
+        with torch.no_grad():
+            z2 = self._features(n["target_encoder"], b.next_image, b.next_vector, augment=True)
+            a2 = n["target_actor"](z2)
+            abar2 = n["target_adversary"](z2) if adv else None
+            q2 = robust.bootstrap_q(n["target_critic"], z2, a2, abar2, cfg.alpha, cfg.mixing)
+            y = robust.td_target(b.reward, b.terminated, cfg.gamma, q2)
+        # 2. critic (and encoder)
+        z = self._features(n["encoder"], b.image, b.vector, augment=True)
+        q = n["critic"](z, b.action)
+        critic_loss = F.mse_loss(q, y)
+        self._step("critic", critic_loss, [*n["encoder"].parameters(), *n["critic"].parameters()])
+        # 3. actor, on the same state features as the adversary
+        zd = z.detach()
+        a = n["actor"](zd)
+        abar = n["adversary"](zd) if adv else None
+        actor_loss = robust.actor_loss(n["critic"], zd, a, abar, cfg.alpha, cfg.mixing).mean()
+        self._step("actor", actor_loss, n["actor"].parameters())
+        out = {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(), "q": q.mean().item()}
+        # 4. adversary
+        if adv and self.updates % cfg.adversary_every == 0:
+            adv_loss = robust.adversary_loss(n["critic"], zd, n["actor"](zd), n["adversary"](zd),
+                                             cfg.alpha, cfg.mixing).mean()
+            self._step("adversary", adv_loss, n["adversary"].parameters())
+            out["adversary_loss"] = adv_loss.item()
+        # 5. targets
+        for k in ("encoder", "critic", "actor", "adversary"):
+            if k in n:
+                soft_update(n[f"target_{k}"], n[k], cfg.tau)
+        self.updates += 1
+        return out

@@ -1,0 +1,179 @@
+"""Encoders and heads: MLP, the paper's recurrent unit (or GRU/LSTM), and CNN + CBAM spatial attention."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def mlp(inp: int, hidden: tuple[int, ...], out: int, layer_norm: bool = False) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for h in hidden:
+        layers.append(nn.Linear(inp, h))
+        if layer_norm:
+            layers.append(nn.LayerNorm(h))
+        layers.append(nn.ReLU())
+        inp = h
+    layers.append(nn.Linear(inp, out))
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """Deterministic policy head: features -> tanh action in [-1, 1]."""
+
+    def __init__(self, feat: int, action_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.net = mlp(feat, hidden, action_dim)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(z))
+
+
+class Critic(nn.Module):
+    """Q(features, action), LayerNorm hidden layers (Tessler et al.)."""
+
+    def __init__(self, feat: int, action_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.net = mlp(feat + action_dim, hidden, 1, layer_norm=True)
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([z, a], dim=-1)).squeeze(-1)
+
+
+class VectorEncoder(nn.Module):
+    """Normalised vector observation, passed through (features = the vector)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.out_dim = dim
+
+    def forward(self, image, vector):
+        return vector
+
+
+class SpatialAttention(nn.Module):
+    """CBAM spatial attention: M_s = sigmoid(conv7x7([mean_c F; max_c F])), F' = F * M_s."""
+
+    def __init__(self, kernel: int = 7):
+        super().__init__()
+        self.conv = nn.Conv2d(2, 1, kernel, padding=kernel // 2)
+
+    def forward(self, f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        pooled = torch.cat([f.mean(dim=1, keepdim=True), f.amax(dim=1, keepdim=True)], dim=1)
+        m = torch.sigmoid(self.conv(pooled))
+        return f * m, m.squeeze(1)
+
+
+class ChannelAttention(nn.Module):
+    """CBAM channel attention (optional): M_c = sigmoid(MLP(avgpool F) + MLP(maxpool F))."""
+
+    def __init__(self, channels: int, reduction: int = 4):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(channels, max(channels // reduction, 1)), nn.ReLU(),
+                                 nn.Linear(max(channels // reduction, 1), channels))
+
+    def forward(self, f: torch.Tensor) -> torch.Tensor:
+        w = torch.sigmoid(self.mlp(f.mean(dim=(2, 3))) + self.mlp(f.amax(dim=(2, 3))))
+        return f * w[:, :, None, None]
+
+
+class CNNAttentionEncoder(nn.Module):
+    """AR-CADPG: CNN -> (channel) spatial attention -> z_v = FC(flatten F'); z_k = FC([v, d, phi]);
+    z = FC([z_v, z_k]). ``last_attention`` keeps the latest map (B, H', W') for the logs."""
+
+    def __init__(self, image_shape: tuple[int, int, int], vector_dim: int, channels: int = 32,
+                 visual_dim: int = 128, kin_dim: int = 32, out_dim: int = 128, channel_attention: bool = False):
+        super().__init__()
+        h, w, c = image_shape
+        self.cnn = nn.Sequential(
+            nn.Conv2d(c, 16, 5, stride=2), nn.ReLU(),
+            nn.Conv2d(16, channels, 3, stride=2), nn.ReLU(),
+            nn.Conv2d(channels, channels, 3, stride=2), nn.ReLU())
+        self.channel = ChannelAttention(channels) if channel_attention else None
+        self.spatial = SpatialAttention()
+        with torch.no_grad():
+            fh, fw = self.cnn(torch.zeros(1, c, h, w)).shape[2:]
+        self.feature_shape = (channels, fh, fw)
+        self.visual = nn.Sequential(nn.Linear(channels * fh * fw, visual_dim), nn.LayerNorm(visual_dim), nn.Tanh())
+        self.kin = nn.Sequential(nn.Linear(vector_dim, kin_dim), nn.ReLU()) if vector_dim else None
+        self.fuse = nn.Sequential(nn.Linear(visual_dim + (kin_dim if vector_dim else 0), out_dim), nn.ReLU())
+        self.out_dim = out_dim
+        self.last_attention: torch.Tensor | None = None
+
+    def forward(self, image: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
+        f = self.cnn(image.float() / 255.0)
+        if self.channel is not None:
+            f = self.channel(f)
+        f, m = self.spatial(f)
+        self.last_attention = m.detach()
+        z = self.visual(f.flatten(1))
+        if self.kin is not None:
+            z = torch.cat([z, self.kin(vector)], dim=-1)
+        return self.fuse(z)
+
+
+class RecurrentEncoder(nn.Module):
+    """A recurrent layer over observation sequences.
+
+    ``cell="elman"`` is the paper's unit h_t = tanh(W_h h_{t-1} + W_o o_t + b) (PyTorch's
+    ``nn.RNN`` with tanh: its two bias vectors sum to the paper's one); 'gru' and 'lstm' are
+    options. The state is a tensor (1, B, H), or a pair of them for the LSTM.
+    """
+
+    def __init__(self, inp: int, hidden: int = 64, cell: str = "elman"):
+        super().__init__()
+        layers = {"elman": lambda: nn.RNN(inp, hidden, nonlinearity="tanh", batch_first=True),
+                  "gru": lambda: nn.GRU(inp, hidden, batch_first=True),
+                  "lstm": lambda: nn.LSTM(inp, hidden, batch_first=True)}
+        if cell not in layers:
+            raise ValueError(f"unknown recurrent cell {cell!r}: use 'elman', 'gru' or 'lstm'")
+        self.rnn = layers[cell]()
+        self.kind = cell
+        self.hidden = hidden
+        self.out_dim = hidden
+
+    def initial_state(self, batch: int, device=None):
+        z = torch.zeros(1, batch, self.hidden, device=device)
+        return (z, z.clone()) if self.kind == "lstm" else z
+
+    def step(self, o: torch.Tensor, state):
+        """One observation (B, D) -> features (B, H), next state."""
+        out, state = self.rnn(o[:, None], state)
+        return out[:, 0], state
+
+    def forward(self, seq: torch.Tensor, state=None):
+        """seq (B, T, D) -> features (B, T, H), final state (zeros when ``state`` is None)."""
+        if state is None:
+            state = self.initial_state(seq.shape[0], seq.device)
+        return self.rnn(seq, state)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def conv_flops(encoder: CNNAttentionEncoder, image_shape: tuple[int, int, int]) -> int:
+    """Multiply-accumulates x 2 of one frame through the CNN, attention and FC layers."""
+    flops = 0
+    hooks = []
+
+    def conv_hook(m, inp, out):
+        nonlocal flops
+        flops += 2 * out.numel() * m.in_channels * m.kernel_size[0] * m.kernel_size[1] // m.groups
+
+    def lin_hook(m, inp, out):
+        nonlocal flops
+        flops += 2 * m.in_features * m.out_features
+
+    for m in encoder.modules():
+        if isinstance(m, nn.Conv2d):
+            hooks.append(m.register_forward_hook(conv_hook))
+        elif isinstance(m, nn.Linear):
+            hooks.append(m.register_forward_hook(lin_hook))
+    h, w, c = image_shape
+    with torch.no_grad():
+        vec = torch.zeros(1, encoder.kin[0].in_features) if encoder.kin is not None else torch.zeros(1, 0)
+        encoder(torch.zeros(1, c, h, w, dtype=torch.uint8), vec)
+    for hk in hooks:
+        hk.remove()
+    return flops

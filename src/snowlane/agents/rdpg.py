@@ -1,0 +1,114 @@
+"""AR-RDPG: AR-DDPG with a recurrent encoder, trained on replayed windows with burn-in.
+
+The paper's unit ``h_t = tanh(W_h h_{t-1} + W_o o_t + b)`` (GRU/LSTM as options) turns
+the observation history into ``h_t``, shared by critic, actor and adversary; like the
+feed-forward agents, the critic's TD loss trains it and the policies read it detached.
+Each update samples windows of ``burn_in + sequence_length`` steps from single episodes:
+
+1. run the encoder over the burn-in prefix without gradient (warms the state; the window
+   starts from a zero state, which is exact at an episode's start);
+2. run it over the window with gradient, and the target encoder over the whole window;
+3. TD loss, actor and adversary losses over the window's real steps only (padding past the
+   episode's end is masked), exactly as in :mod:`snowlane.agents.ddpg`.
+
+While acting, the state is reset at every episode start (``initial_state``).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from snowlane.agents import robust
+from snowlane.agents.base import AgentBase
+from snowlane.agents.common import ReplayBuffer, soft_update
+from snowlane.agents.config import AgentConfig
+from snowlane.agents.networks import Actor, Critic, RecurrentEncoder
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    return (x * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+class RecurrentAgent(AgentBase):
+    def __init__(self, cfg: AgentConfig, observation_space: gym.Space, action_space: gym.spaces.Box,
+                 seed: int = 0, device: str = "cpu"):
+        super().__init__(cfg, observation_space, action_space, seed, device)
+        if self.spec.image_shape is not None:
+            raise ValueError("the recurrent agent reads vector observations (use the perceived or state mode)")
+        encoder = RecurrentEncoder(self.spec.vector_dim, cfg.recurrent_hidden, cfg.recurrent_cell)
+        feat, act = encoder.out_dim, self.action_dim
+        self.nets = {"encoder": encoder, "critic": Critic(feat, act, cfg.hidden), "actor": Actor(feat, act, cfg.hidden)}
+        if cfg.adversary:
+            self.nets["adversary"] = Actor(feat, act, cfg.hidden)
+        for k in list(self.nets):
+            self.nets[k].to(self.device)
+            self.nets[f"target_{k}"] = copy.deepcopy(self.nets[k]).requires_grad_(False)
+        n = self.nets
+        self.optims = {
+            "critic": torch.optim.Adam([*n["encoder"].parameters(), *n["critic"].parameters()], lr=cfg.critic_lr),
+            "actor": torch.optim.Adam(n["actor"].parameters(), lr=cfg.actor_lr)}
+        if cfg.adversary:
+            self.optims["adversary"] = torch.optim.Adam(n["adversary"].parameters(), lr=cfg.actor_lr)
+
+    def initial_state(self):
+        """Hidden state for a new episode (zeros)."""
+        return self.nets["encoder"].initial_state(1, self.device)
+
+    @torch.no_grad()
+    def act(self, obs, state=None, explore: bool = False):
+        """(action in [-1, 1], next hidden state); pass ``initial_state()`` at an episode's start."""
+        if state is None:
+            state = self.initial_state()
+        _, vec = self._tensors(obs)
+        h, state = self.nets["encoder"].step(vec, state)
+        a = self.nets["actor"](h)[0].cpu().numpy()
+        if not explore:
+            return a, state
+        a = self._explore(a)
+        abar = self.nets["adversary"](h)[0].cpu().numpy() if self.cfg.adversary else None
+        return robust.executed_action(a, abar, self.cfg.alpha, self.cfg.mixing, self.rng), state
+
+    def update(self, replay: ReplayBuffer) -> dict[str, float]:
+        cfg, n = self.cfg, self.nets
+        burn, length = cfg.burn_in, cfg.sequence_length
+        b = replay.sample_sequences(cfg.batch_size, burn + length, self.device)
+        obs = self.norm(b.vector)  # (B, burn + L + 1, D)
+        act, rew = b.action[:, burn:], b.reward[:, burn:]
+        term, mask = b.terminated[:, burn:], b.mask[:, burn:]
+        adv = cfg.adversary
+        # 1. burn-in without gradient, then the window with it
+        with torch.no_grad():
+            _, state = n["encoder"](obs[:, :burn]) if burn else (None, None)
+            h_target, _ = n["target_encoder"](obs)
+        h, _ = n["encoder"](obs[:, burn:], state)  # (B, L + 1, H): features of o_burn .. o_T
+        # 2. target over the window's next observations
+        with torch.no_grad():
+            z2 = h_target[:, burn + 1:]
+            a2 = n["target_actor"](z2)
+            abar2 = n["target_adversary"](z2) if adv else None
+            q2 = robust.bootstrap_q(n["target_critic"], z2, a2, abar2, cfg.alpha, cfg.mixing)
+            y = robust.td_target(rew, term, cfg.gamma, q2)
+        z = h[:, :-1]
+        q = n["critic"](z, act)
+        critic_loss = masked_mean((q - y) ** 2, mask)
+        self._step("critic", critic_loss, [*n["encoder"].parameters(), *n["critic"].parameters()])
+        # 3. actor and adversary on the same (detached) histories
+        zd = z.detach()
+        abar = n["adversary"](zd) if adv else None
+        actor_loss = masked_mean(robust.actor_loss(n["critic"], zd, n["actor"](zd), abar, cfg.alpha, cfg.mixing), mask)
+        self._step("actor", actor_loss, n["actor"].parameters())
+        out = {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(), "q": masked_mean(q, mask).item()}
+        if adv and self.updates % cfg.adversary_every == 0:
+            adv_loss = masked_mean(robust.adversary_loss(n["critic"], zd, n["actor"](zd), n["adversary"](zd),
+                                                         cfg.alpha, cfg.mixing), mask)
+            self._step("adversary", adv_loss, n["adversary"].parameters())
+            out["adversary_loss"] = adv_loss.item()
+        for k in ("encoder", "critic", "actor", "adversary"):
+            if k in n:
+                soft_update(n[f"target_{k}"], n[k], cfg.tau)
+        self.updates += 1
+        return out

@@ -1,0 +1,18 @@
+"""Disjoint seed ranges: training episodes never share a seed with validation or evaluation.
+
+* training: ``run_seed * 1_000_000 + episode`` for run seeds 0-99 (< 1e8);
+* validation during training: ``VALIDATION_SEED_BASE + k``;
+* evaluation (the 50-route Table II protocol, sweeps): ``EVALUATION_SEED_BASE + k``.
+"""
+
+VALIDATION_SEED_BASE = 500_000_000
+EVALUATION_SEED_BASE = 900_000_000
+MAX_RUN_SEED = 99
+
+
+def train_seed(run_seed: int, episode: int) -> int:
+    if not 0 <= run_seed <= MAX_RUN_SEED:
+        raise ValueError(f"run seed must be in [0, {MAX_RUN_SEED}] to keep training seeds disjoint, got {run_seed}")
+    if episode >= 1_000_000:
+        raise ValueError("more than 1e6 training episodes in one run would overlap the next run's seeds")
+    return run_seed * 1_000_000 + episode

@@ -1,0 +1,250 @@
+import copy
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from snowlane.agents import robust
+from snowlane.agents.common import ObsSpec, ReplayBuffer, load_checkpoint, save_checkpoint, soft_update
+from snowlane.agents.config import ALGORITHMS, make_agent, preset
+from snowlane.agents.networks import CNNAttentionEncoder, SpatialAttention, conv_flops, count_parameters
+from snowlane.agents.train import evaluate
+
+
+class Target1D(gym.Env):
+    """Drive x to 0: x' = clip(x + 0.25 a), r = -x^2, 20 steps. Optionally seen only through an image."""
+
+    def __init__(self, image: bool = False):
+        self.image = image
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        if image:
+            self.observation_space = gym.spaces.Dict({
+                "image": gym.spaces.Box(0, 255, (32, 32, 3), np.uint8),
+                "kinematics": gym.spaces.Box(-1, 1, (1,), np.float32)})
+        else:
+            self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def _obs(self):
+        if not self.image:
+            return np.array([self.x], np.float32)
+        img = np.zeros((32, 32, 3), np.uint8)
+        col = int(round((self.x + 1) / 2 * 31))
+        img[:, max(col - 1, 0):col + 2] = 255
+        return {"image": img, "kinematics": np.zeros(1, np.float32)}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.t = float(self.np_random.uniform(-1, 1)), 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.x = float(np.clip(self.x + 0.25 * float(np.asarray(action)[0]), -1, 1))
+        self.t += 1
+        return self._obs(), -self.x ** 2, False, self.t >= 20, {}
+
+
+def _fill(replay, env, steps, rng, policy=None):
+    obs, _ = env.reset(seed=0)
+    for k in range(steps):
+        a = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+        nxt, r, term, trunc, _ = env.step(a)
+        replay.add(obs, a, r, nxt, term, trunc)
+        obs = nxt if not (term or trunc) else env.reset(seed=k + 1)[0]
+
+
+# ------------------------------------------------------------------ robust mixing mathematics
+def _toy_critic(z, a):
+    return z.sum(-1) + 2.0 * a.sum(-1)
+
+
+def test_nr_and_pr_targets_on_hand_computed_numbers():
+    z = torch.tensor([[1.0]])
+    a, abar = torch.tensor([[0.5]]), torch.tensor([[-1.0]])
+    # NR: Q(z, 0.9 * 0.5 + 0.1 * -1) = 1 + 2 * 0.35 = 1.7
+    assert robust.bootstrap_q(_toy_critic, z, a, abar, 0.1, "nr").item() == pytest.approx(1.7)
+    # PR: 0.9 Q(z, 0.5) + 0.1 Q(z, -1) = 0.9 * 2 + 0.1 * -1 = 1.7 as well for a linear critic; use a quadratic one
+    quad = lambda z, a: z.sum(-1) + (a ** 2).sum(-1)  # noqa: E731
+    assert robust.bootstrap_q(quad, z, a, abar, 0.1, "pr").item() == pytest.approx(0.9 * 1.25 + 0.1 * 2.0)
+    assert robust.bootstrap_q(quad, z, a, abar, 0.1, "nr").item() == pytest.approx(1 + 0.35 ** 2)
+    assert robust.bootstrap_q(quad, z, a, None, 0.1, "nr").item() == pytest.approx(1.25)
+    y = robust.td_target(torch.tensor([1.0, 1.0]), torch.tensor([False, True]), 0.95, torch.tensor([2.0, 2.0]))
+    assert y.tolist() == pytest.approx([1 + 0.95 * 2, 1.0])
+
+
+def test_executed_action_mixing():
+    rng = np.random.default_rng(0)
+    a, abar = np.array([1.0, 0.0]), np.array([-1.0, 1.0])
+    assert robust.executed_action(a, abar, 0.1, "nr", rng) == pytest.approx([0.8, 0.1])
+    picks = [robust.executed_action(a, abar, 0.1, "pr", rng)[0] for _ in range(4000)]
+    assert np.mean(np.array(picks) < 0) == pytest.approx(0.1, abs=0.02)
+
+
+@pytest.mark.parametrize("mixing", ["nr", "pr"])
+def test_adversary_update_lowers_q_and_actor_update_raises_it(mixing):
+    torch.manual_seed(0)
+    critic = torch.nn.Sequential(torch.nn.Linear(3, 16), torch.nn.Tanh(), torch.nn.Linear(16, 1))
+    q = lambda z, a: critic(torch.cat([z, a], -1)).squeeze(-1)  # noqa: E731
+    z = torch.randn(64, 2)
+    actor, adversary = torch.nn.Linear(2, 1), torch.nn.Linear(2, 1)
+    mix = lambda: robust.bootstrap_q(q, z, torch.tanh(actor(z)), torch.tanh(adversary(z)), 0.1, mixing).mean()  # noqa
+    before = mix().item()
+    opt = torch.optim.SGD(adversary.parameters(), lr=0.5)
+    for _ in range(20):
+        opt.zero_grad()
+        robust.adversary_loss(q, z, torch.tanh(actor(z)), torch.tanh(adversary(z)), 0.1, mixing).mean().backward()
+        opt.step()
+    after_adv = mix().item()
+    assert after_adv < before
+    opt = torch.optim.SGD(actor.parameters(), lr=0.5)
+    for _ in range(20):
+        opt.zero_grad()
+        robust.actor_loss(q, z, torch.tanh(actor(z)), torch.tanh(adversary(z)), 0.1, mixing).mean().backward()
+        opt.step()
+    assert mix().item() > after_adv
+
+
+def test_soft_update_is_polyak_averaging():
+    src, tgt = torch.nn.Linear(2, 2), torch.nn.Linear(2, 2)
+    expect = [0.1 * s + 0.9 * t for s, t in zip(src.parameters(), copy.deepcopy(tgt).parameters())]
+    soft_update(tgt, src, 0.1)
+    for e, t in zip(expect, tgt.parameters()):
+        assert torch.allclose(e, t)
+
+
+# ------------------------------------------------------------------ replay
+def test_replay_stores_each_frame_once_and_pairs_next_observations():
+    env = Target1D(image=True)
+    spec = ObsSpec.from_space(env.observation_space)
+    rb = ReplayBuffer(1000, spec, 1, seed=0)
+    _fill(rb, env, 100, np.random.default_rng(0))
+    assert rb.size == 100 + 5  # 5 episodes of 20 steps: one extra final-observation row each
+    assert rb.bytes_per_transition >= 32 * 32 * 3
+    b = rb.sample(64, torch.device("cpu"))
+    # next image column = this image column moved by 0.25 * action (the env's dynamics)
+    col = lambda img: img[:, 0, 0, :].float().argmax(-1)  # noqa: E731  first lit column
+    x0 = (col(b.image) + 1) / 31 * 2 - 1
+    x1 = (col(b.next_image) + 1) / 31 * 2 - 1
+    moved = torch.clamp(x0 + 0.25 * b.action[:, 0], -1, 1)
+    assert torch.mean((torch.abs(x1 - moved) < 0.1).float()) > 0.9
+
+
+def test_sequence_windows_never_cross_an_episode_boundary():
+    env = Target1D()
+    spec = ObsSpec.from_space(env.observation_space)
+    rb = ReplayBuffer(500, spec, 1, seed=0)
+    obs, _ = env.reset(seed=0)
+    for ep in range(6):  # episode e has every observation equal to e (a marker)
+        for t in range(20):
+            o, nxt = np.array([ep], np.float32), np.array([ep], np.float32)
+            rb.add(o, np.zeros(1, np.float32), 1.0, nxt, False, t == 19)
+    b = rb.sample_sequences(64, 30, torch.device("cpu"))
+    assert (b.mask.sum(1) <= 20).all() and (b.mask[:, 0] == 1).all()
+    # real steps and every observation (padding clamped to the last real one) come from one episode
+    assert (b.vector[:, :, 0] == b.vector[:, :1, 0]).all()
+    assert (b.reward * (1 - b.mask) == 0).all()
+    # masks are a prefix: once padding starts it never ends
+    assert (b.mask[:, 1:] <= b.mask[:, :-1]).all()
+
+
+def test_recurrent_state_resets_at_episode_start_and_burn_in_gets_no_gradient():
+    env = Target1D()
+    agent = make_agent(preset("ar-rdpg", burn_in=4, sequence_length=6, batch_size=8),
+                       env.observation_space, env.action_space)
+    s0 = agent.initial_state()
+    assert float(s0.abs().sum()) == 0.0
+    obs, _ = env.reset(seed=0)
+    fresh, _ = agent.act(obs, agent.initial_state())
+    state = agent.initial_state()
+    for _ in range(15):  # a long history in a previous episode ...
+        _, state = agent.act(np.array([0.9], np.float32), state)
+    after, _ = agent.act(obs, agent.initial_state())  # ... does not leak into the next one
+    assert np.array_equal(fresh, after)
+    carried, _ = agent.act(obs, state)
+    assert not np.allclose(fresh, carried)
+    rb = ReplayBuffer(500, agent.spec, 1, seed=0)
+    _fill(rb, env, 200, np.random.default_rng(0))
+    calls = []
+    enc = agent.nets["encoder"]
+    orig = enc.forward
+
+    def spy(seq, state=None):
+        calls.append((seq.shape[1], torch.is_grad_enabled()))
+        return orig(seq, state)
+
+    enc.forward = spy
+    agent.update(rb)
+    assert (4, False) in calls and (7, True) in calls  # burn-in: 4 steps, no grad; window: 6 + next obs
+
+
+# ------------------------------------------------------------------ networks
+def test_attention_map_shape_and_range_and_nano_budget():
+    enc = CNNAttentionEncoder((64, 64, 3), 3)
+    z = enc(torch.randint(0, 255, (5, 3, 64, 64), dtype=torch.uint8), torch.zeros(5, 3))
+    m = enc.last_attention
+    assert z.shape == (5, enc.out_dim)
+    assert m.shape == (5, *enc.feature_shape[1:]) and float(m.min()) >= 0 and float(m.max()) <= 1
+    sa = SpatialAttention()
+    f = torch.randn(2, 8, 6, 6)
+    out, mm = sa(f)
+    assert torch.allclose(out, f * mm[:, None])
+    assert count_parameters(enc) < 500_000 and conv_flops(enc, (64, 64, 3)) < 20e6
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_actions_stay_inside_bounds(algo):
+    image = algo == "ar-cadpg"
+    env = Target1D(image=image)
+    env.action_space = gym.spaces.Box(np.array([-2.0], np.float32), np.array([0.5], np.float32))
+    agent = make_agent(preset(algo, noise_sigma=3.0), env.observation_space, env.action_space)
+    obs, _ = env.reset(seed=0)
+    state = agent.initial_state()
+    for _ in range(50):
+        a, state = agent.act(obs, state, explore=True)
+        assert np.all(np.abs(a) <= 1.0)
+        e = agent.to_env(a)
+        assert np.all(e >= -2.0) and np.all(e <= 0.5)
+
+
+def test_checkpoint_round_trip_loads_without_code(tmp_path):
+    env = Target1D()
+    agent = make_agent(preset("ar-ddpg"), env.observation_space, env.action_space, seed=3)
+    save_checkpoint(tmp_path / "c.pt", agent.state_dict())
+    other = make_agent(preset("ar-ddpg"), env.observation_space, env.action_space, seed=4)
+    other.load_state_dict(load_checkpoint(tmp_path / "c.pt"))
+    obs = np.array([0.3], np.float32)
+    assert np.array_equal(agent.act(obs)[0], other.act(obs)[0])
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a snowlane checkpoint"):
+        load_checkpoint(tmp_path / "bad.pt")
+
+
+# ------------------------------------------------------------------ learning
+LEARN_BUDGET = {"ddpg": 1500, "ar-ddpg": 1500, "ar-rdpg": 1500, "ar-cadpg": 2000}
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_each_algorithm_learns_the_small_task(algo):
+    """Seeded; lr 1e-3 for this tiny task. Random policy scores about -6.7, the optimum about -1.3."""
+    torch.set_num_threads(1)
+    env, eval_env = Target1D(image=algo == "ar-cadpg"), Target1D(image=algo == "ar-cadpg")
+    agent = make_agent(preset(algo, actor_lr=1e-3, critic_lr=1e-3, batch_size=32), env.observation_space,
+                       env.action_space, seed=0)
+    before = evaluate(agent, eval_env, 10, 10_000, 20)["return"]
+    rb = ReplayBuffer(10_000, agent.spec, 1, seed=0)
+    _fill(rb, env, 300, np.random.default_rng(0))
+    agent.fit_normalizer(rb)
+    obs, _ = env.reset(seed=1)
+    state = agent.initial_state()
+    for k in range(LEARN_BUDGET[algo]):
+        a, state = agent.act(obs, state, explore=True)
+        nxt, r, term, trunc, _ = env.step(agent.to_env(a))
+        rb.add(obs, a, r, nxt, term, trunc)
+        obs = nxt
+        if term or trunc:
+            obs, _ = env.reset(seed=100 + k)
+            state = agent.initial_state()
+        agent.update(rb)
+    after = evaluate(agent, eval_env, 10, 10_000, 20)["return"]
+    assert after > before + 2.0 and after > -3.0, (before, after)
