@@ -214,10 +214,10 @@ def train(cfg: TrainConfig) -> dict:
                 writer.writerow([step + 1, "eval", round(ev["return"], 4), round(ev.get("rmse_m", float("nan")), 5),
                                  "", ev.get("departures", ""), round(time.time() - t0, 1)])
                 metrics_f.flush()
-                _save(agent, out / "checkpoint.pt", step + 1)
+                _save(agent, out / "checkpoint.pt", step + 1, cfg)
                 if ev["return"] > best:
                     best = ev["return"]
-                    _save(agent, out / "best.pt", step + 1)
+                    _save(agent, out / "best.pt", step + 1, cfg)
                 last.update(eval_ret=ev["return"], eval_rmse=ev.get("rmse_m"))
             if bar is not None:
                 bar.update(1)
@@ -227,9 +227,10 @@ def train(cfg: TrainConfig) -> dict:
         if bar is not None:
             bar.close()
         metrics_f.close()
-    _save(agent, out / "checkpoint.pt", cfg.steps)
+    _save(agent, out / "checkpoint.pt", cfg.steps, cfg)
     if not (out / "best.pt").exists():
-        _save(agent, out / "best.pt", cfg.steps)
+        _save(agent, out / "best.pt", cfg.steps, cfg)
+    export_policy(out / "best.pt", out / "policy.pt")
     from snowlane.agents.curves import plot_training
 
     plot_training([out], out / "training.png")
@@ -239,9 +240,26 @@ def train(cfg: TrainConfig) -> dict:
             "updates": agent.updates, "bytes_per_transition": replay.bytes_per_transition, **last}
 
 
-def _save(agent, path: Path, env_steps: int) -> None:
+def _save(agent, path: Path, env_steps: int, cfg: TrainConfig) -> None:
     d = agent.state_dict(with_training=True)
     d["env_steps"] = env_steps
+    d["obs_mode"] = "image" if cfg.algo == "ar-cadpg" else "state"
+    d["image_size"] = cfg.image_size
+    d["env"] = cfg.env
     tmp = path.with_suffix(".tmp")
     save_checkpoint(tmp, d)
     tmp.replace(path)  # never leave a half-written checkpoint
+
+
+POLICY_KEYS = ("config", "norm", "updates", "action_low", "action_high", "env_steps", "obs_mode", "image_size", "env")
+
+
+def export_policy(checkpoint: Path, out: Path) -> Path:
+    """A policy-only copy of a training checkpoint (encoder, actor, normaliser): small, for shipping."""
+    ck = load_checkpoint(checkpoint)
+    from snowlane.agents.base import AgentBase
+
+    keep = {k: ck[k] for k in POLICY_KEYS if k in ck}
+    keep["nets"] = {k: v for k, v in ck["nets"].items() if k in AgentBase.policy_nets}
+    save_checkpoint(out, keep)
+    return out

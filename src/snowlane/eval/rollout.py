@@ -38,6 +38,8 @@ def run_episode(env, policy: Callable[[object], np.ndarray], seed: int | None = 
     ``frame_every`` > 0 keeps ``env.render()`` every that many steps.
     """
     obs, info = env.reset(seed=seed)
+    if hasattr(policy, "reset"):  # recurrent policies start every episode from a fresh state
+        policy.reset()
     log = EpisodeLog(lane_width_m=info["lane_width_m"], route_length_m=info["route_length_m"])
     n = 0
     while max_steps is None or n < max_steps:

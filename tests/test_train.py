@@ -1,0 +1,73 @@
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from snowlane.agents.policy import load_policy
+from snowlane.agents.train import TrainConfig, train
+from snowlane.cli import main
+from snowlane.sim.env import LaneKeepingEnv
+
+TINY = dict(steps=240, learning_starts=120, eval_every=120, eval_episodes=1, eval_max_steps=40, progress=False)
+
+
+@pytest.mark.parametrize("algo", ["ar-rdpg", "ar-cadpg"])
+def test_train_writes_config_metrics_checkpoints_policy_and_curve(algo, tmp_path):
+    res = train(TrainConfig(algo=algo, out=str(tmp_path), image_size=32, batch_size=8, **TINY))
+    for name in ("config.json", "metrics.csv", "checkpoint.pt", "best.pt", "policy.pt", "training.png"):
+        assert (tmp_path / name).exists(), name
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    assert cfg["agent"]["algo"] == algo and cfg["agent"]["gamma"] == 0.95 and cfg["agent"]["actor_lr"] == 2e-5
+    assert res["bytes_per_transition"] == cfg["bytes_per_transition"]
+    if algo == "ar-cadpg":
+        assert res["bytes_per_transition"] >= 32 * 32 * 3
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    assert [r["step"] for r in rows if r["kind"] == "eval"] == ["120", "240"]
+    policy = load_policy(str(tmp_path / "policy.pt"))
+    assert (tmp_path / "policy.pt").stat().st_size < (tmp_path / "checkpoint.pt").stat().st_size
+    env = LaneKeepingEnv(observation=policy.observation, width=32, height=32)
+    obs, _ = env.reset(seed=0)
+    policy.reset()
+    a = policy(obs)
+    assert a.shape == (2,) and np.all(np.abs(a) <= 1)
+
+
+def test_resume_continues_from_the_checkpoint(tmp_path):
+    train(TrainConfig(algo="ddpg", out=str(tmp_path / "a"), **TINY))
+    res = train(TrainConfig(algo="ddpg", out=str(tmp_path / "a"), resume=str(tmp_path / "a" / "checkpoint.pt"),
+                            **{**TINY, "steps": 360}))
+    assert res["steps"] == 360
+    rows = list(csv.DictReader(open(tmp_path / "a" / "metrics.csv")))
+    assert [r["step"] for r in rows if r["kind"] == "eval"] == ["120", "240", "360"]
+    with pytest.raises(ValueError, match="is ddpg, not ar-ddpg"):
+        train(TrainConfig(algo="ar-ddpg", out=str(tmp_path / "b"), resume=str(tmp_path / "a" / "checkpoint.pt"),
+                          **TINY))
+
+
+def test_train_cli_on_any_gymnasium_env_and_curves(tmp_path, capsys):
+    assert main(["train", "ar-ddpg", "--env", "Pendulum-v1", "--steps", "300", "--learning-starts", "100",
+                 "--eval-every", "150", "--eval-episodes", "1", "--out", str(tmp_path / "p"), "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out)["steps"] == 300
+    assert main(["curves", str(tmp_path / "p"), "--out", str(tmp_path / "c.png")]) == 0
+    assert (tmp_path / "c.png").exists()
+    assert main(["curves", str(tmp_path / "nothing")]) == 2
+
+
+def test_bad_training_arguments(tmp_path, capsys):
+    assert main(["train", "ddpg", "--env", "NoSuchEnv-v9", "--out", str(tmp_path)]) == 2
+    assert "cannot make env 'NoSuchEnv-v9'" in capsys.readouterr().err
+    if not torch.cuda.is_available():
+        assert main(["train", "ddpg", "--device", "cuda", "--out", str(tmp_path)]) == 2
+        assert "no CUDA device" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="does not exist"):
+        load_policy(str(tmp_path / "missing.pt"))
+
+
+def test_bench_train_prints_every_algorithm(capsys):
+    assert main(["bench", "train", "--seconds", "0.3", "--forward-calls", "5", "--image-size", "32"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for algo in ("ddpg", "ar-ddpg", "ar-rdpg", "ar-cadpg"):
+        assert out[algo]["updates_per_s"] > 0 and out[algo]["forward_ms"] > 0
+    assert out["ar-cadpg"]["image"] == "32x32" and out["ar-cadpg"]["encoder_flops_per_frame"] > 0
