@@ -164,3 +164,14 @@ def test_rgb_render_is_a_picture():
     # the car is drawn in red in the chase half
     red = (img[:, :320, 0] > 200) & (img[:, :320, 1] < 80) & (img[:, :320, 2] < 80)
     assert red.sum() > 20
+
+
+def test_standing_still_ends_the_episode_as_a_stall():
+    env = LaneKeepingEnv(low_friction_patches=0)
+    env.reset(seed=5)
+    for t in range(400):
+        _, r, term, trunc, info = env.step(np.array([0.0, 0.0]))
+        if term or trunc:
+            break
+    assert term and info["event"] == "stall" and t + 1 == 120  # 2 s grace, then 2 s stalled
+    assert info["reward_failure"] == -RewardConfig().w_failure

@@ -44,6 +44,8 @@ def main(argv: list[str] | None = None) -> int:
     from snowlane.agents.config import ALGORITHMS
     from snowlane.agents.train import TrainConfig
     from snowlane.eval.drive import DriveConfig
+    from snowlane.eval.protocol import EvalConfig
+    from snowlane.eval.table import TableConfig
     from snowlane.sim.bench import EnvBenchConfig
 
     parser = argparse.ArgumentParser(prog="snowlane", description=__doc__)
@@ -52,6 +54,13 @@ def main(argv: list[str] | None = None) -> int:
                                            "writes a picture and prints the lateral RMSE")
     _add_fields(p_drive, DriveConfig)
     p_drive.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p_eval = sub.add_parser("eval", help="the paper's 50-route protocol (Table II) for one policy")
+    p_eval.add_argument("policy", help="ddpg, ar-ddpg, ar-rdpg, ar-cadpg, stanley, pure-pursuit or a checkpoint path")
+    _add_fields(p_eval, EvalConfig, skip=("policy",))
+    p_eval.add_argument("--json", action="store_true", help="print one JSON object")
+    p_eval.add_argument("--per-route", action="store_true", help="keep per-route rows in the JSON")
+    p_table = sub.add_parser("table", help="Table II for every controller, with figures, into one folder")
+    _add_fields(p_table, TableConfig)
     p_towns = sub.add_parser("towns", help="draw the named towns and their lane graphs to a PNG")
     p_towns.add_argument("--out", default="runs/towns.png", help="output PNG (default: runs/towns.png)")
     p_train = sub.add_parser("train", help="train DDPG, AR-DDPG, AR-RDPG or AR-CADPG")
@@ -85,6 +94,19 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"lateral RMSE {summary['rmse_m']:.4f} m  nRMSE {summary['nrmse']:.4f}  "
                       f"sigma {summary['std_m']:.4f} m  mean speed {summary['mean_speed_mps']:.2f} m/s")
                 print(f"picture: {summary['picture']}")
+        elif args.command == "eval":
+            from snowlane.eval.protocol import evaluate_policy, format_table
+
+            res = evaluate_policy(_build(EvalConfig, args))
+            if not args.per_route:
+                res.pop("per_route")
+            print(json.dumps(res) if args.json else format_table(res))
+        elif args.command == "table":
+            from snowlane.eval.table import make_table
+
+            res = make_table(_build(TableConfig, args))
+            print(res["markdown"])
+            print("\n".join(res["figures"]))
         elif args.command == "towns":
             from snowlane.sim.towns_figure import draw_towns
 

@@ -64,14 +64,15 @@ def load_policy(name_or_path: str, device: str = "cpu") -> Policy:
     else:
         path = Path(name_or_path)
     ck = load_checkpoint(path, device)
-    for key in ("config", "nets", "obs_mode"):
-        if key not in ck:
+    for key in ("config", "nets", "norm"):
+        if not isinstance(ck, dict) or key not in ck:
             raise ValueError(f"{path} is not a snowlane policy checkpoint (no {key!r})")
     cfg = config_from_checkpoint(ck)
+    obs_mode = str(ck.get("obs_mode") or ("image" if cfg.encoder == "cnn-attention" else "state"))
     size = int(ck.get("image_size", 64))
-    space = observation_space(str(ck["obs_mode"]), size)
+    space = observation_space(obs_mode, size)
     low, high = ck["action_low"].numpy(), ck["action_high"].numpy()
     agent = make_agent(cfg, space, gym.spaces.Box(low, high, dtype=np.float32), seed=0, device=device)
     agent.load_state_dict(ck)
     agent.train_mode(False)
-    return Policy(agent, str(ck["obs_mode"]), size, cfg.algo)
+    return Policy(agent, obs_mode, size, cfg.algo)

@@ -126,7 +126,7 @@ def evaluate(agent, env, episodes: int, seed_base: int, max_steps: int) -> dict:
             if "lateral_error_m" in info:
                 errs.append(info["lateral_error_m"])
             if term or trunc:
-                departures += info.get("event") in ("departure", "collision")
+                departures += info.get("event") in ("departure", "collision", "stall")
                 break
         returns.append(ret)
         if errs:
@@ -194,7 +194,7 @@ def train(cfg: TrainConfig) -> dict:
             if term or trunc:
                 rmse = math.sqrt(float(np.mean(np.square(ep_err)))) if ep_err else float("nan")
                 writer.writerow([step + 1, "train", round(ep_ret, 4), round(rmse, 5), ep_len,
-                                 int(info.get("event") in ("departure", "collision")), round(time.time() - t0, 1)])
+                                 int(info.get("event") in ("departure", "collision", "stall")), round(time.time() - t0, 1)])
                 last.update(ret=ep_ret, rmse=rmse)
                 episode += 1
                 obs, _ = env.reset(seed=train_seed(cfg.seed, episode))

@@ -117,7 +117,7 @@ class LaneKeepingEnv(gym.Env):
 
     Action: Box(-1, 1, (2,)) = [steering, throttle] (JetRacer: -1 full left / full
     brake). Observation: see :class:`LaneKeepingConfig`. An episode terminates on a
-    lane departure, a collision or reaching the goal, and is truncated at
+    lane departure, a collision, a stall or reaching the goal, and is truncated at
     ``max_episode_s``. The reward is documented in :mod:`snowlane.sim.task`.
     """
 
@@ -206,7 +206,8 @@ class LaneKeepingEnv(gym.Env):
         prev_s = self.proj.progress_m
         self.proj = self.route.project(self.state.x, self.state.y, self.state.yaw, hint=self.proj.index)
         at_goal = self.proj.progress_m >= self.route.length - 0.05
-        out = self.task.outcome(self.proj, self.state, self.proj.progress_m - prev_s, a, self.prev_action, at_goal)
+        out = self.task.outcome(self.proj, self.state, self.proj.progress_m - prev_s, a, self.prev_action, at_goal,
+                                self.steps)
         self.prev_action = a
         self.steps += 1
         truncated = not out.terminated and self.steps >= self.max_steps

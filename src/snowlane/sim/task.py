@@ -9,10 +9,12 @@ Reward per control step (every term is also reported in ``info`` as ``reward_<na
       - lambda2 * throttle_t^2                              excessive throttle (paper)
       - w_edge * clip((|d| - d_safe) / (W/2 - d_safe), 0, 1)  unsafe: a wheel on the marking
       - w_slip * min(|beta| / beta_max, 1)                  unsafe: the car slides
-      - w_failure * [lane departure or collision]           terminal
+      - w_failure * [lane departure, collision or stall]    terminal
 
 with ``d`` the lateral error, ``phi`` the heading error, ``W`` the lane width,
-``d_safe = W/2 - car_width/2`` and ``beta`` the body side-slip angle.
+``d_safe = W/2 - car_width/2`` and ``beta`` the body side-slip angle. A stall (slower than
+``stall_speed_mps`` for ``stall_s``) ends the episode like a departure: without it, standing
+still is a safe local optimum that learning agents find.
 """
 
 from __future__ import annotations
@@ -49,7 +51,11 @@ class RewardConfig:
     slip_max_rad: float = 0.3
     """Side-slip at which the slip penalty saturates (rad)."""
     w_failure: float = 20.0
-    """Penalty on a lane departure or collision."""
+    """Penalty on a lane departure, collision or stall."""
+    stall_speed_mps: float = 0.1
+    """Below this speed the car counts as stalled (m/s)."""
+    stall_s: float = 2.0
+    """Stalling this long (after the first ``stall_s`` of the episode) ends it (s)."""
 
 
 @dataclass(frozen=True)
@@ -58,7 +64,7 @@ class StepOutcome:
     terms: dict[str, float]
     terminated: bool
     event: str | None
-    """'departure', 'collision', 'goal' or None."""
+    """'departure', 'collision', 'stall', 'goal' or None."""
 
 
 class LaneKeepingTask:
@@ -71,11 +77,14 @@ class LaneKeepingTask:
         self.safe = self.half - car_width_m / 2
         self.departure_m = departure_m
         self.dt = control_dt_s
+        self.slow_steps = 0
 
     def outcome(self, proj: Projection, state: CarState, progress_delta_m: float, action: np.ndarray,
-                prev_action: np.ndarray, at_goal: bool) -> StepOutcome:
+                prev_action: np.ndarray, at_goal: bool, step: int = 0) -> StepOutcome:
         c = self.cfg
         d, phi = proj.lateral_m, proj.heading_rad
+        stall_steps = int(round(c.stall_s / self.dt))
+        self.slow_steps = self.slow_steps + 1 if state.vx < c.stall_speed_mps and step >= stall_steps else 0
         event = None
         if state.up_z < 0.5:
             event = "collision"  # tipped over / hit something hard
@@ -83,7 +92,9 @@ class LaneKeepingTask:
             event = "departure"
         elif at_goal:
             event = "goal"
-        failed = event in ("collision", "departure")
+        elif self.slow_steps >= stall_steps:
+            event = "stall"
+        failed = event in ("collision", "departure", "stall")
         da = action - prev_action
         terms = {
             "progress": c.w_progress * min(progress_delta_m / (c.v_ref_mps * self.dt), 1.0),

@@ -1,0 +1,180 @@
+"""The paper's validation protocol (Table II): 50 random A*-planned routes over the four towns.
+
+Route ``k`` is town ``TOWN_NAMES[k % 4]`` with env seed ``EVALUATION_SEED_BASE + k`` (disjoint
+from every training and validation seed, see :mod:`snowlane.seeds`); the seed draws the route,
+the start, the snow, the hidden markers and the ice/oil patches. A lane departure or a
+collision ends the route's episode and is counted; the next route starts from a valid start.
+Routes run in parallel, one process per core.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from snowlane.seeds import EVALUATION_SEED_BASE
+from snowlane.sim.town import TOWN_NAMES
+
+CLASSICAL = ("stanley", "pure-pursuit")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Arguments of ``snowlane eval``."""
+
+    policy: str = "stanley"
+    """A shipped name (ddpg, ar-ddpg, ar-rdpg, ar-cadpg, stanley, pure-pursuit) or a checkpoint path."""
+    routes: int = 50
+    """Number of routes (paper: 50)."""
+    towns: str = ",".join(TOWN_NAMES)
+    """Towns the routes cycle through."""
+    friction: float = 0.5
+    """Tyre-road friction (paper validation: 0.5)."""
+    snow: str = "heavy"
+    """Snow level."""
+    hidden_markers: int = 2
+    """Lane markers removed per route."""
+    max_route_s: float = 90.0
+    """Time limit per route (s)."""
+    test_alpha: float = 0.0
+    """Test-time action perturbation: executed = (1 - a) * action + a * uniform random action."""
+    dead_time_s: float = 0.0
+    """Actuator dead time added at test time (s)."""
+    workers: int = 0
+    """Parallel processes (0: one per core)."""
+    seed_offset: int = 0
+    """First route index (routes use EVALUATION_SEED_BASE + offset + k)."""
+
+    def validate(self) -> None:
+        if self.routes <= 0:
+            raise ValueError(f"routes must be positive, got {self.routes}")
+        if not 0.0 <= self.test_alpha <= 1.0:
+            raise ValueError(f"test_alpha must be in [0, 1], got {self.test_alpha}")
+        if self.dead_time_s < 0:
+            raise ValueError(f"dead_time_s must be >= 0, got {self.dead_time_s}")
+
+
+def _make_policy(name: str):
+    if name in CLASSICAL:
+        from snowlane.agents.classical import CONTROLLERS
+
+        policy = CONTROLLERS[name]()
+        return policy, "state", 64
+    from snowlane.agents.policy import load_policy
+
+    p = load_policy(name)
+    return p, p.observation, p.image_size
+
+
+def _run_route(cfg: EvalConfig, k: int, policy, obs_mode: str, image_size: int) -> dict:
+    from snowlane.sim.env import LaneKeepingEnv
+    from snowlane.sim.wrappers import ActionDeadTime, RandomActionPerturbation
+
+    towns = [t.strip() for t in cfg.towns.split(",")]
+    index = cfg.seed_offset + k
+    env = LaneKeepingEnv(observation=obs_mode, town=towns[index % len(towns)], friction=cfg.friction, snow=cfg.snow,
+                         hidden_markers=cfg.hidden_markers, width=image_size, height=image_size,
+                         max_episode_s=cfg.max_route_s)
+    wrapped = env
+    if cfg.dead_time_s > 0:
+        wrapped = ActionDeadTime(wrapped, cfg.dead_time_s)
+    if cfg.test_alpha > 0:
+        wrapped = RandomActionPerturbation(wrapped, cfg.test_alpha, seed=EVALUATION_SEED_BASE + index)
+    seed = EVALUATION_SEED_BASE + index
+    obs, info = wrapped.reset(seed=seed)
+    if hasattr(policy, "reset"):
+        policy.reset()
+    lat, speed, steer = [], [], []
+    while True:
+        obs, _, term, trunc, info = wrapped.step(policy(obs))
+        lat.append(info["lateral_error_m"])
+        speed.append(info["speed_mps"])
+        steer.append(info["steering"])
+        if term or trunc:
+            break
+    env.close()
+    e = np.asarray(lat)
+    rmse = float(np.sqrt(np.mean(e * e)))
+    return {"route": index, "seed": seed, "town": info["town"], "rmse_m": rmse,
+            "nrmse": rmse / info["lane_width_m"], "std_m": float(np.std(e)),
+            "distance_m": float(info["progress_m"]), "route_length_m": float(info["route_length_m"]),
+            "completion": float(info["progress_m"] / info["route_length_m"]),
+            "departure": int(info["event"] == "departure"), "collision": int(info["event"] == "collision"),
+            "mean_speed_mps": float(np.mean(speed)),
+            "steering_smoothness": float(np.sqrt(np.mean(np.diff(steer) ** 2))) if len(steer) > 1 else 0.0,
+            "steps": len(lat), "event": info["event"] or ("time-limit" if trunc else None),
+            "x": info["x"], "y": info["y"]}
+
+
+def _worker(args) -> list[dict]:
+    import torch
+
+    torch.set_num_threads(1)
+    cfg, ks = args
+    policy, obs_mode, size = _make_policy(cfg.policy)
+    return [_run_route(cfg, k, policy, obs_mode, size) for k in ks]
+
+
+def bootstrap_ci(values: np.ndarray, seed: int = 0, resamples: int = 2000) -> tuple[float, float]:
+    """95 % percentile-bootstrap interval of the mean."""
+    v = np.asarray(values, float)
+    if len(v) < 2:
+        return (float(v.mean()), float(v.mean())) if len(v) else (math.nan, math.nan)
+    rng = np.random.default_rng(seed)
+    means = v[rng.integers(len(v), size=(resamples, len(v)))].mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def evaluate_policy(cfg: EvalConfig) -> dict:
+    """Run the protocol and aggregate; routes in parallel."""
+    cfg.validate()
+    _make_policy(cfg.policy)  # fail fast (unknown name, bad checkpoint) before forking
+    workers = cfg.workers or os.cpu_count() or 1
+    chunks = [list(range(i, cfg.routes, workers)) for i in range(min(workers, cfg.routes))]
+    if workers == 1:
+        per_route = _worker((cfg, list(range(cfg.routes))))
+    else:
+        with ProcessPoolExecutor(max_workers=len(chunks)) as pool:
+            per_route = [r for part in pool.map(_worker, [(cfg, c) for c in chunks]) for r in part]
+    per_route.sort(key=lambda r: r["route"])
+    return aggregate(cfg, per_route)
+
+
+def aggregate(cfg: EvalConfig, per_route: list[dict]) -> dict:
+    col = lambda k: np.array([r[k] for r in per_route], float)  # noqa: E731
+    km = col("distance_m").sum() / 1000.0
+    out = {"policy": cfg.policy, "routes": len(per_route), "friction": cfg.friction, "snow": cfg.snow,
+           "hidden_markers": cfg.hidden_markers, "test_alpha": cfg.test_alpha, "dead_time_s": cfg.dead_time_s,
+           "seeds": [EVALUATION_SEED_BASE + cfg.seed_offset, EVALUATION_SEED_BASE + cfg.seed_offset + len(per_route) - 1]}
+    ci = {}
+    for k in ("rmse_m", "nrmse", "std_m", "completion", "mean_speed_mps", "steering_smoothness"):
+        out[k] = float(col(k).mean())
+        ci[k] = bootstrap_ci(col(k))
+    out["ci95"] = ci
+    out["departures"] = int(col("departure").sum())
+    out["collisions"] = int(col("collision").sum())
+    out["distance_km"] = km
+    out["departures_per_km"] = out["departures"] / km if km > 0 else math.inf
+    out["collisions_per_km"] = out["collisions"] / km if km > 0 else math.inf
+    out["config"] = asdict(cfg)
+    out["per_route"] = per_route
+    return out
+
+
+def format_table(res: dict) -> str:
+    ci = res["ci95"]
+    lines = [f"{res['policy']}: {res['routes']} routes, mu {res['friction']}, snow {res['snow']}, "
+             f"seeds {res['seeds'][0]}..{res['seeds'][1]}",
+             f"{'metric':<22}{'mean':>10}   95% CI",
+             ]
+    for k, label in (("rmse_m", "RMSE (m)"), ("nrmse", "nRMSE"), ("std_m", "sigma (m)"), ("completion", "completion"),
+                     ("mean_speed_mps", "mean speed (m/s)"), ("steering_smoothness", "steering RMS change")):
+        lines.append(f"{label:<22}{res[k]:>10.4f}   [{ci[k][0]:.4f}, {ci[k][1]:.4f}]")
+    lines.append(f"{'departures':<22}{res['departures']:>10d}   ({res['departures_per_km']:.2f} per km over "
+                 f"{res['distance_km'] * 1000:.0f} m)")
+    lines.append(f"{'collisions':<22}{res['collisions']:>10d}   ({res['collisions_per_km']:.2f} per km)")
+    return "\n".join(lines)

@@ -1,0 +1,72 @@
+import json
+
+import numpy as np
+import pytest
+
+from snowlane.cli import main
+from snowlane.eval.metrics import lateral_metrics
+from snowlane.eval.protocol import EvalConfig, bootstrap_ci, evaluate_policy
+from snowlane.seeds import EVALUATION_SEED_BASE, VALIDATION_SEED_BASE, train_seed
+from snowlane.sim.env import LaneKeepingEnv
+from snowlane.sim.wrappers import ActionDeadTime, RandomActionPerturbation
+
+
+def test_metrics_match_the_paper_definitions():
+    e = np.array([0.1, -0.1, 0.3, -0.1])
+    m = lateral_metrics(e, 0.4)
+    assert m["rmse_m"] == pytest.approx(np.sqrt(np.mean(e ** 2)))
+    assert m["nrmse"] == pytest.approx(m["rmse_m"] / 0.4)
+    assert m["std_m"] == pytest.approx(np.std(e))
+    with pytest.raises(ValueError, match="empty"):
+        lateral_metrics(np.array([]), 0.4)
+
+
+def test_seed_ranges_are_disjoint():
+    assert train_seed(99, 999_999) < VALIDATION_SEED_BASE < VALIDATION_SEED_BASE + 10_000 < EVALUATION_SEED_BASE
+    with pytest.raises(ValueError):
+        train_seed(100, 0)
+
+
+def test_protocol_is_deterministic_and_parallel_runs_agree():
+    cfg = EvalConfig(policy="stanley", routes=3, max_route_s=8.0, workers=1)
+    one = evaluate_policy(cfg)
+    two = evaluate_policy(EvalConfig(policy="stanley", routes=3, max_route_s=8.0, workers=2))
+    assert [r["rmse_m"] for r in one["per_route"]] == [r["rmse_m"] for r in two["per_route"]]
+    assert [r["town"] for r in one["per_route"]] == ["maple", "birch", "cedar"]
+    assert one["seeds"] == [EVALUATION_SEED_BASE, EVALUATION_SEED_BASE + 2]
+    lo, hi = one["ci95"]["rmse_m"]
+    assert lo <= one["rmse_m"] <= hi
+    assert one["departures_per_km"] == one["departures"] / one["distance_km"]
+
+
+def test_bootstrap_interval_brackets_the_mean_and_narrows_with_data():
+    rng = np.random.default_rng(0)
+    small, big = rng.normal(1, 1, 10), rng.normal(1, 1, 1000)
+    lo, hi = bootstrap_ci(small)
+    lo2, hi2 = bootstrap_ci(big)
+    assert lo < small.mean() < hi and lo2 < big.mean() < hi2 and hi2 - lo2 < hi - lo
+
+
+def test_dead_time_wrapper_delays_commands():
+    env = ActionDeadTime(LaneKeepingEnv(), 0.1)  # 3 control periods at 30 Hz
+    env.reset(seed=0)
+    seen = [env.step(np.array([0.5, 0.3]))[4]["steering"] for _ in range(5)]
+    assert seen == [0.0, 0.0, 0.0, 0.5, 0.5]
+
+
+def test_random_perturbation_mixes_in_bounded_noise():
+    env = RandomActionPerturbation(LaneKeepingEnv(), 0.3, seed=1)
+    env.reset(seed=0)
+    s = [env.step(np.array([1.0, 0.2]))[4]["steering"] for _ in range(20)]
+    assert all(0.4 - 1e-6 <= v <= 1.0 for v in s) and len(set(s)) > 5
+
+
+def test_eval_cli_json_and_errors(capsys):
+    assert main(["eval", "pure-pursuit", "--routes", "2", "--max-route-s", "5", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("policy", "routes", "friction", "snow", "rmse_m", "nrmse", "std_m", "ci95", "departures_per_km",
+                "completion"):
+        assert key in out
+    assert out["friction"] == 0.5 and out["routes"] == 2 and "per_route" not in out
+    assert main(["eval", "no-such-policy", "--routes", "1"]) == 2
+    assert "does not exist" in capsys.readouterr().err
