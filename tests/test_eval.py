@@ -70,3 +70,32 @@ def test_eval_cli_json_and_errors(capsys):
     assert out["friction"] == 0.5 and out["routes"] == 2 and "per_route" not in out
     assert main(["eval", "no-such-policy", "--routes", "1"]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_table_writes_markdown_json_and_figures(tmp_path):
+    from snowlane.eval.table import TableConfig, make_table
+
+    res = make_table(TableConfig(policies="stanley,pure-pursuit", routes=2, max_route_s=6.0, workers=1,
+                                 out=str(tmp_path)))
+    md = (tmp_path / "table.md").read_text()
+    assert "| stanley |" in md and "| pure-pursuit |" in md and "900000000..900000001" in md
+    data = json.loads((tmp_path / "table.json").read_text())
+    assert set(data["results"]) == {"stanley", "pure-pursuit"}
+    import cv2
+
+    for f in ("table.png", "commands.png", "paths.png"):
+        img = cv2.imread(str(tmp_path / f))
+        assert img is not None and img.std() > 5, f
+    assert res["figures"][0].endswith("table.png")
+
+
+def test_sweep_figures_and_bad_sweep_name(tmp_path, capsys):
+    from snowlane.eval.sweep import SweepConfig, run_sweeps
+
+    res = run_sweeps(SweepConfig(sweeps="dead_time", policies="stanley", routes=1, max_route_s=4.0, workers=1,
+                                 out=str(tmp_path)))
+    assert res["figures"] == [str(tmp_path / "sweep_dead_time.png")]
+    rows = json.loads((tmp_path / "sweep.json").read_text())["results"]["dead_time"]["stanley"]
+    assert [r["value"] for r in rows] == [0.0, 0.05, 0.1, 0.15]
+    assert main(["sweep", "--sweeps", "humidity"]) == 2
+    assert "unknown sweep" in capsys.readouterr().err

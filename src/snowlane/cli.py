@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     from snowlane.agents.train import TrainConfig
     from snowlane.eval.drive import DriveConfig
     from snowlane.eval.protocol import EvalConfig
+    from snowlane.eval.sweep import SweepConfig
     from snowlane.eval.table import TableConfig
     from snowlane.sim.bench import EnvBenchConfig
 
@@ -61,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     p_eval.add_argument("--per-route", action="store_true", help="keep per-route rows in the JSON")
     p_table = sub.add_parser("table", help="Table II for every controller, with figures, into one folder")
     _add_fields(p_table, TableConfig)
+    p_sweep = sub.add_parser("sweep", help="robustness sweeps (friction, snow, test-time adversary, dead time)")
+    _add_fields(p_sweep, SweepConfig)
     p_towns = sub.add_parser("towns", help="draw the named towns and their lane graphs to a PNG")
     p_towns.add_argument("--out", default="runs/towns.png", help="output PNG (default: runs/towns.png)")
     p_train = sub.add_parser("train", help="train DDPG, AR-DDPG, AR-RDPG or AR-CADPG")
@@ -107,6 +110,10 @@ def main(argv: list[str] | None = None) -> int:
             res = make_table(_build(TableConfig, args))
             print(res["markdown"])
             print("\n".join(res["figures"]))
+        elif args.command == "sweep":
+            from snowlane.eval.sweep import run_sweeps
+
+            print("\n".join(run_sweeps(_build(SweepConfig, args))["figures"]))
         elif args.command == "towns":
             from snowlane.sim.towns_figure import draw_towns
 
