@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 
@@ -10,8 +11,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from snowlane.agents.common import Normalizer, ObsSpec, ReplayBuffer, make_noise
+from snowlane.agents.common import Normalizer, ObsSpec, ReplayBuffer, make_noise, soft_update
 from snowlane.agents.config import AgentConfig
+from snowlane.agents.networks import Actor, Critic
 
 
 class AgentBase:
@@ -34,6 +36,30 @@ class AgentBase:
         self.updates = 0
         self.nets: dict[str, nn.Module] = {}
         self.optims: dict[str, torch.optim.Optimizer] = {}
+
+    def _build(self, encoder: nn.Module) -> None:
+        """Critic, actor (and adversary) heads on ``encoder``'s features, their targets and optimisers.
+
+        The critic's optimiser also trains the encoder; actor and adversary read features detached.
+        """
+        cfg, feat, act = self.cfg, encoder.out_dim, self.action_dim
+        self.nets = {"encoder": encoder, "critic": Critic(feat, act, cfg.hidden), "actor": Actor(feat, act, cfg.hidden)}
+        if cfg.adversary:
+            self.nets["adversary"] = Actor(feat, act, cfg.hidden)
+        for k in list(self.nets):
+            self.nets[k].to(self.device)
+            self.nets[f"target_{k}"] = copy.deepcopy(self.nets[k]).requires_grad_(False)
+        n = self.nets
+        self.optims = {
+            "critic": torch.optim.Adam([*n["encoder"].parameters(), *n["critic"].parameters()], lr=cfg.critic_lr),
+            "actor": torch.optim.Adam(n["actor"].parameters(), lr=cfg.actor_lr)}
+        if cfg.adversary:
+            self.optims["adversary"] = torch.optim.Adam(n["adversary"].parameters(), lr=cfg.actor_lr)
+
+    def _update_targets(self) -> None:
+        for k in ("encoder", "critic", "actor", "adversary"):
+            if k in self.nets:
+                soft_update(self.nets[f"target_{k}"], self.nets[k], self.cfg.tau)
 
     # ------------------------------------------------------------------ actions
     def to_env(self, a: np.ndarray) -> np.ndarray:

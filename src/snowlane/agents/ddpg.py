@@ -14,8 +14,6 @@ losses pull it). Update:
 
 from __future__ import annotations
 
-import copy
-
 import gymnasium as gym
 import numpy as np
 import torch
@@ -23,9 +21,9 @@ import torch.nn.functional as F
 
 from snowlane.agents import robust
 from snowlane.agents.base import AgentBase
-from snowlane.agents.common import ReplayBuffer, soft_update
+from snowlane.agents.common import ReplayBuffer
 from snowlane.agents.config import AgentConfig
-from snowlane.agents.networks import Actor, CNNAttentionEncoder, Critic, VectorEncoder
+from snowlane.agents.networks import CNNAttentionEncoder, VectorEncoder
 
 
 def random_shift(img: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
@@ -54,19 +52,7 @@ class FeedForwardAgent(AgentBase):
             encoder = VectorEncoder(spec.vector_dim)
         else:
             raise ValueError(f"FeedForwardAgent does not take the {cfg.encoder!r} encoder")
-        feat, act = encoder.out_dim, self.action_dim
-        self.nets = {"encoder": encoder, "critic": Critic(feat, act, cfg.hidden), "actor": Actor(feat, act, cfg.hidden)}
-        if cfg.adversary:
-            self.nets["adversary"] = Actor(feat, act, cfg.hidden)
-        for k in list(self.nets):
-            self.nets[k].to(self.device)
-            self.nets[f"target_{k}"] = copy.deepcopy(self.nets[k]).requires_grad_(False)
-        n = self.nets
-        self.optims = {
-            "critic": torch.optim.Adam([*n["encoder"].parameters(), *n["critic"].parameters()], lr=cfg.critic_lr),
-            "actor": torch.optim.Adam(n["actor"].parameters(), lr=cfg.actor_lr)}
-        if cfg.adversary:
-            self.optims["adversary"] = torch.optim.Adam(n["adversary"].parameters(), lr=cfg.actor_lr)
+        self._build(encoder)
         self.gen = torch.Generator().manual_seed(seed)
 
     def initial_state(self):
@@ -124,8 +110,6 @@ class FeedForwardAgent(AgentBase):
             self._step("adversary", adv_loss, n["adversary"].parameters())
             out["adversary_loss"] = adv_loss.item()
         # 5. targets
-        for k in ("encoder", "critic", "actor", "adversary"):
-            if k in n:
-                soft_update(n[f"target_{k}"], n[k], cfg.tau)
+        self._update_targets()
         self.updates += 1
         return out

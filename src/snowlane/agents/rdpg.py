@@ -16,17 +16,15 @@ While acting, the state is reset at every episode start (``initial_state``).
 
 from __future__ import annotations
 
-import copy
-
 import gymnasium as gym
 import numpy as np
 import torch
 
 from snowlane.agents import robust
 from snowlane.agents.base import AgentBase
-from snowlane.agents.common import ReplayBuffer, soft_update
+from snowlane.agents.common import ReplayBuffer
 from snowlane.agents.config import AgentConfig
-from snowlane.agents.networks import Actor, Critic, RecurrentEncoder
+from snowlane.agents.networks import RecurrentEncoder
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -40,19 +38,7 @@ class RecurrentAgent(AgentBase):
         if self.spec.image_shape is not None:
             raise ValueError("the recurrent agent reads vector observations (use the perceived or state mode)")
         encoder = RecurrentEncoder(self.spec.vector_dim, cfg.recurrent_hidden, cfg.recurrent_cell)
-        feat, act = encoder.out_dim, self.action_dim
-        self.nets = {"encoder": encoder, "critic": Critic(feat, act, cfg.hidden), "actor": Actor(feat, act, cfg.hidden)}
-        if cfg.adversary:
-            self.nets["adversary"] = Actor(feat, act, cfg.hidden)
-        for k in list(self.nets):
-            self.nets[k].to(self.device)
-            self.nets[f"target_{k}"] = copy.deepcopy(self.nets[k]).requires_grad_(False)
-        n = self.nets
-        self.optims = {
-            "critic": torch.optim.Adam([*n["encoder"].parameters(), *n["critic"].parameters()], lr=cfg.critic_lr),
-            "actor": torch.optim.Adam(n["actor"].parameters(), lr=cfg.actor_lr)}
-        if cfg.adversary:
-            self.optims["adversary"] = torch.optim.Adam(n["adversary"].parameters(), lr=cfg.actor_lr)
+        self._build(encoder)
 
     def initial_state(self):
         """Hidden state for a new episode (zeros)."""
@@ -107,8 +93,6 @@ class RecurrentAgent(AgentBase):
                                                          cfg.alpha, cfg.mixing), mask)
             self._step("adversary", adv_loss, n["adversary"].parameters())
             out["adversary_loss"] = adv_loss.item()
-        for k in ("encoder", "critic", "actor", "adversary"):
-            if k in n:
-                soft_update(n[f"target_{k}"], n[k], cfg.tau)
+        self._update_targets()
         self.updates += 1
         return out
