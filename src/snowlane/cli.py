@@ -16,6 +16,9 @@ def _add_fields(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = ()
             continue
         flag = "--" + f.name.replace("_", "-")
         default = f.default
+        if isinstance(default, bool):
+            parser.add_argument(flag, action="store_true", default=default, dest=f.name, help=docs.get(f.name, ""))
+            continue
         kind = type(default) if default is not None else str
         parser.add_argument(flag, type=kind, default=default, dest=f.name,
                             help=f"{docs.get(f.name, '')} (default: {default})")
@@ -73,6 +76,16 @@ def main(argv: list[str] | None = None) -> int:
     p_curves = sub.add_parser("curves", help="overlay the training curves of several runs")
     p_curves.add_argument("runs", nargs="+", help="run folders written by 'snowlane train'")
     p_curves.add_argument("--out", default="runs/training.png", help="output PNG (default: runs/training.png)")
+    p_logs = sub.add_parser("logs", help="recorded sessions")
+    lsub = p_logs.add_subparsers(dest="logs_command", required=True)
+    p_info = lsub.add_parser("info", help="duration, steps, episodes, drops and contents of a recording")
+    p_info.add_argument("path", help="a session .mcap")
+    p_info.add_argument("--json", action="store_true", help="print JSON")
+    p_review = sub.add_parser("review", help="open a recording (.rrd, or an .mcap converted on the fly) in rerun")
+    p_review.add_argument("path", help=".rrd or .mcap")
+    p_review.add_argument("--web", action="store_true", help="serve the web viewer instead of the native one")
+    p_review.add_argument("--no-open", dest="open_viewer", action="store_false",
+                          help="only convert and print the viewer command")
     p_bench = sub.add_parser("bench", help="benchmarks that print JSON")
     bsub = p_bench.add_subparsers(dest="target", required=True)
     p_benv = bsub.add_parser("env", help="env steps/s (state and 84x84 image) and renderer ms")
@@ -97,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"lateral RMSE {summary['rmse_m']:.4f} m  nRMSE {summary['nrmse']:.4f}  "
                       f"sigma {summary['std_m']:.4f} m  mean speed {summary['mean_speed_mps']:.2f} m/s")
                 print(f"picture: {summary['picture']}")
+                for r in summary["recordings"]:
+                    print(f"recording: {r}   (snowlane review {r})")
         elif args.command == "eval":
             from snowlane.eval.protocol import evaluate_policy, format_table
 
@@ -114,6 +129,25 @@ def main(argv: list[str] | None = None) -> int:
             from snowlane.eval.sweep import run_sweeps
 
             print("\n".join(run_sweeps(_build(SweepConfig, args))["figures"]))
+        elif args.command == "logs":
+            from snowlane.logs.reader import info
+
+            res = info(args.path)
+            if args.json:
+                print(json.dumps(res))
+            else:
+                print(f"{res['path']}: {res['episodes']} episode(s), {res['steps']} steps, {res['duration_s']:.1f} s "
+                      f"sim time, {res['bytes'] / 1e6:.1f} MB, drops {res['drops']}"
+                      + ("  [TRUNCATED: its writer died; read up to the last complete chunk]" if res["truncated"] else ""))
+                for k, v in res["topics"].items():
+                    print(f"  {k:<28}{v:>8}")
+                print(f"  events: {res['events']}")
+                print(f"  ground truth: {res['ground_truth_file'] or 'none'}")
+        elif args.command == "review":
+            from snowlane.logs.review import review
+
+            rrd, cmd = review(args.path, web=args.web, open_viewer=args.open_viewer)
+            print(" ".join(cmd))
         elif args.command == "towns":
             from snowlane.sim.towns_figure import draw_towns
 

@@ -34,6 +34,8 @@ class DriveConfig:
     """Stop after this many control steps (60 s at 30 Hz)."""
     out: str = "runs/drive"
     """Output folder for drive.png and summary.json."""
+    record: bool = False
+    """Also write drive.mcap (+ .truth.mcap) and drive.rrd into the output folder."""
 
     def validate(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -51,7 +53,16 @@ def drive(cfg: DriveConfig) -> dict:
     env = LaneKeepingEnv(render_mode="rgb_array", observation="state", town=cfg.town, snow=cfg.snow,
                          friction=cfg.friction, width=224, height=224)
     try:
-        log = run_episode(env, policy, seed=cfg.seed, max_steps=cfg.max_steps, frame_every=0)
+        recorder = None
+        if cfg.record:
+            from snowlane.logs.episode import EpisodeRecorder, session_metadata
+
+            recorder = EpisodeRecorder(out, "drive", session_metadata(dataclasses.asdict(cfg), cfg.controller, cfg.seed))
+        try:
+            log = run_episode(env, policy, seed=cfg.seed, max_steps=cfg.max_steps, recorder=recorder)
+        finally:
+            if recorder is not None:
+                recorder.close()
         # re-run the same seed for camera snapshots: the episode is bit-for-bit the same
         frames = _snapshots(env, policy, cfg.seed, log.steps)
         picture = _picture(env, log, frames)
@@ -65,6 +76,7 @@ def drive(cfg: DriveConfig) -> dict:
         "mean_speed_mps": round(float(np.mean(log.speed_mps)), 3),
         **{k: round(v, 4) for k, v in lateral_metrics(np.array(log.lateral_error_m), log.lane_width_m).items()},
         "picture": str(out / "drive.png"), "config": dataclasses.asdict(cfg),
+        "recordings": [str(out / f) for f in ("drive.mcap", "drive.rrd")] if cfg.record else [],
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

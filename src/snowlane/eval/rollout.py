@@ -32,19 +32,24 @@ class EpisodeLog:
 
 
 def run_episode(env, policy: Callable[[object], np.ndarray], seed: int | None = None,
-                max_steps: int | None = None, frame_every: int = 0) -> EpisodeLog:
+                max_steps: int | None = None, frame_every: int = 0, recorder=None) -> EpisodeLog:
     """Roll out ``policy`` (observation -> action) for one episode and log what the metrics need.
 
-    ``frame_every`` > 0 keeps ``env.render()`` every that many steps.
+    ``frame_every`` > 0 keeps ``env.render()`` every that many steps; ``recorder`` (an
+    :class:`snowlane.logs.episode.EpisodeRecorder`) writes the MCAP dataset and/or the ``.rrd``.
     """
     obs, info = env.reset(seed=seed)
     if hasattr(policy, "reset"):  # recurrent policies start every episode from a fresh state
         policy.reset()
+    if recorder is not None:
+        recorder.begin(env, info, seed)
     log = EpisodeLog(lane_width_m=info["lane_width_m"], route_length_m=info["route_length_m"])
     n = 0
     while max_steps is None or n < max_steps:
         action = policy(obs)
         obs, reward, terminated, truncated, info = env.step(action)
+        if recorder is not None:
+            recorder.step(env, obs, action, info, policy)
         n += 1
         log.reward.append(float(reward))
         for key in ("lateral_error_m", "heading_error_rad", "speed_mps", "steering", "throttle", "x", "y"):
@@ -55,4 +60,6 @@ def run_episode(env, policy: Callable[[object], np.ndarray], seed: int | None = 
             log.event = info["event"] or ("time-limit" if truncated else None)
             break
     log.progress_m = float(info["progress_m"])
+    if recorder is not None:
+        recorder.end(env, info, log.event)
     return log

@@ -1,0 +1,1 @@
+"""Recording: the MCAP trajectory dataset, rerun recordings, readers and the review command."""

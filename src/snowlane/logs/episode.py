@@ -1,0 +1,104 @@
+"""Recording twin episodes (drive, evaluation): the MCAP dataset and/or a rerun ``.rrd``."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from snowlane.logs.recorder import SessionRecorder, StepRecord
+
+
+def project_ground(camera, pose, xy: np.ndarray) -> np.ndarray:
+    """Image pixels of ground points ``xy`` (N, 2) seen from car pose ``(x, y, yaw)``; points behind dropped."""
+    h = camera.ground_homography(*pose)
+    p = np.c_[xy, np.ones(len(xy))] @ h.T
+    ok = p[:, 2] > 1e-6
+    px = p[ok, :2] / p[ok, 2:3]
+    inside = (px[:, 0] > -50) & (px[:, 0] < camera.width + 50) & (px[:, 1] > -50) & (px[:, 1] < camera.height + 50)
+    return px[inside]
+
+
+def cubic_world(coef, pose, xs: np.ndarray) -> np.ndarray:
+    """World points of the vehicle-frame cubic y = c0 + c1 x + c2 x^2 + c3 x^3."""
+    x, y, yaw = pose
+    ys = coef[0] + coef[1] * xs + coef[2] * xs ** 2 + coef[3] * xs ** 3
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([x + xs * c - ys * s, y + xs * s + ys * c], axis=1)
+
+
+def file_hash(path: str | Path | None) -> str:
+    if not path or not Path(path).exists():
+        return ""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+class EpisodeRecorder:
+    """Hooks for :func:`snowlane.eval.rollout.run_episode`: ``begin``, ``step``, ``end``, ``close``."""
+
+    def __init__(self, folder: str | Path, name: str, metadata: dict, mcap: bool = True, rrd: bool = True):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.mcap = SessionRecorder(self.folder / f"{name}.mcap", metadata) if mcap else None
+        self.rrd = None
+        if rrd:
+            from snowlane.logs.rerun_log import RerunRecorder
+
+            self.rrd = RerunRecorder(self.folder / f"{name}.rrd")
+        self.paths = [p for p in (self.folder / f"{name}.mcap", self.folder / f"{name}.rrd") if p.exists()]
+
+    def begin(self, env, info: dict, seed) -> None:
+        e = env.unwrapped
+        if self.mcap:
+            self.mcap.start_episode(0.0, seed=seed, town=info["town"], route_length_m=info["route_length_m"])
+        if self.rrd:
+            e.road_texture()
+            self.rrd.log_scene(e.road_texture(), e._frame, e.route.path.points()[::10], e.patches)
+
+    def step(self, env, obs, action, info: dict, policy=None) -> None:
+        e = env.unwrapped
+        st = e.state
+        pose = (st.x, st.y, st.yaw)
+        frame = e.camera_image(snowy=True)
+        coef = e.coefficients()
+        inputs = np.concatenate([[info["lateral_error_m"], info["heading_error_rad"], info["speed_mps"]], coef])
+        rewards = {k[len("reward_"):]: v for k, v in info.items() if k.startswith("reward_")}
+        sent = np.asarray(action, float)[:2]
+        applied = (info["steering"], info["throttle"])
+        step = e.steps
+        if self.mcap:
+            truth = {"x": st.x, "y": st.y, "yaw": st.yaw, "vx": st.vx, "vy": st.vy, "yaw_rate": st.yaw_rate,
+                     "d": info["lateral_error_m"], "phi": info["heading_error_rad"],
+                     **{f"c{i}": float(c) for i, c in enumerate(coef)}}
+            self.mcap.step(StepRecord(info["time_s"], step, (st.x, st.y, st.yaw, st.vx, st.vy, st.yaw_rate),
+                                      tuple(sent), applied, inputs, rewards, frame, truth))
+        if self.rrd:
+            cam = e.cam
+            ahead = e.route.path.slice(info["progress_m"], info["progress_m"] + 2.5).points()[::10]
+            attention = policy.attention_map() if hasattr(policy, "attention_map") else None
+            if attention is not None:
+                attention = np.kron(attention, np.ones((cam.height // attention.shape[0],
+                                                        cam.width // attention.shape[1])))
+            self.rrd.log_step(step, info["time_s"], image=frame, pose=pose,
+                              lane={"d": info["lateral_error_m"], "phi": info["heading_error_rad"],
+                                    "v": info["speed_mps"]},
+                              command=sent, applied=applied, rewards=rewards,
+                              centerline_true_px=project_ground(cam, pose, ahead),
+                              attention=attention)
+
+    def end(self, env, info: dict, reason) -> None:
+        if self.mcap:
+            self.mcap.end_episode(info["time_s"], reason)
+
+    def close(self) -> None:
+        if self.mcap:
+            self.mcap.close()
+        if self.rrd:
+            self.rrd.close()
+
+
+def session_metadata(config: dict, policy: str, seed, checkpoint: str | None = None) -> dict:
+    return {"config": json.dumps(config), "policy": policy, "policy_sha256_16": file_hash(checkpoint),
+            "seeds": json.dumps(seed), "device_profile": "twin (ideal devices)"}

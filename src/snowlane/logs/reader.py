@@ -1,0 +1,190 @@
+"""Reading sessions back: episodes as arrays for training, and ``snowlane logs info``.
+
+The reader streams the file record by record, so it reads files whose writer was killed
+(no summary, no footer, a torn last chunk) up to the last complete chunk and says so.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+
+from snowlane.logs import messages as m
+from snowlane.logs.recorder import truth_path
+
+
+@dataclass
+class Episode:
+    """One episode's steps, aligned by step number (row i is the i-th recorded step)."""
+
+    index: int
+    step: np.ndarray
+    time_s: np.ndarray
+    wall_s: np.ndarray
+    odom: np.ndarray
+    """(N, 6): x, y, yaw, vx, vy, yaw rate as the car had them."""
+    cmd_sent: np.ndarray
+    cmd_applied: np.ndarray
+    inputs: np.ndarray
+    """(N, 7): d, phi, v, c0..c3 as perceived."""
+    reward_terms: dict[str, np.ndarray]
+    frames: np.ndarray | None
+    """(N, H, W, 3) RGB uint8, decoded from JPEG, or None when no frames were recorded."""
+    end_reason: str | None = None
+
+    @property
+    def reward(self) -> np.ndarray:
+        return sum(self.reward_terms.values()) if self.reward_terms else np.zeros(len(self.step))
+
+    def __len__(self) -> int:
+        return len(self.step)
+
+
+@dataclass
+class Session:
+    path: Path
+    metadata: dict
+    episodes: list[Episode]
+    events: list[dict]
+    counts: dict[str, int]
+    truncated: bool
+    """True when the file ended mid-record (its writer died); everything before is kept."""
+    errors: list[str] = field(default_factory=list)
+
+
+def _records(path: Path):
+    """(record, error): stream every record; a torn end stops the stream with an error message."""
+    with open(path, "rb") as f:
+        try:
+            for rec in StreamReader(f, skip_magic=False).records:
+                yield rec, None
+        except (McapError, EOFError, ValueError, OSError) as e:
+            yield None, f"{type(e).__name__}: {e}"
+        except Exception as e:  # noqa: BLE001  - zstd/struct errors of a torn chunk
+            yield None, f"{type(e).__name__}: {e}"
+
+
+def _check(path: Path) -> None:
+    if not path.exists():
+        raise ValueError(f"{path}: no such recording")
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if head[:5] != b"\x89MCAP":
+        raise ValueError(f"{path}: not an MCAP file (expected the MCAP magic, got {head!r})")
+
+
+def read_raw(path: str | Path, topics: set[str] | None = None):
+    """Messages as (topic, sequence, log_time_ns, decoded message), plus metadata, truncation, errors."""
+    path = Path(path)
+    _check(path)
+    schemas, channels, meta, out, errors = {}, {}, {}, [], []
+    truncated = False
+    for rec, err in _records(path):
+        if err is not None:
+            truncated, errors = True, [err]
+            break
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec
+        elif isinstance(rec, Channel):
+            channels[rec.id] = rec
+        elif isinstance(rec, Metadata) and rec.name == "snowlane":
+            meta = dict(rec.metadata)
+        elif isinstance(rec, Message):
+            ch = channels.get(rec.channel_id)
+            if ch is None or (topics is not None and ch.topic not in topics):
+                continue
+            try:
+                msg = m.deserialize(rec.data, m.TOPIC_TYPES[ch.topic])
+            except Exception as e:  # noqa: BLE001 - a corrupt message is skipped and reported
+                errors.append(f"{ch.topic} seq {rec.sequence}: {type(e).__name__}")
+                continue
+            out.append((ch.topic, rec.sequence, rec.log_time, msg))
+    return out, meta, truncated, errors
+
+
+def read_session(path: str | Path, frames: bool = True) -> Session:
+    """The car-side recording as episodes of arrays (never the ground truth: see :func:`read_truth`)."""
+    path = Path(path)
+    wanted = {m.ODOM, m.CMD_SENT, m.CMD_APPLIED, m.INPUTS, m.REWARD, m.EVENTS, m.CAMERA}
+    msgs, meta, truncated, errors = read_raw(path, wanted)
+    events, counts = [], {}
+    per_episode: dict[int, dict] = {}
+    episode = -1
+    for topic, seq, log_ns, msg in msgs:
+        counts[topic] = counts.get(topic, 0) + 1
+        if topic == m.EVENTS:
+            ev = json.loads(msg.data)
+            events.append(ev)
+            if ev.get("kind") == "episode_start":
+                episode = int(ev.get("episode", episode + 1))
+                per_episode.setdefault(episode, {"end": None, "steps": {}})
+            elif ev.get("kind") == "episode_end" and episode in per_episode:
+                per_episode[episode]["end"] = ev.get("reason")
+            continue
+        if episode < 0:
+            continue
+        row = per_episode[episode]["steps"].setdefault(seq, {"wall": log_ns * 1e-9})
+        if topic == m.CAMERA and not frames:
+            continue
+        if topic == m.CAMERA:
+            row["frame"] = cv2.cvtColor(cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR),
+                                        cv2.COLOR_BGR2RGB)
+        elif topic == m.ODOM:
+            row["odom"], row["t"] = m.odometry_array(msg), m.stamp_seconds(msg)
+        elif topic in (m.CMD_SENT, m.CMD_APPLIED):
+            row[topic] = np.asarray(msg.axes, np.float32)
+        elif topic == m.INPUTS:
+            row["inputs"] = np.asarray(msg.data, np.float32)
+        elif topic == m.REWARD:
+            row["reward"] = dict(zip(m.labels_of(msg), np.asarray(msg.data, float)))
+    episodes = [_episode(k, v) for k, v in sorted(per_episode.items())]
+    return Session(path, meta, [e for e in episodes if len(e)], events, counts, truncated, errors)
+
+
+def _episode(index: int, d: dict) -> Episode:
+    # a step counts once its odometry, commands and inputs all arrived (a torn end drops the partial one)
+    rows = [r for _, r in sorted(d["steps"].items()) if {"odom", m.CMD_SENT, m.CMD_APPLIED, "inputs"} <= set(r)]
+    steps = np.array(sorted(s for s, r in d["steps"].items() if r in rows), np.int64)
+    col = lambda k, w: np.stack([r[k] for r in rows]) if rows else np.zeros((0, w), np.float32)  # noqa: E731
+    names = list(rows[0].get("reward", {})) if rows else []
+    terms = {n: np.array([r.get("reward", {}).get(n, np.nan) for r in rows]) for n in names}
+    frames = np.stack([r["frame"] for r in rows]) if rows and all("frame" in r for r in rows) else None
+    return Episode(index, steps, np.array([r["t"] for r in rows]), np.array([r["wall"] for r in rows]),
+                   col("odom", 6), col(m.CMD_SENT, 2), col(m.CMD_APPLIED, 2), col("inputs", 7), terms, frames,
+                   d["end"])
+
+
+def read_truth(path: str | Path) -> dict[int, dict]:
+    """Ground truth by step number: {'pose': [x, y, yaw, vx, vy, yaw_rate], 'lane': {...}} (evaluation only)."""
+    msgs, _, _, _ = read_raw(truth_path(path))
+    out: dict[int, dict] = {}
+    for topic, seq, _, msg in msgs:
+        row = out.setdefault(seq, {})
+        if topic == m.TRUTH_POSE:
+            row["pose"] = m.odometry_array(msg)
+        elif topic == m.TRUTH_LANE:
+            row["lane"] = dict(zip(m.labels_of(msg), np.asarray(msg.data, float)))
+    return out
+
+
+def info(path: str | Path) -> dict:
+    """What ``snowlane logs info`` prints."""
+    s = read_session(path, frames=False)
+    steps = sum(len(e) for e in s.episodes)
+    duration = sum(float(e.time_s[-1] - e.time_s[0]) for e in s.episodes if len(e) > 1)
+    kinds: dict[str, int] = {}
+    for ev in s.events:
+        kinds[ev.get("kind", "?")] = kinds.get(ev.get("kind", "?"), 0) + 1
+    tp = truth_path(path)
+    return {"path": str(path), "bytes": Path(path).stat().st_size, "episodes": len(s.episodes), "steps": steps,
+            "duration_s": round(duration, 3), "topics": s.counts, "events": kinds,
+            "drops": kinds.get("drop", 0), "truncated": s.truncated, "errors": s.errors,
+            "metadata": {k: (v if len(v) < 200 else v[:200] + "...") for k, v in s.metadata.items()},
+            "ground_truth_file": str(tp) if tp.exists() else None}

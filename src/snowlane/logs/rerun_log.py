@@ -1,0 +1,141 @@
+"""rerun ``.rrd`` recordings of sessions and evaluation episodes, with a default blueprint.
+
+Entities: ``camera/image`` with ``camera/centerline_true`` and ``camera/centerline_perceived``
+drawn over it, ``camera/desnowed`` and ``camera/attention`` when the pipeline has them;
+``map/town`` (the road texture), ``map/route``, ``map/path`` and ``map/car``; time series
+under ``series/`` (d, phi, v, steering and throttle commanded vs applied, reward terms,
+latency, T265 confidence). Timelines: ``step``, ``sim_time``, ``wall_time``.
+
+The stream uses ``ChunkBatcherConfig.LOW_LATENCY()`` and flushes every second: with rerun's
+default batcher a killed writer can leave only the image rows on disk.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+MAP_SCALE = 0.25  # map image pixels per texture pixel
+
+
+def blueprint() -> rrb.Blueprint:
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(rrb.Spatial2DView(origin="camera", name="camera"),
+                         rrb.Horizontal(rrb.Spatial2DView(origin="camera/desnowed", name="desnowed"),
+                                        rrb.Spatial2DView(origin="camera/attention", name="attention"))),
+            rrb.Spatial2DView(origin="map", name="top-down"),
+            rrb.Vertical(rrb.TimeSeriesView(origin="series/lane", name="d, phi, v"),
+                         rrb.TimeSeriesView(origin="series/command", name="steering, throttle"),
+                         rrb.TimeSeriesView(origin="series/reward", name="reward terms"),
+                         rrb.TimeSeriesView(origin="series/system", name="latency, T265 confidence")),
+            column_shares=[2, 2, 2]),
+        collapse_panels=True)
+
+
+class RerunRecorder:
+    """Writes one ``.rrd``; use as a context manager."""
+
+    def __init__(self, path: str | Path, app: str = "snowlane", flush_every_s: float = 1.0):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec = rr.RecordingStream(app, batcher_config=rr.ChunkBatcherConfig.LOW_LATENCY())
+        self.rec.save(self.path, default_blueprint=blueprint())
+        self.flush_every_s = flush_every_s
+        self._last = time.monotonic()
+        self.frame = None
+        self.path_px: list = []
+
+    def __enter__(self) -> RerunRecorder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.rec is not None:
+            self.rec.flush()
+            self.rec.disconnect()
+            self.rec = None
+
+    # ---------------------------------------------------------------- static scene
+    def log_scene(self, texture: np.ndarray, frame, route_xy: np.ndarray, patches=()) -> None:
+        """The town texture, the route and the ice/oil patches (static)."""
+        self.frame = frame
+        small = cv2.resize(texture, None, fx=MAP_SCALE, fy=MAP_SCALE, interpolation=cv2.INTER_AREA)
+        self.rec.log("map/town", rr.Image(small), static=True)
+        self.rec.log("map/route", rr.LineStrips2D([self._px(route_xy)], colors=[(40, 90, 230)], radii=1.5),
+                     static=True)
+        if patches:
+            self.rec.log("map/patches", rr.Points2D([self._px(np.array([[p.x, p.y]]))[0] for p in patches],
+                                                    radii=[p.radius_m / frame.texel_m * MAP_SCALE for p in patches],
+                                                    colors=[(150, 60, 200)] * len(patches)), static=True)
+        self.path_px = []
+
+    def _px(self, xy: np.ndarray) -> np.ndarray:
+        return self.frame.to_pixels(np.asarray(xy, float)) * MAP_SCALE
+
+    # ---------------------------------------------------------------- per step
+    def log_step(self, step: int, sim_time_s: float, *, image: np.ndarray | None = None, pose=None,
+                 lane: dict | None = None, command=None, applied=None, rewards: dict | None = None,
+                 centerline_true_px: np.ndarray | None = None, centerline_perceived_px: np.ndarray | None = None,
+                 desnowed: np.ndarray | None = None, attention: np.ndarray | None = None,
+                 latency_ms: float | None = None, confidence: float | None = None) -> None:
+        r = self.rec
+        r.set_time("step", sequence=step)
+        r.set_time("sim_time", duration=sim_time_s)
+        r.set_time("wall_time", timestamp=time.time())
+        if image is not None:  # JPEG keeps a 5-minute session's .rrd in the tens of MB
+            ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
+            r.log("camera/image", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
+        if centerline_true_px is not None and len(centerline_true_px) > 1:
+            r.log("camera/centerline_true", rr.LineStrips2D([centerline_true_px], colors=[(0, 220, 0)], radii=1.0))
+        if centerline_perceived_px is not None and len(centerline_perceived_px) > 1:
+            r.log("camera/centerline_perceived",
+                  rr.LineStrips2D([centerline_perceived_px], colors=[(255, 140, 0)], radii=1.0))
+        if desnowed is not None:
+            r.log("camera/desnowed", rr.Image(desnowed))
+        if attention is not None:
+            r.log("camera/attention", rr.Image((np.clip(attention, 0, 1) * 255).astype(np.uint8)))
+        if pose is not None and self.frame is not None:
+            x, y, yaw = pose
+            p = self._px(np.array([[x, y]]))[0]
+            self.path_px.append(p)
+            r.log("map/car", rr.Points2D([p], radii=4.0, colors=[(230, 30, 30)]))
+            head = p + 12 * np.array([math.cos(yaw), -math.sin(yaw)])
+            r.log("map/heading", rr.LineStrips2D([[p, head]], colors=[(230, 30, 30)], radii=1.0))
+            if len(self.path_px) % 10 == 1:
+                r.log("map/path", rr.LineStrips2D([np.array(self.path_px)], colors=[(230, 30, 30)], radii=1.0))
+        for name, value in (lane or {}).items():
+            r.log(f"series/lane/{name}", rr.Scalars(float(value)))
+        if command is not None:
+            r.log("series/command/steering_cmd", rr.Scalars(float(command[0])))
+            r.log("series/command/throttle_cmd", rr.Scalars(float(command[1])))
+        if applied is not None:
+            r.log("series/command/steering_applied", rr.Scalars(float(applied[0])))
+            r.log("series/command/throttle_applied", rr.Scalars(float(applied[1])))
+        for name, value in (rewards or {}).items():
+            r.log(f"series/reward/{name}", rr.Scalars(float(value)))
+        if latency_ms is not None:
+            r.log("series/system/latency_ms", rr.Scalars(float(latency_ms)))
+        if confidence is not None:
+            r.log("series/system/t265_confidence", rr.Scalars(float(confidence)))
+        if time.monotonic() - self._last >= self.flush_every_s:
+            r.flush()
+            self._last = time.monotonic()
+
+
+def rrd_entities(path: str | Path) -> dict[str, int]:
+    """Rows per entity of an ``.rrd``, read with rerun's own reader (works without a footer too)."""
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(path).stream():
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    return rows

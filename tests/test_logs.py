@@ -1,0 +1,149 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from snowlane.agents.classical import Stanley
+from snowlane.cli import main
+from snowlane.eval.rollout import run_episode
+from snowlane.logs.episode import EpisodeRecorder, session_metadata
+from snowlane.logs.reader import info, read_session, read_truth
+from snowlane.logs.recorder import SessionRecorder, StepRecord
+from snowlane.logs.rerun_log import rrd_entities
+from snowlane.logs.review import review
+from snowlane.sim.env import LaneKeepingEnv
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("rec")
+    env = LaneKeepingEnv(width=224, height=224)
+    rec = EpisodeRecorder(folder, "ep", session_metadata({"town": "maple"}, "stanley", 3))
+    log = run_episode(env, Stanley(), seed=3, max_steps=150, recorder=rec)
+    rec.close()
+    return folder, log
+
+
+def test_session_round_trip_gives_episodes_as_arrays(recorded):
+    folder, log = recorded
+    s = read_session(folder / "ep.mcap")
+    assert not s.truncated and len(s.episodes) == 1
+    e = s.episodes[0]
+    assert len(e) == log.steps == 150
+    assert e.frames.shape == (150, 224, 224, 3) and e.frames.dtype == np.uint8
+    assert np.allclose(e.odom[:, 0], log.x, atol=1e-9) and np.allclose(e.odom[:, 1], log.y, atol=1e-9)
+    assert np.allclose(e.cmd_applied[:, 0], log.steering, atol=1e-6)
+    assert np.allclose(e.inputs[:, 0], log.lateral_error_m, atol=1e-6)
+    assert np.allclose(e.reward, log.reward, atol=1e-4)
+    assert np.allclose(np.diff(e.time_s), 1 / 30, atol=1e-6)
+    assert json.loads(s.metadata["config"]) == {"town": "maple"} and s.metadata["schema_version"] == "1"
+
+
+def test_ground_truth_lives_in_its_own_file(recorded):
+    folder, _ = recorded
+    s = read_session(folder / "ep.mcap")
+    assert not any(k.startswith("/truth") for k in s.counts)
+    truth = read_truth(folder / "ep.mcap")
+    assert len(truth) == 150 and set(truth[1]["lane"]) == {"d", "phi", "c0", "c1", "c2", "c3"}
+
+
+def test_five_minutes_at_30_hz_stay_under_100_mb(recorded):
+    folder, log = recorded
+    per_step = (folder / "ep.mcap").stat().st_size / log.steps
+    assert per_step * 30 * 300 < 100e6
+
+
+def test_logs_info_cli(recorded, capsys):
+    folder, _ = recorded
+    assert main(["logs", "info", str(folder / "ep.mcap"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["episodes"] == 1 and out["steps"] == 150 and out["drops"] == 0 and not out["truncated"]
+    assert out["topics"]["/camera/image/compressed"] == 150
+    assert out["duration_s"] == pytest.approx(149 / 30, abs=1e-3)
+
+
+def test_rrd_has_every_entity_and_a_row_per_step(recorded):
+    folder, _ = recorded
+    rows = rrd_entities(folder / "ep.rrd")
+    for entity in ("/camera/image", "/camera/centerline_true", "/map/car", "/series/lane/d",
+                   "/series/command/steering_cmd", "/series/command/steering_applied", "/series/reward/progress"):
+        assert rows.get(entity) == 150, entity
+    assert rows["/map/town"] == 1 and rows["/map/route"] == 1
+
+
+def test_review_converts_a_dataset(recorded):
+    folder, _ = recorded
+    rrd, cmd = review(folder / "ep.mcap", open_viewer=False)
+    assert rrd.exists() and rrd_entities(rrd)["/camera/image"] == 150
+    _, cmd = review(folder / "ep.rrd", web=True, open_viewer=False)
+    assert "--web-viewer" in cmd
+
+
+def test_bad_and_missing_files_give_clear_errors(tmp_path, capsys):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"hello, not mcap")
+    with pytest.raises(ValueError, match="not an MCAP file"):
+        read_session(bad)
+    assert main(["logs", "info", str(tmp_path / "none.mcap")]) == 2
+    assert "no such recording" in capsys.readouterr().err
+
+
+def test_a_torn_file_still_reads_up_to_its_last_chunk(recorded, tmp_path):
+    folder, _ = recorded
+    data = (folder / "ep.mcap").read_bytes()
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(data[: len(data) * 2 // 3])
+    s = read_session(torn, frames=False)
+    assert s.truncated and 0 < sum(len(e) for e in s.episodes) < 150
+
+
+CHILD = textwrap.dedent("""
+    import sys, time
+    import numpy as np
+    from snowlane.logs.recorder import SessionRecorder, StepRecord
+    from snowlane.logs.rerun_log import RerunRecorder
+    out = sys.argv[1]
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 255, (224, 224, 3), dtype=np.uint8)
+    with SessionRecorder(out + "/kill.mcap", {"test": "kill"}) as rec, RerunRecorder(out + "/kill.rrd") as rr:
+        rec.start_episode(0.0)
+        for k in range(100000):
+            t = k / 30
+            rec.step(StepRecord(t, k, (t, 0, 0, 1, 0, 0), (0.1, 0.2), (0.1, 0.2), np.zeros(7), {"progress": 1.0},
+                                frame, None))
+            rr.log_step(k, t, image=frame, pose=None, lane={"d": 0.01 * k}, command=(0.1, 0.2), applied=(0.1, 0.2))
+            print(k, time.monotonic(), flush=True)
+            time.sleep(1 / 30)
+""")
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_sigkill_of_the_recorder_loses_at_most_the_last_second(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    written = []
+    start = time.monotonic()
+    while time.monotonic() - start < 60:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        k, t = line.split()
+        written.append((int(k), float(t)))
+        if int(k) >= 100:  # ~3.3 s of recording
+            break
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    last_k, last_t = written[-1]
+    one_second_before = max(k for k, t in written if t <= last_t - 1.0)
+    s = read_session(tmp_path / "kill.mcap", frames=True)
+    got = sum(len(e) for e in s.episodes)
+    assert got >= one_second_before + 1
+    assert s.metadata["test"] == "kill"
+    rows = rrd_entities(tmp_path / "kill.rrd")
+    for entity in ("/camera/image", "/series/lane/d", "/series/command/steering_cmd"):
+        assert rows.get(entity, 0) >= one_second_before + 1, (entity, rows.get(entity))
