@@ -99,3 +99,13 @@ def test_sweep_figures_and_bad_sweep_name(tmp_path, capsys):
     assert [r["value"] for r in rows] == [0.0, 0.05, 0.1, 0.15]
     assert main(["sweep", "--sweeps", "humidity"]) == 2
     assert "unknown sweep" in capsys.readouterr().err
+
+
+def test_every_evaluation_route_can_be_recorded(tmp_path):
+    from snowlane.logs.reader import read_session
+
+    res = evaluate_policy(EvalConfig(policy="stanley", routes=2, max_route_s=3.0, workers=2, record=str(tmp_path)))
+    for k in range(2):
+        s = read_session(tmp_path / f"route_{k:03d}.mcap", frames=False)
+        assert sum(len(e) for e in s.episodes) == res["per_route"][k]["steps"]
+        assert (tmp_path / f"route_{k:03d}.rrd").exists() and (tmp_path / f"route_{k:03d}.truth.mcap").exists()

@@ -48,6 +48,8 @@ class EvalConfig:
     """Parallel processes (0: one per core)."""
     seed_offset: int = 0
     """First route index (routes use EVALUATION_SEED_BASE + offset + k)."""
+    record: str = ""
+    """Folder to record every route into (route_NNN.mcap + .truth.mcap + .rrd); empty: no recording."""
 
     def validate(self) -> None:
         if self.routes <= 0:
@@ -85,18 +87,22 @@ def _run_route(cfg: EvalConfig, k: int, policy, obs_mode: str, image_size: int) 
     if cfg.test_alpha > 0:
         wrapped = RandomActionPerturbation(wrapped, cfg.test_alpha, seed=EVALUATION_SEED_BASE + index)
     seed = EVALUATION_SEED_BASE + index
-    obs, info = wrapped.reset(seed=seed)
-    if hasattr(policy, "reset"):
-        policy.reset()
-    lat, speed, steer = [], [], []
-    while True:
-        obs, _, term, trunc, info = wrapped.step(policy(obs))
-        lat.append(info["lateral_error_m"])
-        speed.append(info["speed_mps"])
-        steer.append(info["steering"])
-        if term or trunc:
-            break
+    recorder = None
+    if cfg.record:
+        from snowlane.logs.episode import EpisodeRecorder, session_metadata
+
+        recorder = EpisodeRecorder(cfg.record, f"route_{index:03d}", session_metadata(asdict(cfg), cfg.policy, seed,
+                                                                                   _checkpoint_path(cfg.policy)))
+    from snowlane.eval.rollout import run_episode
+
+    try:
+        log = run_episode(wrapped, policy, seed=seed, recorder=recorder)
+    finally:
+        if recorder is not None:
+            recorder.close()
     env.close()
+    info = log.last_info
+    lat, speed, steer, trunc = log.lateral_error_m, log.speed_mps, log.steering, log.event == "time-limit"
     e = np.asarray(lat)
     rmse = float(np.sqrt(np.mean(e * e)))
     return {"route": index, "seed": seed, "town": info["town"], "rmse_m": rmse,
@@ -108,6 +114,15 @@ def _run_route(cfg: EvalConfig, k: int, policy, obs_mode: str, image_size: int) 
             "steering_smoothness": float(np.sqrt(np.mean(np.diff(steer) ** 2))) if len(steer) > 1 else 0.0,
             "steps": len(lat), "event": info["event"] or ("time-limit" if trunc else None),
             "x": info["x"], "y": info["y"]}
+
+
+def _checkpoint_path(policy: str) -> str | None:
+    if policy in CLASSICAL:
+        return None
+    from snowlane.agents.config import ALGORITHMS
+    from snowlane.agents.policy import shipped_policy_path
+
+    return str(shipped_policy_path(policy)) if policy in ALGORITHMS else policy
 
 
 def _worker(args) -> list[dict]:

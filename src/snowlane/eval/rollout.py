@@ -25,6 +25,8 @@ class EpisodeLog:
     lane_width_m: float = 0.0
     progress_m: float = 0.0
     route_length_m: float = 0.0
+    last_info: dict = field(default_factory=dict)
+    """The env's info of the final step."""
 
     @property
     def steps(self) -> int:
@@ -60,6 +62,7 @@ def run_episode(env, policy: Callable[[object], np.ndarray], seed: int | None = 
             log.event = info["event"] or ("time-limit" if truncated else None)
             break
     log.progress_m = float(info["progress_m"])
+    log.last_info = info
     if recorder is not None:
         recorder.end(env, info, log.event)
     return log
