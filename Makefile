@@ -2,7 +2,7 @@
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test bench towns clean
+.PHONY: demo test bench towns policies table clean
 
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
@@ -21,6 +21,12 @@ bench: $(VENV)/.installed
 
 towns: $(VENV)/.installed
 	$(VENV)/bin/snowlane towns --out runs/towns.png
+
+policies: $(VENV)/.installed
+	scripts/train_policies.sh
+
+table: $(VENV)/.installed
+	$(VENV)/bin/snowlane table --out runs/table
 
 clean:
 	rm -rf $(VENV) runs

@@ -68,7 +68,8 @@ def test_reward_terms_are_in_info_and_sum_to_the_reward():
     _, r, _, _, info = env.step(np.array([0.5, 0.2]))
     terms = {k: v for k, v in info.items() if k.startswith("reward_")}
     assert set(terms) == {f"reward_{n}" for n in
-                          ("progress", "lateral", "heading", "smoothness", "throttle", "edge", "slip", "failure")}
+                          ("progress", "lateral", "heading", "smoothness", "throttle", "edge", "slip", "standstill",
+                           "failure")}
     assert r == pytest.approx(sum(terms.values()))
     cfg = RewardConfig()
     assert info["reward_smoothness"] == pytest.approx(-cfg.smoothness * (0.5 ** 2 + 0.2 ** 2), rel=1e-6)
@@ -175,3 +176,4 @@ def test_standing_still_ends_the_episode_as_a_stall():
             break
     assert term and info["event"] == "stall" and t + 1 == 120  # 2 s grace, then 2 s stalled
     assert info["reward_failure"] == -RewardConfig().w_failure
+    assert info["reward_standstill"] == -RewardConfig().w_standstill

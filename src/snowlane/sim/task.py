@@ -9,12 +9,14 @@ Reward per control step (every term is also reported in ``info`` as ``reward_<na
       - lambda2 * throttle_t^2                              excessive throttle (paper)
       - w_edge * clip((|d| - d_safe) / (W/2 - d_safe), 0, 1)  unsafe: a wheel on the marking
       - w_slip * min(|beta| / beta_max, 1)                  unsafe: the car slides
+      - w_standstill * [v < stall_speed]                    standing still
       - w_failure * [lane departure, collision or stall]    terminal
 
 with ``d`` the lateral error, ``phi`` the heading error, ``W`` the lane width,
-``d_safe = W/2 - car_width/2`` and ``beta`` the body side-slip angle. A stall (slower than
-``stall_speed_mps`` for ``stall_s``) ends the episode like a departure: without it, standing
-still is a safe local optimum that learning agents find.
+``d_safe = W/2 - car_width/2`` and ``beta`` the body side-slip angle. Standing still costs
+``w_standstill`` per step and a stall (slower than ``stall_speed_mps`` for ``stall_s``) ends the
+episode like a departure: with gamma = 0.95 a terminal penalty 4 s away is worth almost nothing,
+and without the per-step cost standing still is a safe local optimum that DDPG agents find.
 """
 
 from __future__ import annotations
@@ -52,6 +54,8 @@ class RewardConfig:
     """Side-slip at which the slip penalty saturates (rad)."""
     w_failure: float = 20.0
     """Penalty on a lane departure, collision or stall."""
+    w_standstill: float = 1.0
+    """Per-step cost of moving slower than ``stall_speed_mps``."""
     stall_speed_mps: float = 0.1
     """Below this speed the car counts as stalled (m/s)."""
     stall_s: float = 2.0
@@ -104,6 +108,7 @@ class LaneKeepingTask:
             "throttle": -c.throttle * float(action[1]) ** 2,
             "edge": -c.w_edge * min(max((abs(d) - self.safe) / (self.half - self.safe), 0.0), 1.0),
             "slip": -c.w_slip * min(abs(state.slip_angle) / c.slip_max_rad, 1.0),
+            "standstill": -c.w_standstill if state.vx < c.stall_speed_mps else 0.0,
             "failure": -c.w_failure if failed else 0.0,
         }
         return StepOutcome(float(sum(terms.values())), terms, event is not None, event)
