@@ -5,11 +5,11 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SNOWLANE=.venv/bin/snowlane
-declare -A BATCH=([ddpg]=256 [ar-ddpg]=256 [ar-rdpg]=16 [ar-cadpg]=32)
+declare -A BATCH=([ddpg]=128 [ar-ddpg]=128 [ar-rdpg]=16 [ar-cadpg]=32)
 for algo in "${@:-ddpg ar-ddpg ar-rdpg ar-cadpg}"; do
   for a in $algo; do
     $SNOWLANE train "$a" --steps 40000 --eval-every 2500 --eval-episodes 5 \
-      --actor-lr 1e-4 --critic-lr 3e-4 --batch-size "${BATCH[$a]}" --seed 0 --out "runs/train/$a" --no-progress
+      --actor-lr 1e-4 --critic-lr 1e-3 --batch-size "${BATCH[$a]}" --seed 0 --out "runs/train/$a" --no-progress
     mkdir -p "src/snowlane/policies/$a"
     cp "runs/train/$a/policy.pt" "src/snowlane/policies/$a.pt"
     cp "runs/train/$a/metrics.csv" "runs/train/$a/config.json" "src/snowlane/policies/$a/"

@@ -177,3 +177,10 @@ def test_standing_still_ends_the_episode_as_a_stall():
     assert term and info["event"] == "stall" and t + 1 == 120  # 2 s grace, then 2 s stalled
     assert info["reward_failure"] == -RewardConfig().w_failure
     assert info["reward_standstill"] == -RewardConfig().w_standstill
+
+
+def test_progress_reward_peaks_at_the_reference_speed():
+    from snowlane.sim.task import _progress
+
+    assert _progress(0.5, 1.0) == 0.5 and _progress(1.0, 1.0) == 1.0
+    assert _progress(3.0, 1.0) == -1.0  # racing at 3 v_ref costs more than standing still earns

@@ -2,7 +2,7 @@
 
 Reward per control step (every term is also reported in ``info`` as ``reward_<name>``)::
 
-    r = w_progress * min(ds / (v_ref * dt), 1)              progress along the route, capped at v_ref
+    r = w_progress * p(ds / (v_ref * dt))                   progress: p(q) = q up to v_ref, then 1 - k_over (q - 1)
       - w_lateral * (d / (W/2))^2                           lateral deviation
       - w_heading * (1 - cos(phi))                          heading error
       - lambda1 * ||a_t - a_{t-1}||^2                       jerky control (smoothness, paper)
@@ -34,8 +34,10 @@ from snowlane.sim.route import Projection
 @dataclass(frozen=True)
 class RewardConfig:
     w_progress: float = 1.0
-    """Weight of progress, normalised so driving at ``v_ref_mps`` earns 1 per step; faster earns no more
-    (otherwise the agent learns to race and accept the departure penalty)."""
+    """Weight of progress, normalised so driving at ``v_ref_mps`` earns 1 per step; faster earns less
+    (otherwise the agent learns to race at full throttle and accept the departure penalty)."""
+    overspeed: float = 1.0
+    """k_over: progress reward lost per unit of speed ratio above ``v_ref_mps``."""
     v_ref_mps: float = 1.0
     """Reference speed (m/s) (1:10 of 36 km/h)."""
     w_lateral: float = 1.0
@@ -71,6 +73,11 @@ class StepOutcome:
     """'departure', 'collision', 'stall', 'goal' or None."""
 
 
+def _progress(ratio: float, overspeed: float) -> float:
+    """q up to 1 (v_ref), then falling by ``overspeed`` per unit above it."""
+    return ratio if ratio <= 1.0 else 1.0 - overspeed * (ratio - 1.0)
+
+
 class LaneKeepingTask:
     """Computes reward and termination; knows nothing of PyBullet."""
 
@@ -101,7 +108,7 @@ class LaneKeepingTask:
         failed = event in ("collision", "departure", "stall")
         da = action - prev_action
         terms = {
-            "progress": c.w_progress * min(progress_delta_m / (c.v_ref_mps * self.dt), 1.0),
+            "progress": c.w_progress * _progress(progress_delta_m / (c.v_ref_mps * self.dt), c.overspeed),
             "lateral": -c.w_lateral * (d / self.half) ** 2,
             "heading": -c.w_heading * (1.0 - math.cos(phi)),
             "smoothness": -c.smoothness * float(da[0] * da[0] + da[1] * da[1]),
