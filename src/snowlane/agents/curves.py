@@ -45,8 +45,8 @@ def plot_training(runs: list[Path], out: Path, window: int = 20) -> Path:
         if len(m["eval_step"]):
             ax2.plot(m["eval_step"], m["eval_rmse"] * 100, "o-", color=line.get_color(), label=m["algo"])
     ax.set_xlabel("environment steps")
-    ax.set_ylabel(f"episodic return (thin: per episode, thick: moving average of {window})")
-    ax.set_title("training return")
+    ax.set_ylabel("episodic return")
+    ax.set_title(f"training return (thin: episodes, thick: moving average of {window})")
     ax.legend()
     ax2.set_xlabel("environment steps")
     ax2.set_ylabel("held-out lateral RMSE (cm)")
