@@ -1,0 +1,27 @@
+"""The shipped policies load without code execution and keep the lane on a held-out route."""
+
+import numpy as np
+import pytest
+
+from snowlane.agents.config import ALGORITHMS
+from snowlane.agents.policy import load_policy, shipped_policy_path
+from snowlane.eval.rollout import run_episode
+from snowlane.seeds import EVALUATION_SEED_BASE
+from snowlane.sim.env import LaneKeepingEnv
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_shipped_policy_is_small_and_drives_a_held_out_route(algo):
+    path = shipped_policy_path(algo)
+    assert path.exists() and path.stat().st_size < 5e6
+    policy = load_policy(algo)
+    assert policy.name == algo
+    env = LaneKeepingEnv(observation=policy.observation, width=policy.image_size, height=policy.image_size,
+                         town="maple", friction=0.6, snow="heavy", max_episode_s=20.0)
+    log = run_episode(env, policy, seed=EVALUATION_SEED_BASE + 1000)
+    assert log.event in ("goal", "time-limit"), log.event
+    assert np.sqrt(np.mean(np.square(log.lateral_error_m))) < 0.08
+    assert np.mean(log.speed_mps) > 0.5
+    if algo == "ar-cadpg":
+        m = policy.attention_map()
+        assert m is not None and 0.0 <= m.min() and m.max() <= 1.0
