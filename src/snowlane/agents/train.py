@@ -176,7 +176,7 @@ def train(cfg: TrainConfig) -> dict:
     state, agent_ready = agent.initial_state(), bool(cfg.resume)
     ep_ret, ep_err, ep_len = 0.0, [], 0
     warm = start_step + cfg.learning_starts if not cfg.resume else start_step + min(cfg.learning_starts, 1000)
-    debt, t0, best = 0.0, time.time(), -math.inf
+    debt, t0, best = 0.0, time.time(), _best_so_far(out) if cfg.resume else -math.inf
     last = {}
     try:
         for step in range(start_step, cfg.steps):
@@ -238,6 +238,16 @@ def train(cfg: TrainConfig) -> dict:
     eval_env.close()
     return {"out": str(out), "steps": cfg.steps, "wall_s": round(time.time() - t0, 1),
             "updates": agent.updates, "bytes_per_transition": replay.bytes_per_transition, **last}
+
+
+def _best_so_far(out: Path) -> float:
+    """Best validation return already in metrics.csv (a resumed run keeps best.pt unless it beats it)."""
+    try:
+        rows = list(csv.DictReader(open(out / "metrics.csv")))
+    except FileNotFoundError:
+        return -math.inf
+    ev = [float(r["return"]) for r in rows if r["kind"] == "eval"]
+    return max(ev) if ev else -math.inf
 
 
 def _save(agent, path: Path, env_steps: int, cfg: TrainConfig) -> None:
