@@ -126,6 +126,6 @@ def test_coefficients_on_an_arc_give_half_the_curvature():
             break
     x, y, th = route.path.x[i], route.path.y[i], route.path.theta[i]
     c = route.centerline_coefficients(x, y, th, i, lookahead_m=0.3)
-    assert i is not None
+    assert i is not None, "no gentle constant-curvature arc on the route"
     assert 2 * c[2] == pytest.approx(k[i], rel=0.03)
     assert abs(c[0]) < 1e-4 and abs(c[1]) < 1e-2

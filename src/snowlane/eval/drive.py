@@ -98,7 +98,7 @@ def _snapshots(env: LaneKeepingEnv, policy, seed: int, steps: int, count: int = 
 def _picture(env: LaneKeepingEnv, log: EpisodeLog, frames: list[np.ndarray]) -> np.ndarray:
     """Town map with route (blue) and driven path (red) beside chase-view snapshots."""
     tex = env.road_texture()
-    frame = env._frame
+    frame = env.texture_frame
     side = 960
     scale = side / max(tex.shape[:2])
     top = cv2.resize(tex, (int(tex.shape[1] * scale), int(tex.shape[0] * scale)), interpolation=cv2.INTER_AREA)

@@ -94,7 +94,7 @@ def _trace(name: str, cfg: TableConfig) -> dict:
                          hidden_markers=2, width=size, height=size, max_episode_s=cfg.max_route_s)
     log = run_episode(env, policy, seed=EVALUATION_SEED_BASE + k)
     trace = {"x": log.x, "y": log.y, "steering": log.steering, "throttle": log.throttle, "event": log.event,
-             "route": env.route.path.points()[::20], "texture": env.road_texture(), "frame": env._frame,
+             "route": env.route.path.points()[::20], "texture": env.road_texture(), "frame": env.texture_frame,
              "dt": env.config.physics.control_dt_s}
     env.close()
     return trace

@@ -54,8 +54,7 @@ class EpisodeRecorder:
         if self.mcap:
             self.mcap.start_episode(0.0, seed=seed, town=info["town"], route_length_m=info["route_length_m"])
         if self.rrd:
-            e.road_texture()
-            self.rrd.log_scene(e.road_texture(), e._frame, e.route.path.points()[::10], e.patches)
+            self.rrd.log_scene(e.road_texture(), e.texture_frame, e.route.path.points()[::10], e.patches)
 
     def step(self, env, obs, action, info: dict, policy=None) -> None:
         e = env.unwrapped

@@ -25,6 +25,7 @@ STATE_FIELDS = ("d", "phi", "v", "c0", "c1", "c2", "c3")
 _STATE_LOW = np.array([-1.0, -math.pi, -2.0, -2.0, -10.0, -20.0, -50.0], np.float32)
 _STATE_HIGH = -_STATE_LOW
 _STATE_HIGH[2] = 6.0
+_KIN_LOW, _KIN_HIGH = _STATE_LOW[[2, 0, 1]], _STATE_HIGH[[2, 0, 1]]  # [v, d, phi]
 
 
 @dataclass(frozen=True)
@@ -141,7 +142,7 @@ class LaneKeepingEnv(gym.Env):
         self.cam = config.camera()
         self.world = World(config.physics, config.car)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
-        kin = spaces.Box(_STATE_LOW[[2, 0, 1]], _STATE_HIGH[[2, 0, 1]], dtype=np.float32)
+        kin = spaces.Box(_KIN_LOW, _KIN_HIGH, dtype=np.float32)
         if config.observation == "state":
             self.observation_space = spaces.Box(_STATE_LOW, _STATE_HIGH, dtype=np.float32)
         else:
@@ -227,8 +228,7 @@ class LaneKeepingEnv(gym.Env):
         if self.config.observation == "state":
             obs = np.concatenate([[pr.lateral_m, pr.heading_rad, st.vx], self.coefficients()]).astype(np.float32)
             return np.minimum(np.maximum(obs, _STATE_LOW, out=obs), _STATE_HIGH, out=obs)
-        kin = np.clip(np.array([st.vx, pr.lateral_m, pr.heading_rad], np.float32),
-                      _STATE_LOW[[2, 0, 1]], _STATE_HIGH[[2, 0, 1]])
+        kin = np.clip(np.array([st.vx, pr.lateral_m, pr.heading_rad], np.float32), _KIN_LOW, _KIN_HIGH)
         return {"image": self.camera_image(snowy=True), "kinematics": kin}
 
     def _info(self, event, terms, action=None) -> dict:
@@ -259,6 +259,12 @@ class LaneKeepingEnv(gym.Env):
             self._texture, self._frame = tex, frame
             self.snowfall = Snowfall(self.snow_cfg, self.cam, self.scene_seed)
         return self._texture
+
+    @property
+    def texture_frame(self):
+        """Placement of :meth:`road_texture` in the world (a :class:`TextureFrame`)."""
+        self.road_texture()
+        return self._frame
 
     def renderer(self):
         if self._renderer is None:
