@@ -1,0 +1,1 @@
+"""Perception: the clothoid/cubic centreline labeller (desnowing and the centreline DCNN: not yet)."""

@@ -1,0 +1,54 @@
+import numpy as np
+import pytest
+
+from snowlane.agents.classical import Stanley
+from snowlane.perception.labeller import ClothoidLabeller
+from snowlane.sim.env import LaneKeepingEnv
+
+P = np.polynomial.polynomial
+
+
+def _frames(snow: str, every: int = 10, steps: int = 300):
+    env = LaneKeepingEnv(width=224, height=224, snow=snow, hidden_markers=0, town="maple", low_friction_patches=0)
+    obs, _ = env.reset(seed=7)
+    ctrl = Stanley()
+    for t in range(steps):
+        obs, _, term, trunc, _ = env.step(ctrl(obs))
+        if term or trunc:
+            break
+        if t % every == 0:
+            st = env.state
+            gt = env.route.centerline_coefficients(st.x, st.y, st.yaw, env.proj.index, 1.1)
+            yield env, env.camera_image(snowy=True), gt
+
+
+def test_labels_clear_frames_to_millimetres():
+    errors, labelled, total = [], 0, 0
+    for env, img, gt in _frames("none"):
+        lab = ClothoidLabeller(env.cam).label(img)
+        total += 1
+        if lab.ok:
+            labelled += 1
+            xs = np.array([0.5, 1.0])
+            errors.append(P.polyval(xs, lab.coefficients) - P.polyval(xs, gt))
+        else:
+            assert lab.reason and lab.reason != "ok"
+    assert labelled >= 0.3 * total
+    rmse = np.sqrt(np.mean(np.square(errors), axis=0))
+    assert (rmse < 0.01).all(), rmse  # < 1 cm at 0.5 and 1 m ahead (measured ~0.3 cm)
+
+
+def test_refuses_when_a_marking_is_missing():
+    env, img, _ = next(_frames("none"))
+    lab = ClothoidLabeller(env.cam)
+    assert lab.label(img).ok
+    blank = img.copy()
+    blank[:, : img.shape[1] // 2] = (86, 86, 90)  # asphalt over the left half: no left marking
+    res = lab.label(blank)
+    assert not res.ok and res.coefficients is None and "left marking" in res.reason
+
+
+def test_refuses_heavy_snow_rather_than_guessing():
+    results = [ClothoidLabeller(env.cam).label(img) for env, img, _ in _frames("heavy", every=15)]
+    assert sum(r.ok for r in results) <= 0.1 * len(results)
+    assert all(r.reason for r in results)
