@@ -49,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     from snowlane.eval.drive import DriveConfig
     from snowlane.eval.protocol import EvalConfig
     from snowlane.eval.sweep import SweepConfig
+    from snowlane.perception.dataset import DatasetConfig
     from snowlane.eval.table import TableConfig
     from snowlane.sim.bench import EnvBenchConfig
 
@@ -67,6 +68,10 @@ def main(argv: list[str] | None = None) -> int:
     _add_fields(p_table, TableConfig)
     p_sweep = sub.add_parser("sweep", help="robustness sweeps (friction, snow, test-time adversary, dead time)")
     _add_fields(p_sweep, SweepConfig)
+    p_perc = sub.add_parser("perception", help="perception data and models")
+    psub = p_perc.add_subparsers(dest="perception_command", required=True)
+    p_ds = psub.add_parser("dataset", help="the pre-training set: snowy and sunny frames, clean twins, c0..c3")
+    _add_fields(p_ds, DatasetConfig)
     p_towns = sub.add_parser("towns", help="draw the named towns and their lane graphs to a PNG")
     p_towns.add_argument("--out", default="runs/towns.png", help="output PNG (default: runs/towns.png)")
     p_train = sub.add_parser("train", help="train DDPG, AR-DDPG, AR-RDPG or AR-CADPG")
@@ -148,6 +153,10 @@ def main(argv: list[str] | None = None) -> int:
 
             rrd, cmd = review(args.path, web=args.web, open_viewer=args.open_viewer)
             print(" ".join(cmd))
+        elif args.command == "perception":
+            from snowlane.perception.dataset import generate
+
+            print(json.dumps(generate(_build(DatasetConfig, args))))
         elif args.command == "towns":
             from snowlane.sim.towns_figure import draw_towns
 

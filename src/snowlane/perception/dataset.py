@@ -1,0 +1,148 @@
+"""``snowlane perception dataset``: the pre-training set (paper: 1000 snowy + 1000 sunny images).
+
+Each sample is a camera frame from the twin, its clean twin (the same frame without snowfall
+and haze: the desnowing target), the ground-truth centreline cubic c0..c3 in the vehicle frame
+(fitted to the lane centre = the average of the left and right boundaries) and how it was made.
+Splits are by town and seed, so test images come from a town the networks never saw:
+train = maple, birch and seeded random towns; validation = cedar; test = alder.
+
+Layout: ``images/<split>/<id>_snowy.png``, ``images/<split>/<id>_clean.png``, ``labels.csv``
+(one row per sample) and ``config.json`` (this generator's config). PNG keeps the desnowing
+targets lossless.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from snowlane.agents.classical import Stanley
+from snowlane.sim.env import LaneKeepingEnv
+
+SPLITS = {"train": ["maple", "birch", "random"], "val": ["cedar"], "test": ["alder"]}
+SPLIT_SHARE = {"train": 0.7, "val": 0.15, "test": 0.15}
+SEED_BASE = {"train": 0, "val": 500_000_000, "test": 900_000_000}
+COLUMNS = ["id", "split", "snowy", "clean", "c0", "c1", "c2", "c3", "d", "phi", "town", "seed", "step",
+           "snow", "hidden_markers", "friction", "lighting"]
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """Arguments of ``snowlane perception dataset``."""
+
+    out: str = "runs/perception/dataset"
+    """Output folder."""
+    snowy: int = 1000
+    """Snowy samples (light or heavy snow), as in the paper."""
+    sunny: int = 1000
+    """Sunny samples (no snow), as in the paper."""
+    size: int = 128
+    """Image side (px)."""
+    every: int = 6
+    """Keep every n-th control step of an episode."""
+    per_episode: int = 25
+    """Samples taken from one episode before the next one starts."""
+    lookahead_m: float = 1.5
+    """Span of the ground-truth cubic fit (m)."""
+    seed: int = 0
+    """Generator seed (episode seeds per split derive from it)."""
+
+    def validate(self) -> None:
+        if self.snowy < 0 or self.sunny < 0 or self.snowy + self.sunny == 0:
+            raise ValueError("need a positive number of snowy + sunny samples")
+        if self.size < 16 or self.every < 1 or self.per_episode < 1:
+            raise ValueError("size must be >= 16 and every, per_episode >= 1")
+
+
+def generate(cfg: DatasetConfig, progress: bool = True) -> dict:
+    cfg.validate()
+    out = Path(cfg.out)
+    rng = np.random.default_rng(cfg.seed)
+    rows = []
+    plan = []
+    for weather, total in (("snowy", cfg.snowy), ("sunny", cfg.sunny)):
+        for split, share in SPLIT_SHARE.items():
+            plan.append((weather, split, int(round(total * share))))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(n for *_, n in plan), desc="dataset", unit="img")
+    episode = 0
+    for weather, split, n in plan:
+        (out / "images" / split).mkdir(parents=True, exist_ok=True)
+        made = 0
+        while made < n:
+            towns = SPLITS[split]
+            town = towns[int(rng.integers(len(towns)))]
+            if town == "random":
+                town = f"random:{int(rng.integers(1000))}"
+            snow = "none" if weather == "sunny" else ("light", "heavy")[int(rng.integers(2))]
+            hidden = int(rng.integers(3))
+            friction = float(rng.uniform(0.4, 0.9))
+            lighting = float(rng.uniform(0.75, 1.2))  # scene brightness gain, same for both frames of a pair
+            seed = SEED_BASE[split] + cfg.seed * 100_000 + episode
+            episode += 1
+            env = LaneKeepingEnv(observation="state", town=town, snow=snow, hidden_markers=hidden, friction=friction,
+                                 width=cfg.size, height=cfg.size, max_episode_s=40.0)
+            made += _episode(env, seed, rng, cfg, split, weather, lighting, rows, out, min(cfg.per_episode, n - made))
+            env.close()
+            if bar is not None:
+                bar.n = len(rows)
+                bar.refresh()
+    if bar is not None:
+        bar.close()
+    with open(out / "labels.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+    (out / "config.json").write_text(json.dumps({"generator": dataclasses.asdict(cfg), "splits": SPLITS,
+                                                 "columns": COLUMNS}, indent=2))
+    counts = {}
+    for r in rows:
+        key = f"{r['split']}/{'sunny' if r['snow'] == 'none' else 'snowy'}"
+        counts[key] = counts.get(key, 0) + 1
+    return {"out": str(out), "samples": len(rows), "counts": counts}
+
+
+def _episode(env, seed, rng, cfg, split, weather, lighting, rows, out, want) -> int:
+    """Drive Stanley with random steering perturbations (varied offsets and headings) and sample."""
+    obs, _ = env.reset(seed=seed)
+    ctrl = Stanley()
+    made = t = 0
+    wobble = 0.0
+    while made < want:
+        wobble = 0.9 * wobble + float(rng.normal(0, 0.08))
+        a = ctrl(obs)
+        a[0] = np.clip(a[0] + wobble, -1, 1)
+        obs, _, term, trunc, info = env.step(a)
+        t += 1
+        if term or trunc:
+            break
+        if t % cfg.every:
+            continue
+        st = env.state
+        coef = env.route.centerline_coefficients(st.x, st.y, st.yaw, env.proj.index, cfg.lookahead_m)
+        clean = env.camera_image(snowy=False)
+        snowy = env.camera_image(snowy=True)
+        clean, snowy = (np.clip(im.astype(np.float32) * lighting, 0, 255).astype(np.uint8) for im in (clean, snowy))
+        sid = f"{split}_{seed}_{t:05d}"
+        names = {}
+        for kind, im in (("snowy", snowy), ("clean", clean)):
+            rel = f"images/{split}/{sid}_{kind}.png"
+            cv2.imwrite(str(out / rel), cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
+            names[kind] = rel
+        rows.append({"id": sid, "split": split, "snowy": names["snowy"], "clean": names["clean"],
+                     **{f"c{i}": f"{c:.6f}" for i, c in enumerate(coef)},
+                     "d": f"{info['lateral_error_m']:.6f}", "phi": f"{info['heading_error_rad']:.6f}",
+                     "town": info["town"], "seed": seed, "step": t, "snow": env.config.snow,
+                     "hidden_markers": env.snow_cfg.hidden_markers, "friction": f"{env.config.friction:.3f}",
+                     "lighting": f"{lighting:.3f}"})
+        made += 1
+    return made
