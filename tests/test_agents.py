@@ -1,5 +1,4 @@
 import copy
-import math
 
 import gymnasium as gym
 import numpy as np

@@ -66,10 +66,10 @@ def test_negative_throttle_brakes_when_moving_and_reverses_when_stopped():
 def test_low_friction_patch_lowers_the_grip_under_the_wheels():
     with World() as w:
         w.configure_road(0.6, [FrictionPatch(1.0, 0.0, 0.3, 0.1, "oil")])
-        st = w.reset_car(0, 0, 0)
+        w.reset_car(0, 0, 0)
         seen = []
         for _ in range(90):
-            st = w.step(0.0, 0.3)
+            w.step(0.0, 0.3)
             seen.append(float(w.wheel_mu.min()))
         assert min(seen) == pytest.approx(0.1) and seen[0] == pytest.approx(0.6)
 

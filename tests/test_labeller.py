@@ -1,5 +1,4 @@
 import numpy as np
-import pytest
 
 from snowlane.agents.classical import Stanley
 from snowlane.perception.labeller import ClothoidLabeller

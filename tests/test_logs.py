@@ -13,8 +13,7 @@ from snowlane.agents.classical import Stanley
 from snowlane.cli import main
 from snowlane.eval.rollout import run_episode
 from snowlane.logs.episode import EpisodeRecorder, session_metadata
-from snowlane.logs.reader import info, read_session, read_truth
-from snowlane.logs.recorder import SessionRecorder, StepRecord
+from snowlane.logs.reader import read_session, read_truth
 from snowlane.logs.rerun_log import rrd_entities
 from snowlane.logs.review import review
 from snowlane.sim.env import LaneKeepingEnv

@@ -115,7 +115,6 @@ def test_projection_signs_and_coefficients_on_a_straight():
 
 
 def test_coefficients_on_an_arc_give_half_the_curvature():
-    town = load_town("maple")
     route = random_route(load_town("birch"), np.random.default_rng(3), min_length_m=40)
     i = None
     # a sample at the start of a constant-curvature stretch of 0.3 m on a gentle arc

@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-import snowlane  # noqa: F401
+import snowlane  # noqa: F401  (registers the env)
 from snowlane.agents.common import ReplayBuffer
 from snowlane.agents.config import ALGORITHMS, make_agent, preset
 from snowlane.agents.networks import conv_flops, count_parameters

@@ -17,7 +17,6 @@ While acting, the state is reset at every episode start (``initial_state``).
 from __future__ import annotations
 
 import gymnasium as gym
-import numpy as np
 import torch
 
 from snowlane.agents import robust

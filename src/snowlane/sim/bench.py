@@ -31,10 +31,10 @@ class EnvBenchConfig:
 def _policy(obs) -> np.ndarray:
     """A lane-following P controller on the state vector (a few microseconds per call)."""
     if isinstance(obs, dict):
-        v, d, phi = obs["kinematics"]
+        _, d, phi = obs["kinematics"]
         c0, c1 = -d, -np.tan(phi)
     else:
-        v, c0, c1 = obs[2], obs[3], obs[4]
+        c0, c1 = obs[3], obs[4]
     return np.array([-(2.5 * c0 + 1.2 * c1), 0.3], np.float32)
 
 

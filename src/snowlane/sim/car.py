@@ -176,7 +176,6 @@ class JetRacerBody:
 
     def wheel_positions(self, state: CarState) -> np.ndarray:
         """World (x, y) of the four tyre contact points, FL, FR, RL, RR."""
-        p = self.p
         c, s = math.cos(state.yaw), math.sin(state.yaw)
         return np.array([state.x, state.y]) + self._wheel_local @ np.array([[c, s], [-s, c]])
 
