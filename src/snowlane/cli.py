@@ -50,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     from snowlane.eval.protocol import EvalConfig
     from snowlane.eval.sweep import SweepConfig
     from snowlane.perception.dataset import DatasetConfig
+    from snowlane.perception.desnow import DesnowTrainConfig
     from snowlane.eval.table import TableConfig
     from snowlane.sim.bench import EnvBenchConfig
 
@@ -72,6 +73,14 @@ def main(argv: list[str] | None = None) -> int:
     psub = p_perc.add_subparsers(dest="perception_command", required=True)
     p_ds = psub.add_parser("dataset", help="the pre-training set: snowy and sunny frames, clean twins, c0..c3")
     _add_fields(p_ds, DatasetConfig)
+    p_pt = psub.add_parser("train", help="train a perception network")
+    ptsub = p_pt.add_subparsers(dest="network", required=True)
+    p_ptd = ptsub.add_parser("desnow", help="the multi-scale dense desnowing network")
+    _add_fields(p_ptd, DesnowTrainConfig)
+    p_pe = psub.add_parser("eval", help="PSNR/SSIM of the desnowing network on the test split")
+    p_pe.add_argument("--dataset", default="runs/perception/dataset", help="dataset folder")
+    p_pe.add_argument("--weights", default="", help="desnowing weights (default: the shipped ones)")
+    p_pe.add_argument("--json", action="store_true", help="print JSON")
     p_towns = sub.add_parser("towns", help="draw the named towns and their lane graphs to a PNG")
     p_towns.add_argument("--out", default="runs/towns.png", help="output PNG (default: runs/towns.png)")
     p_train = sub.add_parser("train", help="train DDPG, AR-DDPG, AR-RDPG or AR-CADPG")
@@ -153,10 +162,24 @@ def main(argv: list[str] | None = None) -> int:
 
             rrd, cmd = review(args.path, web=args.web, open_viewer=args.open_viewer)
             print(" ".join(cmd))
-        elif args.command == "perception":
+        elif args.command == "perception" and args.perception_command == "dataset":
             from snowlane.perception.dataset import generate
 
             print(json.dumps(generate(_build(DatasetConfig, args))))
+        elif args.command == "perception" and args.perception_command == "train":
+            from snowlane.perception.desnow import train_desnow
+
+            print(json.dumps(train_desnow(_build(DesnowTrainConfig, args))))
+        elif args.command == "perception" and args.perception_command == "eval":
+            from snowlane.perception.desnow import SHIPPED_WEIGHTS, evaluate, load_desnow, load_pairs
+
+            snowy, clean, _ = load_pairs(args.dataset, "test")
+            res = {"desnow": evaluate(load_desnow(args.weights or SHIPPED_WEIGHTS), snowy, clean),
+                   "split": "test (town alder, snowy frames)"}
+            print(json.dumps(res) if args.json else
+                  f"desnowing on {res['desnow']['images']} test frames: PSNR {res['desnow']['psnr_snowy']:.2f} -> "
+                  f"{res['desnow']['psnr_desnowed']:.2f} dB, SSIM {res['desnow']['ssim_snowy']:.3f} -> "
+                  f"{res['desnow']['ssim_desnowed']:.3f}")
         elif args.command == "towns":
             from snowlane.sim.towns_figure import draw_towns
 
