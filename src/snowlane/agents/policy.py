@@ -24,13 +24,14 @@ def shipped_policy_path(name: str) -> Path:
 
 
 def observation_space(obs_mode: str, image_size: int) -> gym.Space:
-    """The LaneKeeping observation space a policy was trained on."""
-    from snowlane.sim.env import LaneKeepingEnv
-
-    env = LaneKeepingEnv(observation=obs_mode, width=image_size, height=image_size)
-    space = env.observation_space
-    env.close()
-    return space
+    """The shape of the LaneKeeping observation a policy was trained on (agents only need shapes,
+    so this does not build the env: ``agents/`` stays free of PyBullet)."""
+    if obs_mode == "state":
+        return gym.spaces.Box(-np.inf, np.inf, (7,), np.float32)  # [d, phi, v, c0, c1, c2, c3]
+    if obs_mode == "image":
+        return gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8),
+                                "kinematics": gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)})  # [v, d, phi]
+    raise ValueError(f"unknown observation mode {obs_mode!r} in checkpoint")
 
 
 class Policy:
