@@ -11,7 +11,8 @@ from snowlane.perception.desnow import SHIPPED_WEIGHTS, DesnowNet, evaluate, flo
 def test_network_shape_and_nano_budget():
     m = DesnowNet()
     x = torch.rand(2, 3, 64, 64)
-    y = m(x)
+    with torch.no_grad():
+        y = m(x)
     assert y.shape == x.shape and float(y.min()) >= 0 and float(y.max()) <= 1
     assert sum(p.numel() for p in m.parameters()) < 300_000
     assert flops(m, 128) < 3e9
