@@ -20,7 +20,6 @@ class EpisodeLog:
     x: list[float] = field(default_factory=list)
     y: list[float] = field(default_factory=list)
     reward: list[float] = field(default_factory=list)
-    frames: list[np.ndarray] = field(default_factory=list)
     event: str | None = None
     lane_width_m: float = 0.0
     progress_m: float = 0.0
@@ -34,10 +33,10 @@ class EpisodeLog:
 
 
 def run_episode(env, policy: Callable[[object], np.ndarray], seed: int | None = None,
-                max_steps: int | None = None, frame_every: int = 0, recorder=None) -> EpisodeLog:
+                max_steps: int | None = None, recorder=None) -> EpisodeLog:
     """Roll out ``policy`` (observation -> action) for one episode and log what the metrics need.
 
-    ``frame_every`` > 0 keeps ``env.render()`` every that many steps; ``recorder`` (an
+    ``recorder`` (an
     :class:`snowlane.logs.episode.EpisodeRecorder`) writes the MCAP dataset and/or the ``.rrd``.
     """
     obs, info = env.reset(seed=seed)
@@ -56,8 +55,6 @@ def run_episode(env, policy: Callable[[object], np.ndarray], seed: int | None = 
         log.reward.append(float(reward))
         for key in ("lateral_error_m", "heading_error_rad", "speed_mps", "steering", "throttle", "x", "y"):
             getattr(log, key).append(float(info[key]))
-        if frame_every and n % frame_every == 0:
-            log.frames.append(env.render())
         if terminated or truncated:
             log.event = info["event"] or ("time-limit" if truncated else None)
             break

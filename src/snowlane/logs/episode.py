@@ -21,14 +21,6 @@ def project_ground(camera, pose, xy: np.ndarray) -> np.ndarray:
     return px[inside]
 
 
-def cubic_world(coef, pose, xs: np.ndarray) -> np.ndarray:
-    """World points of the vehicle-frame cubic y = c0 + c1 x + c2 x^2 + c3 x^3."""
-    x, y, yaw = pose
-    ys = coef[0] + coef[1] * xs + coef[2] * xs ** 2 + coef[3] * xs ** 3
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([x + xs * c - ys * s, y + xs * s + ys * c], axis=1)
-
-
 def file_hash(path: str | Path | None) -> str:
     if not path or not Path(path).exists():
         return ""
@@ -47,7 +39,6 @@ class EpisodeRecorder:
             from snowlane.logs.rerun_log import RerunRecorder
 
             self.rrd = RerunRecorder(self.folder / f"{name}.rrd")
-        self.paths = [p for p in (self.folder / f"{name}.mcap", self.folder / f"{name}.rrd") if p.exists()]
 
     def begin(self, env, info: dict, seed) -> None:
         e = env.unwrapped

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
@@ -65,9 +64,7 @@ def _records(path: Path):
         try:
             for rec in StreamReader(f, skip_magic=False).records:
                 yield rec, None
-        except (McapError, EOFError, ValueError, OSError) as e:
-            yield None, f"{type(e).__name__}: {e}"
-        except Exception as e:  # noqa: BLE001  - zstd/struct errors of a torn chunk
+        except Exception as e:  # noqa: BLE001 - McapError, EOF, zstd/struct errors of a torn chunk
             yield None, f"{type(e).__name__}: {e}"
 
 

@@ -21,7 +21,6 @@ from snowlane.sim.town import TOWN_NAMES, load_town
 from snowlane.sim.world import FrictionPatch, PhysicsConfig, World
 
 OBSERVATIONS = ("state", "image")
-STATE_FIELDS = ("d", "phi", "v", "c0", "c1", "c2", "c3")
 _STATE_LOW = np.array([-1.0, -math.pi, -2.0, -2.0, -10.0, -20.0, -50.0], np.float32)
 _STATE_HIGH = -_STATE_LOW
 _STATE_HIGH[2] = 6.0

@@ -21,7 +21,7 @@ and without the per-step cost standing still is a safe local optimum that DDPG a
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import math
 
@@ -119,6 +119,3 @@ class LaneKeepingTask:
             "failure": -c.w_failure if failed else 0.0,
         }
         return StepOutcome(float(sum(terms.values())), terms, event is not None, event)
-
-    def config_dict(self) -> dict:
-        return asdict(self.cfg)

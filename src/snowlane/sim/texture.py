@@ -97,7 +97,7 @@ def paint_town(town: Town, texel_m: float, winter: bool) -> tuple[np.ndarray, Te
         poly = np.concatenate([left, right[::-1]])
         cv2.fillPoly(road_mask, [_fixed(frame, poly)], 255, cv2.LINE_AA, _SHIFT)
     nodes = np.asarray(town.spec.nodes, float)
-    for n, centre in enumerate(nodes):  # junction pads: hull of the arms' end corners
+    for n in range(len(nodes)):  # junction pads: hull of the arms' end corners
         corners = []
         for k, road in enumerate(town.spec.roads):
             p = town.road_paths[k]

@@ -16,7 +16,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from snowlane.sim.geometry import Path, connector, rounded_polyline, wrap_angle
+from snowlane.sim.geometry import Path, connector, rounded_polyline
 
 TOWN_NAMES = ("maple", "birch", "cedar", "alder")
 MIN_TURN_RADIUS_M = 0.75
@@ -292,7 +292,3 @@ def _check_clearance(spec: TownSpec, paths: list[Path], r_junction: float) -> No
                 near_node |= np.hypot(*(pts[i][ii] - nodes[n]).T) < r_junction + 5.0 * w
             if not near_node.all():
                 raise ValueError(f"town {spec.name!r}: roads {i} and {j} come closer than a road width")
-
-
-def heading_between(a: tuple[float, float], b: tuple[float, float]) -> float:
-    return float(wrap_angle(math.atan2(b[1] - a[1], b[0] - a[0])))
