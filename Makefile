@@ -2,7 +2,7 @@
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test bench towns policies table clean
+.PHONY: demo test bench towns policies perception table clean
 
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
@@ -18,12 +18,16 @@ test: $(VENV)/.installed
 
 bench: $(VENV)/.installed
 	$(VENV)/bin/snowlane bench env --json
+	$(VENV)/bin/snowlane bench perception --json
 
 towns: $(VENV)/.installed
 	$(VENV)/bin/snowlane towns --out runs/towns.png
 
 policies: $(VENV)/.installed
 	scripts/train_policies.sh
+
+perception: $(VENV)/.installed
+	scripts/train_perception.sh
 
 table: $(VENV)/.installed
 	$(VENV)/bin/snowlane table --out runs/table

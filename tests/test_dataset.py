@@ -21,7 +21,8 @@ def test_dataset_pairs_labels_and_town_splits(tmp_path, capsys):
         snowy, clean = cv2.imread(str(tmp_path / r["snowy"])), cv2.imread(str(tmp_path / r["clean"]))
         assert snowy.shape == clean.shape == (48, 48, 3)
         if r["snow"] == "none":
-            assert np.array_equal(snowy, clean)
+            assert np.array_equal(snowy, clean) and r["hidden_markers"] == r["hidden_in_view"] == "0"
+        assert 0 <= int(r["hidden_in_view"]) <= int(r["hidden_markers"])
         c0, c1, d, phi = (float(r[k]) for k in ("c0", "c1", "d", "phi"))
         # the centreline sits at -d across the car, rotated by -phi (exactly on straights; the
         # least-squares cubic over 1.5 m bends this in tight curves)

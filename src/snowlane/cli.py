@@ -50,6 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     from snowlane.eval.protocol import EvalConfig
     from snowlane.eval.sweep import SweepConfig
     from snowlane.perception.dataset import DatasetConfig
+    from snowlane.perception.bench import PerceptionBenchConfig
+    from snowlane.perception.centerline import CenterlineTrainConfig
     from snowlane.perception.desnow import DesnowTrainConfig
     from snowlane.eval.table import TableConfig
     from snowlane.sim.bench import EnvBenchConfig
@@ -77,9 +79,13 @@ def main(argv: list[str] | None = None) -> int:
     ptsub = p_pt.add_subparsers(dest="network", required=True)
     p_ptd = ptsub.add_parser("desnow", help="the multi-scale dense desnowing network")
     _add_fields(p_ptd, DesnowTrainConfig)
-    p_pe = psub.add_parser("eval", help="PSNR/SSIM of the desnowing network on the test split")
+    p_ptc = ptsub.add_parser("centerline", help="the centreline-coefficient DCNN")
+    _add_fields(p_ptc, CenterlineTrainConfig)
+    p_pe = psub.add_parser("eval", help="desnowing PSNR/SSIM and centreline DCNN errors on the test split")
     p_pe.add_argument("--dataset", default="runs/perception/dataset", help="dataset folder")
     p_pe.add_argument("--weights", default="", help="desnowing weights (default: the shipped ones)")
+    p_pe.add_argument("--centerline-weights", default="", help="centreline DCNN weights (default: the shipped ones)")
+    p_pe.add_argument("--figure", default="", help="also write sample predictions on test images to this PNG")
     p_pe.add_argument("--json", action="store_true", help="print JSON")
     p_towns = sub.add_parser("towns", help="draw the named towns and their lane graphs to a PNG")
     p_towns.add_argument("--out", default="runs/towns.png", help="output PNG (default: runs/towns.png)")
@@ -105,6 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     p_benv = bsub.add_parser("env", help="env steps/s (state and 84x84 image) and renderer ms")
     _add_fields(p_benv, EnvBenchConfig)
     p_benv.add_argument("--json", action="store_true", help="print JSON (the default output too)")
+    p_bperc = bsub.add_parser("perception", help="ms per frame of desnowing + centreline DCNN, one core")
+    _add_fields(p_bperc, PerceptionBenchConfig)
+    p_bperc.add_argument("--json", action="store_true", help="print JSON (the default output too)")
     p_btrain = bsub.add_parser("train", help="updates/s and policy forward ms per algorithm, one core")
     _add_fields(p_btrain, TrainBenchConfig)
     p_btrain.add_argument("--json", action="store_true", help="print JSON (the default output too)")
@@ -166,20 +175,19 @@ def main(argv: list[str] | None = None) -> int:
             from snowlane.perception.dataset import generate
 
             print(json.dumps(generate(_build(DatasetConfig, args))))
-        elif args.command == "perception" and args.perception_command == "train":
+        elif args.command == "perception" and args.perception_command == "train" and args.network == "desnow":
             from snowlane.perception.desnow import train_desnow
 
             print(json.dumps(train_desnow(_build(DesnowTrainConfig, args))))
-        elif args.command == "perception" and args.perception_command == "eval":
-            from snowlane.perception.desnow import SHIPPED_WEIGHTS, evaluate, load_desnow, load_pairs
+        elif args.command == "perception" and args.perception_command == "train":
+            from snowlane.perception.centerline import train_centerline
 
-            snowy, clean, _ = load_pairs(args.dataset, "test")
-            res = {"desnow": evaluate(load_desnow(args.weights or SHIPPED_WEIGHTS), snowy, clean),
-                   "split": "test (town alder, snowy frames)"}
-            print(json.dumps(res) if args.json else
-                  f"desnowing on {res['desnow']['images']} test frames: PSNR {res['desnow']['psnr_snowy']:.2f} -> "
-                  f"{res['desnow']['psnr_desnowed']:.2f} dB, SSIM {res['desnow']['ssim_snowy']:.3f} -> "
-                  f"{res['desnow']['ssim_desnowed']:.3f}")
+            print(json.dumps(train_centerline(_build(CenterlineTrainConfig, args))))
+        elif args.command == "perception" and args.perception_command == "eval":
+            from snowlane.perception.evaluate import evaluate_perception, format_perception
+
+            res = evaluate_perception(args.dataset, args.weights, args.centerline_weights, args.figure)
+            print(json.dumps(res) if args.json else format_perception(res))
         elif args.command == "towns":
             from snowlane.sim.towns_figure import draw_towns
 
@@ -197,6 +205,10 @@ def main(argv: list[str] | None = None) -> int:
             if missing:
                 raise ValueError(f"not training runs (no metrics.csv): {', '.join(missing)}")
             print(plot_training([Path(r) for r in args.runs], Path(args.out)))
+        elif args.command == "bench" and args.target == "perception":
+            from snowlane.perception.bench import bench_perception
+
+            print(json.dumps(bench_perception(_build(PerceptionBenchConfig, args))))
         elif args.command == "bench" and args.target == "train":
             from snowlane.agents.bench import bench_train
 

@@ -29,7 +29,7 @@ SPLITS = {"train": ["maple", "birch", "random"], "val": ["cedar"], "test": ["ald
 SPLIT_SHARE = {"train": 0.7, "val": 0.15, "test": 0.15}
 SEED_BASE = {"train": 0, "val": 500_000_000, "test": 900_000_000}
 COLUMNS = ["id", "split", "snowy", "clean", "c0", "c1", "c2", "c3", "d", "phi", "town", "seed", "step",
-           "snow", "hidden_markers", "friction", "lighting"]
+           "snow", "hidden_markers", "hidden_in_view", "friction", "lighting"]
 
 
 @dataclass(frozen=True)
@@ -46,7 +46,7 @@ class DatasetConfig:
     """Image side (px)."""
     every: int = 6
     """Keep every n-th control step of an episode."""
-    per_episode: int = 25
+    per_episode: int = 10
     """Samples taken from one episode before the next one starts."""
     lookahead_m: float = 1.5
     """Span of the ground-truth cubic fit (m)."""
@@ -84,7 +84,7 @@ def generate(cfg: DatasetConfig, progress: bool = True) -> dict:
             if town == "random":
                 town = f"random:{int(rng.integers(1000))}"
             snow = "none" if weather == "sunny" else ("light", "heavy")[int(rng.integers(2))]
-            hidden = int(rng.integers(3))
+            hidden = 0 if weather == "sunny" else int(rng.integers(3))
             friction = float(rng.uniform(0.4, 0.9))
             lighting = float(rng.uniform(0.75, 1.2))  # scene brightness gain, same for both frames of a pair
             seed = SEED_BASE[split] + cfg.seed * 100_000 + episode
@@ -111,8 +111,18 @@ def generate(cfg: DatasetConfig, progress: bool = True) -> dict:
     return {"out": str(out), "samples": len(rows), "counts": counts}
 
 
+def _hidden_in_view(env, lookahead_m: float) -> int:
+    """How many hidden marker stretches overlap the look-ahead [s, s + lookahead_m] now."""
+    s = env.proj.progress_m
+    return sum(1 for h in env.hidden if h["s0"] < s + lookahead_m and h["s1"] > s)
+
+
 def _episode(env, seed, rng, cfg, split, weather, lighting, rows, out, want) -> int:
-    """Drive Stanley with random steering perturbations (varied offsets and headings) and sample."""
+    """Drive Stanley with random steering perturbations (varied offsets and headings) and sample.
+
+    Frames are kept every ``cfg.every`` steps, and every 2nd step while a hidden marker stretch is
+    in view (such stretches are short, and they are what the 'markers hidden' test measures).
+    """
     obs, _ = env.reset(seed=seed)
     ctrl = Stanley()
     made = t = 0
@@ -125,7 +135,9 @@ def _episode(env, seed, rng, cfg, split, weather, lighting, rows, out, want) -> 
         t += 1
         if term or trunc:
             break
-        if t % cfg.every:
+        env.road_texture()  # lays the snow and hides markers, so env.hidden is known
+        in_view = _hidden_in_view(env, cfg.lookahead_m)
+        if t % (2 if in_view else cfg.every):
             continue
         st = env.state
         coef = env.route.centerline_coefficients(st.x, st.y, st.yaw, env.proj.index, cfg.lookahead_m)
@@ -142,7 +154,7 @@ def _episode(env, seed, rng, cfg, split, weather, lighting, rows, out, want) -> 
                      **{f"c{i}": f"{c:.6f}" for i, c in enumerate(coef)},
                      "d": f"{info['lateral_error_m']:.6f}", "phi": f"{info['heading_error_rad']:.6f}",
                      "town": info["town"], "seed": seed, "step": t, "snow": env.config.snow,
-                     "hidden_markers": env.snow_cfg.hidden_markers, "friction": f"{env.config.friction:.3f}",
+                     "hidden_markers": env.snow_cfg.hidden_markers, "hidden_in_view": in_view, "friction": f"{env.config.friction:.3f}",
                      "lighting": f"{lighting:.3f}"})
         made += 1
     return made

@@ -173,6 +173,14 @@ def train_desnow(cfg: DesnowTrainConfig, progress: bool = True) -> dict:
         bar.close()
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
     (out / "curve.json").write_text(json.dumps(curve))
+    from snowlane.perception.figures import desnow_grid, loss_figure
+
+    loss_figure(curve, out / "loss.png", "desnowing network", "val_psnr")
+    model = load_desnow(out / "desnow.pt")
+    with torch.no_grad():
+        pred = (model(torch.as_tensor(vx[:4]).permute(0, 3, 1, 2).float() / 255.0).permute(0, 2, 3, 1).numpy()
+                * 255.0 + 0.5).astype(np.uint8)
+    desnow_grid(vx[:4], pred, vy[:4], out / "samples.png")
     return {"out": str(out), "wall_s": round(time.time() - t0, 1), "best_val_psnr": best}
 
 

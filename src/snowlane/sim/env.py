@@ -20,7 +20,7 @@ from snowlane.sim.texture import town_texture
 from snowlane.sim.town import TOWN_NAMES, load_town
 from snowlane.sim.world import FrictionPatch, PhysicsConfig, World
 
-OBSERVATIONS = ("state", "image")
+OBSERVATIONS = ("state", "image", "perceived")
 _STATE_LOW = np.array([-1.0, -math.pi, -2.0, -2.0, -10.0, -20.0, -50.0], np.float32)
 _STATE_HIGH = -_STATE_LOW
 _STATE_HIGH[2] = 6.0
@@ -32,7 +32,10 @@ class LaneKeepingConfig:
     """Everything that defines an episode; every field is a ``gymnasium.make`` keyword."""
 
     observation: str = "state"
-    """'state' ([d, phi, v, c0..c3]) or 'image' (Dict of camera image and [v, d, phi])."""
+    """'state' ([d, phi, v, c0..c3], ground truth), 'image' (Dict of camera image and [v, d, phi]) or
+    'perceived' (the state vector from the camera: c0..c3 by the centreline DCNN after desnowing,
+    d and phi derived from them, v from the speed sensor; the camera renders at the DCNN's input
+    size and ``width``/``height`` are ignored)."""
     town: str = "maple"
     """A town name, 'random:<seed>', 'random' (a new town per episode), or a comma list to draw from."""
     friction: float = 0.6
@@ -63,6 +66,12 @@ class LaneKeepingConfig:
     """Start with a small random lateral and heading offset."""
     texel_m: float = 0.01
     """Road texture resolution (m per texel)."""
+    desnow: bool = True
+    """'perceived' mode: desnow the frame before the DCNN."""
+    desnow_weights: str = ""
+    """'perceived' mode: desnowing weights (empty: the shipped ones)."""
+    centerline_weights: str = ""
+    """'perceived' mode: centreline DCNN weights (empty: the shipped ones)."""
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     """Physics and control time steps."""
     car: CarParams = field(default_factory=CarParams)
@@ -123,7 +132,8 @@ class LaneKeepingEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
-    def __init__(self, render_mode: str | None = None, config: LaneKeepingConfig | None = None, **kwargs):
+    def __init__(self, render_mode: str | None = None, config: LaneKeepingConfig | None = None, pipeline=None,
+                 **kwargs):
         if config is not None and kwargs:
             raise TypeError("pass either config= or keyword fields, not both")
         if config is None:
@@ -139,10 +149,19 @@ class LaneKeepingEnv(gym.Env):
         self.render_mode = render_mode
         self.snow_cfg = config.snow_config()
         self.cam = config.camera()
+        self.pipeline = None
+        self.perceived = None
+        if config.observation == "perceived":
+            from snowlane.perception.pipeline import PerceptionPipeline
+
+            self.pipeline = pipeline or PerceptionPipeline(config.desnow_weights, config.centerline_weights,
+                                                           config.desnow, threads=0)
+            h, w = self.pipeline.input_hw
+            self.cam = dataclasses.replace(self.cam, width=w, height=h)
         self.world = World(config.physics, config.car)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         kin = spaces.Box(_KIN_LOW, _KIN_HIGH, dtype=np.float32)
-        if config.observation == "state":
+        if config.observation in ("state", "perceived"):
             self.observation_space = spaces.Box(_STATE_LOW, _STATE_HIGH, dtype=np.float32)
         else:
             self.observation_space = spaces.Dict({
@@ -227,6 +246,10 @@ class LaneKeepingEnv(gym.Env):
         if self.config.observation == "state":
             obs = np.concatenate([[pr.lateral_m, pr.heading_rad, st.vx], self.coefficients()]).astype(np.float32)
             return np.minimum(np.maximum(obs, _STATE_LOW, out=obs), _STATE_HIGH, out=obs)
+        if self.config.observation == "perceived":
+            p = self.perceived = self.pipeline(self.camera_image(snowy=True))
+            obs = np.concatenate([[p.lateral_m, p.heading_rad, st.vx], p.coefficients]).astype(np.float32)
+            return np.minimum(np.maximum(obs, _STATE_LOW, out=obs), _STATE_HIGH, out=obs)
         kin = np.clip(np.array([st.vx, pr.lateral_m, pr.heading_rad], np.float32), _KIN_LOW, _KIN_HIGH)
         return {"image": self.camera_image(snowy=True), "kinematics": kin}
 
@@ -240,6 +263,9 @@ class LaneKeepingEnv(gym.Env):
             "slip_angle_rad": st.slip_angle, "event": event, "time_s": self.world.time_s,
             "x": st.x, "y": st.y, "yaw": st.yaw, "town": self.town.name,
         }
+        if self.perceived is not None:
+            info["perceived_lateral_m"] = self.perceived.lateral_m
+            info["perceived_heading_rad"] = self.perceived.heading_rad
         if action is not None:
             info["steering"], info["throttle"] = float(action[0]), float(action[1])
         for k, v in terms.items():

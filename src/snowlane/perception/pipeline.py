@@ -1,0 +1,63 @@
+"""The perception pipeline the env's ``perceived`` mode and the car stack share.
+
+camera frame -> (desnowing network) -> centreline DCNN -> c0..c3 -> (d, phi) derived from the
+cubic (:func:`~snowlane.perception.centerline.pose_from_coefficients`). Torch runs on one thread
+per pipeline: a car has a few cores, and evaluation runs one process per core.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from snowlane.perception.centerline import SHIPPED_WEIGHTS as CENTERLINE_WEIGHTS
+from snowlane.perception.centerline import load_centerline, pose_from_coefficients
+from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW_WEIGHTS
+from snowlane.perception.desnow import load_desnow
+
+
+@dataclass(frozen=True)
+class Perceived:
+    coefficients: np.ndarray
+    """c0..c3 of the centreline in the vehicle frame (m)."""
+    lateral_m: float
+    """d derived from the cubic (m, > 0: car left of the centreline)."""
+    heading_rad: float
+    """phi derived from the cubic (rad, > 0: car turned left of the lane)."""
+    desnowed: np.ndarray | None
+    """The desnowed frame the DCNN saw (None when desnowing is off)."""
+
+
+class PerceptionPipeline:
+    """Callable: RGB uint8 frame (any size; resized to the DCNN's input) -> :class:`Perceived`."""
+
+    def __init__(self, desnow_weights: str | Path = "", centerline_weights: str | Path = "", desnow: bool = True,
+                 threads: int = 1):
+        if threads > 0:
+            torch.set_num_threads(threads)
+        self.desnow = load_desnow(desnow_weights or DESNOW_WEIGHTS) if desnow else None
+        self.dcnn = load_centerline(centerline_weights or CENTERLINE_WEIGHTS)
+        h, w = (int(v) for v in self.dcnn.input_hw)
+        self.input_hw = (h, w)
+
+    def __call__(self, image: np.ndarray) -> Perceived:
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"perception needs an RGB uint8 image (H, W, 3), got {image.dtype} {image.shape}")
+        h, w = self.input_hw
+        if image.shape[:2] != (h, w):
+            image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        with torch.inference_mode():
+            x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float().div_(255.0)
+            desnowed = None
+            if self.desnow is not None:
+                x = self.desnow(x)
+                desnowed = (x[0].permute(1, 2, 0).numpy() * 255.0 + 0.5).astype(np.uint8)
+                x = torch.from_numpy(desnowed).permute(2, 0, 1)[None].float().div_(255.0)  # as in training
+            coef = self.dcnn(x)[0].numpy().astype(np.float64)
+        d, phi = pose_from_coefficients(coef)
+        return Perceived(coef, d, phi, desnowed)
