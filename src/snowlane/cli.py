@@ -16,8 +16,11 @@ def _add_fields(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = ()
             continue
         flag = "--" + f.name.replace("_", "-")
         default = f.default
+        if default is dataclasses.MISSING:  # nested config (default_factory): flattened by the caller if wanted
+            continue
         if isinstance(default, bool):
-            parser.add_argument(flag, action="store_true", default=default, dest=f.name, help=docs.get(f.name, ""))
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, dest=f.name,
+                                help=docs.get(f.name, ""))
             continue
         kind = type(default) if default is not None else str
         parser.add_argument(flag, type=kind, default=default, dest=f.name,
@@ -106,6 +109,31 @@ def main(argv: list[str] | None = None) -> int:
     p_review.add_argument("--web", action="store_true", help="serve the web viewer instead of the native one")
     p_review.add_argument("--no-open", dest="open_viewer", action="store_false",
                           help="only convert and print the viewer command")
+    from snowlane.hil.car import CarNodeConfig
+    from snowlane.hil.link import LinkConfig
+    from snowlane.hil.session import SessionConfig
+    from snowlane.hil.twin import TwinConfig, TwinNodeConfig
+    from snowlane.real.emulated import ActuatorProfile, T265Profile
+
+    p_hil = sub.add_parser("hil", help="hardware-in-the-loop: the twin and the car stack over Zenoh")
+    hsub = p_hil.add_subparsers(dest="hil_command", required=True)
+    fault_help = "inject faults on a key, e.g. cmd:drop=0.2,delay=0.05 or camera/image:corrupt=0.1 (repeatable)"
+    p_hs = hsub.add_parser("session", help="run the twin and the car stack as two processes; print a summary")
+    p_ht = hsub.add_parser("twin", help="run the twin side only (for two machines)")
+    p_hc = hsub.add_parser("car", help="run the car stack only (for two machines, e.g. on the Jetson)")
+    for p in (p_hs, p_ht):
+        _add_fields(p, TwinConfig)
+        _add_fields(p, ActuatorProfile)
+        _add_fields(p, T265Profile)
+        _add_fields(p, TwinNodeConfig, skip=("summary", "car_id") if p is p_hs else ())
+    _add_fields(p_hs, CarNodeConfig, skip=("summary", "start_timeout_s"))
+    _add_fields(p_hc, CarNodeConfig)
+    _add_fields(p_hs, SessionConfig)
+    for p in (p_ht, p_hc):
+        _add_fields(p, LinkConfig)
+    for p in (p_hs, p_ht, p_hc):
+        p.add_argument("--fault", action="append", default=[], help=fault_help)
+        p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p_bench = sub.add_parser("bench", help="benchmarks that print JSON")
     bsub = p_bench.add_subparsers(dest="target", required=True)
     p_benv = bsub.add_parser("env", help="env steps/s (state and 84x84 image) and renderer ms")
@@ -205,6 +233,36 @@ def main(argv: list[str] | None = None) -> int:
             if missing:
                 raise ValueError(f"not training runs (no metrics.csv): {', '.join(missing)}")
             print(plot_training([Path(r) for r in args.runs], Path(args.out)))
+        elif args.command == "hil":
+            from snowlane.hil.faults import parse_fault
+
+            faults = [parse_fault(f) for f in args.fault]
+            twin = dataclasses.replace(_build(TwinConfig, args), actuators=_build(ActuatorProfile, args),
+                                       t265=_build(T265Profile, args)) if args.hil_command != "car" else None
+            if args.hil_command == "session":
+                from snowlane.hil.session import format_summary, run_session
+
+                res = run_session(twin, _build(TwinNodeConfig, args), _build(CarNodeConfig, args),
+                                  _build(SessionConfig, args), faults, quiet=args.json)
+                print(json.dumps(res) if args.json else format_summary(res))
+            elif args.hil_command == "twin":
+                from snowlane.hil.twin import TwinNode
+
+                node = TwinNode(twin, _build(TwinNodeConfig, args), _build(LinkConfig, args), faults)
+                try:
+                    res = node.run()
+                finally:
+                    node.close()
+                print(json.dumps(res) if args.json else json.dumps(res, indent=1))
+            else:
+                from snowlane.hil.car import CarNode
+
+                node = CarNode(_build(CarNodeConfig, args), _build(LinkConfig, args), faults)
+                try:
+                    res = node.run()
+                finally:
+                    node.close()
+                print(json.dumps(res))
         elif args.command == "bench" and args.target == "perception":
             from snowlane.perception.bench import bench_perception
 

@@ -1,0 +1,249 @@
+"""The car side of a HIL session: the car stack on emulated devices that Zenoh feeds.
+
+:class:`ZenohCamera`, :class:`ZenohOdometry` and :class:`ZenohActuators` implement the device
+interface of :mod:`snowlane.real.devices`; the car never subscribes to the twin's ground truth.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+from snowlane.hil import codec
+from snowlane.real.devices import Command, Frame, T265Pose
+
+
+class ZenohCamera:
+    """Keeps only the newest frame (a late frame never replaces a newer one)."""
+
+    def __init__(self, session, key: str, drops: codec.DropCounter):
+        self.drops, self.lock, self.event = drops, threading.Lock(), threading.Event()
+        self.frame: Frame | None = None
+        self.episode = 0
+        self.received = 0
+        self.sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample) -> None:
+        try:
+            meta = codec.parse_attachment(sample.attachment)
+            if meta is None:
+                self.drops.drop("camera/image", "attachment")
+                return
+            f = codec.decode_image(bytes(sample.payload), meta.seq, self.drops)
+            if f is None:
+                return
+            with self.lock:
+                if self.frame is not None and f.seq <= self.frame.seq:
+                    self.drops.drop("camera/image", "stale")
+                    return
+                self.frame, self.episode = f, meta.episode
+                self.received += 1
+            self.event.set()
+        except Exception:  # noqa: BLE001 - network input never crashes the car
+            self.drops.drop("camera/image", "error")
+
+    def latest(self) -> Frame | None:
+        with self.lock:
+            return self.frame
+
+    def wait(self, timeout: float) -> bool:
+        got = self.event.wait(timeout)
+        self.event.clear()
+        return got
+
+
+class ZenohOdometry:
+    def __init__(self, session, key: str, drops: codec.DropCounter):
+        self.drops, self.lock = drops, threading.Lock()
+        self.queue: deque[T265Pose] = deque(maxlen=2000)
+        self.last_seq = 0
+        self.sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample) -> None:
+        try:
+            meta = codec.parse_attachment(sample.attachment)
+            if meta is None:
+                self.drops.drop("t265/odom", "attachment")
+                return
+            p = codec.decode_pose(bytes(sample.payload), meta.seq, self.drops)
+            if p is None:
+                return
+            with self.lock:
+                if meta.seq <= self.last_seq:
+                    self.drops.drop("t265/odom", "stale")
+                    return
+                self.last_seq = meta.seq
+                self.queue.append(p)
+        except Exception:  # noqa: BLE001
+            self.drops.drop("t265/odom", "error")
+
+    def drain(self) -> list[T265Pose]:
+        with self.lock:
+            out = list(self.queue)
+            self.queue.clear()
+        return out
+
+
+class ZenohActuators:
+    """Publishes raw servo/ESC channel values (the calibration's mapping) with the frame they answer."""
+
+    def __init__(self, publisher, stack):
+        self.pub, self.stack, self.seq = publisher, stack, 0
+
+    def write(self, cmd: Command) -> None:
+        servo, esc = self.stack.servo_esc(cmd)
+        self.seq += 1
+        compute_us = int(cmd.info.get("compute_ms", 0.0) * 1e3)
+        self.pub.put(codec.encode_command(servo, esc, cmd.stamp_s),
+                     codec.attachment(self.seq, time.time_ns(), cmd.frame_seq, compute_us), cmd.stamp_s)
+
+
+@dataclass(frozen=True)
+class CarNodeConfig:
+    """Arguments of ``snowlane hil car``."""
+
+    policy: str = "ar-cadpg"
+    """ddpg, ar-ddpg, ar-rdpg, ar-cadpg, stanley, pure-pursuit, a checkpoint path, or 'none' (link benchmark)."""
+    car_id: str = "jetracer"
+    calibration: str = ""
+    """Calibration JSON (steering_gain, steering_offset, throttle_gain, limits); empty: JetRacer defaults."""
+    desnow: bool = True
+    """Desnow frames before the centreline DCNN."""
+    frame_timeout_s: float = 0.5
+    """Watchdog: stop when no frame came for this long (s)."""
+    odom_timeout_s: float = 0.5
+    """Watchdog: stop when no T265 sample came for this long (s)."""
+    start_timeout_s: float = 120.0
+    """Wall seconds to wait for the twin."""
+    summary: str = ""
+    """Write the car's summary JSON here."""
+
+
+def make_policy(name: str):
+    if name == "none":
+        return None
+    from snowlane.agents.classical import CONTROLLERS
+
+    if name in CONTROLLERS:
+        return CONTROLLERS[name]()
+    from snowlane.agents.policy import load_policy
+
+    return load_policy(name)
+
+
+class CarNode:
+    def __init__(self, cfg: CarNodeConfig, link, faults=()):
+        import zenoh
+
+        from snowlane.hil.faults import FaultyPublisher
+        from snowlane.hil.keys import Keys
+        from snowlane.hil.link import Peers, open_session
+        from snowlane.real.calibration import Calibration
+        from snowlane.real.stack import CarStack, WatchdogConfig
+
+        self.cfg = cfg
+        self.keys = k = Keys(cfg.car_id)
+        cal = Calibration.load(cfg.calibration) if cfg.calibration else Calibration()
+        policy = make_policy(cfg.policy)
+        pipeline = None
+        if policy is not None:
+            from snowlane.perception.pipeline import PerceptionPipeline
+
+            pipeline = PerceptionPipeline(desnow=cfg.desnow, threads=1)
+        self.stack = CarStack(policy, cal, pipeline, WatchdogConfig(cfg.frame_timeout_s, cfg.odom_timeout_s))
+        spec = {f.key: f for f in faults}
+        unknown = set(spec) - {"cmd", "policy/inputs", "status/car"}
+        if unknown:
+            raise ValueError(f"the car publishes no key {sorted(unknown)}; faults on the twin's keys go to 'hil twin'")
+        self.drops = codec.DropCounter()
+        self.session = open_session(link, "car")
+        self.camera = ZenohCamera(self.session, k.camera, self.drops)
+        self.odometry = ZenohOdometry(self.session, k.odom, self.drops)
+        block = dict(congestion_control=zenoh.CongestionControl.BLOCK)
+        self.cmd_pub = FaultyPublisher(self.session.declare_publisher(k.cmd, **block), spec.get("cmd"), seed=11)
+        self.actuators = ZenohActuators(self.cmd_pub, self.stack)
+        self.inputs_pub = FaultyPublisher(self.session.declare_publisher(k.inputs), spec.get("policy/inputs"), seed=12)
+        self.status_pub = FaultyPublisher(self.session.declare_publisher(k.status("car")), spec.get("status/car"), 13)
+        self.twin_state = {}
+        self.status_sub = self.session.declare_subscriber(k.status("twin"), self._on_twin_status)
+        self.peers = Peers(self.session, k.all_alive)
+        self.token = self.session.liveliness().declare_token(k.alive("car"))
+
+    def _on_twin_status(self, sample) -> None:
+        try:
+            st = codec.decode_status(bytes(sample.payload), self.drops, "status/twin")
+            if st is not None:
+                self.twin_state = st
+        except Exception:  # noqa: BLE001
+            self.drops.drop("status/twin", "error")
+
+    def _status(self, state: str) -> dict:
+        from snowlane.hil.stats import percentiles
+
+        s = self.stack.stats
+        out = {"node": "car", "state": state, "frames": s.frames, "skipped_stale": s.skipped_stale,
+               "compute_ms": percentiles(s.compute_ms), "watchdog_trips": len(self.stack.watchdog.trips),
+               "watchdog": self.stack.watchdog.tripped, "drops": dict(self.drops)}
+        self.status_pub.put(codec.encode_status(out), codec.attachment(s.frames, time.time_ns()))
+        return out
+
+    def run(self) -> dict:
+        from snowlane.logs.messages import INPUT_LABELS
+
+        t0 = time.monotonic()
+        while not self.peers.is_alive("twin"):
+            if time.monotonic() - t0 > self.cfg.start_timeout_s:
+                raise RuntimeError(f"no twin came alive on {self.keys.alive('twin')} within "
+                                   f"{self.cfg.start_timeout_s:.0f} s")
+            time.sleep(0.02)
+        episode = 0
+        last_status = last_stop = 0.0
+        ended = "twin done"
+        started = time.monotonic()
+        while True:
+            self.camera.wait(0.02)
+            now = time.monotonic()
+            frame = self.camera.latest()
+            poses = self.odometry.drain()
+            cmd = None
+            if frame is not None and frame.seq > self.stack.last_seq:
+                if self.camera.episode != episode:
+                    episode = self.camera.episode
+                    self.stack.reset()
+                cmd = self.stack.step(frame, poses, now)
+                if cmd is not None:
+                    self.actuators.write(cmd)
+                    self.inputs_pub.put(codec.encode_array(self.stack.last_inputs, INPUT_LABELS),
+                                        codec.attachment(frame.seq, time.time_ns()), frame.stamp_s)
+            else:
+                self.stack.odometry(poses, now)
+            if cmd is None and self.stack.watchdog.check(now) and now - last_stop >= 0.05:
+                last_stop = now
+                self.actuators.write(self.stack.stop(now, frame.stamp_s if frame else 0.0))
+            if now - last_status >= 1.0:
+                last_status = now
+                self._status("running")
+            if self.twin_state.get("state") == "done":
+                break
+            if self.peers.lost("twin") and (frame is None or now - (self.stack.watchdog.last_frame or started) > 2.0):
+                ended = "twin lost"
+                break
+        out = self._status("done")
+        out.update({"ended": ended, "policy": self.cfg.policy, "watchdog": self.stack.watchdog.trips[:20],
+                    "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
+                    "kf_updates": self.stack.kf.updates, "kf_skipped": self.stack.kf.skipped,
+                    "faults": {"cmd": self.cmd_pub.counts} if self.cmd_pub.spec else {}})
+        if self.cfg.summary:
+            Path(self.cfg.summary).write_text(json.dumps(out))
+        return out
+
+    def close(self) -> None:
+        try:
+            self.token.undeclare()
+        except Exception:  # noqa: BLE001
+            pass
+        self.session.close()

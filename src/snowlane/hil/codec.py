@@ -1,0 +1,206 @@
+"""Message codecs for the link: ROS 2 standard types in CDR (rosbags) plus a small attachment.
+
+The payload of every sample is a standard ROS 2 message, so the bytes can be bridged to ROS 2
+(rmw_zenoh) and written to MCAP unchanged. The sequence number and send time travel in the
+Zenoh attachment, as rmw_zenoh does: ``<QqQII`` = sequence, sender wall time (ns), the sequence
+this message answers (commands: the frame), sender compute time (us), episode number. Sim time
+is the header stamp.
+
+Decoders return None for a message to drop and count why: ``decode`` (not CDR of the type),
+``size`` (wrong image size or array length), ``nonfinite`` (NaN/inf), ``range`` (a command out
+of [-1, 1]), ``attachment`` (missing or malformed). They never raise on network input.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from snowlane.logs import messages as m
+from snowlane.real.devices import Command, Frame, T265Pose
+
+ATTACHMENT = struct.Struct("<QqQII")
+MAX_SIDE = 2048
+IMAGE_T, ODOM_T, CMD_T = "sensor_msgs/msg/Image", "nav_msgs/msg/Odometry", "sensor_msgs/msg/Joy"
+CLOCK_T, ARRAY_T, STRING_T = "rosgraph_msgs/msg/Clock", "std_msgs/msg/Float32MultiArray", "std_msgs/msg/String"
+NO_REF = 2**64 - 1
+# realsense-ros publishes T265 odometry covariance = base * 10^(3 - tracker_confidence)
+_COV_BASE = 1e-4
+
+
+@dataclass(frozen=True)
+class Meta:
+    seq: int
+    wall_ns: int
+    ref: int = -1
+    compute_us: int = 0
+    episode: int = 0
+
+
+def attachment(seq: int, wall_ns: int, ref: int = -1, compute_us: int = 0, episode: int = 0) -> bytes:
+    return ATTACHMENT.pack(seq, wall_ns, NO_REF if ref < 0 else ref, max(0, min(int(compute_us), 2**32 - 1)),
+                           max(0, min(int(episode), 2**32 - 1)))
+
+
+def parse_attachment(raw) -> Meta | None:
+    if raw is None:
+        return None
+    b = bytes(raw)
+    if len(b) != ATTACHMENT.size:
+        return None
+    seq, wall, ref, comp, episode = ATTACHMENT.unpack(b)
+    return Meta(seq, wall, -1 if ref == NO_REF else ref, comp, episode)
+
+
+class DropCounter(Counter):
+    """Counts dropped messages as ``{"<key>:<reason>": n}``."""
+
+    def drop(self, key: str, reason: str) -> None:
+        self[f"{key}:{reason}"] += 1
+
+    def per_key(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for k, n in self.items():
+            out[k.rsplit(":", 1)[0]] = out.get(k.rsplit(":", 1)[0], 0) + n
+        return out
+
+
+def _stamp(msg) -> float:
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+# ---------------------------------------------------------------- camera
+def encode_image(image: np.ndarray, sim_time_s: float) -> bytes:
+    ts = m.typestore()
+    h, w = image.shape[:2]
+    msg = ts.types[IMAGE_T](header=m._header(sim_time_s, "camera"), height=h, width=w, encoding="rgb8",
+                            is_bigendian=0, step=w * 3, data=np.ascontiguousarray(image, np.uint8).reshape(-1))
+    return m.serialize(msg, IMAGE_T)
+
+
+def decode_image(data: bytes, seq: int, drops: DropCounter, key: str = "camera/image") -> Frame | None:
+    try:
+        msg = m.deserialize(data, IMAGE_T)
+    except Exception:  # noqa: BLE001 - any malformed CDR is a drop, never a crash
+        drops.drop(key, "decode")
+        return None
+    h, w = int(msg.height), int(msg.width)
+    if (msg.encoding != "rgb8" or not (0 < h <= MAX_SIDE and 0 < w <= MAX_SIDE) or msg.step != w * 3
+            or len(msg.data) != h * w * 3):
+        drops.drop(key, "size")
+        return None
+    t = _stamp(msg)
+    if not math.isfinite(t):
+        drops.drop(key, "nonfinite")
+        return None
+    return Frame(np.asarray(msg.data, np.uint8).reshape(h, w, 3), t, seq)
+
+
+# ---------------------------------------------------------------- T265 odometry
+def encode_pose(p: T265Pose) -> bytes:
+    msg = m.odometry(p.stamp_s, p.x, p.y, p.yaw, p.vx, p.vy, p.yaw_rate)
+    cov = _COV_BASE * 10.0 ** (3 - int(p.confidence))
+    msg.pose.covariance[[0, 7, 14, 21, 28, 35]] = cov
+    msg.twist.covariance[[0, 7, 14, 21, 28, 35]] = cov
+    # the twist is world-frame velocity here (as rs2_pose gives it), recorded in the header frame
+    return m.serialize(msg, ODOM_T)
+
+
+def decode_pose(data: bytes, seq: int, drops: DropCounter, key: str = "t265/odom") -> T265Pose | None:
+    try:
+        msg = m.deserialize(data, ODOM_T)
+    except Exception:  # noqa: BLE001
+        drops.drop(key, "decode")
+        return None
+    x, y, yaw, vx, vy, wz = m.odometry_array(msg)
+    t = _stamp(msg)
+    cov = float(msg.pose.covariance[0])
+    if not all(math.isfinite(v) for v in (x, y, yaw, vx, vy, wz, t, cov)) or cov <= 0:
+        drops.drop(key, "nonfinite")
+        return None
+    confidence = int(round(3 - math.log10(cov / _COV_BASE)))
+    return T265Pose(t, float(x), float(y), float(yaw), float(vx), float(vy), float(wz), max(0, min(3, confidence)), seq)
+
+
+# ---------------------------------------------------------------- commands
+def encode_command(servo: float, esc: float, sim_time_s: float) -> bytes:
+    return m.serialize(m.joy(sim_time_s, servo, esc), CMD_T)
+
+
+def decode_command(data: bytes, drops: DropCounter, key: str = "cmd") -> tuple[float, float, float] | None:
+    """(servo, esc, sim stamp) or None."""
+    try:
+        msg = m.deserialize(data, CMD_T)
+    except Exception:  # noqa: BLE001
+        drops.drop(key, "decode")
+        return None
+    if len(msg.axes) != 2:
+        drops.drop(key, "size")
+        return None
+    servo, esc = float(msg.axes[0]), float(msg.axes[1])
+    t = _stamp(msg)
+    if not all(math.isfinite(v) for v in (servo, esc, t)):
+        drops.drop(key, "nonfinite")
+        return None
+    if abs(servo) > 1.0 + 1e-6 or abs(esc) > 1.0 + 1e-6:
+        drops.drop(key, "range")
+        return None
+    return servo, esc, t
+
+
+# ---------------------------------------------------------------- small things
+def encode_clock(sim_time_s: float) -> bytes:
+    ts = m.typestore()
+    sec, nanosec = divmod(int(round(sim_time_s * 1e9)), 1_000_000_000)
+    return m.serialize(ts.types[CLOCK_T](clock=ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)),
+                       CLOCK_T)
+
+
+def decode_clock(data: bytes, drops: DropCounter, key: str = "clock") -> float | None:
+    try:
+        msg = m.deserialize(data, CLOCK_T)
+    except Exception:  # noqa: BLE001
+        drops.drop(key, "decode")
+        return None
+    return msg.clock.sec + msg.clock.nanosec * 1e-9
+
+
+def encode_array(values, labels: tuple[str, ...]) -> bytes:
+    return m.serialize(m.float_array(values, labels), ARRAY_T)
+
+
+def decode_array(data: bytes, labels: tuple[str, ...], drops: DropCounter, key: str) -> np.ndarray | None:
+    try:
+        msg = m.deserialize(data, ARRAY_T)
+    except Exception:  # noqa: BLE001
+        drops.drop(key, "decode")
+        return None
+    if tuple(m.labels_of(msg)) != tuple(labels) or len(msg.data) != len(labels):
+        drops.drop(key, "size")
+        return None
+    arr = np.asarray(msg.data, np.float64)
+    if not np.all(np.isfinite(arr)):
+        drops.drop(key, "nonfinite")
+        return None
+    return arr
+
+
+def encode_status(status: dict) -> bytes:
+    return m.serialize(m.text(json.dumps(status)), STRING_T)
+
+
+def decode_status(data: bytes, drops: DropCounter, key: str = "status") -> dict | None:
+    try:
+        out = json.loads(m.deserialize(data, STRING_T).data)
+    except Exception:  # noqa: BLE001
+        drops.drop(key, "decode")
+        return None
+    if not isinstance(out, dict):
+        drops.drop(key, "decode")
+        return None
+    return out

@@ -1,0 +1,91 @@
+"""Zenoh sessions for the link: configuration, liveliness, publishers with fault injection.
+
+Defaults: peer mode on loopback, multicast scouting off; the twin listens and the car connects
+(``tcp/127.0.0.1:7447``). ``--connect``/``--listen`` take any Zenoh endpoints (e.g.
+``tcp/192.168.1.20:7447`` to run the car stack on the Jetson), ``--mode client`` talks through a
+``zenohd`` router, and ``--zenoh-config FILE`` loads a JSON5 file for TLS
+(``transport/link/tls/...``) and access control (``access_control``), see the README.
+``transport/unicast/lowlatency`` is never enabled: it drops payloads over ~50 KB (camera frames).
+Shared memory is left on (Zenoh's default), which large frames use automatically.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from dataclasses import dataclass
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    mode: str = "peer"
+    """Zenoh mode: 'peer' or 'client' (via a zenohd router)."""
+    listen: str = ""
+    """Comma-separated endpoints to listen on (the twin's default: tcp/127.0.0.1:7447)."""
+    connect: str = ""
+    """Comma-separated endpoints to connect to (the car's default: tcp/127.0.0.1:7447)."""
+    zenoh_config: str = ""
+    """A Zenoh JSON5 config file applied first (TLS, access control, ...)."""
+
+    def validate(self) -> None:
+        if self.mode not in ("peer", "client"):
+            raise ValueError(f"zenoh mode must be 'peer' or 'client', got {self.mode!r}")
+
+
+def _endpoints(s: str) -> list[str]:
+    out = [e.strip() for e in s.split(",") if e.strip()]
+    for e in out:
+        if "/" not in e:
+            raise ValueError(f"zenoh endpoint {e!r} must look like tcp/HOST:PORT")
+    return out
+
+
+def open_session(cfg: LinkConfig, role: str) -> zenoh.Session:
+    """Open a session; ``role`` 'twin' listens by default, anything else connects."""
+    cfg.validate()
+    conf = zenoh.Config.from_file(cfg.zenoh_config) if cfg.zenoh_config else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    listen = _endpoints(cfg.listen) or ([DEFAULT_ENDPOINT] if role == "twin" and cfg.mode == "peer" else [])
+    connect = _endpoints(cfg.connect) or ([] if role == "twin" else [DEFAULT_ENDPOINT])
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as e:
+        raise ValueError(f"could not open the Zenoh session ({role}; listen {listen}, connect {connect}): {e}") \
+            from None
+
+
+class Peers:
+    """Which nodes are alive, from their liveliness tokens (``snowlane/<car>/alive/<node>``)."""
+
+    def __init__(self, session: zenoh.Session, key_all: str):
+        self.alive: set[str] = set()
+        self.seen: set[str] = set()
+        self.lock = threading.Lock()
+        self.sub = session.liveliness().declare_subscriber(key_all, self._on, history=True)
+
+    def _on(self, sample) -> None:
+        node = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(node)
+                self.seen.add(node)
+            else:
+                self.alive.discard(node)
+
+    def is_alive(self, node: str) -> bool:
+        with self.lock:
+            return node in self.alive
+
+    def lost(self, node: str) -> bool:
+        """Seen once and gone now."""
+        with self.lock:
+            return node in self.seen and node not in self.alive

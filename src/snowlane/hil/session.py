@@ -1,0 +1,150 @@
+"""``snowlane hil session``: the twin and the car stack as two processes, a live status, a summary."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from snowlane.hil.faults import FaultSpec
+
+TWIN_KEYS = ("camera/image", "t265/odom", "clock", "truth", "status/twin")
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """Arguments of ``snowlane hil session`` beyond the twin's and the car's own."""
+
+    kill: str = ""
+    """Kill a process mid-session: 'car@SECONDS' or 'twin@SECONDS' (wall seconds after both are up)."""
+    port: int = 0
+    """Loopback TCP port of the link (0: a free one)."""
+
+
+def to_argv(obj, skip: tuple[str, ...] = ()) -> list[str]:
+    """Flags that rebuild a flat config dataclass on the other side (nested ones are flattened)."""
+    out = []
+    for f in dataclasses.fields(obj):
+        if f.name in skip:
+            continue
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            out += to_argv(v)
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(v, bool):
+            out.append(flag if v else "--no-" + f.name.replace("_", "-"))
+        else:
+            out += [flag, str(v)]
+    return out
+
+
+def _fault_argv(spec: FaultSpec) -> list[str]:
+    parts = [f"{k}={getattr(spec, k)}" for k in ("drop", "delay", "duplicate", "reorder", "corrupt", "stop")
+             if getattr(spec, k) != FaultSpec(spec.key).__getattribute__(k)]
+    return ["--fault", f"{spec.key}:{','.join(parts) or 'drop=0'}"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_session(twin, node, car, session: SessionConfig, faults: list[FaultSpec] = (), quiet: bool = False) -> dict:
+    """Start ``snowlane hil twin`` and ``snowlane hil car``, wait for both, merge their summaries."""
+    if session.kill:
+        who, _, when = session.kill.partition("@")
+        try:
+            kill_at = float(when)
+        except ValueError:
+            kill_at = -1.0
+        if who not in ("car", "twin") or kill_at < 0:
+            raise ValueError(f"--kill must be car@SECONDS or twin@SECONDS, got {session.kill!r}")
+    port = session.port or free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    tmp = Path(tempfile.mkdtemp(prefix="snowlane-hil-"))
+    twin_json, car_json = tmp / "twin.json", tmp / "car.json"
+    node = dataclasses.replace(node, summary=str(twin_json), car_id=car.car_id, progress=node.progress and not quiet)
+    car = dataclasses.replace(car, summary=str(car_json))
+    py = [sys.executable, "-m", "snowlane.cli", "hil"]
+    twin_cmd = py + ["twin", "--listen", endpoint] + to_argv(twin) + to_argv(node)
+    car_cmd = py + ["car", "--connect", endpoint] + to_argv(car)
+    for f in faults:
+        (twin_cmd if f.key in TWIN_KEYS else car_cmd).extend(_fault_argv(f))
+    car_log = open(tmp / "car.log", "w")
+    t0 = time.monotonic()
+    twin_p = subprocess.Popen(twin_cmd, stdout=subprocess.DEVNULL, stderr=None if not quiet else subprocess.DEVNULL)
+    car_p = subprocess.Popen(car_cmd, stdout=car_log, stderr=subprocess.STDOUT)
+    killed = None
+    if session.kill:
+        def _kill():
+            nonlocal killed
+            # wall seconds after the twin starts stepping: wait for its first status
+            target = car_p if who == "car" else twin_p
+            time.sleep(kill_at)
+            if target.poll() is None:
+                target.send_signal(signal.SIGKILL)
+                killed = {"process": who, "after_s": time.monotonic() - t0}
+        threading.Thread(target=_kill, daemon=True).start()
+    limit = 300.0 + twin.duration_s * 20
+    try:
+        twin_rc = twin_p.wait(timeout=limit)
+    except subprocess.TimeoutExpired:
+        twin_p.kill()
+        twin_rc = -9
+    try:
+        car_rc = car_p.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        car_p.kill()
+        car_rc = car_p.wait()
+    car_log.close()
+    twin_s = json.loads(twin_json.read_text()) if twin_json.exists() else None
+    car_s = json.loads(car_json.read_text()) if car_json.exists() else None
+    if twin_s is None and car_s is None:
+        raise RuntimeError(f"neither process wrote a summary (twin exit {twin_rc}, car exit {car_rc}); car log: "
+                           f"{(tmp / 'car.log').read_text()[-2000:]}")
+    return merge(twin_s, car_s, twin_rc, car_rc, killed, tmp)
+
+
+def merge(twin_s, car_s, twin_rc, car_rc, killed, tmp) -> dict:
+    drops: dict[str, int] = {}
+    for s in (twin_s, car_s):
+        for k, n in (s or {}).get("drops", {}).items():
+            drops[k] = drops.get(k, 0) + n
+    t = twin_s or {}
+    c = car_s or {}
+    return {"rmse_m": t.get("rmse_m"), "departures": t.get("departures"), "collisions": t.get("collisions"),
+            "latency_ms": t.get("latency_ms"), "transport_ms": t.get("transport_ms"), "drops": drops,
+            "watchdog_trips": c.get("watchdog_trips"), "failsafe_trips": t.get("failsafe_trips"),
+            "sim_s": t.get("sim_s"), "distance_m": t.get("distance_m"), "episodes": t.get("episodes"),
+            "ended": t.get("ended"), "clock": t.get("clock"), "policy": c.get("policy"),
+            "compute_ms": c.get("compute_ms"), "recording": t.get("recording"), "killed": killed,
+            "exit_codes": {"twin": twin_rc, "car": car_rc}, "logs": str(tmp), "twin": twin_s, "car": car_s}
+
+
+def format_summary(s: dict) -> str:
+    lat = s.get("latency_ms") or {}
+    f = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    lines = [f"session ended: {s.get('ended')}  ({s.get('clock')} clock, policy {s.get('policy')})",
+             f"sim time {f(s.get('sim_s'))} s, distance {f(s.get('distance_m'))} m, episodes {s.get('episodes')}",
+             f"lateral RMSE {f(s.get('rmse_m'))} m   departures {s.get('departures')}   collisions {s.get('collisions')}",
+             f"camera->command latency p50 {f(lat.get('p50'))} / p95 {f(lat.get('p95'))} / p99 {f(lat.get('p99'))} ms"
+             f"   (car compute p50 {f((s.get('compute_ms') or {}).get('p50'))} ms)",
+             f"drops {s.get('drops') or 'none'}   watchdog trips {s.get('watchdog_trips')}   "
+             f"failsafe trips {s.get('failsafe_trips')}"]
+    if s.get("killed"):
+        lines.append(f"killed: {s['killed']}")
+    if s.get("recording"):
+        lines.append(f"recording: {s['recording']}   (snowlane logs info {s['recording']}; snowlane review "
+                     f"{s['recording']})")
+    return "\n".join(lines)

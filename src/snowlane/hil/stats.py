@@ -1,0 +1,13 @@
+"""Latency percentiles."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def percentiles(values_ms) -> dict:
+    a = np.asarray(list(values_ms), float)
+    if not len(a):
+        return {"p50": None, "p95": None, "p99": None, "max": None, "n": 0}
+    p50, p95, p99 = np.percentile(a, [50, 95, 99])
+    return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "max": float(a.max()), "n": int(len(a))}

@@ -1,0 +1,439 @@
+"""The twin side of a HIL session: the env with emulated devices (:class:`TwinCore`) and its node.
+
+:class:`TwinCore` is transport-free: ``step(servo, esc)`` advances one control period with the
+servo/ESC models, the ESC failsafe and lane-event handling, and returns what the car's devices
+would see (a camera frame, the T265 samples of the period). :class:`TwinNode` puts it on Zenoh in
+lock-step or real-time clock mode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from snowlane.real.devices import T265Pose
+from snowlane.real.emulated import ActuatorEmulator, ActuatorProfile, CameraJitter, T265Emulator, T265Profile
+
+TRUTH_LABELS = ("x", "y", "yaw", "v", "d", "phi", "steering_applied", "throttle_applied", "episode")
+CLOCKS = ("lockstep", "realtime")
+
+
+@dataclass(frozen=True)
+class TwinConfig:
+    """The twin's half of a session."""
+
+    town: str = "alder"
+    """Town (the test town by default: policies never trained there)."""
+    seed: int = 700_000_000
+    """Session seed; episode k uses seed + k (HIL seeds sit apart from training and evaluation seeds)."""
+    snow: str = "heavy"
+    friction: float = 0.5
+    hidden_markers: int = 2
+    duration_s: float = 120.0
+    """Sim seconds the session runs."""
+    camera_size: int = 224
+    """Camera frame side (px; jetcam's default 224x224)."""
+    failsafe_s: float = 0.1
+    """The ESC failsafe brakes when no command arrived for this long (sim time)."""
+    camera_jitter_s: float = 0.002
+    """Camera capture-time jitter (s, 1 sigma)."""
+    actuators: ActuatorProfile = field(default_factory=ActuatorProfile)
+    t265: T265Profile = field(default_factory=T265Profile)
+
+    def validate(self) -> None:
+        if self.duration_s <= 0 or self.failsafe_s <= 0:
+            raise ValueError("duration_s and failsafe_s must be positive")
+        if not 16 <= self.camera_size <= 1024:
+            raise ValueError(f"camera_size must be in [16, 1024], got {self.camera_size}")
+        self.actuators.validate()
+        self.t265.validate()
+
+
+class TwinCore:
+    def __init__(self, cfg: TwinConfig):
+        from snowlane.sim.env import LaneKeepingEnv
+
+        cfg.validate()
+        self.cfg = cfg
+        self.env = LaneKeepingEnv(observation="state", town=cfg.town, snow=cfg.snow, friction=cfg.friction,
+                                  hidden_markers=cfg.hidden_markers, width=cfg.camera_size, height=cfg.camera_size,
+                                  max_episode_s=cfg.duration_s + 60.0)
+        self.dt = self.env.config.physics.control_dt_s
+        self.actuators = ActuatorEmulator(cfg.actuators)
+        self.t265 = T265Emulator(cfg.t265, seed=cfg.seed)
+        self.jitter = CameraJitter(cfg.camera_jitter_s, seed=cfg.seed + 1)
+        self.t = 0.0
+        self.steps = 0
+        self.episode = -1
+        self.events: dict[str, int] = {"departure": 0, "collision": 0, "stall": 0, "goal": 0}
+        self.lateral: list[float] = []
+        self.distance_m = 0.0
+        self.last_cmd_t: float | None = None
+        self.cmd = (0.0, 0.0)
+        self.failsafe = False
+        self.failsafe_trips: list[dict] = []
+        self.applied = (0.0, 0.0)
+        self._next_pose_t = 0.0
+        self._new_episode()
+        self.poses = self._poses(self._pose_now(), self._pose_now(), include_start=True)
+
+    # ------------------------------------------------------------ episode handling
+    def _new_episode(self) -> None:
+        self.episode += 1
+        self.env.reset(seed=self.cfg.seed + self.episode)
+        self.t265.reset_origin()
+
+    def _pose_now(self) -> np.ndarray:
+        st = self.env.state
+        c, s = math.cos(st.yaw), math.sin(st.yaw)
+        return np.array([st.x, st.y, st.yaw, st.vx * c - st.vy * s, st.vx * s + st.vy * c, st.yaw_rate])
+
+    def _poses(self, a: np.ndarray, b: np.ndarray, include_start: bool = False) -> list[T265Pose]:
+        """T265 samples at rate_hz in (t - dt, t], linearly interpolated between the two states."""
+        out = []
+        period = 1.0 / self.cfg.t265.rate_hz
+        t0 = self.t - (0.0 if include_start else self.dt)
+        while self._next_pose_t <= self.t + 1e-9:
+            ts = self._next_pose_t
+            w = 1.0 if include_start else min(max((ts - t0) / self.dt, 0.0), 1.0)
+            yaw = a[2] + w * math.remainder(b[2] - a[2], math.tau)
+            p = a + w * (b - a)
+            sample = self.t265(ts, p[0], p[1], yaw, p[3], p[4], p[5])
+            if sample is not None:
+                out.append(sample)
+            self._next_pose_t += period
+        return out
+
+    def frame(self) -> np.ndarray:
+        return self.env.camera_image(snowy=True)
+
+    def frame_stamp(self) -> float:
+        return self.t + self.jitter()
+
+    # ------------------------------------------------------------ one control period
+    def step(self, servo_esc: tuple[float, float] | None) -> dict:
+        """Advance one period with the command received for the current frame (None: none came)."""
+        if servo_esc is not None:
+            self.cmd, self.last_cmd_t = servo_esc, self.t
+        steer, throttle = self.actuators(self.cmd[0], self.cmd[1], self.t)
+        stale = self.last_cmd_t is not None and self.t - self.last_cmd_t > self.cfg.failsafe_s + 1e-9
+        if stale and not self.failsafe:
+            self.failsafe_trips.append({"t": self.t, "last_command_t": self.last_cmd_t,
+                                        "brake_after_s": self.t - self.last_cmd_t})
+        self.failsafe = stale
+        v = self.env.state.vx
+        if stale:  # the ESC's failsafe: brake while rolling, then neutral
+            throttle = -1.0 if v > 0.05 else 0.0
+        elif self.last_cmd_t is None:
+            throttle = 0.0  # no command yet: the ESC idles
+        before = self._pose_now()
+        _, _, terminated, truncated, info = self.env.step(np.array([steer, throttle], np.float32))
+        self.applied = (steer, throttle)
+        self.t = round(self.t + self.dt, 9)
+        self.steps += 1
+        self.lateral.append(info["lateral_error_m"])
+        self.distance_m += abs(info["speed_mps"]) * self.dt
+        truth = {"x": info["x"], "y": info["y"], "yaw": info["yaw"], "v": info["speed_mps"],
+                 "d": info["lateral_error_m"], "phi": info["heading_error_rad"], "steering_applied": steer,
+                 "throttle_applied": throttle, "episode": float(self.episode), "event": info["event"]}
+        after = self._pose_now()
+        if terminated or truncated:
+            if info["event"] in self.events:
+                self.events[info["event"]] += 1
+            self._new_episode()
+            self.poses = self._poses(before, after) + self._poses(self._pose_now(), self._pose_now(),
+                                                                  include_start=True)
+        else:
+            self.poses = self._poses(before, after)
+        return truth
+
+    def summary(self) -> dict:
+        e = np.asarray(self.lateral)
+        return {"sim_s": self.t, "steps": self.steps, "episodes": self.episode + 1,
+                "distance_m": self.distance_m, "rmse_m": float(np.sqrt(np.mean(e * e))) if len(e) else math.nan,
+                "departures": self.events["departure"], "collisions": self.events["collision"],
+                "stalls": self.events["stall"], "goals": self.events["goal"],
+                "failsafe_trips": len(self.failsafe_trips), "failsafe": self.failsafe_trips[:20],
+                "town": self.cfg.town, "seed": self.cfg.seed}
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def run_inprocess(core: TwinCore, stack, steps: int) -> list[dict]:
+    """The same session without Zenoh: every message still goes through the codecs (for the
+    lock-step equivalence test and for quick local runs)."""
+    from snowlane.hil import codec
+
+    drops = codec.DropCounter()
+    episode = core.episode
+    truths = []
+    for k in range(steps):
+        if core.episode != episode:
+            stack.reset()
+            episode = core.episode
+        stamp = core.frame_stamp()
+        frame = codec.decode_image(codec.encode_image(core.frame(), stamp), k, drops)
+        poses = [codec.decode_pose(codec.encode_pose(p), p.seq, drops) for p in core.poses]
+        cmd = stack.step(frame, [p for p in poses if p is not None], now=core.t)
+        servo, esc = stack.servo_esc(cmd)
+        got = codec.decode_command(codec.encode_command(servo, esc, cmd.stamp_s), drops)
+        truths.append(core.step(got[:2]))
+    return truths
+
+
+@dataclass(frozen=True)
+class TwinNodeConfig:
+    """Arguments of ``snowlane hil twin``."""
+
+    car_id: str = "jetracer"
+    clock: str = "lockstep"
+    """'lockstep' (advance only when the command for the frame arrived) or 'realtime' (wall-clock rate)."""
+    lockstep_timeout_s: float = 0.5
+    """Lock-step: wall seconds to wait for a command before stepping without one (the failsafe then acts)."""
+    start_timeout_s: float = 120.0
+    """Wall seconds to wait for the car to come alive."""
+    car_lost_s: float = 3.0
+    """End the session when the car has been gone this long (wall s) and the car stands still."""
+    record: str = ""
+    """Folder to record the session into (session.mcap + session.truth.mcap)."""
+    summary: str = ""
+    """Write the twin's summary JSON here."""
+    progress: bool = True
+    """Print a status line every second to stderr."""
+
+    def validate(self) -> None:
+        if self.clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
+        if self.lockstep_timeout_s <= 0 or self.start_timeout_s <= 0 or self.car_lost_s <= 0:
+            raise ValueError("lockstep_timeout_s, start_timeout_s and car_lost_s must be positive")
+
+
+class TwinNode:
+    def __init__(self, twin: TwinConfig, node: TwinNodeConfig, link, faults=()):
+        import threading
+
+        import zenoh
+
+        from snowlane.hil import codec
+        from snowlane.hil.faults import FaultyPublisher
+        from snowlane.hil.keys import Keys
+        from snowlane.hil.link import Peers, open_session
+
+        node.validate()
+        self.cfg, self.node = twin, node
+        self.keys = k = Keys(node.car_id)
+        self.codec = codec
+        self.drops = codec.DropCounter()
+        self.core = TwinCore(twin)
+        self.session = open_session(link, "twin")
+        self.token = self.session.liveliness().declare_token(k.alive("twin"))
+        self.peers = Peers(self.session, k.all_alive)
+        spec = {f.key: f for f in faults}
+        unknown = set(spec) - {k.name(x) for x in (k.camera, k.odom, k.clock, k.truth, k.status("twin"))}
+        if unknown:
+            raise ValueError(f"twin publishes no key {sorted(unknown)}; faults on the car's keys go to 'hil car'")
+        big = dict(congestion_control=zenoh.CongestionControl.BLOCK)
+        self.pubs = {name: FaultyPublisher(self.session.declare_publisher(key, **big), spec.get(k.name(key)),
+                                           seed=twin.seed + i + 10)
+                     for i, (name, key) in enumerate((("camera", k.camera), ("odom", k.odom), ("clock", k.clock),
+                                                      ("truth", k.truth), ("status", k.status("twin"))))}
+        self.lock = threading.Condition()
+        self.cmd = None  # (servo, esc) latest accepted
+        self.cmd_ref = -2
+        self.cmd_new = False
+        self.cmd_is_stop = False
+        self.pub_wall: dict[int, int] = {}
+        self.latency_ms: list[float] = []
+        self.transport_ms: list[float] = []
+        self.car_inputs = np.zeros(7, np.float32)
+        self.cmd_sub = self.session.declare_subscriber(k.cmd, self._on_cmd)
+        self.in_sub = self.session.declare_subscriber(k.inputs, self._on_inputs)
+        self.recorder = None
+        self.frame_seq = 0
+        self.pose_seq = 0
+
+    # ------------------------------------------------------------ callbacks (never raise)
+    def _on_cmd(self, sample) -> None:
+        now = time.time_ns()
+        try:
+            meta = self.codec.parse_attachment(sample.attachment)
+            if meta is None:
+                self.drops.drop("cmd", "attachment")
+                return
+            got = self.codec.decode_command(bytes(sample.payload), self.drops)
+            if got is None:
+                return
+            with self.lock:
+                if meta.ref >= 0 and meta.ref <= self.cmd_ref:
+                    self.drops.drop("cmd", "stale")  # a duplicate or an old, reordered command
+                    return
+                if meta.ref >= 0:
+                    self.cmd_ref = meta.ref
+                    sent = self.pub_wall.get(meta.ref)
+                    if sent is not None:
+                        self.latency_ms.append((now - sent) / 1e6)
+                        self.transport_ms.append((now - sent) / 1e6 - meta.compute_us / 1e3)
+                self.cmd = got[:2]
+                self.cmd_is_stop = meta.ref < 0  # the car's watchdog stop answers no frame
+                self.cmd_new = True
+                self.lock.notify_all()
+        except Exception:  # noqa: BLE001 - network input never crashes the twin
+            self.drops.drop("cmd", "error")
+
+    def _on_inputs(self, sample) -> None:
+        try:
+            from snowlane.logs.messages import INPUT_LABELS
+
+            arr = self.codec.decode_array(bytes(sample.payload), INPUT_LABELS, self.drops, "policy/inputs")
+            if arr is not None:
+                self.car_inputs = arr.astype(np.float32)
+        except Exception:  # noqa: BLE001
+            self.drops.drop("policy/inputs", "error")
+
+    # ------------------------------------------------------------ publishing
+    def _publish(self) -> None:
+        c, core = self.codec, self.core
+        wall = time.time_ns()
+        for p in core.poses:
+            self.pose_seq += 1
+            self.pubs["odom"].put(c.encode_pose(p), c.attachment(self.pose_seq, wall, episode=core.episode), core.t)
+        self.pubs["clock"].put(c.encode_clock(core.t), c.attachment(core.steps, wall), core.t)
+        self.frame_img = core.frame()
+        payload = c.encode_image(self.frame_img, core.frame_stamp())
+        with self.lock:
+            self.pub_wall[self.frame_seq] = time.time_ns()
+            self.pub_wall.pop(self.frame_seq - 300, None)
+        self.pubs["camera"].put(payload, c.attachment(self.frame_seq, self.pub_wall[self.frame_seq],
+                                                      episode=core.episode), core.t)
+
+    def _status(self, state: str) -> dict:
+        from snowlane.hil.stats import percentiles
+
+        st = self.core.env.state
+        out = {"node": "twin", "state": state, "t": self.core.t, "v": st.vx, "d": self.core.lateral[-1]
+               if self.core.lateral else 0.0, "episode": self.core.episode, **{k: v for k, v in self.core.events.items()},
+               "latency_ms": percentiles(self.latency_ms[-300:]), "drops": dict(self.drops),
+               "car_alive": self.peers.is_alive("car"), "failsafe": self.core.failsafe}
+        self.pubs["status"].put(self.codec.encode_status(out), self.codec.attachment(self.core.steps, time.time_ns()),
+                                self.core.t)
+        return out
+
+    # ------------------------------------------------------------ the loop
+    def run(self) -> dict:
+        import sys
+
+        node, core = self.node, self.core
+        t0 = time.monotonic()
+        while not self.peers.is_alive("car"):
+            if time.monotonic() - t0 > node.start_timeout_s:
+                raise RuntimeError(f"no car stack came alive on {self.keys.alive('car')} within "
+                                   f"{node.start_timeout_s:.0f} s")
+            time.sleep(0.02)
+        if node.record:
+            from pathlib import Path
+
+            from snowlane.logs.recorder import SessionRecorder
+
+            self.recorder = SessionRecorder(Path(node.record) / "session.mcap", {
+                "source": "hil", "twin": dataclasses.asdict(self.cfg), "node": dataclasses.asdict(node)})
+            self.recorder.start_episode(0.0, town=self.cfg.town, seed=self.cfg.seed)
+        time.sleep(0.2)  # let the car's subscriptions settle
+        start = time.monotonic()
+        last_status = 0.0
+        lost_since = None
+        ended = "duration"
+        lockstep_timeouts = 0
+        episode = core.episode
+        while core.t < self.cfg.duration_s - 1e-9:
+            self._publish()
+            seq = self.frame_seq
+            self.frame_seq += 1
+            with self.lock:
+                if node.clock == "lockstep":
+                    deadline = time.monotonic() + node.lockstep_timeout_s
+                    while not (self.cmd_new and (self.cmd_ref >= seq or self.cmd_is_stop)):
+                        left = deadline - time.monotonic()
+                        if left <= 0:
+                            lockstep_timeouts += 1
+                            break
+                        self.lock.wait(left)
+                else:
+                    self.lock.wait(max(0.0, start + (core.steps + 1) * core.dt - time.monotonic()))
+                cmd = self.cmd if self.cmd_new else None
+                self.cmd_new = False
+            truth = core.step(cmd)
+            if self.recorder is not None:
+                self._record(truth, cmd)
+            if core.episode != episode and self.recorder is not None:
+                self.recorder.end_episode(core.t, truth["event"])
+                self.recorder.start_episode(core.t, seed=self.cfg.seed + core.episode)
+            episode = core.episode
+            now = time.monotonic()
+            if now - last_status >= 1.0:
+                last_status = now
+                s = self._status("running")
+                if node.progress:
+                    lat = s["latency_ms"]["p50"]
+                    print(f"t {core.t:6.1f} s  v {s['v']:4.2f} m/s  d {s['d']:+.3f} m  episode {core.episode}  "
+                          f"departures {core.events['departure']}  latency p50 "
+                          f"{'-' if lat is None else f'{lat:.1f} ms'}  drops {sum(self.drops.values())}  "
+                          f"car {'alive' if s['car_alive'] else 'LOST'}{'  FAILSAFE' if core.failsafe else ''}",
+                          file=sys.stderr, flush=True)
+            if self.peers.lost("car"):
+                lost_since = lost_since or now
+                if now - lost_since > node.car_lost_s and abs(core.env.state.vx) < 0.05:
+                    ended = "car lost"
+                    break
+            else:
+                lost_since = None
+        return self._finish(ended, lockstep_timeouts, time.monotonic() - start)
+
+    def _record(self, truth: dict, cmd) -> None:
+        from snowlane.logs.recorder import StepRecord
+
+        core = self.core
+        p = core.poses[-1] if core.poses else None
+        odom = (p.x, p.y, p.yaw, p.vx, p.vy, p.yaw_rate) if p else (0.0,) * 6
+        a = self.cfg.actuators
+        sent = (self.core.cmd[0] / a.nominal_steering_gain, self.core.cmd[1] / a.nominal_throttle_gain)
+        self.recorder.step(StepRecord(
+            sim_time_s=core.t, step=core.steps, odom=odom, cmd_sent=sent, cmd_applied=core.applied,
+            inputs=self.car_inputs, frame=self.frame_img,
+            truth={k: float(truth[k]) for k in ("x", "y", "yaw", "v", "d", "phi")} | {"vx": truth["v"], "vy": 0.0,
+                                                                                     "yaw_rate": 0.0}))
+
+    def _finish(self, ended: str, lockstep_timeouts: int, wall_s: float) -> dict:
+        from snowlane.hil.stats import percentiles
+
+        out = self.core.summary()
+        out.update({"ended": ended, "clock": self.node.clock, "wall_s": wall_s, "lockstep_timeouts": lockstep_timeouts,
+                    "latency_ms": percentiles(self.latency_ms), "transport_ms": percentiles(self.transport_ms),
+                    "commands": len(self.latency_ms), "frames": self.frame_seq,
+                    "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
+                    "faults": {n: p.counts for n, p in self.pubs.items() if p.spec is not None}})
+        for _ in range(3):
+            self._status("done")
+            time.sleep(0.05)
+        if self.recorder is not None:
+            self.recorder.end_episode(self.core.t, ended)
+            self.recorder.close()
+            out["recording"] = str(self.recorder.path)
+        if self.node.summary:
+            from pathlib import Path
+
+            Path(self.node.summary).write_text(json.dumps(out))
+        return out
+
+    def close(self) -> None:
+        try:
+            self.token.undeclare()
+        except Exception:  # noqa: BLE001
+            pass
+        self.session.close()
+        self.core.close()

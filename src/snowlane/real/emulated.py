@@ -1,0 +1,249 @@
+"""Emulated devices: the servo, the ESC, the T265 and the camera, each effect a small model.
+
+Every model is a callable on sim time, composable with :class:`Chain`, seeded where random, and
+has its own test. The twin (:mod:`snowlane.hil.twin`) applies the actuator chains to the
+commands it receives and the T265 model to its true pose; the car sees only the results.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from snowlane.real.devices import T265Pose
+
+
+class DeadTime:
+    """Output = input ``delay_s`` ago (holds the initial value until then)."""
+
+    def __init__(self, delay_s: float, initial: float = 0.0):
+        if delay_s < 0:
+            raise ValueError(f"dead time must be >= 0, got {delay_s}")
+        self.delay_s = delay_s
+        self.queue: deque[tuple[float, float]] = deque()
+        self.out = initial
+
+    def __call__(self, u: float, t: float) -> float:
+        self.queue.append((t, u))
+        while self.queue and self.queue[0][0] <= t - self.delay_s + 1e-9:
+            self.out = self.queue.popleft()[1]
+        return self.out
+
+
+class FirstOrderLag:
+    """dy/dt = (u - y) / tau, exact for an input held over each step."""
+
+    def __init__(self, tau_s: float, initial: float = 0.0):
+        if tau_s < 0:
+            raise ValueError(f"lag time constant must be >= 0, got {tau_s}")
+        self.tau_s, self.y, self.t = tau_s, initial, None
+
+    def __call__(self, u: float, t: float) -> float:
+        dt = 0.0 if self.t is None else t - self.t
+        self.t = t
+        self.y = u if self.tau_s == 0 else u + (self.y - u) * math.exp(-dt / self.tau_s)
+        return self.y
+
+
+class RateLimit:
+    """|dy/dt| <= rate (units per second)."""
+
+    def __init__(self, rate: float, initial: float = 0.0):
+        if rate <= 0:
+            raise ValueError(f"rate limit must be positive, got {rate}")
+        self.rate, self.y, self.t = rate, initial, None
+
+    def __call__(self, u: float, t: float) -> float:
+        dt = 0.0 if self.t is None else t - self.t
+        self.t = t
+        step = self.rate * dt
+        self.y = min(max(u, self.y - step), self.y + step)
+        return self.y
+
+
+class Backlash:
+    """Play of total width ``width``: the output follows only once the input has taken up the slack."""
+
+    def __init__(self, width: float, initial: float = 0.0):
+        if width < 0:
+            raise ValueError(f"backlash width must be >= 0, got {width}")
+        self.half, self.y = width / 2, initial
+
+    def __call__(self, u: float, t: float) -> float:
+        if u > self.y + self.half:
+            self.y = u - self.half
+        elif u < self.y - self.half:
+            self.y = u + self.half
+        return self.y
+
+
+class Offset:
+    """Adds a constant (a mis-trimmed servo horn)."""
+
+    def __init__(self, offset: float):
+        self.offset = offset
+
+    def __call__(self, u: float, t: float) -> float:
+        return u + self.offset
+
+
+class Chain:
+    """Applies models in order, then clips to [lo, hi]."""
+
+    def __init__(self, *models, lo: float = -1.0, hi: float = 1.0):
+        self.models, self.lo, self.hi = models, lo, hi
+
+    def __call__(self, u: float, t: float) -> float:
+        for m in self.models:
+            u = m(u, t)
+        return min(max(u, self.lo), self.hi)
+
+
+@dataclass(frozen=True)
+class ActuatorProfile:
+    """Servo and ESC of the emulated car (defaults: a stock JetRacer, measured figures where known)."""
+
+    dead_time_s: float = 0.08
+    """Command-to-motion dead time of both channels (s)."""
+    servo_tau_s: float = 0.05
+    """Servo first-order lag (s)."""
+    servo_rate: float = 8.0
+    """Servo slew rate (full-scale units per s)."""
+    servo_backlash: float = 0.02
+    """Steering linkage play (full-scale units)."""
+    steering_offset: float = 0.03
+    """Mechanical mis-trim of the steering (full-scale units; the calibration file can cancel it)."""
+    esc_tau_s: float = 0.12
+    """ESC/motor first-order lag (s)."""
+    nominal_steering_gain: float = -0.65
+    """Servo value per unit of steering the twin assumes (NvidiaRacecar's default)."""
+    nominal_throttle_gain: float = 0.8
+    """ESC value per unit of throttle the twin assumes."""
+
+    def validate(self) -> None:
+        for name in ("dead_time_s", "servo_tau_s", "servo_backlash", "esc_tau_s"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"actuator {name} must be >= 0, got {getattr(self, name)}")
+        if self.servo_rate <= 0:
+            raise ValueError(f"actuator servo_rate must be positive, got {self.servo_rate}")
+
+
+class ActuatorEmulator:
+    """Raw servo/ESC channel values in -> the steering and throttle the twin's car executes."""
+
+    def __init__(self, profile: ActuatorProfile):
+        profile.validate()
+        p = self.profile = profile
+        self.servo = Chain(DeadTime(p.dead_time_s), RateLimit(p.servo_rate), FirstOrderLag(p.servo_tau_s),
+                           Backlash(p.servo_backlash), Offset(p.steering_offset))
+        self.esc = Chain(DeadTime(p.dead_time_s), FirstOrderLag(p.esc_tau_s))
+
+    def __call__(self, servo: float, esc: float, t: float) -> tuple[float, float]:
+        steer = self.servo(servo / self.profile.nominal_steering_gain, t)
+        throttle = self.esc(esc / self.profile.nominal_throttle_gain, t)
+        return steer, throttle
+
+
+@dataclass(frozen=True)
+class T265Profile:
+    """Noise, drift, confidence drops and gaps of the emulated T265 (REFERENCE.md figures)."""
+
+    rate_hz: float = 200.0
+    position_noise_m: float = 0.003
+    """White noise on x, y (m, 1 sigma)."""
+    yaw_noise_rad: float = 0.004
+    velocity_noise_mps: float = 0.02
+    yaw_rate_noise: float = 0.02
+    drift_fraction: float = 0.01
+    """Random-walk drift: ~this fraction of distance travelled (1 sigma after the distance)."""
+    yaw_drift_rad_per_m: float = 0.002
+    confidence_drop_rate_hz: float = 0.05
+    """Rate of confidence drops (to 1, sometimes 0) lasting ``drop_s``."""
+    drop_s: float = 0.5
+    gap_rate_hz: float = 0.05
+    """Rate of pose gaps (no samples) lasting 0.1-0.3 s."""
+
+    def validate(self) -> None:
+        if self.rate_hz <= 0:
+            raise ValueError(f"T265 rate_hz must be positive, got {self.rate_hz}")
+        for name in ("position_noise_m", "yaw_noise_rad", "velocity_noise_mps", "yaw_rate_noise", "drift_fraction",
+                     "yaw_drift_rad_per_m", "confidence_drop_rate_hz", "drop_s", "gap_rate_hz"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"T265 {name} must be >= 0, got {getattr(self, name)}")
+
+
+class T265Emulator:
+    """True planar pose samples in, ``rs2_pose``-like samples out (with the profile's errors).
+
+    Drift is a random walk in distance travelled, scaled so that its standard deviation per axis
+    after the reference 25 m is drift_fraction * 25 m (the reported 25 cm after 25 m). Confidence
+    drops raise the noise fourfold; gaps produce no samples at all.
+    """
+
+    REFERENCE_M = 25.0
+
+    def __init__(self, profile: T265Profile, seed: int):
+        profile.validate()
+        self.p = profile
+        self.rng = np.random.default_rng(seed)
+        self.drift = np.zeros(2)
+        self.yaw_drift = 0.0
+        self.last_xy: np.ndarray | None = None
+        self.drop_until = -1.0
+        self.drop_level = 3
+        self.gap_until = -1.0
+        self.last_t: float | None = None
+        self.seq = 0
+        # per-metre sigma of the walk such that sigma(REFERENCE_M) = drift_fraction * REFERENCE_M
+        self.walk_sigma = profile.drift_fraction * math.sqrt(self.REFERENCE_M)
+
+    def reset_origin(self) -> None:
+        """A re-initialised tracker (the car was put back at a start): drift starts again from zero."""
+        self.drift[:] = 0.0
+        self.yaw_drift = 0.0
+        self.last_xy = None
+
+    def __call__(self, t: float, x: float, y: float, yaw: float, vx: float, vy: float,
+                 yaw_rate: float) -> T265Pose | None:
+        p, rng = self.p, self.rng
+        dt = 0.0 if self.last_t is None else max(t - self.last_t, 0.0)
+        self.last_t = t
+        xy = np.array([x, y])
+        if self.last_xy is not None:
+            dist = float(np.hypot(*(xy - self.last_xy)))
+            if dist > 0:
+                self.drift += rng.normal(0.0, self.walk_sigma * math.sqrt(dist), 2)
+                self.yaw_drift += float(rng.normal(0.0, p.yaw_drift_rad_per_m * math.sqrt(dist)))
+        self.last_xy = xy
+        if t >= self.gap_until and rng.random() < p.gap_rate_hz * dt:
+            self.gap_until = t + float(rng.uniform(0.1, 0.3))
+        if t < self.gap_until:
+            return None
+        if t >= self.drop_until and rng.random() < p.confidence_drop_rate_hz * dt:
+            self.drop_until = t + p.drop_s
+            self.drop_level = 0 if rng.random() < 0.2 else 1
+        confidence = self.drop_level if t < self.drop_until else 3
+        noise = 1.0 if confidence == 3 else 4.0
+        n = rng.normal(0.0, 1.0, 6) * noise
+        self.seq += 1
+        return T265Pose(
+            stamp_s=t, x=x + self.drift[0] + p.position_noise_m * n[0], y=y + self.drift[1] + p.position_noise_m * n[1],
+            yaw=math.remainder(yaw + self.yaw_drift + p.yaw_noise_rad * n[2], math.tau),
+            vx=vx + p.velocity_noise_mps * n[3], vy=vy + p.velocity_noise_mps * n[4],
+            yaw_rate=yaw_rate + p.yaw_rate_noise * n[5], confidence=confidence, seq=self.seq)
+
+
+class CameraJitter:
+    """Capture-time jitter: each frame's stamp and send time are late by |N(0, sigma)|, seeded."""
+
+    def __init__(self, sigma_s: float, seed: int):
+        if sigma_s < 0:
+            raise ValueError(f"camera jitter must be >= 0, got {sigma_s}")
+        self.sigma_s = sigma_s
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self) -> float:
+        return abs(float(self.rng.normal(0.0, self.sigma_s))) if self.sigma_s > 0 else 0.0

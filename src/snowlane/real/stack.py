@@ -1,0 +1,158 @@
+"""The car stack: one loop at the camera rate, from the latest frame to steering and throttle.
+
+Each step: take the newest frame, fold the T265 samples that arrived into the speed/pose filter,
+run the perception pipeline (desnowing + centreline DCNN -> c0..c3, d, phi), build the policy's
+observation from those (never from the twin), run the policy, then clip and rate-limit the
+command and hand it to the actuators. The watchdog stops the car when frames or odometry go
+stale. It does not import the twin: everything comes from its devices.
+
+Substitutions for policies trained on ground truth (measured by ``snowlane eval --inputs
+perceived`` and by HIL sessions): d, phi and c0..c3 come from the DCNN instead of the twin's
+geometry, v from the Kalman filter instead of the body's true speed.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from snowlane.real.calibration import Calibration, CommandLimiter
+from snowlane.real.devices import Command, Frame, T265Pose
+from snowlane.real.estimator import SpeedPoseEstimator
+
+_STATE_LOW = np.array([-1.0, -np.pi, -2.0, -2.0, -10.0, -20.0, -50.0], np.float32)
+_STATE_HIGH = np.array([1.0, np.pi, 6.0, 2.0, 10.0, 20.0, 50.0], np.float32)
+
+
+@dataclass(frozen=True)
+class WatchdogConfig:
+    frame_timeout_s: float = 0.5
+    """Stop when no new frame arrived for this long (car clock)."""
+    odom_timeout_s: float = 0.5
+    """Stop when no T265 sample arrived for this long (T265 gaps last 0.1-0.3 s)."""
+
+    def validate(self) -> None:
+        if self.frame_timeout_s <= 0 or self.odom_timeout_s <= 0:
+            raise ValueError("watchdog timeouts must be positive")
+
+
+class Watchdog:
+    def __init__(self, cfg: WatchdogConfig):
+        cfg.validate()
+        self.cfg = cfg
+        self.last_frame: float | None = None
+        self.last_odom: float | None = None
+        self.tripped: str | None = None
+        self.trips: list[dict] = []
+
+    def frame(self, now: float) -> None:
+        self.last_frame = now
+
+    def odom(self, now: float) -> None:
+        self.last_odom = now
+
+    def check(self, now: float) -> str | None:
+        """The reason the car must stop now ('frames' / 'odometry'), or None. Counts each new trip."""
+        reason = None
+        if self.last_frame is not None and now - self.last_frame > self.cfg.frame_timeout_s:
+            reason = "frames"
+        elif self.last_odom is not None and now - self.last_odom > self.cfg.odom_timeout_s:
+            reason = "odometry"
+        if reason and reason != self.tripped:
+            self.trips.append({"reason": reason, "t": now})
+        self.tripped = reason
+        return reason
+
+
+@dataclass
+class StackStats:
+    frames: int = 0
+    skipped_stale: int = 0
+    compute_ms: list[float] = field(default_factory=list)
+
+
+class CarStack:
+    """``step(frame, poses, now) -> Command``; ``stop(now) -> Command`` when the watchdog says so."""
+
+    def __init__(self, policy, calibration: Calibration | None = None, pipeline=None,
+                 watchdog: WatchdogConfig | None = None, estimator: SpeedPoseEstimator | None = None):
+        self.policy = policy
+        self.cal = calibration or Calibration()
+        self.cal.validate()
+        self.limiter = CommandLimiter(self.cal)
+        self.pipeline = pipeline
+        self.observation = getattr(policy, "observation", "state") if policy is not None else "none"
+        if self.observation not in ("state", "image", "none"):
+            raise ValueError(f"the car stack runs state or image policies, not {self.observation!r}")
+        if policy is not None and pipeline is None:
+            raise ValueError("a policy needs the perception pipeline (d, phi, c0..c3 come from the camera)")
+        self.watchdog = Watchdog(watchdog or WatchdogConfig())
+        self.kf = estimator or SpeedPoseEstimator()
+        self.stats = StackStats()
+        self.last_seq = -1
+        self.last_inputs = np.zeros(7, np.float32)
+        self.last_perceived = None
+
+    def reset(self) -> None:
+        """A new episode (the car was put back at a start)."""
+        if hasattr(self.policy, "reset"):
+            self.policy.reset()
+        self.limiter.reset()
+        self.kf.reset()
+
+    def odometry(self, poses: list[T265Pose], now: float) -> None:
+        for p in poses:
+            self.kf.update(p)
+        if poses:
+            self.watchdog.odom(now)
+
+    def step(self, frame: Frame, poses: list[T265Pose], now: float) -> Command | None:
+        """The command for ``frame`` (None when it is not newer than the last one handled)."""
+        self.odometry(poses, now)
+        if frame.seq <= self.last_seq:
+            self.stats.skipped_stale += 1
+            return None
+        t0 = time.perf_counter()
+        self.last_seq = frame.seq
+        self.watchdog.frame(now)
+        self.kf.predict_to(frame.stamp_s)
+        v = self.kf.speed
+        if self.policy is None:  # link benchmark: answer at once
+            steering, throttle = 0.0, 0.0
+        else:
+            p = self.last_perceived = self.pipeline(frame.image)
+            inputs = np.concatenate([[p.lateral_m, p.heading_rad, v], p.coefficients]).astype(np.float32)
+            inputs = np.minimum(np.maximum(inputs, _STATE_LOW), _STATE_HIGH)
+            self.last_inputs = inputs
+            if self.observation == "state":
+                obs = inputs
+            else:
+                size = int(self.policy.image_size)
+                img = frame.image if frame.image.shape[:2] == (size, size) else \
+                    cv2.resize(frame.image, (size, size), interpolation=cv2.INTER_AREA)
+                obs = {"image": img, "kinematics": inputs[[2, 0, 1]]}
+            steering, throttle = (float(a) for a in np.asarray(self.policy(obs)).reshape(-1)[:2])
+        reason = self.watchdog.check(now)
+        if reason:
+            return self.stop(now, frame.stamp_s)
+        steering, throttle = self.limiter(steering, throttle, frame.stamp_s)
+        self.kf.set_throttle(throttle)
+        ms = (time.perf_counter() - t0) * 1e3
+        self.stats.frames += 1
+        self.stats.compute_ms.append(ms)
+        return Command(steering, throttle, frame.stamp_s, frame.seq, {"compute_ms": ms})
+
+    def stop(self, now: float, stamp_s: float = 0.0) -> Command:
+        """Wheels straight, brake while moving, then neutral (JetRacer: negative throttle at rest reverses)."""
+        self.kf.predict_to(stamp_s)
+        throttle = -1.0 if self.kf.speed > 0.1 else 0.0
+        self.kf.set_throttle(0.0)
+        self.limiter.reset()
+        return Command(0.0, throttle, stamp_s, -1, {"watchdog": self.watchdog.tripped})
+
+    def servo_esc(self, cmd: Command) -> tuple[float, float]:
+        """Raw channel values for the emulated or hardware servo and ESC (NvidiaRacecar's mapping)."""
+        return self.cal.servo(cmd.steering), self.cal.esc(cmd.throttle)
