@@ -24,6 +24,7 @@ class ZenohCamera:
         self.drops, self.lock, self.event = drops, threading.Lock(), threading.Event()
         self.frame: Frame | None = None
         self.episode = 0
+        self.odom_ref = -1
         self.received = 0
         self.sub = session.declare_subscriber(key, self._on)
 
@@ -40,7 +41,7 @@ class ZenohCamera:
                 if self.frame is not None and f.seq <= self.frame.seq:
                     self.drops.drop("camera/image", "stale")
                     return
-                self.frame, self.episode = f, meta.episode
+                self.frame, self.episode, self.odom_ref = f, meta.episode, meta.ref
                 self.received += 1
             self.event.set()
         except Exception:  # noqa: BLE001 - network input never crashes the car
@@ -58,7 +59,7 @@ class ZenohCamera:
 
 class ZenohOdometry:
     def __init__(self, session, key: str, drops: codec.DropCounter):
-        self.drops, self.lock = drops, threading.Lock()
+        self.drops, self.lock = drops, threading.Condition()
         self.queue: deque[T265Pose] = deque(maxlen=2000)
         self.last_seq = 0
         self.sub = session.declare_subscriber(key, self._on)
@@ -78,8 +79,14 @@ class ZenohOdometry:
                     return
                 self.last_seq = meta.seq
                 self.queue.append(p)
+                self.lock.notify_all()
         except Exception:  # noqa: BLE001
             self.drops.drop("t265/odom", "error")
+
+    def wait_for(self, seq: int, timeout: float) -> bool:
+        """Wait until the sample numbered ``seq`` (or a later one) arrived; False on timeout (it was lost)."""
+        with self.lock:
+            return self.lock.wait_for(lambda: self.last_seq >= seq, timeout)
 
     def drain(self) -> list[T265Pose]:
         with self.lock:
@@ -208,6 +215,8 @@ class CarNode:
             self.camera.wait(0.02)
             now = time.monotonic()
             frame = self.camera.latest()
+            if frame is not None and frame.seq > self.stack.last_seq and self.camera.odom_ref > 0:
+                self.odometry.wait_for(self.camera.odom_ref, 0.02)  # the T265 samples sent before the frame
             poses = self.odometry.drain()
             cmd = None
             if frame is not None and frame.seq > self.stack.last_seq:

@@ -134,8 +134,8 @@ class TwinCore:
         before = self._pose_now()
         _, _, terminated, truncated, info = self.env.step(np.array([steer, throttle], np.float32))
         self.applied = (steer, throttle)
-        self.t = round(self.t + self.dt, 9)
         self.steps += 1
+        self.t = self.steps * self.dt
         self.lateral.append(info["lateral_error_m"])
         self.distance_m += abs(info["speed_mps"]) * self.dt
         truth = {"x": info["x"], "y": info["y"], "yaw": info["yaw"], "v": info["speed_mps"],
@@ -309,7 +309,8 @@ class TwinNode:
         with self.lock:
             self.pub_wall[self.frame_seq] = time.time_ns()
             self.pub_wall.pop(self.frame_seq - 300, None)
-        self.pubs["camera"].put(payload, c.attachment(self.frame_seq, self.pub_wall[self.frame_seq],
+        # ref = the last T265 sample sent before this frame, so the car can wait for it
+        self.pubs["camera"].put(payload, c.attachment(self.frame_seq, self.pub_wall[self.frame_seq], ref=self.pose_seq,
                                                       episode=core.episode), core.t)
 
     def _status(self, state: str) -> dict:

@@ -52,7 +52,8 @@ class PerceptionPipeline:
         if image.shape[:2] != (h, w):
             image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
         with torch.inference_mode():
-            x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float().div_(255.0)
+            x = torch.from_numpy(image if image.flags.writeable and image.flags.c_contiguous else image.copy())
+            x = x.permute(2, 0, 1)[None].float().div_(255.0)
             desnowed = None
             if self.desnow is not None:
                 x = self.desnow(x)

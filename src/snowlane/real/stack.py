@@ -30,9 +30,10 @@ _STATE_HIGH = np.array([1.0, np.pi, 6.0, 2.0, 10.0, 20.0, 50.0], np.float32)
 @dataclass(frozen=True)
 class WatchdogConfig:
     frame_timeout_s: float = 0.5
-    """Stop when no new frame arrived for this long (car clock)."""
+    """Stop when no new frame arrived for this long (the car's own clock)."""
     odom_timeout_s: float = 0.5
-    """Stop when no T265 sample arrived for this long (T265 gaps last 0.1-0.3 s)."""
+    """Stop when the newest T265 sample is this much older than the frame (device clock; T265 gaps
+    last 0.1-0.3 s)."""
 
     def validate(self) -> None:
         if self.frame_timeout_s <= 0 or self.odom_timeout_s <= 0:
@@ -51,15 +52,20 @@ class Watchdog:
     def frame(self, now: float) -> None:
         self.last_frame = now
 
-    def odom(self, now: float) -> None:
-        self.last_odom = now
+    def odom(self, stamp_s: float) -> None:
+        self.last_odom = stamp_s if self.last_odom is None else max(self.last_odom, stamp_s)
 
-    def check(self, now: float) -> str | None:
-        """The reason the car must stop now ('frames' / 'odometry'), or None. Counts each new trip."""
+    def check(self, now: float, frame_stamp_s: float | None = None) -> str | None:
+        """The reason the car must stop now ('frames' / 'odometry'), or None. Counts each new trip.
+
+        ``now`` is the car's clock (frames that stop arriving); ``frame_stamp_s`` the device time
+        of the frame in hand, against which the newest T265 sample is judged.
+        """
         reason = None
         if self.last_frame is not None and now - self.last_frame > self.cfg.frame_timeout_s:
             reason = "frames"
-        elif self.last_odom is not None and now - self.last_odom > self.cfg.odom_timeout_s:
+        elif (frame_stamp_s is not None and self.last_odom is not None
+              and frame_stamp_s - self.last_odom > self.cfg.odom_timeout_s):
             reason = "odometry"
         if reason and reason != self.tripped:
             self.trips.append({"reason": reason, "t": now})
@@ -106,8 +112,7 @@ class CarStack:
     def odometry(self, poses: list[T265Pose], now: float) -> None:
         for p in poses:
             self.kf.update(p)
-        if poses:
-            self.watchdog.odom(now)
+            self.watchdog.odom(p.stamp_s)
 
     def step(self, frame: Frame, poses: list[T265Pose], now: float) -> Command | None:
         """The command for ``frame`` (None when it is not newer than the last one handled)."""
@@ -135,7 +140,7 @@ class CarStack:
                     cv2.resize(frame.image, (size, size), interpolation=cv2.INTER_AREA)
                 obs = {"image": img, "kinematics": inputs[[2, 0, 1]]}
             steering, throttle = (float(a) for a in np.asarray(self.policy(obs)).reshape(-1)[:2])
-        reason = self.watchdog.check(now)
+        reason = self.watchdog.check(now, frame.stamp_s)
         if reason:
             return self.stop(now, frame.stamp_s)
         steering, throttle = self.limiter(steering, throttle, frame.stamp_s)

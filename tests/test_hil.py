@@ -1,0 +1,81 @@
+"""Two-process HIL sessions over Zenoh on loopback (each starts a twin and a car process)."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from snowlane.cli import main
+from snowlane.hil.car import CarNodeConfig, make_policy
+from snowlane.hil.faults import parse_fault
+from snowlane.hil.session import SessionConfig, run_session
+from snowlane.hil.twin import TwinConfig, TwinCore, TwinNodeConfig, run_inprocess
+from snowlane.logs.reader import read_truth
+from snowlane.perception.pipeline import PerceptionPipeline
+from snowlane.real.stack import CarStack
+
+TWIN = TwinConfig(town="alder", seed=700_000_123, duration_s=2.0, camera_size=128)
+NODE = TwinNodeConfig(progress=False)
+CAR = CarNodeConfig(policy="stanley")
+
+
+def test_lockstep_session_equals_the_in_process_run(tmp_path):
+    res = run_session(TWIN, dataclasses.replace(NODE, record=str(tmp_path)), CAR, SessionConfig(), quiet=True)
+    assert res["exit_codes"] == {"twin": 0, "car": 0} and res["ended"] == "duration"
+    assert res["drops"] == {} and res["latency_ms"]["n"] == 60
+    truth = read_truth(tmp_path / "session.mcap")
+    hil_xy = np.array([truth[k]["pose"][:2] for k in sorted(truth)])
+    core = TwinCore(TWIN)
+    stack = CarStack(make_policy("stanley"), pipeline=PerceptionPipeline(threads=1))
+    ref = run_inprocess(core, stack, 60)
+    core.close()
+    ref_xy = np.array([[t["x"], t["y"]] for t in ref])
+    assert hil_xy.shape == ref_xy.shape
+    assert np.array_equal(hil_xy, ref_xy)  # bit for bit
+    assert np.ptp(ref_xy[:, 0]) + np.ptp(ref_xy[:, 1]) > 0.5  # the car did drive
+
+
+def test_commands_stop_then_the_twin_failsafe_brakes_within_0_2_s():
+    twin = dataclasses.replace(TWIN, duration_s=3.0)
+    res = run_session(twin, dataclasses.replace(NODE, clock="realtime"), CAR, SessionConfig(),
+                      [parse_fault("cmd:stop=1.5")], quiet=True)
+    t = res["twin"]
+    assert res["exit_codes"]["twin"] == 0 and t["failsafe_trips"] >= 1
+    first = t["failsafe"][0]
+    assert first["brake_after_s"] <= 0.2 and first["last_command_t"] >= 1.0
+
+
+def test_frames_stop_then_the_car_stops_and_reports_it():
+    twin = dataclasses.replace(TWIN, duration_s=3.0)
+    res = run_session(twin, dataclasses.replace(NODE, clock="realtime"),
+                      dataclasses.replace(CAR, frame_timeout_s=0.2), SessionConfig(),
+                      [parse_fault("camera/image:stop=1.5")], quiet=True)
+    car = res["car"]
+    assert res["exit_codes"] == {"twin": 0, "car": 0}
+    assert any(w["reason"] == "frames" for w in car["watchdog"]) and res["watchdog_trips"] >= 1
+
+
+def test_corrupted_and_duplicated_messages_are_counted_and_crash_nothing():
+    res = run_session(TWIN, NODE, CAR, SessionConfig(),
+                      [parse_fault("camera/image:corrupt=0.2"), parse_fault("cmd:corrupt=0.2,duplicate=0.2"),
+                       parse_fault("t265/odom:corrupt=0.1")], quiet=True)
+    assert res["exit_codes"] == {"twin": 0, "car": 0} and res["ended"] == "duration"
+    assert res["drops"].get("camera/image", 0) > 0 and res["drops"].get("cmd", 0) > 0
+    assert res["drops"].get("t265/odom", 0) > 0
+
+
+def test_killed_car_ends_the_session_with_the_car_braked(capsys):
+    argv = ["hil", "session", "--policy", "stanley", "--town", "alder", "--duration-s", "30", "--camera-size", "128",
+            "--clock", "realtime", "--kill", "car@8", "--car-lost-s", "1.0", "--json"]
+    assert main(argv) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["killed"]["process"] == "car" and res["ended"] == "car lost"
+    assert res["failsafe_trips"] >= 1 and res["twin"]["failsafe"][0]["brake_after_s"] <= 0.2
+
+
+def test_bad_session_arguments_are_named(capsys):
+    assert main(["hil", "session", "--kill", "car@soon"]) == 2
+    assert "--kill" in capsys.readouterr().err
+    assert main(["hil", "session", "--fault", "cmd:explode=1"]) == 2
+    assert "unknown" in capsys.readouterr().err

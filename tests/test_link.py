@@ -1,0 +1,100 @@
+import numpy as np
+import pytest
+
+from snowlane.hil import codec
+from snowlane.hil.faults import FaultSpec, FaultyPublisher, parse_fault
+from snowlane.hil.keys import Keys
+from snowlane.real.devices import T265Pose
+
+
+def test_round_trips_are_lossless():
+    d = codec.DropCounter()
+    img = np.random.default_rng(0).integers(0, 255, (224, 224, 3), dtype=np.uint8)
+    f = codec.decode_image(codec.encode_image(img, 1.25), 7, d)
+    assert np.array_equal(f.image, img) and f.stamp_s == 1.25 and f.seq == 7
+    p = T265Pose(2.0, 1.5, -0.5, 0.3, 0.5, 0.1, 0.2, 1, 9)
+    q = codec.decode_pose(codec.encode_pose(p), 9, d)
+    assert (q.x, q.y, q.yaw, q.confidence) == pytest.approx((1.5, -0.5, 0.3, 1))
+    assert codec.decode_command(codec.encode_command(0.5, -0.25, 3.0), d) == pytest.approx((0.5, -0.25, 3.0))
+    meta = codec.parse_attachment(codec.attachment(5, 123, ref=4, compute_us=77, episode=2))
+    assert (meta.seq, meta.wall_ns, meta.ref, meta.compute_us, meta.episode) == (5, 123, 4, 77, 2)
+    assert codec.parse_attachment(codec.attachment(5, 123)).ref == -1 and codec.parse_attachment(b"short") is None
+    assert not d
+
+
+def test_bad_network_input_is_dropped_and_counted_never_raised():
+    d = codec.DropCounter()
+    rng = np.random.default_rng(1)
+    good = [codec.encode_image(np.zeros((8, 8, 3), np.uint8), 0.0), codec.encode_pose(T265Pose(0, 0, 0, 0, 0, 0, 0, 3)),
+            codec.encode_command(0.1, 0.1, 0.0), codec.encode_status({"a": 1})]
+    for _ in range(150):
+        for g in good:
+            b = bytearray(g)
+            if rng.random() < 0.5:
+                b = b[: int(rng.integers(0, len(b)))]
+            else:
+                for i in rng.integers(0, len(b), size=3):
+                    b[i] = int(rng.integers(256))
+            codec.decode_image(bytes(b), 0, d)
+            codec.decode_pose(bytes(b), 0, d)
+            codec.decode_command(bytes(b), d)
+            codec.decode_status(bytes(b), d)
+            codec.decode_clock(bytes(b), d)
+    assert sum(d.values()) > 500
+    d = codec.DropCounter()
+    assert codec.decode_command(codec.encode_command(float("nan"), 0.0, 0.0), d) is None
+    assert codec.decode_command(codec.encode_command(1.5, 0.0, 0.0), d) is None
+    assert codec.decode_pose(codec.encode_pose(T265Pose(0, float("inf"), 0, 0, 0, 0, 0, 3)), 0, d) is None
+    assert dict(d) == {"cmd:nonfinite": 1, "cmd:range": 1, "t265/odom:nonfinite": 1}
+    assert d.per_key() == {"cmd": 2, "t265/odom": 1}
+
+
+def test_keys_live_under_the_car_id():
+    k = Keys("car_7")
+    assert k.camera == "snowlane/car_7/camera/image" and k.alive("twin") == "snowlane/car_7/alive/twin"
+    assert k.name(k.odom) == "t265/odom"
+    with pytest.raises(ValueError, match="car id"):
+        Keys("bad/id")
+
+
+class FakePub:
+    def __init__(self):
+        self.sent = []
+
+    def put(self, payload, attachment=None):
+        self.sent.append(payload)
+
+
+def test_fault_specs_parse_and_fail_clearly():
+    s = parse_fault("cmd:drop=0.2,delay=0.05")
+    assert s == FaultSpec("cmd", drop=0.2, delay=0.05)
+    for bad, msg in (("cmd", "KEY:FAULT"), ("cmd:explode=1", "unknown"), ("cmd:drop=2", "probability"),
+                     ("cmd:drop=x", "number")):
+        with pytest.raises(ValueError, match=msg):
+            parse_fault(bad)
+
+
+def test_faulty_publisher_drops_duplicates_reorders_and_corrupts():
+    pub = FakePub()
+    fp = FaultyPublisher(pub, FaultSpec("cmd", drop=0.3), seed=0)
+    for i in range(1000):
+        fp.put(bytes([i % 256]), b"")
+    assert 250 < 1000 - len(pub.sent) < 350 and fp.counts["drop"] == 1000 - len(pub.sent)
+    pub = FakePub()
+    fp = FaultyPublisher(pub, FaultSpec("cmd", duplicate=1.0), seed=0)
+    fp.put(b"a", b"")
+    assert pub.sent == [b"a", b"a"]
+    pub = FakePub()
+    fp = FaultyPublisher(pub, FaultSpec("cmd", reorder=1.0), seed=0)
+    for m in (b"1", b"2", b"3", b"4"):
+        fp.put(m, b"")
+    assert pub.sent == [b"2", b"1", b"4", b"3"]
+    pub = FakePub()
+    fp = FaultyPublisher(pub, FaultSpec("cmd", corrupt=1.0), seed=0)
+    fp.put(bytes(100), b"")
+    assert pub.sent[0] != bytes(100)
+    pub = FakePub()
+    fp = FaultyPublisher(pub, FaultSpec("cmd", stop=1.0), seed=0)
+    fp.put(b"a", b"", sim_time_s=0.5)
+    fp.put(b"b", b"", sim_time_s=1.5)
+    assert pub.sent == [b"a"]

@@ -1,0 +1,155 @@
+import json
+import math
+
+import numpy as np
+import pytest
+
+from snowlane.real.calibration import Calibration, CommandLimiter
+from snowlane.real.devices import Frame, T265Pose
+from snowlane.real.emulated import (ActuatorEmulator, ActuatorProfile, Backlash, CameraJitter, Chain, DeadTime,
+                                    FirstOrderLag, Offset, RateLimit, T265Emulator, T265Profile)
+from snowlane.real.estimator import SpeedPoseEstimator
+from snowlane.real.stack import CarStack, WatchdogConfig
+
+DT = 1 / 30
+
+
+def run(model, inputs):
+    return [model(u, k * DT) for k, u in enumerate(inputs)]
+
+
+def test_dead_time_delays_by_whole_periods():
+    out = run(DeadTime(0.1), [0, 1, 1, 1, 1, 1, 1])
+    assert out == [0, 0, 0, 0, 1, 1, 1]  # 0.1 s = 3 periods of 1/30 s
+
+
+def test_first_order_lag_reaches_63_percent_after_tau():
+    lag = FirstOrderLag(0.3)
+    out = run(lag, [1.0] * 10)
+    assert out[9] == pytest.approx(1 - math.exp(-0.3 / 0.3), rel=1e-9)
+
+
+def test_rate_limit_and_backlash_and_offset():
+    assert run(RateLimit(3.0), [1, 1, 1, 1])[-1] == pytest.approx(3 * 3 * DT)
+    b = Backlash(0.2)
+    assert [b(u, 0) for u in (0.05, 0.3, 0.25, 0.1, -0.2)] == pytest.approx([0, 0.2, 0.2, 0.2, -0.1])
+    assert Chain(Offset(0.5), lo=-1, hi=1)(0.8, 0) == 1.0
+
+
+def test_actuators_execute_calibrated_commands():
+    p = ActuatorProfile(dead_time_s=0.0, servo_tau_s=0.0, servo_rate=100.0, servo_backlash=0.0, steering_offset=0.0,
+                        esc_tau_s=0.0)
+    emu = ActuatorEmulator(p)
+    cal = Calibration()
+    emu(cal.servo(0.5), cal.esc(0.3), 0.0)  # the servo starts centred and slews
+    steer, th = emu(cal.servo(0.5), cal.esc(0.3), 0.1)
+    assert steer == pytest.approx(0.5) and th == pytest.approx(0.3)
+    # a mis-trimmed servo is cancelled by the calibration file's steering_offset
+    emu = ActuatorEmulator(ActuatorProfile(dead_time_s=0.0, servo_tau_s=0.0, servo_rate=100.0, servo_backlash=0.0,
+                                           steering_offset=0.05, esc_tau_s=0.0))
+    trimmed = Calibration(steering_offset=0.05 * 0.65)
+    emu(trimmed.servo(0.0), trimmed.esc(0.0), 0.0)
+    assert emu(trimmed.servo(0.0), trimmed.esc(0.0), 0.1)[0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_default_actuators_lag_the_command_by_the_dead_time():
+    emu = ActuatorEmulator(ActuatorProfile())
+    cal = Calibration()
+    steer = [emu(cal.servo(1.0), cal.esc(0.0), k * DT)[0] for k in range(12)]
+    offset = ActuatorProfile().steering_offset
+    assert all(s == pytest.approx(offset) for s in steer[:3]) and steer[-1] > 0.5
+
+
+def test_t265_drift_noise_drops_and_gaps():
+    ends = []
+    for seed in range(30):
+        emu = T265Emulator(T265Profile(position_noise_m=0.0, confidence_drop_rate_hz=0.0, gap_rate_hz=0.0), seed)
+        for k in range(2501):  # 25 m at 1 m/s, 100 Hz
+            p = emu(k * 0.01, k * 0.01, 0.0, 0.0, 1.0, 0.0, 0.0)
+        ends.append([p.x - 25.0, p.y])
+    sigma = float(np.std(np.array(ends)))
+    assert 0.15 < sigma < 0.4  # ~1 % of 25 m
+    emu = T265Emulator(T265Profile(confidence_drop_rate_hz=2.0, gap_rate_hz=2.0), seed=1)
+    samples = [emu(k / 200, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for k in range(2000)]
+    assert any(s is None for s in samples) and any(s is not None and s.confidence < 3 for s in samples)
+    again = T265Emulator(T265Profile(confidence_drop_rate_hz=2.0, gap_rate_hz=2.0), seed=1)
+    assert [again(k / 200, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for k in range(2000)] == samples  # seeded
+    j = CameraJitter(0.002, seed=3)
+    assert all(0 <= j() < 0.02 for _ in range(100))
+
+
+def test_calibration_file_errors_are_named(tmp_path):
+    p = tmp_path / "cal.json"
+    Calibration(steering_offset=0.1).save(p)
+    assert Calibration.load(p).steering_offset == 0.1
+    p.write_text(json.dumps({"steering_gian": -0.6}))
+    with pytest.raises(ValueError, match="unknown field.*steering_gian"):
+        Calibration.load(p)
+    p.write_text("{not json")
+    with pytest.raises(ValueError, match="not JSON"):
+        Calibration.load(p)
+    p.write_text(json.dumps({"throttle_gain": 3.0}))
+    with pytest.raises(ValueError, match="throttle_gain"):
+        Calibration.load(p)
+    with pytest.raises(ValueError, match="does not exist"):
+        Calibration.load(tmp_path / "none.json")
+
+
+def test_limiter_clips_rate_limits_and_blocks_nan():
+    lim = CommandLimiter(Calibration(max_throttle=0.5, steering_rate=3.0, throttle_rate=3.0))
+    assert lim(2.0, 2.0, 0.0) == (1.0, 0.5)
+    s, th = lim(-1.0, 0.0, 0.1)
+    assert s == pytest.approx(0.7) and th == pytest.approx(0.2)
+    assert lim(float("nan"), 0.3, 0.2) == pytest.approx((0.4, 0.0))  # NaN -> (0, 0), rate-limited
+
+
+def test_estimator_tracks_speed_through_noise():
+    kf = SpeedPoseEstimator()
+    rng = np.random.default_rng(0)
+    kf.set_throttle(0.3)
+    for k in range(400):
+        t = k * 0.005
+        v = 1.0
+        kf.update(T265Pose(t, v * t + rng.normal(0, 0.003), rng.normal(0, 0.003), rng.normal(0, 0.004),
+                           v + rng.normal(0, 0.05), rng.normal(0, 0.05), 0.0, 3))
+    assert kf.speed == pytest.approx(1.0, abs=0.03) and kf.updates > 300
+    kf.update(T265Pose(2.1, 2.1, 0, 0, 1.0, 0, 0, 0))  # confidence 0: skipped
+    assert kf.skipped == 1
+
+
+class Recorder:
+    observation = "state"
+
+    def __init__(self):
+        self.seen = []
+
+    def __call__(self, obs):
+        self.seen.append(obs)
+        return np.array([0.2, 0.4])
+
+
+class FakePipeline:
+    input_hw = (32, 32)
+
+    def __call__(self, image):
+        from snowlane.perception.pipeline import Perceived
+
+        return Perceived(np.array([-0.05, 0.0, 0.0, 0.0]), 0.05, 0.0, None)
+
+
+def test_stack_feeds_its_own_perception_and_stops_on_stale_frames():
+    pol = Recorder()
+    stack = CarStack(pol, pipeline=FakePipeline(), watchdog=WatchdogConfig(frame_timeout_s=0.2, odom_timeout_s=0.2))
+    img = np.zeros((32, 32, 3), np.uint8)
+    pose = T265Pose(0.0, 0.0, 0.0, 0.0, 0.8, 0.0, 0.0, 3)
+    cmd = stack.step(Frame(img, 0.0, 0), [pose], now=0.0)
+    assert pol.seen[0][:3] == pytest.approx([0.05, 0.0, 0.8], abs=1e-6)  # d, phi from perception; v from the filter
+    assert cmd.frame_seq == 0 and cmd.throttle > 0
+    assert stack.step(Frame(img, 0.0, 0), [], now=0.01) is None  # the same frame is not handled twice
+    assert stack.watchdog.check(0.1, frame_stamp_s=0.3) == "odometry"  # newest T265 sample 0.3 s old
+    assert stack.watchdog.check(0.5) == "frames"
+    stop = stack.stop(0.5)
+    assert stop.steering == 0 and stop.throttle == -1.0 and stop.frame_seq == -1  # brake: the filter says moving
+    assert [w["reason"] for w in stack.watchdog.trips] == ["odometry", "frames"]
+    with pytest.raises(ValueError, match="perception"):
+        CarStack(pol, pipeline=None)
