@@ -11,7 +11,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: $(VENV)/.installed
-	$(VENV)/bin/snowlane drive --out runs/drive
+	$(VENV)/bin/snowlane demo
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
@@ -19,6 +19,7 @@ test: $(VENV)/.installed
 bench: $(VENV)/.installed
 	$(VENV)/bin/snowlane bench env --json
 	$(VENV)/bin/snowlane bench perception --json
+	$(VENV)/bin/snowlane bench hil --json
 
 towns: $(VENV)/.installed
 	$(VENV)/bin/snowlane towns --out runs/towns.png

@@ -111,10 +111,14 @@ def main(argv: list[str] | None = None) -> int:
                           help="only convert and print the viewer command")
     from snowlane.hil.car import CarNodeConfig
     from snowlane.hil.link import LinkConfig
-    from snowlane.hil.session import SessionConfig
+    from snowlane.hil.session import DemoConfig, SessionConfig
     from snowlane.hil.twin import TwinConfig, TwinNodeConfig
     from snowlane.real.emulated import ActuatorProfile, T265Profile
 
+    p_demo = sub.add_parser("demo", help="a recorded HIL session of the shipped AR-CADPG on a snowy town; prints "
+                                         "the summary and how to review it")
+    _add_fields(p_demo, DemoConfig)
+    p_demo.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p_hil = sub.add_parser("hil", help="hardware-in-the-loop: the twin and the car stack over Zenoh")
     hsub = p_hil.add_subparsers(dest="hil_command", required=True)
     fault_help = "inject faults on a key, e.g. cmd:drop=0.2,delay=0.05 or camera/image:corrupt=0.1 (repeatable)"
@@ -139,6 +143,11 @@ def main(argv: list[str] | None = None) -> int:
     p_benv = bsub.add_parser("env", help="env steps/s (state and 84x84 image) and renderer ms")
     _add_fields(p_benv, EnvBenchConfig)
     p_benv.add_argument("--json", action="store_true", help="print JSON (the default output too)")
+    from snowlane.hil.bench import HilBenchConfig
+
+    p_bhil = bsub.add_parser("hil", help="camera->command latency over the Zenoh link, without and with the policy")
+    _add_fields(p_bhil, HilBenchConfig)
+    p_bhil.add_argument("--json", action="store_true", help="print JSON (the default output too)")
     p_bperc = bsub.add_parser("perception", help="ms per frame of desnowing + centreline DCNN, one core")
     _add_fields(p_bperc, PerceptionBenchConfig)
     p_bperc.add_argument("--json", action="store_true", help="print JSON (the default output too)")
@@ -233,6 +242,11 @@ def main(argv: list[str] | None = None) -> int:
             if missing:
                 raise ValueError(f"not training runs (no metrics.csv): {', '.join(missing)}")
             print(plot_training([Path(r) for r in args.runs], Path(args.out)))
+        elif args.command == "demo":
+            from snowlane.hil.session import format_summary, run_demo
+
+            res = run_demo(_build(DemoConfig, args), quiet=args.json)
+            print(json.dumps(res) if args.json else format_summary(res))
         elif args.command == "hil":
             from snowlane.hil.faults import parse_fault
 
@@ -263,6 +277,10 @@ def main(argv: list[str] | None = None) -> int:
                 finally:
                     node.close()
                 print(json.dumps(res))
+        elif args.command == "bench" and args.target == "hil":
+            from snowlane.hil.bench import bench_hil
+
+            print(json.dumps(bench_hil(_build(HilBenchConfig, args))))
         elif args.command == "bench" and args.target == "perception":
             from snowlane.perception.bench import bench_perception
 

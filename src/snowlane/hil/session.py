@@ -148,3 +148,29 @@ def format_summary(s: dict) -> str:
         lines.append(f"recording: {s['recording']}   (snowlane logs info {s['recording']}; snowlane review "
                      f"{s['recording']})")
     return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Arguments of ``snowlane demo``."""
+
+    policy: str = "ar-cadpg"
+    """The shipped policy the car stack runs."""
+    town: str = "alder"
+    """A town no policy trained in (heavy snow, two hidden markers, mu 0.5)."""
+    duration_s: float = 60.0
+    """Sim seconds."""
+    clock: str = "lockstep"
+    """'lockstep' (reproducible) or 'realtime'."""
+    out: str = "runs/demo"
+    """Recording folder."""
+
+
+def run_demo(cfg: DemoConfig, quiet: bool = False) -> dict:
+    """A HIL session: twin + car stack over Zenoh, T265 emulation, 80 ms actuator dead time, recorded."""
+    from snowlane.hil.car import CarNodeConfig
+    from snowlane.hil.twin import TwinConfig, TwinNodeConfig
+
+    twin = TwinConfig(town=cfg.town, duration_s=cfg.duration_s)
+    return run_session(twin, TwinNodeConfig(clock=cfg.clock, record=cfg.out), CarNodeConfig(policy=cfg.policy),
+                       SessionConfig(), quiet=quiet)

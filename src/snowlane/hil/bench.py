@@ -1,0 +1,58 @@
+"""``snowlane bench hil``: camera->command latency over the Zenoh link, without and with the policy."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import resource
+import time
+from dataclasses import dataclass
+
+from snowlane.hil.car import CarNodeConfig
+from snowlane.hil.session import SessionConfig, run_session
+from snowlane.hil.twin import TwinConfig, TwinNodeConfig
+
+
+@dataclass(frozen=True)
+class HilBenchConfig:
+    """Arguments of ``snowlane bench hil``."""
+
+    seconds: float = 60.0
+    """Seconds of each run (real-time clock, 30 Hz frames)."""
+    camera_size: int = 224
+    """Frame side (px)."""
+    policy: str = "ar-cadpg"
+    """Policy of the second run (the first runs none: the link alone)."""
+    town: str = "alder"
+
+
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _run(cfg: HilBenchConfig, policy: str) -> tuple[dict, float, float]:
+    twin = TwinConfig(town=cfg.town, duration_s=cfg.seconds, camera_size=cfg.camera_size)
+    c0, t0 = _cpu_s(), time.monotonic()
+    res = run_session(twin, TwinNodeConfig(clock="realtime", progress=False), CarNodeConfig(policy=policy),
+                      SessionConfig(), quiet=True)
+    return res, _cpu_s() - c0, time.monotonic() - t0
+
+
+def bench_hil(cfg: HilBenchConfig) -> dict:
+    if cfg.seconds <= 0:
+        raise ValueError(f"seconds must be positive, got {cfg.seconds}")
+    bare, cpu_bare, wall_bare = _run(cfg, "none")
+    full, cpu_full, wall_full = _run(cfg, cfg.policy)
+    pick = lambda lat: {k: lat[k] for k in ("p50", "p95", "p99", "max", "n")}  # noqa: E731
+    drops = sum(bare["drops"].values())
+    return {"benchmark": "hil", "seconds": cfg.seconds, "frame": [cfg.camera_size, cfg.camera_size, 3],
+            "clock": "realtime", "latency_ms": pick(bare["latency_ms"]), "transport_ms": pick(bare["transport_ms"]),
+            "latency_with_policy_ms": pick(full["latency_ms"]), "policy": cfg.policy,
+            "policy_compute_ms": full["compute_ms"], "drops": drops, "drops_with_policy": sum(full["drops"].values()),
+            "frames": bare["twin"]["frames"], "unanswered_frames": bare["twin"]["frames"] - bare["twin"]["commands"],
+            "unanswered_frames_with_policy": full["twin"]["frames"] - full["twin"]["commands"],
+            "cpu_percent": 100.0 * cpu_bare / wall_bare, "cpu_percent_with_policy": 100.0 * cpu_full / wall_full,
+            "note": "cpu_percent: both processes (twin incl. physics and rendering, car), % of one core, "
+                    "including start-up", "cores": os.cpu_count(), "cpu": platform.processor() or platform.machine()}
