@@ -50,6 +50,9 @@ class DatasetConfig:
     """Samples taken from one episode before the next one starts."""
     lookahead_m: float = 1.5
     """Span of the ground-truth cubic fit (m)."""
+    max_offset_m: float = 0.12
+    """The driver tracks a lateral offset that wanders within +-this (m): the networks must see the
+    car far off the centreline, where a controller needs them most."""
     seed: int = 0
     """Generator seed (episode seeds per split derive from it)."""
 
@@ -118,7 +121,7 @@ def _hidden_in_view(env, lookahead_m: float) -> int:
 
 
 def _episode(env, seed, rng, cfg, split, weather, lighting, rows, out, want) -> int:
-    """Drive Stanley with random steering perturbations (varied offsets and headings) and sample.
+    """Drive Stanley along a wandering lateral offset, with random steering perturbations, and sample.
 
     Frames are kept every ``cfg.every`` steps, and every 2nd step while a hidden marker stretch is
     in view (such stretches are short, and they are what the 'markers hidden' test measures).
@@ -127,9 +130,15 @@ def _episode(env, seed, rng, cfg, split, weather, lighting, rows, out, want) -> 
     ctrl = Stanley()
     made = t = 0
     wobble = 0.0
+    offset = float(rng.uniform(-cfg.max_offset_m, cfg.max_offset_m))
     while made < want:
         wobble = 0.9 * wobble + float(rng.normal(0, 0.08))
-        a = ctrl(obs)
+        if rng.random() < 1 / 60:  # a new target offset every ~2 s
+            offset = float(rng.uniform(-cfg.max_offset_m, cfg.max_offset_m))
+        shifted = obs.copy()
+        shifted[0] -= offset  # the cubic moved by the offset: Stanley tracks a line beside the centre
+        shifted[3] += offset
+        a = ctrl(shifted)
         a[0] = np.clip(a[0] + wobble, -1, 1)
         obs, _, term, trunc, info = env.step(a)
         t += 1
