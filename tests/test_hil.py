@@ -12,6 +12,7 @@ from snowlane.hil.faults import parse_fault
 from snowlane.hil.session import SessionConfig, run_session
 from snowlane.hil.twin import TwinConfig, TwinCore, TwinNodeConfig, run_inprocess
 from snowlane.logs.reader import read_truth
+from snowlane.logs.rerun_log import rrd_entities
 from snowlane.perception.pipeline import PerceptionPipeline
 from snowlane.real.stack import CarStack
 
@@ -34,6 +35,12 @@ def test_lockstep_session_equals_the_in_process_run(tmp_path):
     assert hil_xy.shape == ref_xy.shape
     assert np.array_equal(hil_xy, ref_xy)  # bit for bit
     assert np.ptp(ref_xy[:, 0]) + np.ptp(ref_xy[:, 1]) > 0.5  # the car did drive
+    rows = rrd_entities(tmp_path / "session.rrd")  # rerun's own reader
+    for entity in ("/camera/image", "/camera/centerline_true", "/camera/centerline_perceived", "/camera/desnowed",
+                   "/series/lane/d_perceived", "/series/system/latency_ms", "/series/system/t265_confidence",
+                   "/series/command/steering_applied", "/map/car"):
+        assert rows.get(entity, 0) >= 55, entity
+    assert rows["/map/town"] >= 1
 
 
 def test_commands_stop_then_the_twin_failsafe_brakes_within_0_2_s():

@@ -13,6 +13,8 @@ from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from snowlane.hil import codec
 from snowlane.real.devices import Command, Frame, T265Pose
 
@@ -126,6 +128,8 @@ class CarNodeConfig:
     """Watchdog: stop when no T265 sample came for this long (s)."""
     start_timeout_s: float = 120.0
     """Wall seconds to wait for the twin."""
+    debug_images: bool = False
+    """Also publish the desnowed frame and the attention map (for the session recording)."""
     summary: str = ""
     """Write the car's summary JSON here."""
 
@@ -175,10 +179,24 @@ class CarNode:
         self.actuators = ZenohActuators(self.cmd_pub, self.stack)
         self.inputs_pub = FaultyPublisher(self.session.declare_publisher(k.inputs), spec.get("policy/inputs"), seed=12)
         self.status_pub = FaultyPublisher(self.session.declare_publisher(k.status("car")), spec.get("status/car"), 13)
+        self.debug_pubs = (self.session.declare_publisher(k.desnowed), self.session.declare_publisher(k.attention)) \
+            if cfg.debug_images else None
         self.twin_state = {}
         self.status_sub = self.session.declare_subscriber(k.status("twin"), self._on_twin_status)
         self.peers = Peers(self.session, k.all_alive)
         self.token = self.session.liveliness().declare_token(k.alive("car"))
+
+    def _debug(self, frame: Frame) -> None:
+        att = codec.attachment(frame.seq, time.time_ns())
+        p = self.stack.last_perceived
+        if p is not None and p.desnowed is not None:
+            self.debug_pubs[0].put(codec.encode_image(p.desnowed, frame.stamp_s), attachment=att)
+        fn = getattr(self.stack.policy, "attention_map", None)
+        a = fn() if fn else None
+        if a is not None:
+            a = np.asarray(a, np.float32).reshape(a.shape[-2], a.shape[-1])
+            self.debug_pubs[1].put(codec.encode_image((np.clip(a, 0, 1) * 255).astype(np.uint8), frame.stamp_s),
+                                   attachment=att)
 
     def _on_twin_status(self, sample) -> None:
         try:
@@ -228,6 +246,8 @@ class CarNode:
                     self.actuators.write(cmd)
                     self.inputs_pub.put(codec.encode_array(self.stack.last_inputs, INPUT_LABELS),
                                         codec.attachment(frame.seq, time.time_ns()), frame.stamp_s)
+                    if self.debug_pubs is not None:
+                        self._debug(frame)
             else:
                 self.stack.odometry(poses, now)
             if cmd is None and self.stack.watchdog.check(now) and now - last_stop >= 0.05:

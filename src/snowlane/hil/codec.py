@@ -76,11 +76,28 @@ def _stamp(msg) -> float:
 
 # ---------------------------------------------------------------- camera
 def encode_image(image: np.ndarray, sim_time_s: float) -> bytes:
+    """rgb8 for (H, W, 3), mono8 for (H, W) uint8 images."""
     ts = m.typestore()
     h, w = image.shape[:2]
-    msg = ts.types[IMAGE_T](header=m._header(sim_time_s, "camera"), height=h, width=w, encoding="rgb8",
-                            is_bigendian=0, step=w * 3, data=np.ascontiguousarray(image, np.uint8).reshape(-1))
+    ch = 1 if image.ndim == 2 else 3
+    msg = ts.types[IMAGE_T](header=m._header(sim_time_s, "camera"), height=h, width=w,
+                            encoding="rgb8" if ch == 3 else "mono8", is_bigendian=0, step=w * ch,
+                            data=np.ascontiguousarray(image, np.uint8).reshape(-1))
     return m.serialize(msg, IMAGE_T)
+
+
+def decode_mono(data: bytes, drops: DropCounter, key: str) -> np.ndarray | None:
+    """A mono8 Image as (H, W) uint8, or None (dropped and counted)."""
+    try:
+        msg = m.deserialize(data, IMAGE_T)
+    except Exception:  # noqa: BLE001
+        drops.drop(key, "decode")
+        return None
+    h, w = int(msg.height), int(msg.width)
+    if msg.encoding != "mono8" or not (0 < h <= MAX_SIDE and 0 < w <= MAX_SIDE) or len(msg.data) != h * w:
+        drops.drop(key, "size")
+        return None
+    return np.asarray(msg.data, np.uint8).reshape(h, w)
 
 
 def decode_image(data: bytes, seq: int, drops: DropCounter, key: str = "camera/image") -> Frame | None:

@@ -40,6 +40,16 @@ class Keys:
         return self._k("policy/inputs")
 
     @property
+    def desnowed(self) -> str:
+        """sensor_msgs/msg/Image (rgb8) the desnowed frame the DCNN saw, car -> recorder (only when recording)."""
+        return self._k("debug/desnowed")
+
+    @property
+    def attention(self) -> str:
+        """sensor_msgs/msg/Image (mono8) AR-CADPG's spatial attention map, car -> recorder (only when recording)."""
+        return self._k("debug/attention")
+
+    @property
     def clock(self) -> str:
         """rosgraph_msgs/msg/Clock, the twin's sim time."""
         return self._k("clock")

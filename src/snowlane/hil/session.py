@@ -75,7 +75,7 @@ def run_session(twin, node, car, session: SessionConfig, faults: list[FaultSpec]
     tmp = Path(tempfile.mkdtemp(prefix="snowlane-hil-"))
     twin_json, car_json = tmp / "twin.json", tmp / "car.json"
     node = dataclasses.replace(node, summary=str(twin_json), car_id=car.car_id, progress=node.progress and not quiet)
-    car = dataclasses.replace(car, summary=str(car_json))
+    car = dataclasses.replace(car, summary=str(car_json), debug_images=car.debug_images or bool(node.record))
     py = [sys.executable, "-m", "snowlane.cli", "hil"]
     twin_cmd = py + ["twin", "--listen", endpoint] + to_argv(twin) + to_argv(node)
     car_cmd = py + ["car", "--connect", endpoint] + to_argv(car)

@@ -14,6 +14,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from snowlane.real.devices import T265Pose
@@ -254,7 +255,13 @@ class TwinNode:
         self.car_inputs = np.zeros(7, np.float32)
         self.cmd_sub = self.session.declare_subscriber(k.cmd, self._on_cmd)
         self.in_sub = self.session.declare_subscriber(k.inputs, self._on_inputs)
+        self.debug = {"desnowed": None, "attention": None}
+        if node.record:  # what the car saw, for the recording only
+            self.debug_subs = (self.session.declare_subscriber(k.desnowed, self._on_desnowed),
+                               self.session.declare_subscriber(k.attention, self._on_attention))
         self.recorder = None
+        self.rrd = None
+        self.true_coef = np.zeros(4)
         self.frame_seq = 0
         self.pose_seq = 0
 
@@ -296,6 +303,22 @@ class TwinNode:
         except Exception:  # noqa: BLE001
             self.drops.drop("policy/inputs", "error")
 
+    def _on_desnowed(self, sample) -> None:
+        try:
+            f = self.codec.decode_image(bytes(sample.payload), 0, self.drops, "debug/desnowed")
+            if f is not None:
+                self.debug["desnowed"] = f.image
+        except Exception:  # noqa: BLE001
+            self.drops.drop("debug/desnowed", "error")
+
+    def _on_attention(self, sample) -> None:
+        try:
+            a = self.codec.decode_mono(bytes(sample.payload), self.drops, "debug/attention")
+            if a is not None:
+                self.debug["attention"] = a
+        except Exception:  # noqa: BLE001
+            self.drops.drop("debug/attention", "error")
+
     # ------------------------------------------------------------ publishing
     def _publish(self) -> None:
         c, core = self.codec, self.core
@@ -305,6 +328,7 @@ class TwinNode:
             self.pubs["odom"].put(c.encode_pose(p), c.attachment(self.pose_seq, wall, episode=core.episode), core.t)
         self.pubs["clock"].put(c.encode_clock(core.t), c.attachment(core.steps, wall), core.t)
         self.frame_img = core.frame()
+        self.true_coef = core.env.coefficients()
         payload = c.encode_image(self.frame_img, core.frame_stamp())
         with self.lock:
             self.pub_wall[self.frame_seq] = time.time_ns()
@@ -344,6 +368,10 @@ class TwinNode:
             self.recorder = SessionRecorder(Path(node.record) / "session.mcap", {
                 "source": "hil", "twin": dataclasses.asdict(self.cfg), "node": dataclasses.asdict(node)})
             self.recorder.start_episode(0.0, town=self.cfg.town, seed=self.cfg.seed)
+            from snowlane.logs.rerun_log import RerunRecorder
+
+            self.rrd = RerunRecorder(Path(node.record) / "session.rrd")
+            self._rrd_scene()
         time.sleep(0.2)  # let the car's subscriptions settle
         start = time.monotonic()
         last_status = 0.0
@@ -374,6 +402,7 @@ class TwinNode:
             if core.episode != episode and self.recorder is not None:
                 self.recorder.end_episode(core.t, truth["event"])
                 self.recorder.start_episode(core.t, seed=self.cfg.seed + core.episode)
+                self._rrd_scene()
             episode = core.episode
             now = time.monotonic()
             if now - last_status >= 1.0:
@@ -395,10 +424,33 @@ class TwinNode:
                 lost_since = None
         return self._finish(ended, lockstep_timeouts, time.monotonic() - start)
 
+    def _rrd_scene(self) -> None:
+        e = self.core.env
+        self.rrd.log_scene(e.road_texture(), e.texture_frame, e.route.path.points()[::10], e.patches)
+
     def _record(self, truth: dict, cmd) -> None:
+        from snowlane.logs.episode import project_ground
         from snowlane.logs.recorder import StepRecord
 
         core = self.core
+        if self.rrd is not None:
+            cam = core.env.cam
+            xs = np.linspace(0.15, 1.5, 30)
+            line = lambda c: project_ground(cam, (0.0, 0.0, 0.0), np.c_[xs, np.polynomial.polynomial.polyval(xs, c)])  # noqa: E731
+            inp = self.car_inputs
+            att = self.debug["attention"]
+            if att is not None:
+                att = cv2.resize(att, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST).astype(np.float32) / 255
+            lat = self.latency_ms[-1] if self.latency_ms else None
+            self.rrd.log_step(core.steps, core.t, image=self.frame_img, pose=(truth["x"], truth["y"], truth["yaw"]),
+                              lane={"d": truth["d"], "phi": truth["phi"], "v": truth["v"], "d_perceived": inp[0],
+                                    "phi_perceived": inp[1], "v_estimated": inp[2]},
+                              command=(self.core.cmd[0] / self.cfg.actuators.nominal_steering_gain,
+                                       self.core.cmd[1] / self.cfg.actuators.nominal_throttle_gain),
+                              applied=core.applied, centerline_true_px=line(self.true_coef),
+                              centerline_perceived_px=line(inp[3:7].astype(np.float64)),
+                              desnowed=self.debug["desnowed"], attention=att, latency_ms=lat,
+                              confidence=core.poses[-1].confidence if core.poses else 0.0)
         p = core.poses[-1] if core.poses else None
         odom = (p.x, p.y, p.yaw, p.vx, p.vy, p.yaw_rate) if p else (0.0,) * 6
         a = self.cfg.actuators
@@ -424,7 +476,9 @@ class TwinNode:
         if self.recorder is not None:
             self.recorder.end_episode(self.core.t, ended)
             self.recorder.close()
+            self.rrd.close()
             out["recording"] = str(self.recorder.path)
+            out["rrd"] = str(self.rrd.path)
         if self.node.summary:
             from pathlib import Path
 
