@@ -109,3 +109,26 @@ def test_every_evaluation_route_can_be_recorded(tmp_path):
         s = read_session(tmp_path / f"route_{k:03d}.mcap", frames=False)
         assert sum(len(e) for e in s.episodes) == res["per_route"][k]["steps"]
         assert (tmp_path / f"route_{k:03d}.rrd").exists() and (tmp_path / f"route_{k:03d}.truth.mcap").exists()
+
+
+def test_several_checkpoints_get_intervals_over_training_seeds(capsys):
+    from snowlane.eval.protocol import t_interval
+
+    lo, hi = t_interval([1.0, 2.0, 3.0])
+    assert (lo, hi) == pytest.approx((2.0 - 4.303 / 3 ** 0.5, 2.0 + 4.303 / 3 ** 0.5))
+    assert main(["eval", "stanley,pure-pursuit", "--routes", "2", "--max-route-s", "4", "--workers", "1",
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    parts = res["per_checkpoint"]
+    assert [p["policy"] for p in parts] == ["stanley", "pure-pursuit"] and res["routes"] == 4
+    assert res["rmse_m"] == pytest.approx(np.mean([p["rmse_m"] for p in parts]))
+    lo, hi = res["ci95_training_seeds"]["rmse_m"]
+    assert lo <= res["rmse_m"] <= hi
+
+
+def test_perceived_inputs_run_state_policies_and_refuse_image_ones(capsys):
+    assert main(["eval", "stanley", "--routes", "1", "--max-route-s", "2", "--inputs", "perceived", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["inputs"] == "perceived" and res["routes"] == 1
+    assert main(["eval", "ar-cadpg", "--routes", "1", "--inputs", "perceived"]) == 2
+    assert "state policies" in capsys.readouterr().err

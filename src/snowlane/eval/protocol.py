@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import os
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -154,8 +154,41 @@ def bootstrap_ci(values: np.ndarray, seed: int = 0, resamples: int = 2000) -> tu
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
+# two-sided 95 % Student t critical values by degrees of freedom (for CIs over a few training seeds)
+_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+        12: 2.179, 15: 2.131, 20: 2.086, 30: 2.042}
+
+
+def t_interval(values) -> tuple[float, float]:
+    """95 % Student-t interval of the mean (conservative df rounding down the table)."""
+    v = np.asarray(values, float)
+    n = len(v)
+    if n < 2:
+        return (float(v.mean()), float(v.mean())) if n else (math.nan, math.nan)
+    t = _T95[max(k for k in _T95 if k <= n - 1)] if n - 1 <= 30 else 1.96
+    half = t * float(v.std(ddof=1)) / math.sqrt(n)
+    return float(v.mean() - half), float(v.mean() + half)
+
+
 def evaluate_policy(cfg: EvalConfig) -> dict:
-    """Run the protocol and aggregate; routes in parallel."""
+    """Run the protocol and aggregate; routes in parallel.
+
+    ``cfg.policy`` may list several checkpoints (comma-separated, e.g. the same algorithm trained
+    with different seeds): each runs the same routes, and the result adds per-checkpoint rows and
+    95 % Student-t intervals over checkpoints (``ci95_training_seeds``) beside the CIs over routes.
+    """
+    names = [n.strip() for n in cfg.policy.split(",") if n.strip()]
+    if len(names) > 1:
+        parts = [evaluate_policy(replace(cfg, policy=n)) for n in names]
+        pooled = aggregate(cfg, [r for part in parts for r in part["per_route"]])
+        pooled["checkpoints"] = names
+        pooled["per_checkpoint"] = [{k: part[k] for k in ("policy", "rmse_m", "nrmse", "std_m", "completion",
+                                                          "departures", "departures_per_km")} for part in parts]
+        pooled["ci95_training_seeds"] = {k: t_interval([part[k] for part in parts])
+                                         for k in ("rmse_m", "nrmse", "std_m", "completion", "departures_per_km")}
+        for k in ("rmse_m", "nrmse", "std_m", "completion"):  # the mean over checkpoints of their means
+            pooled[k] = float(np.mean([part[k] for part in parts]))
+        return pooled
     cfg.validate()
     _, obs_mode, _ = _make_policy(cfg.policy)  # fail fast (unknown name, bad checkpoint) before forking
     if cfg.inputs == "perceived" and obs_mode != "state":
@@ -206,4 +239,10 @@ def format_table(res: dict) -> str:
     lines.append(f"{'departures':<22}{res['departures']:>10d}   ({res['departures_per_km']:.2f} per km over "
                  f"{res['distance_km'] * 1000:.0f} m)")
     lines.append(f"{'collisions':<22}{res['collisions']:>10d}   ({res['collisions_per_km']:.2f} per km)")
+    if "per_checkpoint" in res:
+        ts = res["ci95_training_seeds"]
+        lines.append(f"over {len(res['per_checkpoint'])} checkpoints (95 % t-interval): RMSE [{ts['rmse_m'][0]:.4f}, "
+                     f"{ts['rmse_m'][1]:.4f}] m, nRMSE [{ts['nrmse'][0]:.4f}, {ts['nrmse'][1]:.4f}]")
+        for part in res["per_checkpoint"]:
+            lines.append(f"  {part['policy']}: RMSE {part['rmse_m']:.4f} m, departures {part['departures']}")
     return "\n".join(lines)
