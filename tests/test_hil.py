@@ -4,7 +4,6 @@ import dataclasses
 import json
 
 import numpy as np
-import pytest
 
 from snowlane.cli import main
 from snowlane.hil.car import CarNodeConfig, make_policy

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from snowlane.logs import messages as m
-from snowlane.real.devices import Command, Frame, T265Pose
+from snowlane.real.devices import Frame, T265Pose
 
 ATTACHMENT = struct.Struct("<QqQII")
 MAX_SIDE = 2048

@@ -89,3 +89,12 @@ class Peers:
         """Seen once and gone now."""
         with self.lock:
             return node in self.seen and node not in self.alive
+
+
+def close_node(token, session) -> None:
+    """Undeclare a node's liveliness token (its peers see it go at once) and close its session."""
+    try:
+        token.undeclare()
+    except zenoh.ZError:
+        pass  # already gone with a closing session
+    session.close()

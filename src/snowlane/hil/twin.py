@@ -486,9 +486,7 @@ class TwinNode:
         return out
 
     def close(self) -> None:
-        try:
-            self.token.undeclare()
-        except Exception:  # noqa: BLE001
-            pass
-        self.session.close()
+        from snowlane.hil.link import close_node
+
+        close_node(self.token, self.session)
         self.core.close()

@@ -15,10 +15,9 @@ to the lane the controller sees.
 from __future__ import annotations
 
 import csv
-import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -241,12 +240,10 @@ def train_centerline(cfg: CenterlineTrainConfig, progress: bool = True) -> dict:
     model.label_std.copy_(torch.as_tensor(ys.std(0) + 1e-6))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=0.1)
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    from snowlane.perception.figures import RunLog
 
-        bar = tqdm(total=cfg.steps, desc="centerline", unit="step")
-    curve, best, t0 = [], math.inf, time.time()
+    log = RunLog(out, cfg.steps, "centerline", progress)
+    best, t0 = math.inf, time.time()
     labels_t = torch.as_tensor(labels)
     for step in range(1, cfg.steps + 1):
         i = rng.integers(len(pool), size=cfg.batch)
@@ -263,17 +260,8 @@ def train_centerline(cfg: CenterlineTrainConfig, progress: bool = True) -> dict:
             if row["val_offset_rmse_m"] < best:
                 best = row["val_offset_rmse_m"]
                 torch.save(model.state_dict(), out / "centerline.pt")
-        curve.append(row)
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss.item():.3f}", refresh=False)
-    if bar is not None:
-        bar.close()
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
-    (out / "curve.json").write_text(json.dumps(curve))
-    from snowlane.perception.figures import loss_figure
-
-    loss_figure(curve, out / "loss.png", "centreline DCNN", "val_loss")
+        log.row(row)
+    log.finish(cfg, "centreline DCNN", "val_loss")
     return {"out": str(out), "wall_s": round(time.time() - t0, 1), "best_val_offset_rmse_m": best}
 
 

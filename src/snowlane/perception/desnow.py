@@ -10,10 +10,9 @@ blocks, predicting the snow layer that is subtracted from the input.
 from __future__ import annotations
 
 import csv
-import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -140,12 +139,9 @@ def train_desnow(cfg: DesnowTrainConfig, progress: bool = True) -> dict:
     model = DesnowNet()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
-    curve = []
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    from snowlane.perception.figures import RunLog, desnow_grid
 
-        bar = tqdm(total=cfg.steps, desc="desnow", unit="step")
+    log = RunLog(out, cfg.steps, "desnow", progress)
     t0, best = time.time(), -math.inf
     for step in range(1, cfg.steps + 1):
         i = rng.integers(len(xs), size=cfg.batch)
@@ -165,17 +161,8 @@ def train_desnow(cfg: DesnowTrainConfig, progress: bool = True) -> dict:
             if row["val_psnr"] > best:
                 best = row["val_psnr"]
                 torch.save(model.state_dict(), out / "desnow.pt")
-        curve.append(row)
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
-    if bar is not None:
-        bar.close()
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
-    (out / "curve.json").write_text(json.dumps(curve))
-    from snowlane.perception.figures import desnow_grid, loss_figure
-
-    loss_figure(curve, out / "loss.png", "desnowing network", "val_psnr")
+        log.row(row)
+    log.finish(cfg, "desnowing network", "val_psnr")
     model = load_desnow(out / "desnow.pt")
     with torch.no_grad():
         pred = (model(torch.as_tensor(vx[:4]).permute(0, 3, 1, 2).float() / 255.0).permute(0, 2, 3, 1).numpy()

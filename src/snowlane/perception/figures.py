@@ -9,6 +9,34 @@ import cv2
 import numpy as np
 
 
+class RunLog:
+    """The shared bookkeeping of a perception training run: progress bar, loss curve, outputs."""
+
+    def __init__(self, out: Path, total: int, desc: str, progress: bool):
+        self.out, self.curve, self.bar = out, [], None
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=desc, unit="step")
+
+    def row(self, row: dict) -> None:
+        self.curve.append(row)
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(loss=f"{row['loss']:.4f}", refresh=False)
+
+    def finish(self, cfg, title: str, val_key: str) -> None:
+        """Close the bar; write config.json, curve.json and loss.png next to the weights."""
+        import dataclasses
+        import json
+
+        if self.bar is not None:
+            self.bar.close()
+        (self.out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+        (self.out / "curve.json").write_text(json.dumps(self.curve))
+        loss_figure(self.curve, self.out / "loss.png", title, val_key)
+
+
 def loss_figure(curve: list[dict], path: str | Path, title: str, val_key: str) -> Path:
     """Training loss (raw and a 50-step running mean) and the validation score, one figure."""
     import matplotlib
