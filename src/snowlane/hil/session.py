@@ -122,7 +122,8 @@ def merge(twin_s, car_s, twin_rc, car_rc, killed, tmp) -> dict:
             drops[k] = drops.get(k, 0) + n
     t = twin_s or {}
     c = car_s or {}
-    return {"rmse_m": t.get("rmse_m"), "departures": t.get("departures"), "collisions": t.get("collisions"),
+    return {"rmse_m": t.get("rmse_m"), "departures": t.get("departures"),
+            "departures_at_junctions": t.get("departures_at_junctions"), "collisions": t.get("collisions"),
             "latency_ms": t.get("latency_ms"), "transport_ms": t.get("transport_ms"), "drops": drops,
             "watchdog_trips": c.get("watchdog_trips"), "failsafe_trips": t.get("failsafe_trips"),
             "sim_s": t.get("sim_s"), "distance_m": t.get("distance_m"), "episodes": t.get("episodes"),
@@ -136,7 +137,8 @@ def format_summary(s: dict) -> str:
     f = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     lines = [f"session ended: {s.get('ended')}  ({s.get('clock')} clock, policy {s.get('policy')})",
              f"sim time {f(s.get('sim_s'))} s, distance {f(s.get('distance_m'))} m, episodes {s.get('episodes')}",
-             f"lateral RMSE {f(s.get('rmse_m'))} m   departures {s.get('departures')}   collisions {s.get('collisions')}",
+             f"lateral RMSE {f(s.get('rmse_m'))} m   departures {s.get('departures')} "
+             f"({s.get('departures_at_junctions')} inside junctions)   collisions {s.get('collisions')}",
              f"camera->command latency p50 {f(lat.get('p50'))} / p95 {f(lat.get('p95'))} / p99 {f(lat.get('p99'))} ms"
              f"   (car compute p50 {f((s.get('compute_ms') or {}).get('p50'))} ms)",
              f"drops {s.get('drops') or 'none'}   watchdog trips {s.get('watchdog_trips')}   "

@@ -72,6 +72,7 @@ class TwinCore:
         self.steps = 0
         self.episode = -1
         self.events: dict[str, int] = {"departure": 0, "collision": 0, "stall": 0, "goal": 0}
+        self.departures_at_junctions = 0
         self.lateral: list[float] = []
         self.distance_m = 0.0
         self.last_cmd_t: float | None = None
@@ -146,6 +147,8 @@ class TwinCore:
         if terminated or truncated:
             if info["event"] in self.events:
                 self.events[info["event"]] += 1
+            if info["event"] == "departure" and self._near_junction(info["x"], info["y"]):
+                self.departures_at_junctions += 1
             self._new_episode()
             self.poses = self._poses(before, after) + self._poses(self._pose_now(), self._pose_now(),
                                                                   include_start=True)
@@ -153,11 +156,18 @@ class TwinCore:
             self.poses = self._poses(before, after)
         return truth
 
+    def _near_junction(self, x: float, y: float) -> bool:
+        """Inside a junction (where the route may turn off the road the camera sees), with 0.5 m margin."""
+        town = self.env.town
+        nodes = np.asarray(town.spec.nodes, float)
+        return bool(np.min(np.hypot(nodes[:, 0] - x, nodes[:, 1] - y)) < town.junction_radius_m + 0.5)
+
     def summary(self) -> dict:
         e = np.asarray(self.lateral)
         return {"sim_s": self.t, "steps": self.steps, "episodes": self.episode + 1,
                 "distance_m": self.distance_m, "rmse_m": float(np.sqrt(np.mean(e * e))) if len(e) else math.nan,
-                "departures": self.events["departure"], "collisions": self.events["collision"],
+                "departures": self.events["departure"], "departures_at_junctions": self.departures_at_junctions,
+                "collisions": self.events["collision"],
                 "stalls": self.events["stall"], "goals": self.events["goal"],
                 "failsafe_trips": len(self.failsafe_trips), "failsafe": self.failsafe_trips[:20],
                 "town": self.cfg.town, "seed": self.cfg.seed}
