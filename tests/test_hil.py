@@ -14,6 +14,7 @@ from snowlane.logs.reader import read_truth
 from snowlane.logs.rerun_log import rrd_entities
 from snowlane.perception.pipeline import PerceptionPipeline
 from snowlane.real.stack import CarStack
+from snowlane.real.trackmap import MapAidedInputs
 
 TWIN = TwinConfig(town="alder", seed=700_000_123, duration_s=2.0, camera_size=128)
 NODE = TwinNodeConfig(progress=False)
@@ -27,7 +28,7 @@ def test_lockstep_session_equals_the_in_process_run(tmp_path):
     truth = read_truth(tmp_path / "session.mcap")
     hil_xy = np.array([truth[k]["pose"][:2] for k in sorted(truth)])
     core = TwinCore(TWIN)
-    stack = CarStack(make_policy("stanley"), pipeline=PerceptionPipeline(threads=1))
+    stack = CarStack(make_policy("stanley"), pipeline=PerceptionPipeline(threads=1), map_aid=MapAidedInputs())
     ref = run_inprocess(core, stack, 60)
     core.close()
     ref_xy = np.array([[t["x"], t["y"]] for t in ref])

@@ -97,6 +97,37 @@ class ZenohOdometry:
         return out
 
 
+class ZenohMap:
+    """The newest track map and the episode it belongs to."""
+
+    def __init__(self, session, key: str, drops: codec.DropCounter):
+        self.drops, self.lock = drops, threading.Condition()
+        self.map, self.episode = None, -1
+        self.sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample) -> None:
+        try:
+            meta = codec.parse_attachment(sample.attachment)
+            if meta is None:
+                self.drops.drop("map", "attachment")
+                return
+            with self.lock:
+                if meta.episode == self.episode:
+                    return  # a reminder of the map in hand
+            track = codec.decode_map(bytes(sample.payload), self.drops)
+            if track is not None:
+                with self.lock:
+                    self.map, self.episode = track, meta.episode
+                    self.lock.notify_all()
+        except Exception:  # noqa: BLE001
+            self.drops.drop("map", "error")
+
+    def wait_for(self, episode: int, timeout: float):
+        with self.lock:
+            self.lock.wait_for(lambda: self.episode >= episode, timeout)
+            return self.map if self.episode == episode else None
+
+
 class ZenohActuators:
     """Publishes raw servo/ESC channel values (the calibration's mapping) with the frame they answer."""
 
@@ -122,6 +153,10 @@ class CarNodeConfig:
     """Calibration JSON (steering_gain, steering_offset, throttle_gain, limits); empty: JetRacer defaults."""
     desnow: bool = True
     """Desnow frames before the centreline DCNN."""
+    inputs: str = "perception+map"
+    """d, phi, c0..c3 from 'perception' only, or 'perception+map': the T265 pose against the known
+    track map inside junctions (where the camera cannot see which way the route turns), drift
+    corrected by perception elsewhere."""
     frame_timeout_s: float = 0.5
     """Watchdog: stop when no frame came for this long (s)."""
     odom_timeout_s: float = 0.5
@@ -165,7 +200,13 @@ class CarNode:
             from snowlane.perception.pipeline import PerceptionPipeline
 
             pipeline = PerceptionPipeline(desnow=cfg.desnow, threads=1)
-        self.stack = CarStack(policy, cal, pipeline, WatchdogConfig(cfg.frame_timeout_s, cfg.odom_timeout_s))
+        if cfg.inputs not in ("perception", "perception+map"):
+            raise ValueError(f"inputs must be 'perception' or 'perception+map', got {cfg.inputs!r}")
+        from snowlane.real.trackmap import MapAidedInputs
+
+        aid = MapAidedInputs() if cfg.inputs == "perception+map" and policy is not None else None
+        self.stack = CarStack(policy, cal, pipeline, WatchdogConfig(cfg.frame_timeout_s, cfg.odom_timeout_s),
+                              map_aid=aid)
         spec = {f.key: f for f in faults}
         unknown = set(spec) - {"cmd", "policy/inputs", "status/car"}
         if unknown:
@@ -174,6 +215,7 @@ class CarNode:
         self.session = open_session(link, "car")
         self.camera = ZenohCamera(self.session, k.camera, self.drops)
         self.odometry = ZenohOdometry(self.session, k.odom, self.drops)
+        self.track = ZenohMap(self.session, k.map, self.drops) if aid is not None else None
         block = dict(congestion_control=zenoh.CongestionControl.BLOCK)
         self.cmd_pub = FaultyPublisher(self.session.declare_publisher(k.cmd, **block), spec.get("cmd"), seed=11)
         self.actuators = ZenohActuators(self.cmd_pub, self.stack)
@@ -225,7 +267,7 @@ class CarNode:
                 raise RuntimeError(f"no twin came alive on {self.keys.alive('twin')} within "
                                    f"{self.cfg.start_timeout_s:.0f} s")
             time.sleep(0.02)
-        episode = 0
+        episode = -1
         last_status = last_stop = 0.0
         ended = "twin done"
         started = time.monotonic()
@@ -239,8 +281,15 @@ class CarNode:
             cmd = None
             if frame is not None and frame.seq > self.stack.last_seq:
                 if self.camera.episode != episode:
+                    if episode >= 0:
+                        self.stack.reset()
                     episode = self.camera.episode
-                    self.stack.reset()
+                    if self.track is not None:
+                        track = self.track.wait_for(episode, 0.5)
+                        if track is not None:
+                            self.stack.map_aid.set_map(track)
+                        else:
+                            self.stack.map_aid.map = None  # no map for this route: perception only
                 cmd = self.stack.step(frame, poses, now)
                 if cmd is not None:
                     self.actuators.write(cmd)
@@ -265,6 +314,7 @@ class CarNode:
         out.update({"ended": ended, "policy": self.cfg.policy, "watchdog": self.stack.watchdog.trips[:20],
                     "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
                     "kf_updates": self.stack.kf.updates, "kf_skipped": self.stack.kf.skipped,
+                    "map_frames": self.stack.map_aid.used_map if self.stack.map_aid else 0,
                     "faults": {"cmd": self.cmd_pub.counts} if self.cmd_pub.spec else {}})
         if self.cfg.summary:
             Path(self.cfg.summary).write_text(json.dumps(out))

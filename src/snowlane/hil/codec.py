@@ -28,6 +28,8 @@ ATTACHMENT = struct.Struct("<QqQII")
 MAX_SIDE = 2048
 IMAGE_T, ODOM_T, CMD_T = "sensor_msgs/msg/Image", "nav_msgs/msg/Odometry", "sensor_msgs/msg/Joy"
 CLOCK_T, ARRAY_T, STRING_T = "rosgraph_msgs/msg/Clock", "std_msgs/msg/Float32MultiArray", "std_msgs/msg/String"
+PATH_T = "nav_msgs/msg/Path"
+MAX_MAP_POINTS = 200_000
 NO_REF = 2**64 - 1
 # realsense-ros publishes T265 odometry covariance = base * 10^(3 - tracker_confidence)
 _COV_BASE = 1e-4
@@ -168,6 +170,38 @@ def decode_command(data: bytes, drops: DropCounter, key: str = "cmd") -> tuple[f
         drops.drop(key, "range")
         return None
     return servo, esc, t
+
+
+# ---------------------------------------------------------------- the track map
+def encode_map(xy: np.ndarray, junction: np.ndarray, sim_time_s: float) -> bytes:
+    """nav_msgs/Path of the route's centreline; position.z = 1 marks points inside a junction."""
+    ts = m.typestore()
+    g = ts.types
+    q = g["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
+    head = m._header(sim_time_s, "map")
+    poses = [g["geometry_msgs/msg/PoseStamped"](header=head, pose=g["geometry_msgs/msg/Pose"](
+        position=g["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=float(j)), orientation=q))
+        for (x, y), j in zip(xy, junction)]
+    return m.serialize(g[PATH_T](header=head, poses=poses), PATH_T)
+
+
+def decode_map(data: bytes, drops: DropCounter, key: str = "map"):
+    """A :class:`~snowlane.real.trackmap.TrackMap`, or None (dropped and counted)."""
+    from snowlane.real.trackmap import TrackMap
+
+    try:
+        msg = m.deserialize(data, PATH_T)
+    except Exception:  # noqa: BLE001
+        drops.drop(key, "decode")
+        return None
+    if not 2 <= len(msg.poses) <= MAX_MAP_POINTS:
+        drops.drop(key, "size")
+        return None
+    pts = np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z] for p in msg.poses], float)
+    if not np.all(np.isfinite(pts)):
+        drops.drop(key, "nonfinite")
+        return None
+    return TrackMap(pts[:, :2], pts[:, 2] > 0.5)
 
 
 # ---------------------------------------------------------------- small things

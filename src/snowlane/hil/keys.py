@@ -40,6 +40,11 @@ class Keys:
         return self._k("policy/inputs")
 
     @property
+    def map(self) -> str:
+        """nav_msgs/msg/Path the known track map: the route's centreline, z = 1 inside junctions, twin -> car."""
+        return self._k("map")
+
+    @property
     def desnowed(self) -> str:
         """sensor_msgs/msg/Image (rgb8) the desnowed frame the DCNN saw, car -> recorder (only when recording)."""
         return self._k("debug/desnowed")

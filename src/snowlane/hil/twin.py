@@ -156,6 +156,14 @@ class TwinCore:
             self.poses = self._poses(before, after)
         return truth
 
+    def track_map(self) -> tuple[np.ndarray, np.ndarray]:
+        """The known track map of this episode: route centreline points every ~2 cm, junction flags."""
+        town = self.env.town
+        xy = self.env.route.path.points()[::4]
+        nodes = np.asarray(town.spec.nodes, float)
+        dist = np.min(np.hypot(xy[:, None, 0] - nodes[None, :, 0], xy[:, None, 1] - nodes[None, :, 1]), axis=1)
+        return xy, dist < town.junction_radius_m
+
     def _near_junction(self, x: float, y: float) -> bool:
         """Inside a junction (where the route may turn off the road the camera sees), with 0.5 m margin."""
         town = self.env.town
@@ -182,12 +190,15 @@ def run_inprocess(core: TwinCore, stack, steps: int) -> list[dict]:
     from snowlane.hil import codec
 
     drops = codec.DropCounter()
-    episode = core.episode
+    episode = -1
     truths = []
     for k in range(steps):
         if core.episode != episode:
-            stack.reset()
+            if episode >= 0:
+                stack.reset()
             episode = core.episode
+            if stack.map_aid is not None:
+                stack.map_aid.set_map(codec.decode_map(codec.encode_map(*core.track_map(), core.t), drops))
         stamp = core.frame_stamp()
         frame = codec.decode_image(codec.encode_image(core.frame(), stamp), k, drops)
         poses = [codec.decode_pose(codec.encode_pose(p), p.seq, drops) for p in core.poses]
@@ -246,14 +257,15 @@ class TwinNode:
         self.token = self.session.liveliness().declare_token(k.alive("twin"))
         self.peers = Peers(self.session, k.all_alive)
         spec = {f.key: f for f in faults}
-        unknown = set(spec) - {k.name(x) for x in (k.camera, k.odom, k.clock, k.truth, k.status("twin"))}
+        unknown = set(spec) - {k.name(x) for x in (k.camera, k.odom, k.clock, k.truth, k.status("twin"), k.map)}
         if unknown:
             raise ValueError(f"twin publishes no key {sorted(unknown)}; faults on the car's keys go to 'hil car'")
         big = dict(congestion_control=zenoh.CongestionControl.BLOCK)
         self.pubs = {name: FaultyPublisher(self.session.declare_publisher(key, **big), spec.get(k.name(key)),
                                            seed=twin.seed + i + 10)
                      for i, (name, key) in enumerate((("camera", k.camera), ("odom", k.odom), ("clock", k.clock),
-                                                      ("truth", k.truth), ("status", k.status("twin"))))}
+                                                      ("truth", k.truth), ("status", k.status("twin")),
+                                                      ("map", k.map)))}
         self.lock = threading.Condition()
         self.cmd = None  # (servo, esc) latest accepted
         self.cmd_ref = -2
@@ -347,6 +359,12 @@ class TwinNode:
         self.pubs["camera"].put(payload, c.attachment(self.frame_seq, self.pub_wall[self.frame_seq], ref=self.pose_seq,
                                                       episode=core.episode), core.t)
 
+    def _publish_map(self) -> None:
+        core = self.core
+        self.pubs["map"].put(self.codec.encode_map(*core.track_map(), core.t),
+                             self.codec.attachment(core.episode, time.time_ns(), episode=core.episode), core.t)
+        self.map_sent = time.monotonic()
+
     def _status(self, state: str) -> dict:
         from snowlane.hil.stats import percentiles
 
@@ -383,6 +401,7 @@ class TwinNode:
             self.rrd = RerunRecorder(Path(node.record) / "session.rrd")
             self._rrd_scene()
         time.sleep(0.2)  # let the car's subscriptions settle
+        self._publish_map()
         start = time.monotonic()
         last_status = 0.0
         lost_since = None
@@ -409,6 +428,8 @@ class TwinNode:
             truth = core.step(cmd)
             if self.recorder is not None:
                 self._record(truth, cmd)
+            if core.episode != episode or time.monotonic() - self.map_sent > 2.0:
+                self._publish_map()  # a new route, or a reminder for a car that came late
             if core.episode != episode and self.recorder is not None:
                 self.recorder.end_episode(core.t, truth["event"])
                 self.recorder.start_episode(core.t, seed=self.cfg.seed + core.episode)

@@ -84,7 +84,8 @@ class CarStack:
     """``step(frame, poses, now) -> Command``; ``stop(now) -> Command`` when the watchdog says so."""
 
     def __init__(self, policy, calibration: Calibration | None = None, pipeline=None,
-                 watchdog: WatchdogConfig | None = None, estimator: SpeedPoseEstimator | None = None):
+                 watchdog: WatchdogConfig | None = None, estimator: SpeedPoseEstimator | None = None,
+                 map_aid=None):
         self.policy = policy
         self.cal = calibration or Calibration()
         self.cal.validate()
@@ -100,6 +101,8 @@ class CarStack:
         self.stats = StackStats()
         self.last_seq = -1
         self.last_inputs = np.zeros(7, np.float32)
+        self.map_aid = map_aid
+        """:class:`~snowlane.real.trackmap.MapAidedInputs`: the map inside junctions (None: perception only)."""
         self.last_perceived = None
 
     def reset(self) -> None:
@@ -129,7 +132,10 @@ class CarStack:
             steering, throttle = 0.0, 0.0
         else:
             p = self.last_perceived = self.pipeline(frame.image)
-            inputs = np.concatenate([[p.lateral_m, p.heading_rad, v], p.coefficients]).astype(np.float32)
+            d, phi, coef = p.lateral_m, p.heading_rad, p.coefficients
+            if self.map_aid is not None:
+                d, phi, coef, _ = self.map_aid(self.kf.pose, d, phi, coef)
+            inputs = np.concatenate([[d, phi, v], coef]).astype(np.float32)
             inputs = np.minimum(np.maximum(inputs, _STATE_LOW), _STATE_HIGH)
             self.last_inputs = inputs
             if self.observation == "state":

@@ -1,0 +1,97 @@
+"""The known track map on the car: the route's centreline, where the junctions are, and map-aided inputs.
+
+A camera cannot tell which way a route turns at a junction (the markings run straight on), so
+inside junctions the stack takes d, phi and c0..c3 from the T265 pose against this map. T265 drift
+(~1 % of distance) would ruin that, so outside junctions the map pose is corrected by the
+perception: the difference between the map's and the DCNN's d (and phi) pulls a drift offset
+toward zero, like a lane-marking-aided localiser. The T265 frame starts aligned with the map (the
+car starts at a known spot; the twin emits it so).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+_POW = np.arange(4)
+
+
+class TrackMap:
+    def __init__(self, xy: np.ndarray, junction: np.ndarray):
+        xy = np.asarray(xy, float)
+        if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 2 or not np.all(np.isfinite(xy)):
+            raise ValueError(f"a track map needs >= 2 finite (x, y) points, got shape {xy.shape}")
+        self.xy = xy
+        self.junction = np.asarray(junction, bool)
+        d = np.diff(xy, axis=0)
+        seg = np.hypot(d[:, 0], d[:, 1])
+        self.s = np.concatenate([[0.0], np.cumsum(seg)])
+        self.theta = np.arctan2(np.r_[d[:, 1], d[-1, 1]], np.r_[d[:, 0], d[-1, 0]])
+        self.step = float(self.s[-1] / max(len(xy) - 1, 1))
+        self.index = 0
+
+    def project(self, x: float, y: float, yaw: float, window_m: float = 1.0) -> tuple[int, float, float]:
+        """(index, d, phi) of the closest map point near the last one: d > 0 left of the line."""
+        w = max(2, int(window_m / max(self.step, 1e-6)))
+        lo, hi = max(0, self.index - w), min(len(self.xy), self.index + 3 * w)
+        dd = np.hypot(self.xy[lo:hi, 0] - x, self.xy[lo:hi, 1] - y)
+        k = lo + int(np.argmin(dd))
+        if dd.min() > 0.5:  # lost (a new map, a jump): search everywhere
+            dd = np.hypot(self.xy[:, 0] - x, self.xy[:, 1] - y)
+            k = int(np.argmin(dd))
+        self.index = k
+        th = self.theta[k]
+        d = -(x - self.xy[k, 0]) * math.sin(th) + (y - self.xy[k, 1]) * math.cos(th)
+        return k, float(d), math.remainder(yaw - th, math.tau)
+
+    def coefficients(self, x: float, y: float, yaw: float, index: int, lookahead_m: float = 1.5,
+                     samples: int = 16) -> np.ndarray:
+        """The vehicle-frame cubic of the map's centreline ahead (as the DCNN's labels are made)."""
+        idx = np.minimum(index + np.rint(np.linspace(0, lookahead_m, samples) / self.step).astype(int), len(self.xy) - 1)
+        c, s = math.cos(yaw), math.sin(yaw)
+        dx, dy = self.xy[idx, 0] - x, self.xy[idx, 1] - y
+        vx, vy = dx * c + dy * s, dy * c - dx * s
+        a = vx[:, None] ** _POW
+        try:
+            return np.linalg.solve(a.T @ a + 1e-9 * np.eye(4), a.T @ vy)
+        except np.linalg.LinAlgError:
+            return np.array([vy[0], 0.0, 0.0, 0.0])
+
+    def junction_ahead(self, index: int, behind_m: float = 0.3, ahead_m: float = 0.8) -> bool:
+        lo = max(0, index - int(behind_m / self.step))
+        hi = min(len(self.xy), index + int(ahead_m / self.step) + 1)
+        return bool(self.junction[lo:hi].any())
+
+
+class MapAidedInputs:
+    """Perception outside junctions, the drift-corrected map inside them."""
+
+    def __init__(self, gain: float = 0.15):
+        self.map: TrackMap | None = None
+        self.gain = gain
+        self.offset = np.zeros(3)  # dx, dy, dyaw from the T265 frame to the map
+        self.used_map = 0
+        self.frames = 0
+
+    def set_map(self, track: TrackMap) -> None:
+        self.map = track
+        self.offset[:] = 0.0
+
+    def __call__(self, pose: tuple[float, float, float], perceived_d: float, perceived_phi: float,
+                 perceived_c: np.ndarray) -> tuple[float, float, np.ndarray, bool]:
+        """(d, phi, c0..c3, from_map)."""
+        self.frames += 1
+        if self.map is None:
+            return perceived_d, perceived_phi, perceived_c, False
+        x, y, yaw = pose[0] + self.offset[0], pose[1] + self.offset[1], pose[2] + self.offset[2]
+        k, d_m, phi_m = self.map.project(x, y, yaw)
+        if self.map.junction_ahead(k):
+            self.used_map += 1
+            return d_m, phi_m, self.map.coefficients(x, y, yaw, k), True
+        th = self.map.theta[k]
+        e_d, e_phi = d_m - perceived_d, math.remainder(phi_m - perceived_phi, math.tau)
+        self.offset[0] += self.gain * e_d * math.sin(th)  # move the map pose along the normal toward the lane
+        self.offset[1] -= self.gain * e_d * math.cos(th)
+        self.offset[2] -= self.gain * e_phi
+        return perceived_d, perceived_phi, perceived_c, False

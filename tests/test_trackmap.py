@@ -1,0 +1,51 @@
+import math
+
+import numpy as np
+import pytest
+
+from snowlane.hil import codec
+from snowlane.real.trackmap import MapAidedInputs, TrackMap
+
+
+def straight(n=301, junction_from=None):
+    xs = np.linspace(0.0, 6.0, n)
+    xy = np.c_[xs, np.zeros(n)]
+    j = np.zeros(n, bool) if junction_from is None else xs >= junction_from
+    return TrackMap(xy, j)
+
+
+def test_projection_signs_and_cubic():
+    m = straight()
+    k, d, phi = m.project(1.0, 0.05, 0.1)
+    assert m.xy[k, 0] == pytest.approx(1.0) and d == pytest.approx(0.05) and phi == pytest.approx(0.1)
+    c = m.coefficients(1.0, 0.05, 0.0, k)
+    assert c == pytest.approx([-0.05, 0.0, 0.0, 0.0], abs=1e-9)  # the line is 5 cm to the car's right
+    arc = np.linspace(0, math.pi / 2, 400)
+    m = TrackMap(np.c_[np.sin(arc), 1 - np.cos(arc)], np.zeros(400, bool))  # left turn, radius 1
+    k, d, phi = m.project(0.0, 0.0, 0.0)
+    assert m.coefficients(0.0, 0.0, 0.0, k, lookahead_m=0.5)[2] == pytest.approx(0.5, abs=0.05)  # c2 = kappa/2
+
+
+def test_perception_pulls_the_t265_drift_out_and_the_map_serves_junctions():
+    aid = MapAidedInputs(gain=0.2)
+    aid.set_map(straight(junction_from=4.0))
+    drift = 0.10  # the T265 thinks the car is 10 cm further left than it is
+    for k in range(60):
+        x = 1.0 + 0.03 * k
+        d, phi, c, from_map = aid((x, 0.05 + drift, 0.0), 0.05, 0.0, np.array([-0.05, 0, 0, 0]))
+        assert not from_map and d == 0.05  # outside junctions: perception
+    assert aid.offset[1] == pytest.approx(-drift, abs=0.005)
+    d, phi, c, from_map = aid((3.9, 0.05 + drift, 0.0), 0.3, 0.2, np.zeros(4))  # junction 0.1 m ahead
+    assert from_map and d == pytest.approx(0.05, abs=0.01) and phi == pytest.approx(0.0, abs=0.01)
+
+
+def test_map_messages_round_trip_and_bad_ones_are_dropped():
+    drops = codec.DropCounter()
+    m = straight(junction_from=3.0)
+    back = codec.decode_map(codec.encode_map(m.xy, m.junction, 0.0), drops)
+    assert np.allclose(back.xy, m.xy) and np.array_equal(back.junction, m.junction)
+    assert codec.decode_map(b"\x00\x01garbage", drops) is None
+    assert codec.decode_map(codec.encode_map(m.xy[:1], m.junction[:1], 0.0), drops) is None
+    assert dict(drops) == {"map:decode": 1, "map:size": 1}
+    with pytest.raises(ValueError, match="track map"):
+        TrackMap(np.zeros((1, 2)), np.zeros(1, bool))
