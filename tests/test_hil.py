@@ -10,7 +10,7 @@ from snowlane.hil.car import CarNodeConfig, make_policy
 from snowlane.hil.faults import parse_fault
 from snowlane.hil.session import SessionConfig, run_session
 from snowlane.hil.twin import TwinConfig, TwinCore, TwinNodeConfig, run_inprocess
-from snowlane.logs.reader import read_truth
+from snowlane.logs.reader import info, read_truth
 from snowlane.logs.rerun_log import rrd_entities
 from snowlane.perception.pipeline import PerceptionPipeline
 from snowlane.real.stack import CarStack
@@ -63,13 +63,15 @@ def test_frames_stop_then_the_car_stops_and_reports_it():
     assert any(w["reason"] == "frames" for w in car["watchdog"]) and res["watchdog_trips"] >= 1
 
 
-def test_corrupted_and_duplicated_messages_are_counted_and_crash_nothing():
-    res = run_session(TWIN, NODE, CAR, SessionConfig(),
+def test_corrupted_and_duplicated_messages_are_counted_and_crash_nothing(tmp_path):
+    res = run_session(TWIN, dataclasses.replace(NODE, record=str(tmp_path)), CAR, SessionConfig(),
                       [parse_fault("camera/image:corrupt=0.2"), parse_fault("cmd:corrupt=0.2,duplicate=0.2"),
                        parse_fault("t265/odom:corrupt=0.1")], quiet=True)
     assert res["exit_codes"] == {"twin": 0, "car": 0} and res["ended"] == "duration"
     assert res["drops"].get("camera/image", 0) > 0 and res["drops"].get("cmd", 0) > 0
     assert res["drops"].get("t265/odom", 0) > 0
+    rec = info(tmp_path / "session.mcap")  # drops are events in the recording; car-computable rewards too
+    assert rec["events"].get("drop", 0) > 0 and rec["topics"]["/reward"] == rec["steps"] == 60
 
 
 def test_killed_car_ends_the_session_with_the_car_braked(capsys):

@@ -110,8 +110,11 @@ def _run_route(cfg: EvalConfig, k: int, policy, obs_mode: str, image_size: int) 
     finally:
         if recorder is not None:
             recorder.close()
-    env.close()
     info = log.last_info
+    nodes = np.asarray(env.town.spec.nodes, float)
+    at_junction = bool(np.min(np.hypot(nodes[:, 0] - info["x"], nodes[:, 1] - info["y"]))
+                       < env.town.junction_radius_m + 0.5)
+    env.close()
     lat, speed, steer, trunc = log.lateral_error_m, log.speed_mps, log.steering, log.event == "time-limit"
     e = np.asarray(lat)
     rmse = float(np.sqrt(np.mean(e * e)))
@@ -119,7 +122,9 @@ def _run_route(cfg: EvalConfig, k: int, policy, obs_mode: str, image_size: int) 
             "nrmse": rmse / info["lane_width_m"], "std_m": float(np.std(e)),
             "distance_m": float(info["progress_m"]), "route_length_m": float(info["route_length_m"]),
             "completion": float(info["progress_m"] / info["route_length_m"]),
-            "departure": int(info["event"] == "departure"), "collision": int(info["event"] == "collision"),
+            "departure": int(info["event"] == "departure"),
+            "departure_at_junction": int(info["event"] == "departure" and at_junction),
+            "collision": int(info["event"] == "collision"),
             "mean_speed_mps": float(np.mean(speed)),
             "steering_smoothness": float(np.sqrt(np.mean(np.diff(steer) ** 2))) if len(steer) > 1 else 0.0,
             "steps": len(lat), "event": info["event"] or ("time-limit" if trunc else None),
@@ -217,6 +222,7 @@ def aggregate(cfg: EvalConfig, per_route: list[dict]) -> dict:
         ci[k] = bootstrap_ci(col(k))
     out["ci95"] = ci
     out["departures"] = int(col("departure").sum())
+    out["departures_at_junctions"] = int(col("departure_at_junction").sum())
     out["collisions"] = int(col("collision").sum())
     out["distance_km"] = km
     out["departures_per_km"] = out["departures"] / km if km > 0 else math.inf
@@ -237,7 +243,7 @@ def format_table(res: dict) -> str:
                      ("mean_speed_mps", "mean speed (m/s)"), ("steering_smoothness", "steering RMS change")):
         lines.append(f"{label:<22}{res[k]:>10.4f}   [{ci[k][0]:.4f}, {ci[k][1]:.4f}]")
     lines.append(f"{'departures':<22}{res['departures']:>10d}   ({res['departures_per_km']:.2f} per km over "
-                 f"{res['distance_km'] * 1000:.0f} m)")
+                 f"{res['distance_km'] * 1000:.0f} m; {res['departures_at_junctions']} inside junctions)")
     lines.append(f"{'collisions':<22}{res['collisions']:>10d}   ({res['collisions_per_km']:.2f} per km)")
     if "per_checkpoint" in res:
         ts = res["ci95_training_seeds"]

@@ -169,6 +169,18 @@ class CarNodeConfig:
     """Write the car's summary JSON here."""
 
 
+def policy_hash(name: str) -> str:
+    """sha256 prefix of the checkpoint file behind a policy name ('' for classical controllers)."""
+    from snowlane.agents.config import ALGORITHMS
+    from snowlane.logs.episode import file_hash
+
+    if name in ALGORITHMS:
+        from snowlane.agents.policy import shipped_policy_path
+
+        return file_hash(shipped_policy_path(name))
+    return file_hash(name) if name not in ("none", "stanley", "pure-pursuit") else ""
+
+
 def make_policy(name: str):
     if name == "none":
         return None
@@ -195,6 +207,7 @@ class CarNode:
         self.keys = k = Keys(cfg.car_id)
         cal = Calibration.load(cfg.calibration) if cfg.calibration else Calibration()
         policy = make_policy(cfg.policy)
+        self.policy_hash = policy_hash(cfg.policy)
         pipeline = None
         if policy is not None:
             from snowlane.perception.pipeline import PerceptionPipeline
@@ -252,7 +265,8 @@ class CarNode:
         from snowlane.hil.stats import percentiles
 
         s = self.stack.stats
-        out = {"node": "car", "state": state, "frames": s.frames, "skipped_stale": s.skipped_stale,
+        out = {"node": "car", "state": state, "policy": self.cfg.policy, "policy_sha256": self.policy_hash,
+               "inputs": self.cfg.inputs, "frames": s.frames, "skipped_stale": s.skipped_stale,
                "compute_ms": percentiles(s.compute_ms), "watchdog_trips": len(self.stack.watchdog.trips),
                "watchdog": self.stack.watchdog.tripped, "drops": dict(self.drops)}
         self.status_pub.put(codec.encode_status(out), codec.attachment(s.frames, time.time_ns()))

@@ -128,7 +128,7 @@ def merge(twin_s, car_s, twin_rc, car_rc, killed, tmp) -> dict:
             "watchdog_trips": c.get("watchdog_trips"), "failsafe_trips": t.get("failsafe_trips"),
             "sim_s": t.get("sim_s"), "distance_m": t.get("distance_m"), "episodes": t.get("episodes"),
             "ended": t.get("ended"), "clock": t.get("clock"), "policy": c.get("policy"),
-            "compute_ms": c.get("compute_ms"), "recording": t.get("recording"), "killed": killed,
+            "compute_ms": c.get("compute_ms"), "recording": t.get("recording"), "rrd": t.get("rrd"), "killed": killed,
             "exit_codes": {"twin": twin_rc, "car": car_rc}, "logs": str(tmp), "twin": twin_s, "car": car_s}
 
 
@@ -146,8 +146,9 @@ def format_summary(s: dict) -> str:
     if s.get("killed"):
         lines.append(f"killed: {s['killed']}")
     if s.get("recording"):
-        lines.append(f"recording: {s['recording']}   (snowlane logs info {s['recording']}; snowlane review "
-                     f"{s['recording']})")
+        rrd = (s.get("twin") or {}).get("rrd") or s["recording"]
+        lines.append(f"recording: {s['recording']} (+ .truth.mcap, {Path(rrd).name})")
+        lines.append(f"  review: snowlane review {rrd}      summary: snowlane logs info {s['recording']}")
     return "\n".join(lines)
 
 

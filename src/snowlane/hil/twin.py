@@ -14,7 +14,6 @@ import math
 import time
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from snowlane.real.devices import T265Pose
@@ -216,7 +215,7 @@ class TwinNodeConfig:
     car_id: str = "jetracer"
     clock: str = "lockstep"
     """'lockstep' (advance only when the command for the frame arrived) or 'realtime' (wall-clock rate)."""
-    lockstep_timeout_s: float = 0.5
+    lockstep_timeout_s: float = 0.25
     """Lock-step: wall seconds to wait for a command before stepping without one (the failsafe then acts)."""
     start_timeout_s: float = 120.0
     """Wall seconds to wait for the car to come alive."""
@@ -278,6 +277,8 @@ class TwinNode:
         self.cmd_sub = self.session.declare_subscriber(k.cmd, self._on_cmd)
         self.in_sub = self.session.declare_subscriber(k.inputs, self._on_inputs)
         self.debug = {"desnowed": None, "attention": None}
+        self.car_status: dict = {}
+        self.status_sub = self.session.declare_subscriber(k.status("car"), self._on_car_status)
         if node.record:  # what the car saw, for the recording only
             self.debug_subs = (self.session.declare_subscriber(k.desnowed, self._on_desnowed),
                                self.session.declare_subscriber(k.attention, self._on_attention))
@@ -324,6 +325,14 @@ class TwinNode:
                 self.car_inputs = arr.astype(np.float32)
         except Exception:  # noqa: BLE001
             self.drops.drop("policy/inputs", "error")
+
+    def _on_car_status(self, sample) -> None:
+        try:
+            st = self.codec.decode_status(bytes(sample.payload), self.drops, "status/car")
+            if st is not None:
+                self.car_status = st
+        except Exception:  # noqa: BLE001
+            self.drops.drop("status/car", "error")
 
     def _on_desnowed(self, sample) -> None:
         try:
@@ -392,6 +401,13 @@ class TwinNode:
             from pathlib import Path
 
             from snowlane.logs.recorder import SessionRecorder
+            from snowlane.sim.task import LaneKeepingTask
+
+            e = self.core.env
+            self._reward_task = LaneKeepingTask(e.config.reward, e.town.lane_width_m, e.config.car.width_m,
+                                                e.town.lane_width_m / 2, self.core.dt)
+            self._prev_action = np.zeros(2)
+            self._car_meta, self._car_trips, self._drops_seen = False, 0, {}
 
             self.recorder = SessionRecorder(Path(node.record) / "session.mcap", {
                 "source": "hil", "twin": dataclasses.asdict(self.cfg), "node": dataclasses.asdict(node)})
@@ -425,9 +441,11 @@ class TwinNode:
                     self.lock.wait(max(0.0, start + (core.steps + 1) * core.dt - time.monotonic()))
                 cmd = self.cmd if self.cmd_new else None
                 self.cmd_new = False
+            failsafe_before = len(core.failsafe_trips)
             truth = core.step(cmd)
             if self.recorder is not None:
                 self._record(truth, cmd)
+                self._events(failsafe_before)
             if core.episode != episode or time.monotonic() - self.map_sent > 2.0:
                 self._publish_map()  # a new route, or a reminder for a car that came late
             if core.episode != episode and self.recorder is not None:
@@ -455,6 +473,41 @@ class TwinNode:
                 lost_since = None
         return self._finish(ended, lockstep_timeouts, time.monotonic() - start)
 
+    def _events(self, failsafe_before: int) -> None:
+        """Failsafe trips, the car's watchdog trips and message drops, as recording events."""
+        rec, core, car = self.recorder, self.core, self.car_status
+        if len(core.failsafe_trips) > failsafe_before:
+            rec.event("failsafe", core.t, **core.failsafe_trips[-1])
+        if car.get("policy") and not self._car_meta:
+            self._car_meta = True
+            rec.main.w.add_metadata("car", {k: str(car.get(k, "")) for k in ("policy", "policy_sha256", "inputs")})
+        trips = int(car.get("watchdog_trips") or 0)
+        if trips > self._car_trips:
+            rec.event("watchdog", core.t, reason=car.get("watchdog"), trips=trips)
+            self._car_trips = trips
+        drops = {**{f"twin:{k}": v for k, v in self.drops.items()},
+                 **{f"car:{k}": v for k, v in (car.get("drops") or {}).items()}}
+        new = {k: v - self._drops_seen.get(k, 0) for k, v in drops.items() if v > self._drops_seen.get(k, 0)}
+        if new:
+            rec.event("drop", core.t, **new)
+            self._drops_seen = drops
+
+    def _car_rewards(self, truth: dict) -> dict:
+        """Reward terms the car can compute itself: from its perceived d, phi, estimated v and its commands
+        (the twin's task formula fed the car's inputs instead of the truth)."""
+        from types import SimpleNamespace
+
+        inp = self.car_inputs
+        a = self.cfg.actuators
+        action = np.array([self.core.cmd[0] / a.nominal_steering_gain, self.core.cmd[1] / a.nominal_throttle_gain])
+        proj = SimpleNamespace(lateral_m=float(inp[0]), heading_rad=float(inp[1]))
+        state = SimpleNamespace(vx=float(inp[2]), up_z=1.0, slip_angle=0.0)
+        dt = self.core.dt
+        out = self._reward_task.outcome(proj, state, float(inp[2]) * math.cos(float(inp[1])) * dt, action,
+                                        self._prev_action, False, self.core.steps)
+        self._prev_action = action
+        return out.terms
+
     def _rrd_scene(self) -> None:
         e = self.core.env
         self.rrd.log_scene(e.road_texture(), e.texture_frame, e.route.path.points()[::10], e.patches)
@@ -471,7 +524,7 @@ class TwinNode:
             inp = self.car_inputs
             att = self.debug["attention"]
             if att is not None:
-                att = cv2.resize(att, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST).astype(np.float32) / 255
+                att = att.astype(np.float32) / 255
             lat = self.latency_ms[-1] if self.latency_ms else None
             self.rrd.log_step(core.steps, core.t, image=self.frame_img, pose=(truth["x"], truth["y"], truth["yaw"]),
                               lane={"d": truth["d"], "phi": truth["phi"], "v": truth["v"], "d_perceived": inp[0],
@@ -488,7 +541,7 @@ class TwinNode:
         sent = (self.core.cmd[0] / a.nominal_steering_gain, self.core.cmd[1] / a.nominal_throttle_gain)
         self.recorder.step(StepRecord(
             sim_time_s=core.t, step=core.steps, odom=odom, cmd_sent=sent, cmd_applied=core.applied,
-            inputs=self.car_inputs, frame=self.frame_img,
+            inputs=self.car_inputs, reward_terms=self._car_rewards(truth), frame=self.frame_img,
             truth={k: float(truth[k]) for k in ("x", "y", "yaw", "v", "d", "phi")} | {"vx": truth["v"], "vy": 0.0,
                                                                                      "yaw_rate": 0.0}))
 

@@ -100,8 +100,9 @@ class RerunRecorder:
             r.log("camera/centerline_perceived",
                   rr.LineStrips2D([centerline_perceived_px], colors=[(255, 140, 0)], radii=1.0))
         if desnowed is not None:
-            r.log("camera/desnowed", rr.Image(desnowed))
-        if attention is not None:
+            ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(desnowed, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
+            r.log("camera/desnowed", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
+        if attention is not None:  # at its own resolution (a few cells); the viewer scales it
             r.log("camera/attention", rr.Image((np.clip(attention, 0, 1) * 255).astype(np.uint8)))
         if pose is not None and self.frame is not None:
             x, y, yaw = pose
