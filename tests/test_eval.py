@@ -111,6 +111,19 @@ def test_every_evaluation_route_can_be_recorded(tmp_path):
         assert (tmp_path / f"route_{k:03d}.rrd").exists() and (tmp_path / f"route_{k:03d}.truth.mcap").exists()
 
 
+def test_perceived_episodes_record_the_perceived_centreline(tmp_path):
+    from snowlane.logs.reader import read_session
+    from snowlane.logs.rerun_log import rrd_entities
+
+    res = evaluate_policy(EvalConfig(policy="stanley", routes=1, max_route_s=1.0, workers=1, inputs="perceived",
+                                     record=str(tmp_path)))
+    steps = res["per_route"][0]["steps"]
+    rows = rrd_entities(tmp_path / "route_000.rrd")
+    assert rows["/camera/centerline_perceived"] == rows["/camera/desnowed"] == steps
+    s = read_session(tmp_path / "route_000.mcap", frames=False)
+    assert not np.allclose(s.episodes[0].inputs[:, 3:], 0.0)  # the perceived cubic, as the policy got it
+
+
 def test_several_checkpoints_get_intervals_over_training_seeds(capsys):
     from snowlane.eval.protocol import t_interval
 

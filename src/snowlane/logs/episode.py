@@ -53,7 +53,8 @@ class EpisodeRecorder:
         pose = (st.x, st.y, st.yaw)
         frame = e.camera_image(snowy=True)
         coef = e.coefficients()
-        inputs = np.concatenate([[info["lateral_error_m"], info["heading_error_rad"], info["speed_mps"]], coef])
+        inputs = np.asarray(obs, float) if not isinstance(obs, dict) else \
+            np.concatenate([[info["lateral_error_m"], info["heading_error_rad"], info["speed_mps"]], coef])
         rewards = {k[len("reward_"):]: v for k, v in info.items() if k.startswith("reward_")}
         sent = np.asarray(action, float)[:2]
         applied = (info["steering"], info["throttle"])
@@ -71,12 +72,19 @@ class EpisodeRecorder:
             if attention is not None:
                 attention = np.kron(attention, np.ones((cam.height // attention.shape[0],
                                                         cam.width // attention.shape[1])))
+            perceived = getattr(e, "perceived", None)  # the 'perceived' observation mode's pipeline output
+            perceived_px = desnowed = None
+            if perceived is not None:
+                xs = np.linspace(0.15, 1.5, 30)
+                ys = np.polynomial.polynomial.polyval(xs, perceived.coefficients)
+                perceived_px = project_ground(cam, (0.0, 0.0, 0.0), np.c_[xs, ys])
+                desnowed = perceived.desnowed
             self.rrd.log_step(step, info["time_s"], image=frame, pose=pose,
                               lane={"d": info["lateral_error_m"], "phi": info["heading_error_rad"],
                                     "v": info["speed_mps"]},
                               command=sent, applied=applied, rewards=rewards,
                               centerline_true_px=project_ground(cam, pose, ahead),
-                              attention=attention)
+                              centerline_perceived_px=perceived_px, desnowed=desnowed, attention=attention)
 
     def end(self, env, info: dict, reason) -> None:
         if self.mcap:
