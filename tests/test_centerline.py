@@ -118,3 +118,25 @@ def test_bench_perception_prints_json(capsys):
     assert main(["bench", "perception", "--frames", "3"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["threads"] == 1 and res["pipeline_ms"]["p50"] > 0 and res["desnow_params"] > 0
+
+
+def test_map_in_junctions_serves_the_route_where_the_camera_cannot():
+    pipe = PerceptionPipeline()
+    env = LaneKeepingEnv(observation="perceived", town="alder", snow="none", pipeline=pipe, map_in_junctions=True)
+    truth = LaneKeepingEnv(observation="state", town="alder", snow="none")
+    obs, _ = env.reset(seed=5)
+    tobs, _ = truth.reset(seed=5)
+    inside = outside = 0
+    for _ in range(240):
+        a = np.array([-(2.5 * tobs[3] + 1.2 * tobs[4]), 0.3], np.float32)
+        obs, _, term, trunc, _ = env.step(a)
+        tobs, *_ = truth.step(a)
+        if env._in_junction():
+            inside += 1
+            assert np.array_equal(obs, tobs)
+        else:
+            outside += 1
+            assert not np.array_equal(obs, tobs)
+        if term or trunc:
+            break
+    assert inside > 5 and outside > 5

@@ -49,8 +49,10 @@ class EvalConfig:
     seed_offset: int = 0
     """First route index (routes use EVALUATION_SEED_BASE + offset + k)."""
     inputs: str = "truth"
-    """What state policies and baselines read: 'truth' (the twin's d, phi, c0..c3) or 'perceived'
-    (desnowing + centreline DCNN on the snowy camera frame, d and phi derived from the cubic)."""
+    """What state policies and baselines read: 'truth' (the twin's d, phi, c0..c3), 'perceived'
+    (desnowing + centreline DCNN on the snowy camera frame, d and phi derived from the cubic) or
+    'perceived+map' (perceived, but the route map inside junctions, where the camera cannot see
+    which way the route turns)."""
     record: str = ""
     """Folder to record every route into (route_NNN.mcap + .truth.mcap + .rrd); empty: no recording."""
 
@@ -61,8 +63,8 @@ class EvalConfig:
             raise ValueError(f"test_alpha must be in [0, 1], got {self.test_alpha}")
         if self.dead_time_s < 0:
             raise ValueError(f"dead_time_s must be >= 0, got {self.dead_time_s}")
-        if self.inputs not in ("truth", "perceived"):
-            raise ValueError(f"inputs must be 'truth' or 'perceived', got {self.inputs!r}")
+        if self.inputs not in ("truth", "perceived", "perceived+map"):
+            raise ValueError(f"inputs must be 'truth', 'perceived' or 'perceived+map', got {self.inputs!r}")
 
 
 def _make_policy(name: str):
@@ -83,14 +85,14 @@ def _run_route(cfg: EvalConfig, k: int, policy, obs_mode: str, image_size: int) 
 
     towns = [t.strip() for t in cfg.towns.split(",")]
     index = cfg.seed_offset + k
-    if cfg.inputs == "perceived":
+    if cfg.inputs != "truth":
         if obs_mode != "state":
             raise ValueError(f"--inputs perceived applies to state policies and baselines; {cfg.policy} reads "
                              f"the {obs_mode} observation")
         obs_mode = "perceived"
     env = LaneKeepingEnv(observation=obs_mode, town=towns[index % len(towns)], friction=cfg.friction, snow=cfg.snow,
                          hidden_markers=cfg.hidden_markers, width=image_size, height=image_size,
-                         max_episode_s=cfg.max_route_s)
+                         max_episode_s=cfg.max_route_s, map_in_junctions=cfg.inputs == "perceived+map")
     wrapped = env
     if cfg.dead_time_s > 0:
         wrapped = ActionDeadTime(wrapped, cfg.dead_time_s)
@@ -196,7 +198,7 @@ def evaluate_policy(cfg: EvalConfig) -> dict:
         return pooled
     cfg.validate()
     _, obs_mode, _ = _make_policy(cfg.policy)  # fail fast (unknown name, bad checkpoint) before forking
-    if cfg.inputs == "perceived" and obs_mode != "state":
+    if cfg.inputs != "truth" and obs_mode != "state":
         raise ValueError(f"--inputs perceived applies to state policies and baselines; {cfg.policy} reads "
                          f"the {obs_mode} observation")
     workers = cfg.workers or os.cpu_count() or 1
@@ -214,7 +216,8 @@ def aggregate(cfg: EvalConfig, per_route: list[dict]) -> dict:
     col = lambda k: np.array([r[k] for r in per_route], float)  # noqa: E731
     km = col("distance_m").sum() / 1000.0
     out = {"policy": cfg.policy, "routes": len(per_route), "friction": cfg.friction, "snow": cfg.snow,
-           "hidden_markers": cfg.hidden_markers, "inputs": cfg.inputs, "test_alpha": cfg.test_alpha, "dead_time_s": cfg.dead_time_s,
+           "hidden_markers": cfg.hidden_markers, "inputs": cfg.inputs, "test_alpha": cfg.test_alpha,
+           "dead_time_s": cfg.dead_time_s,
            "seeds": [EVALUATION_SEED_BASE + cfg.seed_offset, EVALUATION_SEED_BASE + cfg.seed_offset + len(per_route) - 1]}
     ci = {}
     for k in ("rmse_m", "nrmse", "std_m", "completion", "mean_speed_mps", "steering_smoothness"):
