@@ -81,11 +81,12 @@ def test_t265_axes_map_to_the_planar_frame():
     pipe = FakeRS.pipeline()
     t265 = RealSenseT265(pipeline=pipe, rs=FakeRS)
     data = SimpleNamespace(translation=v3(0, 0, -1), velocity=v3(0, 0, 0), rotation=SimpleNamespace(x=0, y=0, z=0, w=1),
-                           angular_velocity=v3(0, 0, 0), tracker_confidence=2)
+                           angular_velocity=v3(0, 0, 0), acceleration=v3(0.5, 0, -2.0), tracker_confidence=2)
     frame = SimpleNamespace(as_pose_frame=lambda: SimpleNamespace(get_pose_data=lambda: data), get_timestamp=lambda: 5.0)
     pipe.callback(frame)
     (s,) = t265.drain()
     assert s.x == pytest.approx(1.0) and s.confidence == 2 and t265.drain() == []
+    assert (s.ax, s.ay) == pytest.approx((2.0, -0.5))
 
 
 def test_hardware_loop_stops_without_frames():

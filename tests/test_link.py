@@ -16,6 +16,8 @@ def test_round_trips_are_lossless():
     q = codec.decode_pose(codec.encode_pose(p), 9, d)
     assert (q.x, q.y, q.yaw, q.confidence) == pytest.approx((1.5, -0.5, 0.3, 1))
     assert codec.decode_command(codec.encode_command(0.5, -0.25, 3.0), d) == pytest.approx((0.5, -0.25, 3.0))
+    assert codec.decode_imu(codec.encode_imu(T265Pose(0, 0, 0, 0, 0, 0, 0.2, 3, ax=1.5, ay=-0.5)), d) == \
+        pytest.approx((1.5, -0.5, 0.2))
     meta = codec.parse_attachment(codec.attachment(5, 123, ref=4, compute_us=77, episode=2))
     assert (meta.seq, meta.wall_ns, meta.ref, meta.compute_us, meta.episode) == (5, 123, 4, 77, 2)
     assert codec.parse_attachment(codec.attachment(5, 123)).ref == -1 and codec.parse_attachment(b"short") is None

@@ -74,6 +74,9 @@ def test_t265_drift_noise_drops_and_gaps():
     assert any(s is None for s in samples) and any(s is not None and s.confidence < 3 for s in samples)
     again = T265Emulator(T265Profile(confidence_drop_rate_hz=2.0, gap_rate_hz=2.0), seed=1)
     assert [again(k / 200, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for k in range(2000)] == samples  # seeded
+    emu = T265Emulator(T265Profile(accel_noise=0.0, gap_rate_hz=0.0, confidence_drop_rate_hz=0.0), seed=2)
+    accel = [emu(k / 200, 0.0, 0.0, 0.0, 0.5 * k / 200, 0.0, 0.0).ax for k in range(10)]
+    assert accel[1:] == pytest.approx([0.5] * 9)  # d(vx)/dt of a 0.5 m/s^2 ramp
     j = CameraJitter(0.002, seed=3)
     assert all(0 <= j() < 0.02 for _ in range(100))
 

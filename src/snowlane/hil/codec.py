@@ -130,6 +130,34 @@ def encode_pose(p: T265Pose) -> bytes:
     return m.serialize(msg, ODOM_T)
 
 
+def encode_imu(p: T265Pose) -> bytes:
+    """sensor_msgs/Imu beside each pose: orientation, angular velocity and the acceleration that
+    nav_msgs/Odometry has no field for (realsense-ros also publishes the T265's accel as Imu)."""
+    ts = m.typestore()
+    g = ts.types
+    q = g["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(p.yaw / 2), w=math.cos(p.yaw / 2))
+    v3 = g["geometry_msgs/msg/Vector3"]
+    z9 = np.zeros(9, np.float64)
+    msg = g["sensor_msgs/msg/Imu"](header=m._header(p.stamp_s, "odom"), orientation=q, orientation_covariance=z9,
+                                   angular_velocity=v3(x=0.0, y=0.0, z=p.yaw_rate), angular_velocity_covariance=z9,
+                                   linear_acceleration=v3(x=p.ax, y=p.ay, z=0.0), linear_acceleration_covariance=z9)
+    return m.serialize(msg, "sensor_msgs/msg/Imu")
+
+
+def decode_imu(data: bytes, drops: DropCounter, key: str = "t265/imu") -> tuple[float, float, float] | None:
+    """(ax, ay, yaw_rate) or None."""
+    try:
+        msg = m.deserialize(data, "sensor_msgs/msg/Imu")
+    except Exception:  # noqa: BLE001
+        drops.drop(key, "decode")
+        return None
+    vals = (msg.linear_acceleration.x, msg.linear_acceleration.y, msg.angular_velocity.z)
+    if not all(math.isfinite(v) for v in vals):
+        drops.drop(key, "nonfinite")
+        return None
+    return tuple(float(v) for v in vals)
+
+
 def decode_pose(data: bytes, seq: int, drops: DropCounter, key: str = "t265/odom") -> T265Pose | None:
     try:
         msg = m.deserialize(data, ODOM_T)

@@ -30,6 +30,11 @@ class Keys:
         return self._k("t265/odom")
 
     @property
+    def imu(self) -> str:
+        """sensor_msgs/msg/Imu with the T265's acceleration, one per odometry sample, twin -> car."""
+        return self._k("t265/imu")
+
+    @property
     def cmd(self) -> str:
         """sensor_msgs/msg/Joy, axes = [servo, esc] channel values, car -> twin."""
         return self._k("cmd")

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from snowlane.hil.faults import FaultSpec
 
-TWIN_KEYS = ("camera/image", "t265/odom", "clock", "truth", "status/twin")
+TWIN_KEYS = ("camera/image", "t265/odom", "t265/imu", "clock", "truth", "status/twin", "map")
 
 
 @dataclass(frozen=True)

@@ -256,7 +256,8 @@ class TwinNode:
         self.token = self.session.liveliness().declare_token(k.alive("twin"))
         self.peers = Peers(self.session, k.all_alive)
         spec = {f.key: f for f in faults}
-        unknown = set(spec) - {k.name(x) for x in (k.camera, k.odom, k.clock, k.truth, k.status("twin"), k.map)}
+        unknown = set(spec) - {k.name(x) for x in (k.camera, k.odom, k.clock, k.truth, k.status("twin"), k.map,
+                                                   k.imu)}
         if unknown:
             raise ValueError(f"twin publishes no key {sorted(unknown)}; faults on the car's keys go to 'hil car'")
         big = dict(congestion_control=zenoh.CongestionControl.BLOCK)
@@ -264,7 +265,7 @@ class TwinNode:
                                            seed=twin.seed + i + 10)
                      for i, (name, key) in enumerate((("camera", k.camera), ("odom", k.odom), ("clock", k.clock),
                                                       ("truth", k.truth), ("status", k.status("twin")),
-                                                      ("map", k.map)))}
+                                                      ("map", k.map), ("imu", k.imu)))}
         self.lock = threading.Condition()
         self.cmd = None  # (servo, esc) latest accepted
         self.cmd_ref = -2
@@ -356,7 +357,9 @@ class TwinNode:
         wall = time.time_ns()
         for p in core.poses:
             self.pose_seq += 1
-            self.pubs["odom"].put(c.encode_pose(p), c.attachment(self.pose_seq, wall, episode=core.episode), core.t)
+            att = c.attachment(self.pose_seq, wall, episode=core.episode)
+            self.pubs["odom"].put(c.encode_pose(p), att, core.t)
+            self.pubs["imu"].put(c.encode_imu(p), att, core.t)
         self.pubs["clock"].put(c.encode_clock(core.t), c.attachment(core.steps, wall), core.t)
         self.frame_img = core.frame()
         self.true_coef = core.env.coefficients()

@@ -42,6 +42,9 @@ class T265Pose:
     confidence: int
     """tracker_confidence: 0 failed, 1 low, 2 medium, 3 high."""
     seq: int = 0
+    ax: float = 0.0
+    """World-frame acceleration (m/s^2; rs2_pose.acceleration)."""
+    ay: float = 0.0
 
 
 @dataclass(frozen=True)

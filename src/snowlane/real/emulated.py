@@ -157,6 +157,8 @@ class T265Profile:
     yaw_noise_rad: float = 0.004
     velocity_noise_mps: float = 0.02
     yaw_rate_noise: float = 0.02
+    accel_noise: float = 0.1
+    """White noise on the acceleration (m/s^2)."""
     drift_fraction: float = 0.01
     """Random-walk drift: ~this fraction of distance travelled (1 sigma after the distance)."""
     yaw_drift_rad_per_m: float = 0.002
@@ -169,7 +171,8 @@ class T265Profile:
     def validate(self) -> None:
         if self.rate_hz <= 0:
             raise ValueError(f"T265 rate_hz must be positive, got {self.rate_hz}")
-        for name in ("position_noise_m", "yaw_noise_rad", "velocity_noise_mps", "yaw_rate_noise", "drift_fraction",
+        for name in ("position_noise_m", "yaw_noise_rad", "velocity_noise_mps", "yaw_rate_noise", "accel_noise",
+                     "drift_fraction",
                      "yaw_drift_rad_per_m", "confidence_drop_rate_hz", "drop_s", "gap_rate_hz"):
             if getattr(self, name) < 0:
                 raise ValueError(f"T265 {name} must be >= 0, got {getattr(self, name)}")
@@ -196,6 +199,7 @@ class T265Emulator:
         self.drop_level = 3
         self.gap_until = -1.0
         self.last_t: float | None = None
+        self.last_v = (0.0, 0.0)
         self.seq = 0
         # per-metre sigma of the walk such that sigma(REFERENCE_M) = drift_fraction * REFERENCE_M
         self.walk_sigma = profile.drift_fraction * math.sqrt(self.REFERENCE_M)
@@ -218,6 +222,8 @@ class T265Emulator:
                 self.drift += rng.normal(0.0, self.walk_sigma * math.sqrt(dist), 2)
                 self.yaw_drift += float(rng.normal(0.0, p.yaw_drift_rad_per_m * math.sqrt(dist)))
         self.last_xy = xy
+        acc = ((vx - self.last_v[0]) / dt, (vy - self.last_v[1]) / dt) if dt > 0 else (0.0, 0.0)
+        self.last_v = (vx, vy)
         if t >= self.gap_until and rng.random() < p.gap_rate_hz * dt:
             self.gap_until = t + float(rng.uniform(0.1, 0.3))
         if t < self.gap_until:
@@ -227,13 +233,14 @@ class T265Emulator:
             self.drop_level = 0 if rng.random() < 0.2 else 1
         confidence = self.drop_level if t < self.drop_until else 3
         noise = 1.0 if confidence == 3 else 4.0
-        n = rng.normal(0.0, 1.0, 6) * noise
+        n = rng.normal(0.0, 1.0, 8) * noise
         self.seq += 1
         return T265Pose(
             stamp_s=t, x=x + self.drift[0] + p.position_noise_m * n[0], y=y + self.drift[1] + p.position_noise_m * n[1],
             yaw=math.remainder(yaw + self.yaw_drift + p.yaw_noise_rad * n[2], math.tau),
             vx=vx + p.velocity_noise_mps * n[3], vy=vy + p.velocity_noise_mps * n[4],
-            yaw_rate=yaw_rate + p.yaw_rate_noise * n[5], confidence=confidence, seq=self.seq)
+            yaw_rate=yaw_rate + p.yaw_rate_noise * n[5], confidence=confidence, seq=self.seq,
+            ax=acc[0] + p.accel_noise * n[6], ay=acc[1] + p.accel_noise * n[7])
 
 
 class CameraJitter:

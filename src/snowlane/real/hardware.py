@@ -110,7 +110,8 @@ class RealSenseT265:
             self.seq += 1
             # host clock, like the camera frames: the watchdog compares the two
             self.samples.append(T265Pose(time.monotonic(), x, y, yaw, vx, vy, wz,
-                                         int(d.tracker_confidence), self.seq))
+                                         int(d.tracker_confidence), self.seq,
+                                         ax=-d.acceleration.z, ay=-d.acceleration.x))
 
     def drain(self) -> list[T265Pose]:
         with self.lock:
