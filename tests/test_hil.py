@@ -38,7 +38,7 @@ def test_lockstep_session_equals_the_in_process_run(tmp_path):
     rows = rrd_entities(tmp_path / "session.rrd")  # rerun's own reader
     for entity in ("/camera/image", "/camera/centerline_true", "/camera/centerline_perceived", "/camera/desnowed",
                    "/series/lane/d_perceived", "/series/system/latency_ms", "/series/system/t265_confidence",
-                   "/series/command/steering_applied", "/map/car"):
+                   "/series/command/steering_applied", "/series/reward/lateral", "/map/car"):
         assert rows.get(entity, 0) >= 55, entity
     assert rows["/map/town"] >= 1
 

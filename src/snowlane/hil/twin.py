@@ -520,6 +520,7 @@ class TwinNode:
         from snowlane.logs.recorder import StepRecord
 
         core = self.core
+        rewards = self._car_rewards(truth)
         if self.rrd is not None:
             cam = core.env.cam
             xs = np.linspace(0.15, 1.5, 30)
@@ -534,7 +535,7 @@ class TwinNode:
                                     "phi_perceived": inp[1], "v_estimated": inp[2]},
                               command=(self.core.cmd[0] / self.cfg.actuators.nominal_steering_gain,
                                        self.core.cmd[1] / self.cfg.actuators.nominal_throttle_gain),
-                              applied=core.applied, centerline_true_px=line(self.true_coef),
+                              applied=core.applied, rewards=rewards, centerline_true_px=line(self.true_coef),
                               centerline_perceived_px=line(inp[3:7].astype(np.float64)),
                               desnowed=self.debug["desnowed"], attention=att, latency_ms=lat,
                               confidence=core.poses[-1].confidence if core.poses else 0.0)
@@ -544,7 +545,7 @@ class TwinNode:
         sent = (self.core.cmd[0] / a.nominal_steering_gain, self.core.cmd[1] / a.nominal_throttle_gain)
         self.recorder.step(StepRecord(
             sim_time_s=core.t, step=core.steps, odom=odom, cmd_sent=sent, cmd_applied=core.applied,
-            inputs=self.car_inputs, reward_terms=self._car_rewards(truth), frame=self.frame_img,
+            inputs=self.car_inputs, reward_terms=rewards, frame=self.frame_img,
             truth={k: float(truth[k]) for k in ("x", "y", "yaw", "v", "d", "phi")} | {"vx": truth["v"], "vy": 0.0,
                                                                                      "yaw_rate": 0.0}))
 
