@@ -229,7 +229,7 @@ class CarNode:
         self.camera = ZenohCamera(self.session, k.camera, self.drops)
         self.odometry = ZenohOdometry(self.session, k.odom, self.drops)
         self.track = ZenohMap(self.session, k.map, self.drops) if aid is not None else None
-        block = dict(congestion_control=zenoh.CongestionControl.BLOCK)
+        block = dict(congestion_control=zenoh.CongestionControl.BLOCK, express=True)
         self.cmd_pub = FaultyPublisher(self.session.declare_publisher(k.cmd, **block), spec.get("cmd"), seed=11)
         self.actuators = ZenohActuators(self.cmd_pub, self.stack)
         self.inputs_pub = FaultyPublisher(self.session.declare_publisher(k.inputs), spec.get("policy/inputs"), seed=12)

@@ -260,7 +260,7 @@ class TwinNode:
                                                    k.imu)}
         if unknown:
             raise ValueError(f"twin publishes no key {sorted(unknown)}; faults on the car's keys go to 'hil car'")
-        big = dict(congestion_control=zenoh.CongestionControl.BLOCK)
+        big = dict(congestion_control=zenoh.CongestionControl.BLOCK, express=True)
         self.pubs = {name: FaultyPublisher(self.session.declare_publisher(key, **big), spec.get(k.name(key)),
                                            seed=twin.seed + i + 10)
                      for i, (name, key) in enumerate((("camera", k.camera), ("odom", k.odom), ("clock", k.clock),
