@@ -6,8 +6,10 @@ drawn over it, ``camera/desnowed`` and ``camera/attention`` when the pipeline ha
 under ``series/`` (d, phi, v, steering and throttle commanded vs applied, reward terms,
 latency, T265 confidence). Timelines: ``step``, ``sim_time``, ``wall_time``.
 
-The stream uses ``ChunkBatcherConfig.LOW_LATENCY()`` and flushes every second: with rerun's
-default batcher a killed writer can leave only the image rows on disk.
+The stream batches for at most 0.25 s (``ChunkBatcherConfig(flush_tick=0.25 s)``) and is flushed
+every second: with rerun's default batcher (flushed by size) a killed writer can leave only the
+image rows on disk, and ``LOW_LATENCY()`` writes one chunk per row, whose per-chunk overhead made
+a 60 s HIL recording 104 MB for 22 MB of data.
 """
 
 from __future__ import annotations
@@ -45,7 +47,8 @@ class RerunRecorder:
     def __init__(self, path: str | Path, app: str = "snowlane", flush_every_s: float = 1.0):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.rec = rr.RecordingStream(app, batcher_config=rr.ChunkBatcherConfig.LOW_LATENCY())
+        batcher = rr.ChunkBatcherConfig(flush_tick=0.25, flush_num_bytes=8 * 1024 * 1024, flush_num_rows=4096)
+        self.rec = rr.RecordingStream(app, batcher_config=batcher)
         self.rec.save(self.path, default_blueprint=blueprint())
         self.flush_every_s = flush_every_s
         self._last = time.monotonic()
