@@ -215,7 +215,7 @@ class TwinNodeConfig:
     car_id: str = "jetracer"
     clock: str = "lockstep"
     """'lockstep' (advance only when the command for the frame arrived) or 'realtime' (wall-clock rate)."""
-    lockstep_timeout_s: float = 0.25
+    lockstep_timeout_s: float = 1.0
     """Lock-step: wall seconds to wait for a command before stepping without one (the failsafe then acts)."""
     start_timeout_s: float = 120.0
     """Wall seconds to wait for the car to come alive."""
