@@ -237,6 +237,7 @@ class CarNode:
         self.debug_pubs = (self.session.declare_publisher(k.desnowed), self.session.declare_publisher(k.attention)) \
             if cfg.debug_images else None
         self.twin_state = {}
+        self.odom_late = 0
         self.status_sub = self.session.declare_subscriber(k.status("twin"), self._on_twin_status)
         self.peers = Peers(self.session, k.all_alive)
         self.token = self.session.liveliness().declare_token(k.alive("car"))
@@ -290,7 +291,10 @@ class CarNode:
             now = time.monotonic()
             frame = self.camera.latest()
             if frame is not None and frame.seq > self.stack.last_seq and self.camera.odom_ref > 0:
-                self.odometry.wait_for(self.camera.odom_ref, 0.02)  # the T265 samples sent before the frame
+                # the T265 samples sent before the frame (lost ones time out; late ones would make
+                # a lock-step session differ from the in-process run)
+                if not self.odometry.wait_for(self.camera.odom_ref, 0.25):
+                    self.odom_late += 1
             poses = self.odometry.drain()
             cmd = None
             if frame is not None and frame.seq > self.stack.last_seq:
@@ -328,6 +332,7 @@ class CarNode:
         out.update({"ended": ended, "policy": self.cfg.policy, "watchdog": self.stack.watchdog.trips[:20],
                     "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
                     "kf_updates": self.stack.kf.updates, "kf_skipped": self.stack.kf.skipped,
+                    "odometry_waits_timed_out": self.odom_late,
                     "map_frames": self.stack.map_aid.used_map if self.stack.map_aid else 0,
                     "faults": {"cmd": self.cmd_pub.counts} if self.cmd_pub.spec else {}})
         if self.cfg.summary:
