@@ -88,3 +88,8 @@ def test_bad_session_arguments_are_named(capsys):
     assert "--kill" in capsys.readouterr().err
     assert main(["hil", "session", "--fault", "cmd:explode=1"]) == 2
     assert "unknown" in capsys.readouterr().err
+
+
+def test_a_missing_peer_is_a_clear_error(capsys):
+    assert main(["hil", "car", "--policy", "none", "--start-timeout-s", "0.5", "--connect", "tcp/127.0.0.1:1"]) == 1
+    assert "no twin came alive" in capsys.readouterr().err

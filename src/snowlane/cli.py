@@ -296,6 +296,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"snowlane {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except (RuntimeError, TimeoutError) as e:  # a peer that never came, a session that failed
+        print(f"snowlane {args.command}: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"snowlane {args.command}: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 
