@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from snowlane.hil import codec
+from snowlane.hil.stats import quiet_gc as _quiet_gc
 from snowlane.real.devices import Command, Frame, T265Pose
 
 
@@ -282,6 +283,7 @@ class CarNode:
                 raise RuntimeError(f"no twin came alive on {self.keys.alive('twin')} within "
                                    f"{self.cfg.start_timeout_s:.0f} s")
             time.sleep(0.02)
+        _quiet_gc()
         episode = -1
         last_status = last_stop = 0.0
         ended = "twin done"

@@ -2,7 +2,18 @@
 
 from __future__ import annotations
 
+import gc
+
 import numpy as np
+
+
+def quiet_gc() -> None:
+    """Move everything allocated at start-up (torch, pybullet, the policy) out of the collector's
+    reach and collect young objects less often: a full collection in the loop is a
+    millisecond-scale pause in the camera->command path."""
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(20_000, 50, 1000)
 
 
 def percentiles(values_ms) -> dict:

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from snowlane.hil.stats import quiet_gc as _quiet_gc
 from snowlane.real.devices import T265Pose
 from snowlane.real.emulated import ActuatorEmulator, ActuatorProfile, CameraJitter, T265Emulator, T265Profile
 
@@ -419,6 +420,7 @@ class TwinNode:
 
             self.rrd = RerunRecorder(Path(node.record) / "session.rrd")
             self._rrd_scene()
+        _quiet_gc()
         time.sleep(0.2)  # let the car's subscriptions settle
         self._publish_map()
         start = time.monotonic()
