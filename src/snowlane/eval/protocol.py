@@ -113,9 +113,7 @@ def _run_route(cfg: EvalConfig, k: int, policy, obs_mode: str, image_size: int) 
         if recorder is not None:
             recorder.close()
     info = log.last_info
-    nodes = np.asarray(env.town.spec.nodes, float)
-    at_junction = bool(np.min(np.hypot(nodes[:, 0] - info["x"], nodes[:, 1] - info["y"]))
-                       < env.town.junction_radius_m + 0.5)
+    at_junction = bool(env.town.in_junction((info["x"], info["y"]), 0.5)[0])
     env.close()
     lat, speed, steer, trunc = log.lateral_error_m, log.speed_mps, log.steering, log.event == "time-limit"
     e = np.asarray(lat)

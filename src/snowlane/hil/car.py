@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from snowlane.hil import codec
+from snowlane.hil.link import guarded_subscriber
 from snowlane.hil.stats import quiet_gc as _quiet_gc
 from snowlane.real.devices import Command, Frame, T265Pose
 
@@ -29,26 +30,23 @@ class ZenohCamera:
         self.episode = 0
         self.odom_ref = -1
         self.received = 0
-        self.sub = session.declare_subscriber(key, self._on)
+        self.sub = guarded_subscriber(session, key, drops, "camera/image", self._on)
 
     def _on(self, sample) -> None:
-        try:
-            meta = codec.parse_attachment(sample.attachment)
-            if meta is None:
-                self.drops.drop("camera/image", "attachment")
+        meta = codec.parse_attachment(sample.attachment)
+        if meta is None:
+            self.drops.drop("camera/image", "attachment")
+            return
+        f = codec.decode_image(bytes(sample.payload), meta.seq, self.drops)
+        if f is None:
+            return
+        with self.lock:
+            if self.frame is not None and f.seq <= self.frame.seq:
+                self.drops.drop("camera/image", "stale")
                 return
-            f = codec.decode_image(bytes(sample.payload), meta.seq, self.drops)
-            if f is None:
-                return
-            with self.lock:
-                if self.frame is not None and f.seq <= self.frame.seq:
-                    self.drops.drop("camera/image", "stale")
-                    return
-                self.frame, self.episode, self.odom_ref = f, meta.episode, meta.ref
-                self.received += 1
-            self.event.set()
-        except Exception:  # noqa: BLE001 - network input never crashes the car
-            self.drops.drop("camera/image", "error")
+            self.frame, self.episode, self.odom_ref = f, meta.episode, meta.ref
+            self.received += 1
+        self.event.set()
 
     def latest(self) -> Frame | None:
         with self.lock:
@@ -65,26 +63,23 @@ class ZenohOdometry:
         self.drops, self.lock = drops, threading.Condition()
         self.queue: deque[T265Pose] = deque(maxlen=2000)
         self.last_seq = 0
-        self.sub = session.declare_subscriber(key, self._on)
+        self.sub = guarded_subscriber(session, key, drops, "t265/odom", self._on)
 
     def _on(self, sample) -> None:
-        try:
-            meta = codec.parse_attachment(sample.attachment)
-            if meta is None:
-                self.drops.drop("t265/odom", "attachment")
+        meta = codec.parse_attachment(sample.attachment)
+        if meta is None:
+            self.drops.drop("t265/odom", "attachment")
+            return
+        p = codec.decode_pose(bytes(sample.payload), meta.seq, self.drops)
+        if p is None:
+            return
+        with self.lock:
+            if meta.seq <= self.last_seq:
+                self.drops.drop("t265/odom", "stale")
                 return
-            p = codec.decode_pose(bytes(sample.payload), meta.seq, self.drops)
-            if p is None:
-                return
-            with self.lock:
-                if meta.seq <= self.last_seq:
-                    self.drops.drop("t265/odom", "stale")
-                    return
-                self.last_seq = meta.seq
-                self.queue.append(p)
-                self.lock.notify_all()
-        except Exception:  # noqa: BLE001
-            self.drops.drop("t265/odom", "error")
+            self.last_seq = meta.seq
+            self.queue.append(p)
+            self.lock.notify_all()
 
     def wait_for(self, seq: int, timeout: float) -> bool:
         """Wait until the sample numbered ``seq`` (or a later one) arrived; False on timeout (it was lost)."""
@@ -104,24 +99,21 @@ class ZenohMap:
     def __init__(self, session, key: str, drops: codec.DropCounter):
         self.drops, self.lock = drops, threading.Condition()
         self.map, self.episode = None, -1
-        self.sub = session.declare_subscriber(key, self._on)
+        self.sub = guarded_subscriber(session, key, drops, "map", self._on)
 
     def _on(self, sample) -> None:
-        try:
-            meta = codec.parse_attachment(sample.attachment)
-            if meta is None:
-                self.drops.drop("map", "attachment")
-                return
+        meta = codec.parse_attachment(sample.attachment)
+        if meta is None:
+            self.drops.drop("map", "attachment")
+            return
+        with self.lock:
+            if meta.episode == self.episode:
+                return  # a reminder of the map in hand
+        track = codec.decode_map(bytes(sample.payload), self.drops)
+        if track is not None:
             with self.lock:
-                if meta.episode == self.episode:
-                    return  # a reminder of the map in hand
-            track = codec.decode_map(bytes(sample.payload), self.drops)
-            if track is not None:
-                with self.lock:
-                    self.map, self.episode = track, meta.episode
-                    self.lock.notify_all()
-        except Exception:  # noqa: BLE001
-            self.drops.drop("map", "error")
+                self.map, self.episode = track, meta.episode
+                self.lock.notify_all()
 
     def wait_for(self, episode: int, timeout: float):
         with self.lock:
@@ -239,7 +231,8 @@ class CarNode:
             if cfg.debug_images else None
         self.twin_state = {}
         self.odom_late = 0
-        self.status_sub = self.session.declare_subscriber(k.status("twin"), self._on_twin_status)
+        self.status_sub = guarded_subscriber(self.session, k.status("twin"), self.drops, "status/twin",
+                                             self._on_twin_status)
         self.peers = Peers(self.session, k.all_alive)
         self.token = self.session.liveliness().declare_token(k.alive("car"))
 
@@ -256,12 +249,9 @@ class CarNode:
                                    attachment=att)
 
     def _on_twin_status(self, sample) -> None:
-        try:
-            st = codec.decode_status(bytes(sample.payload), self.drops, "status/twin")
-            if st is not None:
-                self.twin_state = st
-        except Exception:  # noqa: BLE001
-            self.drops.drop("status/twin", "error")
+        st = codec.decode_status(bytes(sample.payload), self.drops, "status/twin")
+        if st is not None:
+            self.twin_state = st
 
     def _status(self, state: str) -> dict:
         from snowlane.hil.stats import percentiles

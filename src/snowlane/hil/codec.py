@@ -72,6 +72,15 @@ class DropCounter(Counter):
         return out
 
 
+def _parse(data: bytes, typename: str, drops: DropCounter, key: str):
+    """The message, or None with a ``decode`` drop counted: any malformed CDR is a drop, never a crash."""
+    try:
+        return m.deserialize(data, typename)
+    except Exception:  # noqa: BLE001
+        drops.drop(key, "decode")
+        return None
+
+
 def _stamp(msg) -> float:
     return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
 
@@ -90,10 +99,8 @@ def encode_image(image: np.ndarray, sim_time_s: float) -> bytes:
 
 def decode_mono(data: bytes, drops: DropCounter, key: str) -> np.ndarray | None:
     """A mono8 Image as (H, W) uint8, or None (dropped and counted)."""
-    try:
-        msg = m.deserialize(data, IMAGE_T)
-    except Exception:  # noqa: BLE001
-        drops.drop(key, "decode")
+    msg = _parse(data, IMAGE_T, drops, key)
+    if msg is None:
         return None
     h, w = int(msg.height), int(msg.width)
     if msg.encoding != "mono8" or not (0 < h <= MAX_SIDE and 0 < w <= MAX_SIDE) or len(msg.data) != h * w:
@@ -103,10 +110,8 @@ def decode_mono(data: bytes, drops: DropCounter, key: str) -> np.ndarray | None:
 
 
 def decode_image(data: bytes, seq: int, drops: DropCounter, key: str = "camera/image") -> Frame | None:
-    try:
-        msg = m.deserialize(data, IMAGE_T)
-    except Exception:  # noqa: BLE001 - any malformed CDR is a drop, never a crash
-        drops.drop(key, "decode")
+    msg = _parse(data, IMAGE_T, drops, key)
+    if msg is None:
         return None
     h, w = int(msg.height), int(msg.width)
     if (msg.encoding != "rgb8" or not (0 < h <= MAX_SIDE and 0 < w <= MAX_SIDE) or msg.step != w * 3
@@ -146,10 +151,8 @@ def encode_imu(p: T265Pose) -> bytes:
 
 def decode_imu(data: bytes, drops: DropCounter, key: str = "t265/imu") -> tuple[float, float, float] | None:
     """(ax, ay, yaw_rate) or None."""
-    try:
-        msg = m.deserialize(data, "sensor_msgs/msg/Imu")
-    except Exception:  # noqa: BLE001
-        drops.drop(key, "decode")
+    msg = _parse(data, "sensor_msgs/msg/Imu", drops, key)
+    if msg is None:
         return None
     vals = (msg.linear_acceleration.x, msg.linear_acceleration.y, msg.angular_velocity.z)
     if not all(math.isfinite(v) for v in vals):
@@ -159,10 +162,8 @@ def decode_imu(data: bytes, drops: DropCounter, key: str = "t265/imu") -> tuple[
 
 
 def decode_pose(data: bytes, seq: int, drops: DropCounter, key: str = "t265/odom") -> T265Pose | None:
-    try:
-        msg = m.deserialize(data, ODOM_T)
-    except Exception:  # noqa: BLE001
-        drops.drop(key, "decode")
+    msg = _parse(data, ODOM_T, drops, key)
+    if msg is None:
         return None
     x, y, yaw, vx, vy, wz = m.odometry_array(msg)
     t = _stamp(msg)
@@ -181,10 +182,8 @@ def encode_command(servo: float, esc: float, sim_time_s: float) -> bytes:
 
 def decode_command(data: bytes, drops: DropCounter, key: str = "cmd") -> tuple[float, float, float] | None:
     """(servo, esc, sim stamp) or None."""
-    try:
-        msg = m.deserialize(data, CMD_T)
-    except Exception:  # noqa: BLE001
-        drops.drop(key, "decode")
+    msg = _parse(data, CMD_T, drops, key)
+    if msg is None:
         return None
     if len(msg.axes) != 2:
         drops.drop(key, "size")
@@ -217,10 +216,8 @@ def decode_map(data: bytes, drops: DropCounter, key: str = "map"):
     """A :class:`~snowlane.real.trackmap.TrackMap`, or None (dropped and counted)."""
     from snowlane.real.trackmap import TrackMap
 
-    try:
-        msg = m.deserialize(data, PATH_T)
-    except Exception:  # noqa: BLE001
-        drops.drop(key, "decode")
+    msg = _parse(data, PATH_T, drops, key)
+    if msg is None:
         return None
     if not 2 <= len(msg.poses) <= MAX_MAP_POINTS:
         drops.drop(key, "size")
@@ -241,10 +238,8 @@ def encode_clock(sim_time_s: float) -> bytes:
 
 
 def decode_clock(data: bytes, drops: DropCounter, key: str = "clock") -> float | None:
-    try:
-        msg = m.deserialize(data, CLOCK_T)
-    except Exception:  # noqa: BLE001
-        drops.drop(key, "decode")
+    msg = _parse(data, CLOCK_T, drops, key)
+    if msg is None:
         return None
     return msg.clock.sec + msg.clock.nanosec * 1e-9
 
@@ -254,10 +249,8 @@ def encode_array(values, labels: tuple[str, ...]) -> bytes:
 
 
 def decode_array(data: bytes, labels: tuple[str, ...], drops: DropCounter, key: str) -> np.ndarray | None:
-    try:
-        msg = m.deserialize(data, ARRAY_T)
-    except Exception:  # noqa: BLE001
-        drops.drop(key, "decode")
+    msg = _parse(data, ARRAY_T, drops, key)
+    if msg is None:
         return None
     if tuple(m.labels_of(msg)) != tuple(labels) or len(msg.data) != len(labels):
         drops.drop(key, "size")

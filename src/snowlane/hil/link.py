@@ -91,6 +91,19 @@ class Peers:
             return node in self.seen and node not in self.alive
 
 
+def guarded_subscriber(session, key: str, drops, name: str, handler):
+    """Subscribe ``handler(sample)`` to ``key``; anything it raises is counted as an ``error`` drop of
+    ``name`` instead of escaping into Zenoh: network input never crashes a node."""
+
+    def callback(sample) -> None:
+        try:
+            handler(sample)
+        except Exception:  # noqa: BLE001
+            drops.drop(name, "error")
+
+    return session.declare_subscriber(key, callback)
+
+
 def close_node(token, session) -> None:
     """Undeclare a node's liveliness token (its peers see it go at once) and close its session."""
     try:

@@ -48,8 +48,9 @@ def to_argv(obj, skip: tuple[str, ...] = ()) -> list[str]:
 
 
 def _fault_argv(spec: FaultSpec) -> list[str]:
-    parts = [f"{k}={getattr(spec, k)}" for k in ("drop", "delay", "duplicate", "reorder", "corrupt", "stop")
-             if getattr(spec, k) != FaultSpec(spec.key).__getattribute__(k)]
+    """The ``--fault`` flag that rebuilds ``spec`` (only the faults it sets)."""
+    parts = [f"{f.name}={getattr(spec, f.name)}" for f in dataclasses.fields(spec)
+             if f.name != "key" and getattr(spec, f.name) != f.default]
     return ["--fault", f"{spec.key}:{','.join(parts) or 'drop=0'}"]
 
 

@@ -147,7 +147,7 @@ class TwinCore:
         if terminated or truncated:
             if info["event"] in self.events:
                 self.events[info["event"]] += 1
-            if info["event"] == "departure" and self._near_junction(info["x"], info["y"]):
+            if info["event"] == "departure" and self.env.town.in_junction((info["x"], info["y"]), 0.5)[0]:
                 self.departures_at_junctions += 1
             self._new_episode()
             self.poses = self._poses(before, after) + self._poses(self._pose_now(), self._pose_now(),
@@ -158,17 +158,8 @@ class TwinCore:
 
     def track_map(self) -> tuple[np.ndarray, np.ndarray]:
         """The known track map of this episode: route centreline points every ~2 cm, junction flags."""
-        town = self.env.town
         xy = self.env.route.path.points()[::4]
-        nodes = np.asarray(town.spec.nodes, float)
-        dist = np.min(np.hypot(xy[:, None, 0] - nodes[None, :, 0], xy[:, None, 1] - nodes[None, :, 1]), axis=1)
-        return xy, dist < town.junction_radius_m
-
-    def _near_junction(self, x: float, y: float) -> bool:
-        """Inside a junction (where the route may turn off the road the camera sees), with 0.5 m margin."""
-        town = self.env.town
-        nodes = np.asarray(town.spec.nodes, float)
-        return bool(np.min(np.hypot(nodes[:, 0] - x, nodes[:, 1] - y)) < town.junction_radius_m + 0.5)
+        return xy, self.env.town.in_junction(xy)
 
     def summary(self) -> dict:
         e = np.asarray(self.lateral)
@@ -245,7 +236,7 @@ class TwinNode:
         from snowlane.hil import codec
         from snowlane.hil.faults import FaultyPublisher
         from snowlane.hil.keys import Keys
-        from snowlane.hil.link import Peers, open_session
+        from snowlane.hil.link import Peers, guarded_subscriber, open_session
 
         node.validate()
         self.cfg, self.node = twin, node
@@ -276,81 +267,68 @@ class TwinNode:
         self.latency_ms: list[float] = []
         self.transport_ms: list[float] = []
         self.car_inputs = np.zeros(7, np.float32)
-        self.cmd_sub = self.session.declare_subscriber(k.cmd, self._on_cmd)
-        self.in_sub = self.session.declare_subscriber(k.inputs, self._on_inputs)
+        self.cmd_sub = guarded_subscriber(self.session, k.cmd, self.drops, "cmd", self._on_cmd)
+        self.in_sub = guarded_subscriber(self.session, k.inputs, self.drops, "policy/inputs", self._on_inputs)
         self.debug = {"desnowed": None, "attention": None}
         self.car_status: dict = {}
-        self.status_sub = self.session.declare_subscriber(k.status("car"), self._on_car_status)
+        self.status_sub = guarded_subscriber(self.session, k.status("car"), self.drops, "status/car", self._on_car_status)
         if node.record:  # what the car saw, for the recording only
-            self.debug_subs = (self.session.declare_subscriber(k.desnowed, self._on_desnowed),
-                               self.session.declare_subscriber(k.attention, self._on_attention))
+            self.debug_subs = (
+                guarded_subscriber(self.session, k.desnowed, self.drops, "debug/desnowed", self._on_desnowed),
+                guarded_subscriber(self.session, k.attention, self.drops, "debug/attention", self._on_attention))
         self.recorder = None
         self.rrd = None
         self.true_coef = np.zeros(4)
         self.frame_seq = 0
         self.pose_seq = 0
+        self._map_payload = None
 
-    # ------------------------------------------------------------ callbacks (never raise)
+    # ------------------------------------------------------------ callbacks (guarded: see link.guarded_subscriber)
     def _on_cmd(self, sample) -> None:
         now = time.time_ns()
-        try:
-            meta = self.codec.parse_attachment(sample.attachment)
-            if meta is None:
-                self.drops.drop("cmd", "attachment")
+        meta = self.codec.parse_attachment(sample.attachment)
+        if meta is None:
+            self.drops.drop("cmd", "attachment")
+            return
+        got = self.codec.decode_command(bytes(sample.payload), self.drops)
+        if got is None:
+            return
+        with self.lock:
+            if meta.ref >= 0 and meta.ref <= self.cmd_ref:
+                self.drops.drop("cmd", "stale")  # a duplicate or an old, reordered command
                 return
-            got = self.codec.decode_command(bytes(sample.payload), self.drops)
-            if got is None:
-                return
-            with self.lock:
-                if meta.ref >= 0 and meta.ref <= self.cmd_ref:
-                    self.drops.drop("cmd", "stale")  # a duplicate or an old, reordered command
-                    return
-                if meta.ref >= 0:
-                    self.cmd_ref = meta.ref
-                    sent = self.pub_wall.get(meta.ref)
-                    if sent is not None:
-                        self.latency_ms.append((now - sent) / 1e6)
-                        self.transport_ms.append((now - sent) / 1e6 - meta.compute_us / 1e3)
-                self.cmd = got[:2]
-                self.cmd_is_stop = meta.ref < 0  # the car's watchdog stop answers no frame
-                self.cmd_new = True
-                self.lock.notify_all()
-        except Exception:  # noqa: BLE001 - network input never crashes the twin
-            self.drops.drop("cmd", "error")
+            if meta.ref >= 0:
+                self.cmd_ref = meta.ref
+                sent = self.pub_wall.get(meta.ref)
+                if sent is not None:
+                    self.latency_ms.append((now - sent) / 1e6)
+                    self.transport_ms.append((now - sent) / 1e6 - meta.compute_us / 1e3)
+            self.cmd = got[:2]
+            self.cmd_is_stop = meta.ref < 0  # the car's watchdog stop answers no frame
+            self.cmd_new = True
+            self.lock.notify_all()
 
     def _on_inputs(self, sample) -> None:
-        try:
-            from snowlane.logs.messages import INPUT_LABELS
+        from snowlane.logs.messages import INPUT_LABELS
 
-            arr = self.codec.decode_array(bytes(sample.payload), INPUT_LABELS, self.drops, "policy/inputs")
-            if arr is not None:
-                self.car_inputs = arr.astype(np.float32)
-        except Exception:  # noqa: BLE001
-            self.drops.drop("policy/inputs", "error")
+        arr = self.codec.decode_array(bytes(sample.payload), INPUT_LABELS, self.drops, "policy/inputs")
+        if arr is not None:
+            self.car_inputs = arr.astype(np.float32)
 
     def _on_car_status(self, sample) -> None:
-        try:
-            st = self.codec.decode_status(bytes(sample.payload), self.drops, "status/car")
-            if st is not None:
-                self.car_status = st
-        except Exception:  # noqa: BLE001
-            self.drops.drop("status/car", "error")
+        st = self.codec.decode_status(bytes(sample.payload), self.drops, "status/car")
+        if st is not None:
+            self.car_status = st
 
     def _on_desnowed(self, sample) -> None:
-        try:
-            f = self.codec.decode_image(bytes(sample.payload), 0, self.drops, "debug/desnowed")
-            if f is not None:
-                self.debug["desnowed"] = f.image
-        except Exception:  # noqa: BLE001
-            self.drops.drop("debug/desnowed", "error")
+        f = self.codec.decode_image(bytes(sample.payload), 0, self.drops, "debug/desnowed")
+        if f is not None:
+            self.debug["desnowed"] = f.image
 
     def _on_attention(self, sample) -> None:
-        try:
-            a = self.codec.decode_mono(bytes(sample.payload), self.drops, "debug/attention")
-            if a is not None:
-                self.debug["attention"] = a
-        except Exception:  # noqa: BLE001
-            self.drops.drop("debug/attention", "error")
+        a = self.codec.decode_mono(bytes(sample.payload), self.drops, "debug/attention")
+        if a is not None:
+            self.debug["attention"] = a
 
     # ------------------------------------------------------------ publishing
     def _publish(self) -> None:
@@ -373,8 +351,11 @@ class TwinNode:
                                                       episode=core.episode), core.t)
 
     def _publish_map(self) -> None:
+        """This route's map; encoded once per route, the 2 s reminders resend the same bytes."""
         core = self.core
-        self.pubs["map"].put(self.codec.encode_map(*core.track_map(), core.t),
+        if self._map_payload is None or self._map_payload[0] != core.episode:
+            self._map_payload = (core.episode, self.codec.encode_map(*core.track_map(), core.t))
+        self.pubs["map"].put(self._map_payload[1],
                              self.codec.attachment(core.episode, time.time_ns(), episode=core.episode), core.t)
         self.map_sent = time.monotonic()
 
@@ -449,7 +430,7 @@ class TwinNode:
             failsafe_before = len(core.failsafe_trips)
             truth = core.step(cmd)
             if self.recorder is not None:
-                self._record(truth, cmd)
+                self._record(truth)
                 self._events(failsafe_before)
             if core.episode != episode or time.monotonic() - self.map_sent > 2.0:
                 self._publish_map()  # a new route, or a reminder for a car that came late
@@ -497,14 +478,18 @@ class TwinNode:
             rec.event("drop", core.t, **new)
             self._drops_seen = drops
 
-    def _car_rewards(self, truth: dict) -> dict:
+    def _sent_command(self) -> tuple[float, float]:
+        """The car's latest command in JetRacer units (its servo/ESC values over the nominal gains)."""
+        a = self.cfg.actuators
+        return self.core.cmd[0] / a.nominal_steering_gain, self.core.cmd[1] / a.nominal_throttle_gain
+
+    def _car_rewards(self) -> dict:
         """Reward terms the car can compute itself: from its perceived d, phi, estimated v and its commands
         (the twin's task formula fed the car's inputs instead of the truth)."""
         from types import SimpleNamespace
 
         inp = self.car_inputs
-        a = self.cfg.actuators
-        action = np.array([self.core.cmd[0] / a.nominal_steering_gain, self.core.cmd[1] / a.nominal_throttle_gain])
+        action = np.array(self._sent_command())
         proj = SimpleNamespace(lateral_m=float(inp[0]), heading_rad=float(inp[1]))
         state = SimpleNamespace(vx=float(inp[2]), up_z=1.0, slip_angle=0.0)
         dt = self.core.dt
@@ -517,16 +502,14 @@ class TwinNode:
         e = self.core.env
         self.rrd.log_scene(e.road_texture(), e.texture_frame, e.route.path.points()[::10], e.patches)
 
-    def _record(self, truth: dict, cmd) -> None:
-        from snowlane.logs.episode import project_ground
+    def _record(self, truth: dict) -> None:
+        from snowlane.logs.episode import cubic_pixels
         from snowlane.logs.recorder import StepRecord
 
         core = self.core
-        rewards = self._car_rewards(truth)
+        rewards = self._car_rewards()
         if self.rrd is not None:
             cam = core.env.cam
-            xs = np.linspace(0.15, 1.5, 30)
-            line = lambda c: project_ground(cam, (0.0, 0.0, 0.0), np.c_[xs, np.polynomial.polynomial.polyval(xs, c)])  # noqa: E731
             inp = self.car_inputs
             att = self.debug["attention"]
             if att is not None:
@@ -535,18 +518,15 @@ class TwinNode:
             self.rrd.log_step(core.steps, core.t, image=self.frame_img, pose=(truth["x"], truth["y"], truth["yaw"]),
                               lane={"d": truth["d"], "phi": truth["phi"], "v": truth["v"], "d_perceived": inp[0],
                                     "phi_perceived": inp[1], "v_estimated": inp[2]},
-                              command=(self.core.cmd[0] / self.cfg.actuators.nominal_steering_gain,
-                                       self.core.cmd[1] / self.cfg.actuators.nominal_throttle_gain),
-                              applied=core.applied, rewards=rewards, centerline_true_px=line(self.true_coef),
-                              centerline_perceived_px=line(inp[3:7].astype(np.float64)),
+                              command=self._sent_command(), applied=core.applied, rewards=rewards,
+                              centerline_true_px=cubic_pixels(cam, self.true_coef),
+                              centerline_perceived_px=cubic_pixels(cam, inp[3:7]),
                               desnowed=self.debug["desnowed"], attention=att, latency_ms=lat,
                               confidence=core.poses[-1].confidence if core.poses else 0.0)
         p = core.poses[-1] if core.poses else None
         odom = (p.x, p.y, p.yaw, p.vx, p.vy, p.yaw_rate) if p else (0.0,) * 6
-        a = self.cfg.actuators
-        sent = (self.core.cmd[0] / a.nominal_steering_gain, self.core.cmd[1] / a.nominal_throttle_gain)
         self.recorder.step(StepRecord(
-            sim_time_s=core.t, step=core.steps, odom=odom, cmd_sent=sent, cmd_applied=core.applied,
+            sim_time_s=core.t, step=core.steps, odom=odom, cmd_sent=self._sent_command(), cmd_applied=core.applied,
             inputs=self.car_inputs, reward_terms=rewards, frame=self.frame_img,
             truth={k: float(truth[k]) for k in ("x", "y", "yaw", "v", "d", "phi")} | {"vx": truth["v"], "vy": 0.0,
                                                                                      "yaw_rate": 0.0}))

@@ -21,6 +21,13 @@ def project_ground(camera, pose, xy: np.ndarray) -> np.ndarray:
     return px[inside]
 
 
+def cubic_pixels(camera, coef, samples: int = 30) -> np.ndarray:
+    """Image pixels of the vehicle-frame centreline cubic ``coef`` (c0..c3) from 0.15 to 1.5 m ahead."""
+    xs = np.linspace(0.15, 1.5, samples)
+    ys = np.polynomial.polynomial.polyval(xs, np.asarray(coef, np.float64))
+    return project_ground(camera, (0.0, 0.0, 0.0), np.c_[xs, ys])
+
+
 def file_hash(path: str | Path | None) -> str:
     if not path or not Path(path).exists():
         return ""
@@ -75,10 +82,7 @@ class EpisodeRecorder:
             perceived = getattr(e, "perceived", None)  # the 'perceived' observation mode's pipeline output
             perceived_px = desnowed = None
             if perceived is not None:
-                xs = np.linspace(0.15, 1.5, 30)
-                ys = np.polynomial.polynomial.polyval(xs, perceived.coefficients)
-                perceived_px = project_ground(cam, (0.0, 0.0, 0.0), np.c_[xs, ys])
-                desnowed = perceived.desnowed
+                perceived_px, desnowed = cubic_pixels(cam, perceived.coefficients), perceived.desnowed
             self.rrd.log_step(step, info["time_s"], image=frame, pose=pose,
                               lane={"d": info["lateral_error_m"], "phi": info["heading_error_rad"],
                                     "v": info["speed_mps"]},

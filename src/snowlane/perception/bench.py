@@ -32,6 +32,7 @@ def bench_perception(cfg: PerceptionBenchConfig) -> dict:
     from snowlane.perception.centerline import to_tensor
     from snowlane.perception.desnow import flops
     from snowlane.perception.pipeline import PerceptionPipeline
+    from snowlane.sim.bench import lane_follower
     from snowlane.sim.env import LaneKeepingEnv
 
     if cfg.frames < 1 or cfg.threads < 1:
@@ -42,7 +43,7 @@ def bench_perception(cfg: PerceptionBenchConfig) -> dict:
     obs, _ = env.reset(seed=0)
     frames = []
     for k in range(cfg.frames + 5):
-        obs, *_ = env.step(np.array([-(2.5 * obs[3] + 1.2 * obs[4]), 0.3], np.float32))
+        obs, *_ = env.step(lane_follower(obs))
         frames.append(env.camera_image(snowy=True))
     env.close()
     desnow_ms, dcnn_ms, total_ms = [], [], []

@@ -72,13 +72,11 @@ def loss_figure(curve: list[dict], path: str | Path, title: str, val_key: str) -
     return path
 
 
-def draw_centerline(image: np.ndarray, coef, camera, color, xs=None, thickness: int = 1) -> np.ndarray:
+def draw_centerline(image: np.ndarray, coef, camera, color, thickness: int = 1) -> np.ndarray:
     """Draw the vehicle-frame cubic ``coef`` (4,) onto ``image`` seen by ``camera`` (in place)."""
-    from snowlane.logs.episode import project_ground
+    from snowlane.logs.episode import cubic_pixels
 
-    xs = np.linspace(0.15, 1.5, 40) if xs is None else xs
-    ys = np.polynomial.polynomial.polyval(xs, np.asarray(coef, np.float64))
-    px = project_ground(camera, (0.0, 0.0, 0.0), np.c_[xs, ys])
+    px = cubic_pixels(camera, coef, samples=40)
     if len(px) >= 2:
         cv2.polylines(image, [np.round(px * 4).astype(np.int32)], False, color, thickness, cv2.LINE_AA, shift=2)
     return image

@@ -28,7 +28,7 @@ class EnvBenchConfig:
     """Town used for stepping and rendering."""
 
 
-def _policy(obs) -> np.ndarray:
+def lane_follower(obs) -> np.ndarray:
     """A lane-following P controller on the state vector (a few microseconds per call)."""
     if isinstance(obs, dict):
         _, d, phi = obs["kinematics"]
@@ -44,7 +44,7 @@ def _steps_per_s(env: LaneKeepingEnv, seconds: float) -> dict:
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         for _ in range(100):
-            obs, _, term, trunc, _ = env.step(_policy(obs))
+            obs, _, term, trunc, _ = env.step(lane_follower(obs))
             steps += 1
             if term or trunc:
                 resets += 1

@@ -247,27 +247,23 @@ class LaneKeepingEnv(gym.Env):
 
     def _observation(self):
         st, pr = self.state, self.proj
-        if self.config.observation == "state":
-            obs = np.concatenate([[pr.lateral_m, pr.heading_rad, st.vx], self.coefficients()]).astype(np.float32)
-            return np.minimum(np.maximum(obs, _STATE_LOW, out=obs), _STATE_HIGH, out=obs)
+        if self.config.observation == "image":
+            kin = np.clip(np.array([st.vx, pr.lateral_m, pr.heading_rad], np.float32), _KIN_LOW, _KIN_HIGH)
+            return {"image": self.camera_image(snowy=True), "kinematics": kin}
+        d, phi, coef = pr.lateral_m, pr.heading_rad, None
         if self.config.observation == "perceived":
             p = self.perceived = self.pipeline(self.camera_image(snowy=True))
-            if self.config.map_in_junctions and self._in_junction():
-                obs = np.concatenate([[pr.lateral_m, pr.heading_rad, st.vx], self.coefficients()]).astype(np.float32)
-                return np.minimum(np.maximum(obs, _STATE_LOW, out=obs), _STATE_HIGH, out=obs)
-            obs = np.concatenate([[p.lateral_m, p.heading_rad, st.vx], p.coefficients]).astype(np.float32)
-            return np.minimum(np.maximum(obs, _STATE_LOW, out=obs), _STATE_HIGH, out=obs)
-        kin = np.clip(np.array([st.vx, pr.lateral_m, pr.heading_rad], np.float32), _KIN_LOW, _KIN_HIGH)
-        return {"image": self.camera_image(snowy=True), "kinematics": kin}
+            if not (self.config.map_in_junctions and self._in_junction()):
+                d, phi, coef = p.lateral_m, p.heading_rad, p.coefficients
+        obs = np.concatenate([[d, phi, st.vx], self.coefficients() if coef is None else coef]).astype(np.float32)
+        return np.minimum(np.maximum(obs, _STATE_LOW, out=obs), _STATE_HIGH, out=obs)
 
     def _in_junction(self, behind_m: float = 0.3, ahead_m: float = 0.8) -> bool:
         """Whether the route near the car (0.3 m behind to 0.8 m ahead) runs inside a junction."""
         s = self.proj.progress_m
         pts = np.array([self.route.path.at(min(max(s + d, 0.0), self.route.length))[:2]
                         for d in np.linspace(-behind_m, ahead_m, 6)])
-        nodes = np.asarray(self.town.spec.nodes, float)
-        dist = np.hypot(pts[:, None, 0] - nodes[None, :, 0], pts[:, None, 1] - nodes[None, :, 1])
-        return bool(dist.min() < self.town.junction_radius_m)
+        return bool(self.town.in_junction(pts).any())
 
     def _info(self, event, terms, action=None) -> dict:
         st, pr = self.state, self.proj

@@ -91,6 +91,13 @@ class Town:
     def node_degree(self, node: int) -> int:
         return sum(1 for r in self.spec.roads for n in (r.a, r.b) if n == node)
 
+    def in_junction(self, xy, margin_m: float = 0.0) -> np.ndarray:
+        """Per point of ``xy`` (N, 2): within ``junction_radius_m + margin_m`` of a junction node."""
+        xy = np.atleast_2d(np.asarray(xy, float))
+        nodes = np.asarray(self.spec.nodes, float)
+        dist = np.hypot(xy[:, None, 0] - nodes[None, :, 0], xy[:, None, 1] - nodes[None, :, 1]).min(axis=1)
+        return dist < self.junction_radius_m + margin_m
+
 
 def _named_specs() -> dict[str, TownSpec]:
     r = RoadSpec
