@@ -49,6 +49,7 @@ def test_commands_stop_then_the_twin_failsafe_brakes_within_0_2_s():
                       [parse_fault("cmd:stop=1.5")], quiet=True)
     t = res["twin"]
     assert res["exit_codes"]["twin"] == 0 and t["failsafe_trips"] >= 1
+    assert t["wall_s"] >= 0.95 * t["sim_s"]  # real time: the twin keeps the wall clock, however fast the car answers
     first = t["failsafe"][0]
     assert first["brake_after_s"] <= 0.2 and first["last_command_t"] >= 1.0
 

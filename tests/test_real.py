@@ -120,6 +120,15 @@ def test_estimator_tracks_speed_through_noise():
     assert kf.skipped == 1
 
 
+def test_estimator_wraps_the_yaw_residual_across_pi():
+    kf = SpeedPoseEstimator()
+    for k in range(50):  # heading west, the measured yaw alternating between +pi and -pi
+        yaw = math.pi - 0.01 if k % 2 else -math.pi + 0.01
+        kf.update(T265Pose(k * 0.005, 0.0, 0.0, yaw, -1.0, 0.0, 0.0, 3))
+    assert abs(abs(kf.pose[2]) - math.pi) < 0.02  # not pulled towards 0 by a 2 pi residual
+    assert kf.speed == pytest.approx(1.0, abs=0.05)  # forward speed, heading west at 1 m/s
+
+
 class Recorder:
     observation = "state"
 
@@ -150,6 +159,7 @@ def test_stack_feeds_its_own_perception_and_stops_on_stale_frames():
     assert cmd.frame_seq == 0 and cmd.throttle > 0
     assert stack.step(Frame(img, 0.0, 0), [], now=0.01) is None  # the same frame is not handled twice
     assert stack.watchdog.check(0.1, frame_stamp_s=0.3) == "odometry"  # newest T265 sample 0.3 s old
+    assert stack.watchdog.check(0.12) == "odometry"  # a check between frames keeps it (one trip, not two)
     assert stack.watchdog.check(0.5) == "frames"
     stop = stack.stop(0.5)
     assert stop.steering == 0 and stop.throttle == -1.0 and stop.frame_seq == -1  # brake: the filter says moving

@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         _add_fields(p, ActuatorProfile)
         _add_fields(p, T265Profile)
         _add_fields(p, TwinNodeConfig, skip=("summary", "car_id") if p is p_hs else ())
-    _add_fields(p_hs, CarNodeConfig, skip=("summary", "start_timeout_s"))
+    _add_fields(p_hs, CarNodeConfig, skip=("summary", "start_timeout_s", "rt_priority"))  # --rt-priority: both
     _add_fields(p_hc, CarNodeConfig)
     _add_fields(p_hs, SessionConfig)
     for p in (p_ht, p_hc):

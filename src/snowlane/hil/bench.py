@@ -52,6 +52,6 @@ def bench_hil(cfg: HilBenchConfig) -> dict:
             "policy_compute_ms": full["compute_ms"], "drops": drops, "drops_with_policy": sum(full["drops"].values()),
             "frames": bare["twin"]["frames"], "unanswered_frames": bare["twin"]["frames"] - bare["twin"]["commands"],
             "unanswered_frames_with_policy": full["twin"]["frames"] - full["twin"]["commands"],
-            "cpu_percent": 100.0 * cpu_bare / wall_bare, "cpu_percent_with_policy": 100.0 * cpu_full / wall_full,
+            "scheduling": bare["scheduling"], "cpu_percent": 100.0 * cpu_bare / wall_bare, "cpu_percent_with_policy": 100.0 * cpu_full / wall_full,
             "note": "cpu_percent: both processes (twin incl. physics and rendering, car), % of one core, "
                     "including start-up", "cores": os.cpu_count(), "cpu": platform.processor() or platform.machine()}

@@ -17,51 +17,61 @@ import numpy as np
 
 from snowlane.hil import codec
 from snowlane.hil.link import guarded_subscriber
+from snowlane.hil.sched import realtime
 from snowlane.hil.stats import quiet_gc as _quiet_gc
 from snowlane.real.devices import Command, Frame, T265Pose
 
 
 class ZenohCamera:
-    """Keeps only the newest frame (a late frame never replaces a newer one)."""
+    """The newest frame only: a one-slot ring channel that Zenoh fills without Python (no callback
+    and no GIL on its receive thread); the frame thread blocks in :meth:`recv` until a frame comes.
+    :meth:`wake` unblocks it with an empty sample that never leaves this process."""
 
     def __init__(self, session, key: str, drops: codec.DropCounter):
-        self.drops, self.lock, self.event = drops, threading.Lock(), threading.Event()
-        self.frame: Frame | None = None
-        self.episode = 0
-        self.odom_ref = -1
+        import zenoh
+
+        self.drops = drops
+        self.sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        self._wake = session.declare_publisher(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        self.last_seq = -1
         self.received = 0
-        self.sub = guarded_subscriber(session, key, drops, "camera/image", self._on)
 
-    def _on(self, sample) -> None:
-        meta = codec.parse_attachment(sample.attachment)
-        if meta is None:
-            self.drops.drop("camera/image", "attachment")
-            return
-        f = codec.decode_image(bytes(sample.payload), meta.seq, self.drops)
+    def recv(self):
+        """The next sample (blocks; Zenoh's wait releases the GIL)."""
+        return self.sub.recv()
+
+    def wake(self) -> None:
+        self._wake.put(b"")
+
+    def decode(self, sample) -> tuple[Frame, codec.Meta] | None:
+        """The frame and its attachment, or None (dropped and counted; a late frame never replaces a
+        newer one). Never raises on network input."""
+        try:
+            meta = codec.parse_attachment(sample.attachment)
+            if meta is None:
+                self.drops.drop("camera/image", "attachment")
+                return None
+            f = codec.decode_image(bytes(sample.payload), meta.seq, self.drops)
+        except Exception:  # noqa: BLE001
+            self.drops.drop("camera/image", "error")
+            return None
         if f is None:
-            return
-        with self.lock:
-            if self.frame is not None and f.seq <= self.frame.seq:
-                self.drops.drop("camera/image", "stale")
-                return
-            self.frame, self.episode, self.odom_ref = f, meta.episode, meta.ref
-            self.received += 1
-        self.event.set()
-
-    def latest(self) -> Frame | None:
-        with self.lock:
-            return self.frame
-
-    def wait(self, timeout: float) -> bool:
-        got = self.event.wait(timeout)
-        self.event.clear()
-        return got
+            return None
+        if f.seq <= self.last_seq:
+            self.drops.drop("camera/image", "stale")
+            return None
+        self.last_seq = f.seq
+        self.received += 1
+        return f, meta
 
 
 class ZenohOdometry:
-    def __init__(self, session, key: str, drops: codec.DropCounter):
-        self.drops, self.lock = drops, threading.Condition()
-        self.queue: deque[T265Pose] = deque(maxlen=2000)
+    """Queues T265 samples in order with the episode they belong to; sets ``event`` for each, so the
+    car folds them into its filter as they come (200 Hz), not all at once when a frame arrives."""
+
+    def __init__(self, session, key: str, drops: codec.DropCounter, event: threading.Event | None = None):
+        self.drops, self.lock, self.event = drops, threading.Condition(), event
+        self.queue: deque[tuple[int, T265Pose]] = deque(maxlen=2000)
         self.last_seq = 0
         self.sub = guarded_subscriber(session, key, drops, "t265/odom", self._on)
 
@@ -78,15 +88,17 @@ class ZenohOdometry:
                 self.drops.drop("t265/odom", "stale")
                 return
             self.last_seq = meta.seq
-            self.queue.append(p)
+            self.queue.append((meta.episode, p))
             self.lock.notify_all()
+        if self.event is not None:
+            self.event.set()
 
     def wait_for(self, seq: int, timeout: float) -> bool:
         """Wait until the sample numbered ``seq`` (or a later one) arrived; False on timeout (it was lost)."""
         with self.lock:
             return self.lock.wait_for(lambda: self.last_seq >= seq, timeout)
 
-    def drain(self) -> list[T265Pose]:
+    def drain(self) -> list[tuple[int, T265Pose]]:
         with self.lock:
             out = list(self.queue)
             self.queue.clear()
@@ -160,6 +172,15 @@ class CarNodeConfig:
     """Also publish the desnowed frame and the attention map (for the session recording)."""
     summary: str = ""
     """Write the car's summary JSON here."""
+    rt_priority: int = 10
+    """SCHED_FIFO priority of Zenoh's threads and the frame thread (0: normal scheduling); falls back
+    to normal scheduling where the kernel refuses (see snowlane.hil.sched)."""
+
+    def validate(self) -> None:
+        if self.inputs not in ("perception", "perception+map"):
+            raise ValueError(f"inputs must be 'perception' or 'perception+map', got {self.inputs!r}")
+        if not 0 <= self.rt_priority <= 99:
+            raise ValueError(f"rt_priority must be in [0, 99], got {self.rt_priority}")
 
 
 def policy_hash(name: str) -> str:
@@ -196,6 +217,7 @@ class CarNode:
         from snowlane.real.calibration import Calibration
         from snowlane.real.stack import CarStack, WatchdogConfig
 
+        cfg.validate()
         self.cfg = cfg
         self.keys = k = Keys(cfg.car_id)
         cal = Calibration.load(cfg.calibration) if cfg.calibration else Calibration()
@@ -206,8 +228,6 @@ class CarNode:
             from snowlane.perception.pipeline import PerceptionPipeline
 
             pipeline = PerceptionPipeline(desnow=cfg.desnow, threads=1)
-        if cfg.inputs not in ("perception", "perception+map"):
-            raise ValueError(f"inputs must be 'perception' or 'perception+map', got {cfg.inputs!r}")
         from snowlane.real.trackmap import MapAidedInputs
 
         aid = MapAidedInputs() if cfg.inputs == "perception+map" and policy is not None else None
@@ -219,8 +239,14 @@ class CarNode:
             raise ValueError(f"the car publishes no key {sorted(unknown)}; faults on the twin's keys go to 'hil twin'")
         self.drops = codec.DropCounter()
         self.session = open_session(link, "car")
+        self.arrived = threading.Event()  # a T265 sample came
         self.camera = ZenohCamera(self.session, k.camera, self.drops)
-        self.odometry = ZenohOdometry(self.session, k.odom, self.drops)
+        self.odometry = ZenohOdometry(self.session, k.odom, self.drops, self.arrived)
+        self.last_frame_stamp = 0.0
+        self.scheduling: dict = {}
+        self.lock = threading.RLock()
+        """Guards the stack, the actuators and the episode: the frame thread and the supervisor share them."""
+        self.episode = -1
         self.track = ZenohMap(self.session, k.map, self.drops) if aid is not None else None
         block = dict(congestion_control=zenoh.CongestionControl.BLOCK, express=True)
         self.cmd_pub = FaultyPublisher(self.session.declare_publisher(k.cmd, **block), spec.get("cmd"), seed=11)
@@ -264,9 +290,68 @@ class CarNode:
         self.status_pub.put(codec.encode_status(out), codec.attachment(s.frames, time.time_ns()))
         return out
 
-    def run(self) -> dict:
+    # ------------------------------------------------------------ shared by both threads (hold self.lock)
+    def _new_episode(self, episode: int) -> None:
+        """The twin put the car back at a start: reset the stack and take this route's map."""
+        if self.episode >= 0:
+            self.stack.reset()
+        self.episode = episode
+        if self.track is not None:
+            track = self.track.wait_for(episode, 0.5)
+            if track is not None:
+                self.stack.map_aid.set_map(track)
+            else:
+                self.stack.map_aid.map = None  # no map for this route: perception only
+
+    def _consume_odometry(self, now: float) -> None:
+        """Fold the queued T265 samples into the filter, in order; a sample of a newer episode resets first."""
+        for episode, pose in self.odometry.drain():
+            if episode > self.episode:
+                self._new_episode(episode)
+            self.stack.odometry([pose], now)
+
+    # ------------------------------------------------------------ the frame thread
+    def _frames(self) -> None:
+        """Camera -> perception -> policy -> command, for each newest frame as it comes."""
         from snowlane.logs.messages import INPUT_LABELS
 
+        while True:
+            sample = self.camera.recv()
+            if self.stopping.is_set():
+                return
+            got = self.camera.decode(sample)
+            if got is None:
+                continue
+            frame, meta = got
+            if meta.ref > 0 and not self.odometry.wait_for(meta.ref, 0.25):
+                # the T265 samples sent before the frame (lost ones time out; late ones would make a
+                # lock-step session differ from the in-process run)
+                self.odom_late += 1
+            with self.lock:
+                now = time.monotonic()
+                self._consume_odometry(now)
+                if meta.episode > self.episode:
+                    self._new_episode(meta.episode)
+                cmd = self.stack.step(frame, [], now)
+                self.last_frame_stamp = frame.stamp_s
+                if cmd is None:
+                    continue
+                self.actuators.write(cmd)
+                inputs = self.stack.last_inputs
+            self.inputs_pub.put(codec.encode_array(inputs, INPUT_LABELS), codec.attachment(frame.seq, time.time_ns()),
+                                frame.stamp_s)
+            if self.debug_pubs is not None:
+                self._debug(frame)
+
+    def _frame_thread(self) -> None:
+        self.scheduling["frames"] = realtime(self.cfg.rt_priority, (), current=True)
+        try:
+            self._frames()
+        except BaseException as e:  # noqa: BLE001  (re-raised by the supervisor)
+            self.failure = e
+
+    # ------------------------------------------------------------ the supervisor (main thread)
+    def run(self) -> dict:
         t0 = time.monotonic()
         while not self.peers.is_alive("twin"):
             if time.monotonic() - t0 > self.cfg.start_timeout_s:
@@ -274,57 +359,46 @@ class CarNode:
                                    f"{self.cfg.start_timeout_s:.0f} s")
             time.sleep(0.02)
         _quiet_gc()
-        episode = -1
+        self.scheduling = {"zenoh": realtime(self.cfg.rt_priority)}
+        self.stopping, self.failure = threading.Event(), None
+        frames = threading.Thread(target=self._frame_thread, name="car-frames", daemon=True)
+        frames.start()
         last_status = last_stop = 0.0
         ended = "twin done"
         started = time.monotonic()
-        while True:
-            self.camera.wait(0.02)
-            now = time.monotonic()
-            frame = self.camera.latest()
-            if frame is not None and frame.seq > self.stack.last_seq and self.camera.odom_ref > 0:
-                # the T265 samples sent before the frame (lost ones time out; late ones would make
-                # a lock-step session differ from the in-process run)
-                if not self.odometry.wait_for(self.camera.odom_ref, 0.25):
-                    self.odom_late += 1
-            poses = self.odometry.drain()
-            cmd = None
-            if frame is not None and frame.seq > self.stack.last_seq:
-                if self.camera.episode != episode:
-                    if episode >= 0:
-                        self.stack.reset()
-                    episode = self.camera.episode
-                    if self.track is not None:
-                        track = self.track.wait_for(episode, 0.5)
-                        if track is not None:
-                            self.stack.map_aid.set_map(track)
-                        else:
-                            self.stack.map_aid.map = None  # no map for this route: perception only
-                cmd = self.stack.step(frame, poses, now)
-                if cmd is not None:
-                    self.actuators.write(cmd)
-                    self.inputs_pub.put(codec.encode_array(self.stack.last_inputs, INPUT_LABELS),
-                                        codec.attachment(frame.seq, time.time_ns()), frame.stamp_s)
-                    if self.debug_pubs is not None:
-                        self._debug(frame)
-            else:
-                self.stack.odometry(poses, now)
-            if cmd is None and self.stack.watchdog.check(now) and now - last_stop >= 0.05:
-                last_stop = now
-                self.actuators.write(self.stack.stop(now, frame.stamp_s if frame else 0.0))
-            if now - last_status >= 1.0:
-                last_status = now
-                self._status("running")
-            if self.twin_state.get("state") == "done":
-                break
-            if self.peers.lost("twin") and (frame is None or now - (self.stack.watchdog.last_frame or started) > 2.0):
-                ended = "twin lost"
-                break
-        out = self._status("done")
+        try:
+            while self.failure is None:
+                self.arrived.wait(0.02)
+                self.arrived.clear()  # before draining: whatever comes from here on wakes the next wait
+                now = time.monotonic()
+                with self.lock:
+                    self._consume_odometry(now)
+                    # no frame for the watchdog's timeout: wheels straight and brake, every 50 ms
+                    if self.stack.watchdog.check(now) and now - (self.stack.watchdog.last_frame or 0.0) >= 0.05 \
+                            and now - last_stop >= 0.05:
+                        last_stop = now
+                        self.actuators.write(self.stack.stop(now, self.last_frame_stamp))
+                    if now - last_status >= 1.0:
+                        last_status = now
+                        self._status("running")
+                if self.twin_state.get("state") == "done":
+                    break
+                last_frame = self.stack.watchdog.last_frame
+                if self.peers.lost("twin") and now - (last_frame or started) > 2.0:
+                    ended = "twin lost"
+                    break
+        finally:
+            self.stopping.set()
+            self.camera.wake()
+            frames.join(timeout=5.0)
+        if self.failure is not None:
+            raise self.failure
+        with self.lock:
+            out = self._status("done")
         out.update({"ended": ended, "policy": self.cfg.policy, "watchdog": self.stack.watchdog.trips[:20],
                     "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
                     "kf_updates": self.stack.kf.updates, "kf_skipped": self.stack.kf.skipped,
-                    "odometry_waits_timed_out": self.odom_late,
+                    "odometry_waits_timed_out": self.odom_late, "scheduling": self.scheduling,
                     "map_frames": self.stack.map_aid.used_map if self.stack.map_aid else 0,
                     "faults": {"cmd": self.cmd_pub.counts} if self.cmd_pub.spec else {}})
         if self.cfg.summary:

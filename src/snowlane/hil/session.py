@@ -130,6 +130,7 @@ def merge(twin_s, car_s, twin_rc, car_rc, killed, tmp) -> dict:
             "sim_s": t.get("sim_s"), "distance_m": t.get("distance_m"), "episodes": t.get("episodes"),
             "ended": t.get("ended"), "clock": t.get("clock"), "policy": c.get("policy"),
             "compute_ms": c.get("compute_ms"), "recording": t.get("recording"), "rrd": t.get("rrd"), "killed": killed,
+            "scheduling": {"twin": t.get("scheduling"), "car": c.get("scheduling")},
             "exit_codes": {"twin": twin_rc, "car": car_rc}, "logs": str(tmp), "twin": twin_s, "car": car_s}
 
 

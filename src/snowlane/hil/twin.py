@@ -219,12 +219,17 @@ class TwinNodeConfig:
     """Write the twin's summary JSON here."""
     progress: bool = True
     """Print a status line every second to stderr."""
+    rt_priority: int = 10
+    """SCHED_FIFO priority of Zenoh's threads (0: normal scheduling; physics and rendering always run
+    on the normal scheduler); falls back to normal scheduling where the kernel refuses (see snowlane.hil.sched)."""
 
     def validate(self) -> None:
         if self.clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
         if self.lockstep_timeout_s <= 0 or self.start_timeout_s <= 0 or self.car_lost_s <= 0:
             raise ValueError("lockstep_timeout_s, start_timeout_s and car_lost_s must be positive")
+        if not 0 <= self.rt_priority <= 99:
+            raise ValueError(f"rt_priority must be in [0, 99], got {self.rt_priority}")
 
 
 class TwinNode:
@@ -282,6 +287,7 @@ class TwinNode:
         self.frame_seq = 0
         self.pose_seq = 0
         self._map_payload = None
+        self.scheduling: dict = {}
 
     # ------------------------------------------------------------ callbacks (guarded: see link.guarded_subscriber)
     def _on_cmd(self, sample) -> None:
@@ -402,6 +408,9 @@ class TwinNode:
             self.rrd = RerunRecorder(Path(node.record) / "session.rrd")
             self._rrd_scene()
         _quiet_gc()
+        from snowlane.hil.sched import realtime
+
+        self.scheduling = realtime(node.rt_priority)
         time.sleep(0.2)  # let the car's subscriptions settle
         self._publish_map()
         start = time.monotonic()
@@ -423,8 +432,10 @@ class TwinNode:
                             lockstep_timeouts += 1
                             break
                         self.lock.wait(left)
-                else:
-                    self.lock.wait(max(0.0, start + (core.steps + 1) * core.dt - time.monotonic()))
+                else:  # wall-clock rate: step at the period's end with the newest command, however early it came
+                    deadline = start + (core.steps + 1) * core.dt
+                    while (left := deadline - time.monotonic()) > 0:
+                        self.lock.wait(left)
                 cmd = self.cmd if self.cmd_new else None
                 self.cmd_new = False
             failsafe_before = len(core.failsafe_trips)
@@ -537,7 +548,7 @@ class TwinNode:
         out = self.core.summary()
         out.update({"ended": ended, "clock": self.node.clock, "wall_s": wall_s, "lockstep_timeouts": lockstep_timeouts,
                     "latency_ms": percentiles(self.latency_ms), "transport_ms": percentiles(self.transport_ms),
-                    "commands": len(self.latency_ms), "frames": self.frame_seq,
+                    "commands": len(self.latency_ms), "frames": self.frame_seq, "scheduling": self.scheduling,
                     "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
                     "faults": {n: p.counts for n, p in self.pubs.items() if p.spec is not None}})
         for _ in range(3):

@@ -64,8 +64,9 @@ class Watchdog:
         reason = None
         if self.last_frame is not None and now - self.last_frame > self.cfg.frame_timeout_s:
             reason = "frames"
-        elif (frame_stamp_s is not None and self.last_odom is not None
-              and frame_stamp_s - self.last_odom > self.cfg.odom_timeout_s):
+        elif frame_stamp_s is None:  # between frames: odometry is judged at the next frame
+            reason = "odometry" if self.tripped == "odometry" else None
+        elif self.last_odom is not None and frame_stamp_s - self.last_odom > self.cfg.odom_timeout_s:
             reason = "odometry"
         if reason and reason != self.tripped:
             self.trips.append({"reason": reason, "t": now})
