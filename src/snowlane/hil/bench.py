@@ -24,6 +24,8 @@ class HilBenchConfig:
     policy: str = "ar-cadpg"
     """Policy of the second run (the first runs none: the link alone)."""
     town: str = "alder"
+    rt_priority: int = 10
+    """SCHED_FIFO priority of the link's threads in both nodes (0: normal scheduling, to compare)."""
 
 
 def _cpu_s() -> float:
@@ -34,7 +36,8 @@ def _cpu_s() -> float:
 def _run(cfg: HilBenchConfig, policy: str) -> tuple[dict, float, float]:
     twin = TwinConfig(town=cfg.town, duration_s=cfg.seconds, camera_size=cfg.camera_size)
     c0, t0 = _cpu_s(), time.monotonic()
-    res = run_session(twin, TwinNodeConfig(clock="realtime", progress=False), CarNodeConfig(policy=policy),
+    res = run_session(twin, TwinNodeConfig(clock="realtime", progress=False, rt_priority=cfg.rt_priority),
+                      CarNodeConfig(policy=policy, rt_priority=cfg.rt_priority),
                       SessionConfig(), quiet=True)
     return res, _cpu_s() - c0, time.monotonic() - t0
 
@@ -42,12 +45,14 @@ def _run(cfg: HilBenchConfig, policy: str) -> tuple[dict, float, float]:
 def bench_hil(cfg: HilBenchConfig) -> dict:
     if cfg.seconds <= 0:
         raise ValueError(f"seconds must be positive, got {cfg.seconds}")
+    if not 0 <= cfg.rt_priority <= 99:
+        raise ValueError(f"rt_priority must be in [0, 99], got {cfg.rt_priority}")
     bare, cpu_bare, wall_bare = _run(cfg, "none")
     full, cpu_full, wall_full = _run(cfg, cfg.policy)
     pick = lambda lat: {k: lat[k] for k in ("p50", "p95", "p99", "max", "n")}  # noqa: E731
     drops = sum(bare["drops"].values())
     return {"benchmark": "hil", "seconds": cfg.seconds, "frame": [cfg.camera_size, cfg.camera_size, 3],
-            "clock": "realtime", "latency_ms": pick(bare["latency_ms"]), "transport_ms": pick(bare["transport_ms"]),
+            "clock": "realtime", "rt_priority": cfg.rt_priority, "latency_ms": pick(bare["latency_ms"]), "transport_ms": pick(bare["transport_ms"]),
             "latency_with_policy_ms": pick(full["latency_ms"]), "policy": cfg.policy,
             "policy_compute_ms": full["compute_ms"], "drops": drops, "drops_with_policy": sum(full["drops"].values()),
             "frames": bare["twin"]["frames"], "unanswered_frames": bare["twin"]["frames"] - bare["twin"]["commands"],

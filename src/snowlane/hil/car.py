@@ -173,8 +173,8 @@ class CarNodeConfig:
     summary: str = ""
     """Write the car's summary JSON here."""
     rt_priority: int = 10
-    """SCHED_FIFO priority of Zenoh's threads and the frame thread (0: normal scheduling); falls back
-    to normal scheduling where the kernel refuses (see snowlane.hil.sched)."""
+    """SCHED_FIFO priority of Zenoh's threads (0: normal scheduling; perception and the policy always run
+    on the normal scheduler); falls back to normal scheduling where the kernel refuses (see snowlane.hil.sched)."""
 
     def validate(self) -> None:
         if self.inputs not in ("perception", "perception+map"):
@@ -344,7 +344,6 @@ class CarNode:
                 self._debug(frame)
 
     def _frame_thread(self) -> None:
-        self.scheduling["frames"] = realtime(self.cfg.rt_priority, (), current=True)
         try:
             self._frames()
         except BaseException as e:  # noqa: BLE001  (re-raised by the supervisor)
@@ -359,7 +358,7 @@ class CarNode:
                                    f"{self.cfg.start_timeout_s:.0f} s")
             time.sleep(0.02)
         _quiet_gc()
-        self.scheduling = {"zenoh": realtime(self.cfg.rt_priority)}
+        self.scheduling = realtime(self.cfg.rt_priority)
         self.stopping, self.failure = threading.Event(), None
         frames = threading.Thread(target=self._frame_thread, name="car-frames", daemon=True)
         frames.start()

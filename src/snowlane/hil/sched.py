@@ -1,11 +1,13 @@
-"""Real-time scheduling for the threads on the camera->command path.
+"""Real-time scheduling for Zenoh's threads, the link's half of the camera->command path.
 
-On a shared machine the link's tail latency is mostly wake-up latency: a frame waits for Zenoh's
-receive thread, then for the car's frame thread, to be scheduled. ``SCHED_FIFO`` for exactly
-those threads (Zenoh's runtime threads in both nodes, the car's frame thread) lets them run the
-moment their data arrives; physics, rendering, recording and the car's supervisor keep the normal
-scheduler. Measured here (`snowlane bench hil`, 60 s, 224x224 frames at 30 Hz): p99 2.1-2.5 ms
-without, 1.8-1.9 ms with.
+On a shared machine the link's tail latency is mostly wake-up latency: a frame or a command
+waits for Zenoh's receive thread to be scheduled. ``SCHED_FIFO`` for Zenoh's runtime threads
+(in both nodes) lets them run the moment data arrives; our own threads (physics, rendering,
+recording, perception, the policy) keep the normal scheduler. Measured here (`snowlane bench
+hil`, 60 s, 224x224 frames at 30 Hz): p99 2.07 ms without, 1.62 ms with; also putting the car's
+frame thread on SCHED_FIFO gave 1.36 ms on the link alone but slowed the policy's 33 ms frames
+(p99 compute 41 -> 83 ms: on two cores it starved the twin and the T265 supervisor), so it is not
+done.
 
 Needs ``CAP_SYS_NICE`` or an ``rtprio`` limit (``/etc/security/limits.conf``: ``@realtime - rtprio
 20``; on the Jetson, run the car stack with ``sudo`` or give the user that limit). Where the
