@@ -66,21 +66,38 @@ class ZenohCamera:
 
 
 class ZenohOdometry:
-    """Queues T265 samples in order with the episode they belong to; sets ``event`` for each, so the
-    car folds them into its filter as they come (200 Hz), not all at once when a frame arrives."""
+    """T265 samples in order with the episode they belong to. Zenoh fills a ring channel without
+    Python (no 200 Hz callback on its receive thread competing with perception for the GIL; a ring,
+    not a FIFO, so a stalled car loses its oldest samples instead of blocking the link); the car's
+    odometry thread blocks in :meth:`recv` and hands each sample to :meth:`take`; whoever updates
+    the filter drains the queue."""
 
-    def __init__(self, session, key: str, drops: codec.DropCounter, event: threading.Event | None = None):
-        self.drops, self.lock, self.event = drops, threading.Condition(), event
-        self.queue: deque[tuple[int, T265Pose]] = deque(maxlen=2000)
+    def __init__(self, session, key: str, drops: codec.DropCounter, capacity: int = 2000):
+        import zenoh
+
+        self.drops, self.lock = drops, threading.Condition()
+        self.sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._wake = session.declare_publisher(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        self.queue: deque[tuple[int, T265Pose]] = deque(maxlen=capacity)
         self.last_seq = 0
-        self.sub = guarded_subscriber(session, key, drops, "t265/odom", self._on)
 
-    def _on(self, sample) -> None:
-        meta = codec.parse_attachment(sample.attachment)
-        if meta is None:
-            self.drops.drop("t265/odom", "attachment")
+    def recv(self):
+        return self.sub.recv()
+
+    def wake(self) -> None:
+        self._wake.put(b"")
+
+    def take(self, sample) -> None:
+        """Decode and queue one sample (dropped and counted when bad or stale; never raises)."""
+        try:
+            meta = codec.parse_attachment(sample.attachment)
+            if meta is None:
+                self.drops.drop("t265/odom", "attachment")
+                return
+            p = codec.decode_pose(bytes(sample.payload), meta.seq, self.drops)
+        except Exception:  # noqa: BLE001
+            self.drops.drop("t265/odom", "error")
             return
-        p = codec.decode_pose(bytes(sample.payload), meta.seq, self.drops)
         if p is None:
             return
         with self.lock:
@@ -90,11 +107,9 @@ class ZenohOdometry:
             self.last_seq = meta.seq
             self.queue.append((meta.episode, p))
             self.lock.notify_all()
-        if self.event is not None:
-            self.event.set()
 
     def wait_for(self, seq: int, timeout: float) -> bool:
-        """Wait until the sample numbered ``seq`` (or a later one) arrived; False on timeout (it was lost)."""
+        """Wait until the sample numbered ``seq`` (or a later one) was taken; False on timeout (it was lost)."""
         with self.lock:
             return self.lock.wait_for(lambda: self.last_seq >= seq, timeout)
 
@@ -239,9 +254,8 @@ class CarNode:
             raise ValueError(f"the car publishes no key {sorted(unknown)}; faults on the twin's keys go to 'hil twin'")
         self.drops = codec.DropCounter()
         self.session = open_session(link, "car")
-        self.arrived = threading.Event()  # a T265 sample came
         self.camera = ZenohCamera(self.session, k.camera, self.drops)
-        self.odometry = ZenohOdometry(self.session, k.odom, self.drops, self.arrived)
+        self.odometry = ZenohOdometry(self.session, k.odom, self.drops)
         self.last_frame_stamp = 0.0
         self.scheduling: dict = {}
         self.lock = threading.RLock()
@@ -343,9 +357,20 @@ class CarNode:
             if self.debug_pubs is not None:
                 self._debug(frame)
 
-    def _frame_thread(self) -> None:
+    # ------------------------------------------------------------ the odometry thread
+    def _odometry(self) -> None:
+        """Each T265 sample into the filter as it comes (200 Hz), not all at once when a frame arrives."""
+        while True:
+            sample = self.odometry.recv()
+            if self.stopping.is_set():
+                return
+            self.odometry.take(sample)
+            with self.lock:
+                self._consume_odometry(time.monotonic())
+
+    def _guarded(self, fn) -> None:
         try:
-            self._frames()
+            fn()
         except BaseException as e:  # noqa: BLE001  (re-raised by the supervisor)
             self.failure = e
 
@@ -360,18 +385,18 @@ class CarNode:
         _quiet_gc()
         self.scheduling = realtime(self.cfg.rt_priority)
         self.stopping, self.failure = threading.Event(), None
-        frames = threading.Thread(target=self._frame_thread, name="car-frames", daemon=True)
-        frames.start()
+        threads = [threading.Thread(target=self._guarded, args=(fn,), name=name, daemon=True)
+                   for fn, name in ((self._frames, "car-frames"), (self._odometry, "car-odometry"))]
+        for t in threads:
+            t.start()
         last_status = last_stop = 0.0
         ended = "twin done"
         started = time.monotonic()
         try:
             while self.failure is None:
-                self.arrived.wait(0.02)
-                self.arrived.clear()  # before draining: whatever comes from here on wakes the next wait
+                time.sleep(0.02)
                 now = time.monotonic()
                 with self.lock:
-                    self._consume_odometry(now)
                     # no frame for the watchdog's timeout: wheels straight and brake, every 50 ms
                     if self.stack.watchdog.check(now) and now - (self.stack.watchdog.last_frame or 0.0) >= 0.05 \
                             and now - last_stop >= 0.05:
@@ -389,7 +414,9 @@ class CarNode:
         finally:
             self.stopping.set()
             self.camera.wake()
-            frames.join(timeout=5.0)
+            self.odometry.wake()
+            for t in threads:
+                t.join(timeout=5.0)
         if self.failure is not None:
             raise self.failure
         with self.lock:
