@@ -100,3 +100,49 @@ def test_faulty_publisher_drops_duplicates_reorders_and_corrupts():
     fp.put(b"a", b"", sim_time_s=0.5)
     fp.put(b"b", b"", sim_time_s=1.5)
     assert pub.sent == [b"a"]
+
+
+def _local_session():
+    import json
+
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([]))
+    return zenoh.open(conf)
+
+
+def test_car_devices_keep_the_newest_frame_and_every_t265_sample_in_order():
+    import time
+
+    from snowlane.hil.car import ZenohCamera, ZenohOdometry
+
+    session = _local_session()
+    try:
+        drops = codec.DropCounter()
+        cam = ZenohCamera(session, "t/camera", drops)
+        odo = ZenohOdometry(session, "t/odom", drops)
+        pub_c, pub_o = session.declare_publisher("t/camera"), session.declare_publisher("t/odom")
+        img = np.zeros((8, 8, 3), np.uint8)
+        for seq in (1, 2, 3):  # nobody reads in between: the one-slot channel keeps the newest
+            pub_c.put(codec.encode_image(img + seq, seq * 0.1), attachment=codec.attachment(seq, 0, episode=1))
+        for seq in (1, 2, 2, 3):  # a duplicate sample is stale
+            pub_o.put(codec.encode_pose(T265Pose(seq * 0.005, seq, 0, 0, 0, 0, 0, 3)),
+                      attachment=codec.attachment(seq, 0, episode=1))
+        pub_o.put(b"garbage", attachment=codec.attachment(4, 0))
+        time.sleep(0.2)
+        frame, meta = cam.decode(cam.recv())
+        assert frame.seq == 3 and frame.image[0, 0, 0] == 3 and meta.episode == 1
+        for _ in range(5):
+            odo.take(odo.recv())
+        assert odo.wait_for(3, 0.1) and not odo.wait_for(5, 0.01)
+        assert [(e, p.x) for e, p in odo.drain()] == [(1, 1.0), (1, 2.0), (1, 3.0)]
+        pub_c.put(codec.encode_image(img, 0.05), attachment=codec.attachment(2, 0))  # older than frame 3
+        assert cam.decode(cam.recv()) is None
+        cam.wake()  # the local wake-up sample unblocks recv and is no frame
+        assert cam.decode(cam.recv()) is None
+        assert drops["camera/image:stale"] == 1 and drops["t265/odom:stale"] == 1
+        assert drops["t265/odom:decode"] == 1 and drops["camera/image:attachment"] == 1
+    finally:
+        session.close()

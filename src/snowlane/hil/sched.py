@@ -4,10 +4,11 @@ On a shared machine the link's tail latency is mostly wake-up latency: a frame o
 waits for Zenoh's receive thread to be scheduled. ``SCHED_FIFO`` for Zenoh's runtime threads
 (in both nodes) lets them run the moment data arrives; our own threads (physics, rendering,
 recording, perception, the policy) keep the normal scheduler. Measured here (`snowlane bench
-hil`, 60 s, 224x224 frames at 30 Hz): p99 2.07 ms without, 1.62 ms with; also putting the car's
-frame thread on SCHED_FIFO gave 1.36 ms on the link alone but slowed the policy's 33 ms frames
-(p99 compute 41 -> 83 ms: on two cores it starved the twin and the T265 supervisor), so it is not
-done.
+hil`, 60 s, 224x224 frames at 30 Hz): link p99 2.03 ms without, 1.20-1.42 ms with. Putting the
+car's frame thread on SCHED_FIFO too gave 1.36 ms on the link alone but slowed the policy's 30 ms
+frames (p99 compute 41 -> 83 ms: on two cores it starved the twin and the T265 thread), so it is
+not done. Even so, on two cores this costs the policy path ~1.5 ms of compute a frame; pass
+rt_priority 0 where that matters more than the link's tail.
 
 Needs ``CAP_SYS_NICE`` or an ``rtprio`` limit (``/etc/security/limits.conf``: ``@realtime - rtprio
 20``; on the Jetson, run the car stack with ``sudo`` or give the user that limit). Where the
