@@ -58,3 +58,11 @@ def test_out_of_range_priorities_are_named():
         CarNodeConfig(rt_priority=120).validate()
     with pytest.raises(ValueError, match="rt_priority"):
         TwinNodeConfig(rt_priority=-1).validate()
+
+
+def test_the_session_summary_says_how_the_link_was_scheduled():
+    from snowlane.hil.session import format_summary
+
+    text = format_summary({"scheduling": {"twin": {"policy": "SCHED_FIFO", "priority": 10, "threads": ["rx-0"]},
+                                          "car": {"policy": "SCHED_OTHER", "reason": "SCHED_FIFO refused"}}})
+    assert "twin SCHED_FIFO 10" in text and "car normal (SCHED_FIFO refused)" in text

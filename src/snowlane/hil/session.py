@@ -145,6 +145,11 @@ def format_summary(s: dict) -> str:
              f"   (car compute p50 {f((s.get('compute_ms') or {}).get('p50'))} ms)",
              f"drops {s.get('drops') or 'none'}   watchdog trips {s.get('watchdog_trips')}   "
              f"failsafe trips {s.get('failsafe_trips')}"]
+    sched = s.get("scheduling") or {}
+    if any(sched.values()):
+        show = lambda d: "-" if not d else (f"SCHED_FIFO {d['priority']}" if d.get("policy") == "SCHED_FIFO"  # noqa: E731
+                                            else f"normal ({d.get('reason')})")
+        lines.append(f"Zenoh threads: twin {show(sched.get('twin'))}, car {show(sched.get('car'))}")
     if s.get("killed"):
         lines.append(f"killed: {s['killed']}")
     if s.get("recording"):
