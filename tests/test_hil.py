@@ -84,6 +84,15 @@ def test_killed_car_ends_the_session_with_the_car_braked(capsys):
     assert res["failsafe_trips"] >= 1 and res["twin"]["failsafe"][0]["brake_after_s"] <= 0.2
 
 
+def test_killed_twin_trips_the_car_watchdog_and_the_car_ends_cleanly(capsys):
+    argv = ["hil", "session", "--policy", "stanley", "--town", "alder", "--duration-s", "30", "--camera-size", "128",
+            "--clock", "realtime", "--kill", "twin@6", "--json"]
+    assert main(argv) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["killed"]["process"] == "twin" and res["exit_codes"]["car"] == 0
+    assert res["car"]["ended"] == "twin lost" and [w["reason"] for w in res["car"]["watchdog"]] == ["frames"]
+
+
 def test_bad_session_arguments_are_named(capsys):
     assert main(["hil", "session", "--kill", "car@soon"]) == 2
     assert "--kill" in capsys.readouterr().err
