@@ -259,7 +259,9 @@ class CarNode:
         self.last_frame_stamp = 0.0
         self.scheduling: dict = {}
         self.lock = threading.RLock()
-        """Guards the stack, the actuators and the episode: the frame thread and the supervisor share them."""
+        """Guards the stack, the actuators and the episode, which the frame, odometry and main threads share."""
+        self.stopping = threading.Event()
+        self.failure: BaseException | None = None  # raised in a worker thread, re-raised by run()
         self.episode = -1
         self.track = ZenohMap(self.session, k.map, self.drops) if aid is not None else None
         block = dict(congestion_control=zenoh.CongestionControl.BLOCK, express=True)
@@ -304,7 +306,7 @@ class CarNode:
         self.status_pub.put(codec.encode_status(out), codec.attachment(s.frames, time.time_ns()))
         return out
 
-    # ------------------------------------------------------------ shared by both threads (hold self.lock)
+    # ------------------------------------------------------------ shared by the threads (hold self.lock)
     def _new_episode(self, episode: int) -> None:
         """The twin put the car back at a start: reset the stack and take this route's map."""
         if self.episode >= 0:
@@ -384,7 +386,6 @@ class CarNode:
             time.sleep(0.02)
         _quiet_gc()
         self.scheduling = realtime(self.cfg.rt_priority)
-        self.stopping, self.failure = threading.Event(), None
         threads = [threading.Thread(target=self._guarded, args=(fn,), name=name, daemon=True)
                    for fn, name in ((self._frames, "car-frames"), (self._odometry, "car-odometry"))]
         for t in threads:
