@@ -64,6 +64,16 @@ def test_frames_stop_then_the_car_stops_and_reports_it():
     assert any(w["reason"] == "frames" for w in car["watchdog"]) and res["watchdog_trips"] >= 1
 
 
+def test_t265_stops_then_the_car_watchdog_stops_the_car_without_waiting_on_every_frame():
+    twin = dataclasses.replace(TWIN, duration_s=3.0)
+    res = run_session(twin, dataclasses.replace(NODE, clock="realtime"), CAR, SessionConfig(),
+                      [parse_fault("t265/odom:stop=1.5")], quiet=True)
+    car = res["car"]
+    assert res["exit_codes"] == {"twin": 0, "car": 0}
+    assert [w["reason"] for w in car["watchdog"]] == ["odometry"]
+    assert car["odometry_waits_timed_out"] == 1  # one wait for the lost sample, then the watchdog acts
+
+
 def test_corrupted_and_duplicated_messages_are_counted_and_crash_nothing(tmp_path):
     res = run_session(TWIN, dataclasses.replace(NODE, record=str(tmp_path)), CAR, SessionConfig(),
                       [parse_fault("camera/image:corrupt=0.2"), parse_fault("cmd:corrupt=0.2,duplicate=0.2"),

@@ -331,6 +331,7 @@ class CarNode:
         """Camera -> perception -> policy -> command, for each newest frame as it comes."""
         from snowlane.logs.messages import INPUT_LABELS
 
+        stalled_at = -1  # the newest T265 sample when a wait for one last timed out
         while True:
             sample = self.camera.recv()
             if self.stopping.is_set():
@@ -339,10 +340,12 @@ class CarNode:
             if got is None:
                 continue
             frame, meta = got
-            if meta.ref > 0 and not self.odometry.wait_for(meta.ref, 0.25):
-                # the T265 samples sent before the frame (lost ones time out; late ones would make a
-                # lock-step session differ from the in-process run)
+            # the T265 samples sent before the frame (late ones would make a lock-step session differ
+            # from the in-process run); after a wait timed out, frames do not wait again until a new
+            # sample comes: with the T265 gone the watchdog, not a wait per frame, must act
+            if meta.ref > 0 and self.odometry.last_seq != stalled_at and not self.odometry.wait_for(meta.ref, 0.25):
                 self.odom_late += 1
+                stalled_at = self.odometry.last_seq
             with self.lock:
                 now = time.monotonic()
                 self._consume_odometry(now)
