@@ -13,21 +13,28 @@ pytestmark = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="L
 
 
 def _in_thread(fn):
+    """Run ``fn`` in a thread whose native name is ``rx-selftest`` (one of Zenoh's prefixes)."""
     out = {}
-    t = threading.Thread(target=lambda: out.update(res=fn(), policy=os.sched_getscheduler(0)))
+
+    def body():
+        with open("/proc/thread-self/comm", "w") as f:
+            f.write("rx-selftest")
+        out.update(res=fn(), policy=os.sched_getscheduler(0))
+
+    t = threading.Thread(target=body)
     t.start()
     t.join()
     return out
 
 
 def test_priority_zero_leaves_the_scheduler_alone():
-    out = _in_thread(lambda: sched.realtime(0, (), current=True))
+    out = _in_thread(lambda: sched.realtime(0, ("rx-selftest",)))
     assert out["res"]["policy"] == "SCHED_OTHER" and "off" in out["res"]["reason"]
     assert out["policy"] == os.SCHED_OTHER
 
 
 def test_the_calling_thread_runs_fifo_or_the_refusal_is_reported():
-    out = _in_thread(lambda: sched.realtime(5, (), current=True))
+    out = _in_thread(lambda: sched.realtime(5, ("rx-selftest",)))
     if out["res"]["policy"] == "SCHED_FIFO":
         assert out["policy"] == os.SCHED_FIFO and out["res"]["priority"] == 5
     else:
@@ -40,7 +47,8 @@ def test_a_refusal_is_a_fallback_not_an_error(monkeypatch):
         raise PermissionError(1, "Operation not permitted")
 
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
-    res = sched.realtime(10, (), current=True)
+    monkeypatch.setattr(sched, "_threads", lambda: [(101, "rx-0")])
+    res = sched.realtime(10)
     assert res["policy"] == "SCHED_OTHER" and "CAP_SYS_NICE" in res["reason"]
 
 

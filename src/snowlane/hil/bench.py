@@ -45,8 +45,6 @@ def _run(cfg: HilBenchConfig, policy: str) -> tuple[dict, float, float]:
 def bench_hil(cfg: HilBenchConfig) -> dict:
     if cfg.seconds <= 0:
         raise ValueError(f"seconds must be positive, got {cfg.seconds}")
-    if not 0 <= cfg.rt_priority <= 99:
-        raise ValueError(f"rt_priority must be in [0, 99], got {cfg.rt_priority}")
     bare, cpu_bare, wall_bare = _run(cfg, "none")
     full, cpu_full, wall_full = _run(cfg, cfg.policy)
     pick = lambda lat: {k: lat[k] for k in ("p50", "p95", "p99", "max", "n")}  # noqa: E731

@@ -16,90 +16,53 @@ from pathlib import Path
 import numpy as np
 
 from snowlane.hil import codec
-from snowlane.hil.link import guarded_subscriber
-from snowlane.hil.sched import realtime
+from snowlane.hil.link import ChannelReader, guarded_subscriber
+from snowlane.hil.sched import check_priority, realtime
 from snowlane.hil.stats import quiet_gc as _quiet_gc
 from snowlane.real.devices import Command, Frame, T265Pose
 
 
-class ZenohCamera:
-    """The newest frame only: a one-slot ring channel that Zenoh fills without Python (no callback
-    and no GIL on its receive thread); the frame thread blocks in :meth:`recv` until a frame comes.
-    :meth:`wake` unblocks it with an empty sample that never leaves this process."""
+class ZenohCamera(ChannelReader):
+    """The newest frame only (a one-slot ring channel; a late frame never replaces a newer one)."""
 
     def __init__(self, session, key: str, drops: codec.DropCounter):
-        import zenoh
-
-        self.drops = drops
-        self.sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
-        self._wake = session.declare_publisher(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        super().__init__(session, key, drops, "camera/image", codec.decode_image, capacity=1)
         self.last_seq = -1
-        self.received = 0
-
-    def recv(self):
-        """The next sample (blocks; Zenoh's wait releases the GIL)."""
-        return self.sub.recv()
-
-    def wake(self) -> None:
-        self._wake.put(b"")
 
     def decode(self, sample) -> tuple[Frame, codec.Meta] | None:
-        """The frame and its attachment, or None (dropped and counted; a late frame never replaces a
-        newer one). Never raises on network input."""
-        try:
-            meta = codec.parse_attachment(sample.attachment)
-            if meta is None:
-                self.drops.drop("camera/image", "attachment")
-                return None
-            f = codec.decode_image(bytes(sample.payload), meta.seq, self.drops)
-        except Exception:  # noqa: BLE001
-            self.drops.drop("camera/image", "error")
+        """The frame and its attachment, or None (dropped and counted)."""
+        got = super().decode(sample)
+        if got is None:
             return None
-        if f is None:
-            return None
+        meta, f = got
         if f.seq <= self.last_seq:
             self.drops.drop("camera/image", "stale")
             return None
         self.last_seq = f.seq
-        self.received += 1
         return f, meta
 
 
-class ZenohOdometry:
-    """T265 samples in order with the episode they belong to. Zenoh fills a ring channel without
-    Python (no 200 Hz callback on its receive thread competing with perception for the GIL; a ring,
-    not a FIFO, so a stalled car loses its oldest samples instead of blocking the link); the car's
-    odometry thread blocks in :meth:`recv` and hands each sample to :meth:`take`; whoever updates
-    the filter drains the queue."""
+class ZenohOdometry(ChannelReader):
+    """T265 samples in order with the episode they belong to (a ring channel, not a FIFO, so a
+    stalled car loses its oldest samples instead of blocking the link; no 200 Hz callback on Zenoh's
+    receive thread competing with perception for the GIL). The car's odometry thread blocks in
+    :meth:`recv` and hands each sample to :meth:`take`; whoever updates the filter drains the queue."""
 
     def __init__(self, session, key: str, drops: codec.DropCounter, capacity: int = 2000):
-        import zenoh
-
-        self.drops, self.lock = drops, threading.Condition()
-        self.sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
-        self._wake = session.declare_publisher(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        super().__init__(session, key, drops, "t265/odom", codec.decode_pose, capacity)
+        self.lock = threading.Condition()
         self.queue: deque[tuple[int, T265Pose]] = deque(maxlen=capacity)
         self.last_seq = 0
-
-    def recv(self):
-        return self.sub.recv()
-
-    def wake(self) -> None:
-        self._wake.put(b"")
+        self.stalled_at = -1
+        """The newest sample when a wait last timed out."""
+        self.timeouts = 0
 
     def take(self, sample) -> None:
         """Decode and queue one sample (dropped and counted when bad or stale; never raises)."""
-        try:
-            meta = codec.parse_attachment(sample.attachment)
-            if meta is None:
-                self.drops.drop("t265/odom", "attachment")
-                return
-            p = codec.decode_pose(bytes(sample.payload), meta.seq, self.drops)
-        except Exception:  # noqa: BLE001
-            self.drops.drop("t265/odom", "error")
+        got = self.decode(sample)
+        if got is None:
             return
-        if p is None:
-            return
+        meta, p = got
         with self.lock:
             if meta.seq <= self.last_seq:
                 self.drops.drop("t265/odom", "stale")
@@ -109,9 +72,17 @@ class ZenohOdometry:
             self.lock.notify_all()
 
     def wait_for(self, seq: int, timeout: float) -> bool:
-        """Wait until the sample numbered ``seq`` (or a later one) was taken; False on timeout (it was lost)."""
+        """Wait until the sample numbered ``seq`` (or a later one) was taken; False on timeout (it was
+        lost). After a timeout it returns at once until a new sample comes: with the T265 silent the
+        watchdog must act, not a wait on every frame."""
         with self.lock:
-            return self.lock.wait_for(lambda: self.last_seq >= seq, timeout)
+            if self.last_seq == self.stalled_at:
+                return self.last_seq >= seq
+            if self.lock.wait_for(lambda: self.last_seq >= seq, timeout):
+                return True
+            self.stalled_at = self.last_seq
+            self.timeouts += 1
+            return False
 
     def drain(self) -> list[tuple[int, T265Pose]]:
         with self.lock:
@@ -194,8 +165,7 @@ class CarNodeConfig:
     def validate(self) -> None:
         if self.inputs not in ("perception", "perception+map"):
             raise ValueError(f"inputs must be 'perception' or 'perception+map', got {self.inputs!r}")
-        if not 0 <= self.rt_priority <= 99:
-            raise ValueError(f"rt_priority must be in [0, 99], got {self.rt_priority}")
+        check_priority(self.rt_priority)
 
 
 def policy_hash(name: str) -> str:
@@ -272,7 +242,6 @@ class CarNode:
         self.debug_pubs = (self.session.declare_publisher(k.desnowed), self.session.declare_publisher(k.attention)) \
             if cfg.debug_images else None
         self.twin_state = {}
-        self.odom_late = 0
         self.status_sub = guarded_subscriber(self.session, k.status("twin"), self.drops, "status/twin",
                                              self._on_twin_status)
         self.peers = Peers(self.session, k.all_alive)
@@ -331,7 +300,6 @@ class CarNode:
         """Camera -> perception -> policy -> command, for each newest frame as it comes."""
         from snowlane.logs.messages import INPUT_LABELS
 
-        stalled_at = -1  # the newest T265 sample when a wait for one last timed out
         while True:
             sample = self.camera.recv()
             if self.stopping.is_set():
@@ -340,12 +308,8 @@ class CarNode:
             if got is None:
                 continue
             frame, meta = got
-            # the T265 samples sent before the frame (late ones would make a lock-step session differ
-            # from the in-process run); after a wait timed out, frames do not wait again until a new
-            # sample comes: with the T265 gone the watchdog, not a wait per frame, must act
-            if meta.ref > 0 and self.odometry.last_seq != stalled_at and not self.odometry.wait_for(meta.ref, 0.25):
-                self.odom_late += 1
-                stalled_at = self.odometry.last_seq
+            if meta.ref > 0:  # the T265 samples sent before the frame (late ones would make a lock-step
+                self.odometry.wait_for(meta.ref, 0.25)  # session differ from the in-process run)
             with self.lock:
                 now = time.monotonic()
                 self._consume_odometry(now)
@@ -401,9 +365,9 @@ class CarNode:
                 time.sleep(0.02)
                 now = time.monotonic()
                 with self.lock:
-                    # no frame for the watchdog's timeout: wheels straight and brake, every 50 ms
-                    if self.stack.watchdog.check(now) and now - (self.stack.watchdog.last_frame or 0.0) >= 0.05 \
-                            and now - last_stop >= 0.05:
+                    # no frame for the watchdog's timeout: wheels straight and brake, every 50 ms (stale
+                    # odometry is judged, and answered with a stop, at each frame by the stack itself)
+                    if self.stack.watchdog.check(now) == "frames" and now - last_stop >= 0.05:
                         last_stop = now
                         self.actuators.write(self.stack.stop(now, self.last_frame_stamp))
                     if now - last_status >= 1.0:
@@ -428,7 +392,7 @@ class CarNode:
         out.update({"ended": ended, "policy": self.cfg.policy, "watchdog": self.stack.watchdog.trips[:20],
                     "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
                     "kf_updates": self.stack.kf.updates, "kf_skipped": self.stack.kf.skipped,
-                    "odometry_waits_timed_out": self.odom_late, "scheduling": self.scheduling,
+                    "odometry_waits_timed_out": self.odometry.timeouts, "scheduling": self.scheduling,
                     "map_frames": self.stack.map_aid.used_map if self.stack.map_aid else 0,
                     "faults": {"cmd": self.cmd_pub.counts} if self.cmd_pub.spec else {}})
         if self.cfg.summary:

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import zenoh
 
+from snowlane.hil import codec
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
@@ -102,6 +104,38 @@ def guarded_subscriber(session, key: str, drops, name: str, handler):
             drops.drop(name, "error")
 
     return session.declare_subscriber(key, callback)
+
+
+class ChannelReader:
+    """A subscriber whose samples Zenoh keeps in a ring channel of ``capacity`` without calling
+    Python (no callback, no GIL on Zenoh's receive thread); a thread of ours blocks in :meth:`recv`
+    (the wait releases the GIL). :meth:`wake` unblocks it with an empty sample that never leaves
+    this process. ``decode(payload, seq, drops)`` is one of the codec's decoders."""
+
+    def __init__(self, session, key: str, drops, name: str, decode, capacity: int):
+        self.sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._wake = session.declare_publisher(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        self.drops, self.name, self._decode_payload = drops, name, decode
+
+    def recv(self):
+        return self.sub.recv()
+
+    def wake(self) -> None:
+        self._wake.put(b"")
+
+    def decode(self, sample):
+        """``(meta, message)``, or None: dropped and counted (``attachment``, the decoder's own
+        reasons, ``error`` for anything it raised); never raises on network input."""
+        try:
+            meta = codec.parse_attachment(sample.attachment)
+            if meta is None:
+                self.drops.drop(self.name, "attachment")
+                return None
+            msg = self._decode_payload(bytes(sample.payload), meta.seq, self.drops)
+        except Exception:  # noqa: BLE001
+            self.drops.drop(self.name, "error")
+            return None
+        return None if msg is None else (meta, msg)
 
 
 def close_node(token, session) -> None:

@@ -34,9 +34,15 @@ def _threads() -> list[tuple[int, str]]:
     return out
 
 
-def realtime(priority: int, prefixes: tuple[str, ...] = ZENOH_THREADS, current: bool = False) -> dict:
-    """Put this process's threads whose names start with one of ``prefixes`` (and the calling thread
-    when ``current``) on ``SCHED_FIFO`` at ``priority`` (1-99; 0 leaves everything as it is).
+def check_priority(priority: int) -> None:
+    """The ``rt_priority`` of a node's config: 0 (off) or a SCHED_FIFO priority."""
+    if not 0 <= priority <= 99:
+        raise ValueError(f"rt_priority must be in [0, 99], got {priority}")
+
+
+def realtime(priority: int, prefixes: tuple[str, ...] = ZENOH_THREADS) -> dict:
+    """Put this process's threads whose names start with one of ``prefixes`` on ``SCHED_FIFO`` at
+    ``priority`` (1-99; 0 leaves everything as it is).
 
     Returns what was done: ``{"policy": "SCHED_FIFO", "priority", "threads": [names]}``, or
     ``{"policy": "SCHED_OTHER", "reason": ...}`` when off, unsupported or refused. Never raises.
@@ -46,11 +52,10 @@ def realtime(priority: int, prefixes: tuple[str, ...] = ZENOH_THREADS, current: 
     if not hasattr(os, "sched_setscheduler") or not os.path.isdir("/proc/self/task"):
         return {"policy": "SCHED_OTHER", "reason": "no SCHED_FIFO on this platform"}
     param = os.sched_param(min(int(priority), os.sched_get_priority_max(os.SCHED_FIFO)))
-    targets = [(tid, name) for tid, name in _threads() if name.startswith(prefixes)]
-    if current:
-        targets.append((0, "this thread"))
     done = []
-    for tid, name in targets:
+    for tid, name in _threads():
+        if not name.startswith(prefixes):
+            continue
         try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, param)
         except PermissionError as e:

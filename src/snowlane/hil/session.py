@@ -62,6 +62,8 @@ def free_port() -> int:
 
 def run_session(twin, node, car, session: SessionConfig, faults: list[FaultSpec] = (), quiet: bool = False) -> dict:
     """Start ``snowlane hil twin`` and ``snowlane hil car``, wait for both, merge their summaries."""
+    for cfg in (twin, node, car):  # bad arguments are named here, not lost in a child's log
+        cfg.validate()
     if session.kill:
         who, _, when = session.kill.partition("@")
         try:

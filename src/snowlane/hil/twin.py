@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from snowlane.hil.sched import check_priority, realtime
 from snowlane.hil.stats import quiet_gc as _quiet_gc
 from snowlane.real.devices import T265Pose
 from snowlane.real.emulated import ActuatorEmulator, ActuatorProfile, CameraJitter, T265Emulator, T265Profile
@@ -228,8 +229,7 @@ class TwinNodeConfig:
             raise ValueError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
         if self.lockstep_timeout_s <= 0 or self.start_timeout_s <= 0 or self.car_lost_s <= 0:
             raise ValueError("lockstep_timeout_s, start_timeout_s and car_lost_s must be positive")
-        if not 0 <= self.rt_priority <= 99:
-            raise ValueError(f"rt_priority must be in [0, 99], got {self.rt_priority}")
+        check_priority(self.rt_priority)
 
 
 class TwinNode:
@@ -408,8 +408,6 @@ class TwinNode:
             self.rrd = RerunRecorder(Path(node.record) / "session.rrd")
             self._rrd_scene()
         _quiet_gc()
-        from snowlane.hil.sched import realtime
-
         self.scheduling = realtime(node.rt_priority)
         time.sleep(0.2)  # let the car's subscriptions settle
         self._publish_map()
