@@ -22,6 +22,8 @@ from functools import lru_cache
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
+from snowlane.contract.observation import STATE_NAMES
+
 SCHEMA_VERSION = 1
 CAMERA, ODOM, CMD_SENT, CMD_APPLIED = "/camera/image/compressed", "/t265/odom", "/cmd/sent", "/cmd/applied"
 INPUTS, REWARD, EVENTS = "/policy/inputs", "/reward", "/events"
@@ -33,7 +35,8 @@ TOPIC_TYPES = {
     EVENTS: "std_msgs/msg/String",
     TRUTH_POSE: "nav_msgs/msg/Odometry", TRUTH_LANE: "std_msgs/msg/Float32MultiArray",
 }
-INPUT_LABELS = ("d", "phi", "v", "c0", "c1", "c2", "c3")
+INPUT_LABELS = STATE_NAMES
+"""Labels of ``/policy/inputs``: the contract's state vector."""
 
 
 @lru_cache(maxsize=1)

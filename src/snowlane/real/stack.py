@@ -19,12 +19,10 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from snowlane.contract import observation as obs_contract
 from snowlane.real.calibration import Calibration, CommandLimiter
 from snowlane.real.devices import Command, Frame, T265Pose
 from snowlane.real.estimator import SpeedPoseEstimator
-
-_STATE_LOW = np.array([-1.0, -np.pi, -2.0, -2.0, -10.0, -20.0, -50.0], np.float32)
-_STATE_HIGH = np.array([1.0, np.pi, 6.0, 2.0, 10.0, 20.0, 50.0], np.float32)
 
 
 @dataclass(frozen=True)
@@ -101,7 +99,7 @@ class CarStack:
         self.kf = estimator or SpeedPoseEstimator()
         self.stats = StackStats()
         self.last_seq = -1
-        self.last_inputs = np.zeros(7, np.float32)
+        self.last_inputs = np.zeros(obs_contract.STATE_DIM, np.float32)
         self.map_aid = map_aid
         """:class:`~snowlane.real.trackmap.MapAidedInputs`: the map inside junctions (None: perception only)."""
         self.last_perceived = None
@@ -136,16 +134,14 @@ class CarStack:
             d, phi, coef = p.lateral_m, p.heading_rad, p.coefficients
             if self.map_aid is not None:
                 d, phi, coef, _ = self.map_aid(self.kf.pose, d, phi, coef)
-            inputs = np.concatenate([[d, phi, v], coef]).astype(np.float32)
-            inputs = np.minimum(np.maximum(inputs, _STATE_LOW), _STATE_HIGH)
-            self.last_inputs = inputs
+            inputs = self.last_inputs = obs_contract.state_vector(d, phi, v, coef)
             if self.observation == "state":
                 obs = inputs
             else:
                 size = int(self.policy.image_size)
                 img = frame.image if frame.image.shape[:2] == (size, size) else \
                     cv2.resize(frame.image, (size, size), interpolation=cv2.INTER_AREA)
-                obs = {"image": img, "kinematics": inputs[[2, 0, 1]]}
+                obs = obs_contract.image_observation(img, inputs)
             steering, throttle = (float(a) for a in np.asarray(self.policy(obs)).reshape(-1)[:2])
         reason = self.watchdog.check(now, frame.stamp_s)
         if reason:

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-_POW = np.arange(4)
+from snowlane.contract import lane
 
 
 class TrackMap:
@@ -45,22 +45,16 @@ class TrackMap:
         d = -(x - self.xy[k, 0]) * math.sin(th) + (y - self.xy[k, 1]) * math.cos(th)
         return k, float(d), math.remainder(yaw - th, math.tau)
 
-    def coefficients(self, x: float, y: float, yaw: float, index: int, lookahead_m: float = 1.5,
-                     samples: int = 16) -> np.ndarray:
-        """The vehicle-frame cubic of the map's centreline ahead (as the DCNN's labels are made)."""
-        idx = np.minimum(index + np.rint(np.linspace(0, lookahead_m, samples) / self.step).astype(int), len(self.xy) - 1)
-        c, s = math.cos(yaw), math.sin(yaw)
-        dx, dy = self.xy[idx, 0] - x, self.xy[idx, 1] - y
-        vx, vy = dx * c + dy * s, dy * c - dx * s
-        a = vx[:, None] ** _POW
-        try:
-            return np.linalg.solve(a.T @ a + 1e-9 * np.eye(4), a.T @ vy)
-        except np.linalg.LinAlgError:
-            return np.array([vy[0], 0.0, 0.0, 0.0])
+    def coefficients(self, x: float, y: float, yaw: float, index: int, lookahead_m: float = lane.LOOKAHEAD_M,
+                     samples: int = lane.FIT_SAMPLES) -> np.ndarray:
+        """The vehicle-frame cubic of the map's centreline ahead (as the twin's truth and the DCNN's labels)."""
+        idx = np.minimum(index + lane.lookahead_offsets(self.step, lookahead_m, samples), len(self.xy) - 1)
+        return lane.centerline_cubic(self.xy[idx, 0], self.xy[idx, 1], x, y, yaw)
 
-    def junction_ahead(self, index: int, behind_m: float = 0.3, ahead_m: float = 0.8) -> bool:
-        lo = max(0, index - int(behind_m / self.step))
-        hi = min(len(self.xy), index + int(ahead_m / self.step) + 1)
+    def junction_ahead(self, index: int) -> bool:
+        """Whether the map marks a junction within the contract's window around ``index``."""
+        lo = max(0, index - int(lane.JUNCTION_BEHIND_M / self.step))
+        hi = min(len(self.xy), index + int(lane.JUNCTION_AHEAD_M / self.step) + 1)
         return bool(self.junction[lo:hi].any())
 
 

@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from snowlane.contract import lane, observation as obs_contract
 from snowlane.sim.camera import CameraConfig, FastRenderer, PyBulletRenderer
 from snowlane.sim.car import CarParams
 from snowlane.sim.route import Route, random_route
@@ -20,11 +21,7 @@ from snowlane.sim.texture import town_texture
 from snowlane.sim.town import TOWN_NAMES, load_town
 from snowlane.sim.world import FrictionPatch, PhysicsConfig, World
 
-OBSERVATIONS = ("state", "image", "perceived")
-_STATE_LOW = np.array([-1.0, -math.pi, -2.0, -2.0, -10.0, -20.0, -50.0], np.float32)
-_STATE_HIGH = -_STATE_LOW
-_STATE_HIGH[2] = 6.0
-_KIN_LOW, _KIN_HIGH = _STATE_LOW[[2, 0, 1]], _STATE_HIGH[[2, 0, 1]]  # [v, d, phi]
+OBSERVATIONS = obs_contract.OBSERVATION_MODES
 
 
 @dataclass(frozen=True)
@@ -58,7 +55,7 @@ class LaneKeepingConfig:
     """Time limit (s): the episode is truncated after it."""
     min_route_m: float = 20.0
     """Shortest route the planner returns (m)."""
-    lookahead_m: float = 1.5
+    lookahead_m: float = lane.LOOKAHEAD_M
     """Span of the centreline cubic fit ahead of the car (m)."""
     departure_m: float | None = None
     """|d| that ends the episode as a lane departure (m); None: half the lane width."""
@@ -164,13 +161,7 @@ class LaneKeepingEnv(gym.Env):
             self.cam = dataclasses.replace(self.cam, width=w, height=h)
         self.world = World(config.physics, config.car)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
-        kin = spaces.Box(_KIN_LOW, _KIN_HIGH, dtype=np.float32)
-        if config.observation in ("state", "perceived"):
-            self.observation_space = spaces.Box(_STATE_LOW, _STATE_HIGH, dtype=np.float32)
-        else:
-            self.observation_space = spaces.Dict({
-                "image": spaces.Box(0, 255, (self.cam.height, self.cam.width, 3), np.uint8),
-                "kinematics": kin})
+        self.observation_space = obs_contract.observation_space(config.observation, self.cam.height, self.cam.width)
         self.route: Route | None = None
         self._renderer = None
         self._texture = None
@@ -247,22 +238,21 @@ class LaneKeepingEnv(gym.Env):
 
     def _observation(self):
         st, pr = self.state, self.proj
-        if self.config.observation == "image":
-            kin = np.clip(np.array([st.vx, pr.lateral_m, pr.heading_rad], np.float32), _KIN_LOW, _KIN_HIGH)
-            return {"image": self.camera_image(snowy=True), "kinematics": kin}
+        if self.config.observation == "image":  # no centreline fit: the kinematics need d, phi, v only
+            state = obs_contract.state_vector(pr.lateral_m, pr.heading_rad, st.vx, np.zeros(4))
+            return obs_contract.image_observation(self.camera_image(snowy=True), state)
         d, phi, coef = pr.lateral_m, pr.heading_rad, None
         if self.config.observation == "perceived":
             p = self.perceived = self.pipeline(self.camera_image(snowy=True))
             if not (self.config.map_in_junctions and self._in_junction()):
                 d, phi, coef = p.lateral_m, p.heading_rad, p.coefficients
-        obs = np.concatenate([[d, phi, st.vx], self.coefficients() if coef is None else coef]).astype(np.float32)
-        return np.minimum(np.maximum(obs, _STATE_LOW, out=obs), _STATE_HIGH, out=obs)
+        return obs_contract.state_vector(d, phi, st.vx, self.coefficients() if coef is None else coef)
 
-    def _in_junction(self, behind_m: float = 0.3, ahead_m: float = 0.8) -> bool:
-        """Whether the route near the car (0.3 m behind to 0.8 m ahead) runs inside a junction."""
+    def _in_junction(self) -> bool:
+        """Whether the route near the car (the contract's junction window) runs inside a junction."""
         s = self.proj.progress_m
         pts = np.array([self.route.path.at(min(max(s + d, 0.0), self.route.length))[:2]
-                        for d in np.linspace(-behind_m, ahead_m, 6)])
+                        for d in np.linspace(-lane.JUNCTION_BEHIND_M, lane.JUNCTION_AHEAD_M, 6)])
         return bool(self.town.in_junction(pts).any())
 
     def _info(self, event, terms, action=None) -> dict:

@@ -8,11 +8,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from snowlane.contract import lane
 from snowlane.sim.geometry import Path, concatenate, wrap_angle
 from snowlane.sim.town import Town
-
-
-_POWERS = np.arange(4)
 
 
 @dataclass(frozen=True)
@@ -66,18 +64,18 @@ class Route:
         return Projection(float(lateral), float(wrap_angle(yaw - th)), progress, i, float(p.kappa[i]))
 
     def centerline_coefficients(self, x: float, y: float, yaw: float, index: int,
-                                lookahead_m: float = 1.5, samples: int = 16) -> np.ndarray:
+                                lookahead_m: float = lane.LOOKAHEAD_M, samples: int = lane.FIT_SAMPLES) -> np.ndarray:
         """Cubic ``y(x) = c0 + c1 x + c2 x^2 + c3 x^3`` of the centreline in the vehicle frame.
 
-        Least-squares fit over ``samples`` points from the closest point to
-        ``lookahead_m`` ahead (x forward, y left). Past the route's end the
+        Least-squares fit (:func:`snowlane.contract.lane.centerline_cubic`) over ``samples`` points
+        from the closest point to ``lookahead_m`` ahead (x forward, y left). Past the route's end the
         centreline is extended straight.
         """
         p = self.path
         key = (lookahead_m, samples)
         if key not in self._ahead:  # dense samples are evenly spaced: points ahead are index offsets
             step = p.s[-1] / max(len(p.s) - 1, 1)
-            self._ahead[key] = (np.rint(np.linspace(0.0, lookahead_m, samples) / step).astype(np.intp), step)
+            self._ahead[key] = (lane.lookahead_offsets(step, lookahead_m, samples), step)
         offsets, step = self._ahead[key]
         idx = index + offsets
         last = len(p.s) - 1
@@ -88,15 +86,7 @@ class Route:
             py = p.y[idx] + over * math.sin(p.theta[-1])
         else:
             px, py = p.x[idx], p.y[idx]
-        c, sn = math.cos(yaw), math.sin(yaw)
-        dx, dy = px - x, py - y
-        vx = dx * c + dy * sn
-        vy = dy * c - dx * sn
-        a = vx[:, None] ** _POWERS
-        try:
-            return np.linalg.solve(a.T @ a, a.T @ vy)
-        except np.linalg.LinAlgError:  # degenerate view (e.g. car across the lane)
-            return np.linalg.lstsq(a, vy, rcond=None)[0]
+        return lane.centerline_cubic(px, py, x, y, yaw)
 
     def curvature_ahead(self, index: int, distance_m: float) -> float:
         """Largest |curvature| within ``distance_m`` ahead (1/m), signed."""
