@@ -6,7 +6,8 @@ import json
 import numpy as np
 
 from snowlane.cli import main
-from snowlane.hil.car import CarNodeConfig, make_policy
+from snowlane.agents.registry import make_policy
+from snowlane.hil.car import CarNodeConfig
 from snowlane.hil.faults import parse_fault
 from snowlane.hil.session import SessionConfig, run_session
 from snowlane.hil.twin import TwinConfig, TwinCore, TwinNodeConfig, run_inprocess

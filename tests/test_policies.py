@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from snowlane.agents.config import ALGORITHMS
-from snowlane.agents.policy import load_policy, shipped_policy_path
+from snowlane.agents.registry import load_policy, shipped_policy_path
 from snowlane.eval.rollout import run_episode
 from snowlane.seeds import EVALUATION_SEED_BASE
 from snowlane.sim.env import LaneKeepingEnv

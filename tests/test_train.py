@@ -1,11 +1,12 @@
 import csv
 import json
 
+import gymnasium
 import numpy as np
 import pytest
 import torch
 
-from snowlane.agents.policy import load_policy
+from snowlane.agents.registry import load_agent, load_policy
 from snowlane.agents.train import TrainConfig, train
 from snowlane.cli import main
 from snowlane.sim.env import LaneKeepingEnv
@@ -53,6 +54,26 @@ def test_train_cli_on_any_gymnasium_env_and_curves(tmp_path, capsys):
     assert main(["curves", str(tmp_path / "p"), "--out", str(tmp_path / "c.png")]) == 0
     assert (tmp_path / "c.png").exists()
     assert main(["curves", str(tmp_path / "nothing")]) == 2
+    # the checkpoint carries Pendulum's spaces (3-D observation, torque in [-2, 2]), not the lane's
+    loaded = load_agent(str(tmp_path / "p" / "policy.pt"))
+    assert loaded.observation == "other" and loaded.env == "Pendulum-v1"
+    assert {"actor", "critic", "adversary"} <= set(loaded.trained)
+    policy = load_policy(str(tmp_path / "p" / "policy.pt"))
+    env = gymnasium.make("Pendulum-v1")
+    obs, _ = env.reset(seed=0)
+    a = policy(obs)
+    assert a.shape == (1,) and -2.0 <= a[0] <= 2.0
+
+
+def test_load_agent_keeps_the_critic_and_its_targets(tmp_path):
+    train(TrainConfig(algo="ar-ddpg", out=str(tmp_path), **TINY))
+    full = load_agent(str(tmp_path / "checkpoint.pt")).agent
+    exported = load_agent(str(tmp_path / "policy.pt"))
+    assert exported.trained == ("actor", "adversary", "critic", "encoder")
+    for name in ("critic", "adversary", "target_critic", "target_actor"):
+        a = exported.agent.nets[name].state_dict()
+        b = full.nets[name.replace("target_", "")].state_dict()
+        assert all(torch.equal(a[k], b[k]) for k in a), name
 
 
 def test_bad_training_arguments(tmp_path, capsys):

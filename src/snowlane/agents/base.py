@@ -107,6 +107,9 @@ class AgentBase:
             if k not in self.nets:
                 raise ValueError(f"checkpoint has a network {k!r} this agent does not")
             self.nets[k].load_state_dict(sd)
+        for k in d["nets"]:  # an exported policy has no targets: start them at the loaded weights
+            if f"target_{k}" in self.nets and f"target_{k}" not in d["nets"]:
+                self.nets[f"target_{k}"].load_state_dict(self.nets[k].state_dict())
         missing = set(self.policy_nets) - set(d["nets"])
         if missing:
             raise ValueError(f"checkpoint lacks the policy network(s) {sorted(missing)}")

@@ -41,6 +41,8 @@ class Stanley:
     Gains tuned once on the training towns at friction 0.6 (see README).
     """
 
+    observation = "state"  # class attribute, not a field: what the controller reads (as a Policy says)
+
     k: float = 2.0
     """Cross-track gain (1/s)."""
     k_soft: float = 0.3
@@ -62,6 +64,8 @@ class Stanley:
 @dataclass(frozen=True)
 class PurePursuit:
     """Pure pursuit: delta = atan(2 L sin(alpha) / L_d), look-ahead L_d = k v + L_0."""
+
+    observation = "state"
 
     k: float = 0.3
     """Look-ahead growth with speed (s)."""

@@ -8,8 +8,10 @@ the frames of an 8x10^5-transition image replay are stored once, as uint8.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import NamedTuple
 
 import gymnasium as gym
@@ -249,6 +251,13 @@ def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) ->
     """Polyak: theta' <- tau theta + (1 - tau) theta'."""
     for tp, sp in zip(target.parameters(), source.parameters()):
         tp.mul_(1.0 - tau).add_(sp, alpha=tau)
+
+
+def file_hash(path) -> str:
+    """sha256 prefix (16 hex digits) of a file, '' when there is none (recorded beside results)."""
+    if not path or not Path(path).exists():
+        return ""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
 def save_checkpoint(path, tensors: dict) -> None:

@@ -63,6 +63,10 @@ class AgentConfig:
     grad_clip: float = 10.0
     """Gradient-norm clip of every update."""
 
+    def observation_mode(self) -> str:
+        """The snowlane observation the encoder reads: 'image' for the CNN, else the state vector."""
+        return "image" if self.encoder == "cnn-attention" else "state"
+
     def validate(self) -> None:
         if self.algo not in ALGORITHMS:
             raise ValueError(f"unknown algorithm {self.algo!r}: choose one of {', '.join(ALGORITHMS)}")

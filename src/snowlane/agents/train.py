@@ -23,6 +23,7 @@ import snowlane  # noqa: F401  (registers the envs)
 from snowlane.agents.base import config_from_checkpoint
 from snowlane.agents.common import ReplayBuffer, load_checkpoint, save_checkpoint
 from snowlane.agents.config import ALGORITHMS, preset
+from snowlane.agents.registry import space_to_json
 from snowlane.seeds import VALIDATION_SEED_BASE, train_seed
 
 SNOWLANE_ENV = "snowlane/LaneKeeping-v0"
@@ -92,8 +93,7 @@ class TrainConfig:
 def make_env(cfg: TrainConfig):
     """The training env; snowlane options only apply to the snowlane env."""
     if cfg.env == SNOWLANE_ENV:
-        obs = "image" if cfg.algo == "ar-cadpg" else "state"
-        return gym.make(cfg.env, observation=obs, town=cfg.town, friction=cfg.friction, snow=cfg.snow,
+        return gym.make(cfg.env, observation=preset(cfg.algo).observation_mode(), town=cfg.town, friction=cfg.friction, snow=cfg.snow,
                         width=cfg.image_size, height=cfg.image_size)
     try:
         return gym.make(cfg.env)
@@ -214,10 +214,10 @@ def train(cfg: TrainConfig) -> dict:
                 writer.writerow([step + 1, "eval", round(ev["return"], 4), round(ev.get("rmse_m", float("nan")), 5),
                                  "", ev.get("departures", ""), round(time.time() - t0, 1)])
                 metrics_f.flush()
-                _save(agent, out / "checkpoint.pt", step + 1, cfg)
+                _save(agent, out / "checkpoint.pt", step + 1, cfg, env)
                 if ev["return"] > best:
                     best = ev["return"]
-                    _save(agent, out / "best.pt", step + 1, cfg)
+                    _save(agent, out / "best.pt", step + 1, cfg, env)
                 last.update(eval_ret=ev["return"], eval_rmse=ev.get("rmse_m"))
             if bar is not None:
                 bar.update(1)
@@ -227,9 +227,9 @@ def train(cfg: TrainConfig) -> dict:
         if bar is not None:
             bar.close()
         metrics_f.close()
-    _save(agent, out / "checkpoint.pt", cfg.steps, cfg)
+    _save(agent, out / "checkpoint.pt", cfg.steps, cfg, env)
     if not (out / "best.pt").exists():
-        _save(agent, out / "best.pt", cfg.steps, cfg)
+        _save(agent, out / "best.pt", cfg.steps, cfg, env)
     export_policy(out / "best.pt", out / "policy.pt")
     from snowlane.agents.curves import plot_training
 
@@ -250,26 +250,30 @@ def _best_so_far(out: Path) -> float:
     return max(ev) if ev else -math.inf
 
 
-def _save(agent, path: Path, env_steps: int, cfg: TrainConfig) -> None:
+def _save(agent, path: Path, env_steps: int, cfg: TrainConfig, env) -> None:
     d = agent.state_dict(with_training=True)
     d["env_steps"] = env_steps
-    d["obs_mode"] = "image" if cfg.algo == "ar-cadpg" else "state"
+    d["obs_mode"] = agent.cfg.observation_mode()
     d["image_size"] = cfg.image_size
     d["env"] = cfg.env
+    d["observation_space"] = space_to_json(env.observation_space)
+    d["action_space"] = space_to_json(env.action_space)
     tmp = path.with_suffix(".tmp")
     save_checkpoint(tmp, d)
     tmp.replace(path)  # never leave a half-written checkpoint
 
 
-POLICY_KEYS = ("config", "norm", "updates", "action_low", "action_high", "env_steps", "obs_mode", "image_size", "env")
+POLICY_KEYS = ("config", "norm", "updates", "action_low", "action_high", "env_steps", "obs_mode", "image_size", "env",
+               "observation_space", "action_space")
+EXPORTED_NETS = ("encoder", "actor", "critic", "adversary")
+"""What a shipped policy keeps: the networks to act, and the critic and adversary that fine-tuning
+continues from (targets and optimiser states are rebuilt from them)."""
 
 
 def export_policy(checkpoint: Path, out: Path) -> Path:
-    """A policy-only copy of a training checkpoint (encoder, actor, normaliser): small, for shipping."""
+    """A copy of a training checkpoint without targets and optimiser states: small, for shipping."""
     ck = load_checkpoint(checkpoint)
-    from snowlane.agents.base import AgentBase
-
     keep = {k: ck[k] for k in POLICY_KEYS if k in ck}
-    keep["nets"] = {k: v for k, v in ck["nets"].items() if k in AgentBase.policy_nets}
+    keep["nets"] = {k: v for k, v in ck["nets"].items() if k in EXPORTED_NETS}
     save_checkpoint(out, keep)
     return out

@@ -16,10 +16,9 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from snowlane.agents.registry import checkpoint_path, make_policy
 from snowlane.seeds import EVALUATION_SEED_BASE
 from snowlane.sim.town import TOWN_NAMES
-
-CLASSICAL = ("stanley", "pure-pursuit")
 
 
 @dataclass(frozen=True)
@@ -67,31 +66,16 @@ class EvalConfig:
             raise ValueError(f"inputs must be 'truth', 'perceived' or 'perceived+map', got {self.inputs!r}")
 
 
-def _make_policy(name: str):
-    if name in CLASSICAL:
-        from snowlane.agents.classical import CONTROLLERS
-
-        policy = CONTROLLERS[name]()
-        return policy, "state", 64
-    from snowlane.agents.policy import load_policy
-
-    p = load_policy(name)
-    return p, p.observation, p.image_size
-
-
-def _run_route(cfg: EvalConfig, k: int, policy, obs_mode: str, image_size: int) -> dict:
+def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
     from snowlane.sim.env import LaneKeepingEnv
     from snowlane.sim.wrappers import ActionDeadTime, RandomActionPerturbation
 
     towns = [t.strip() for t in cfg.towns.split(",")]
     index = cfg.seed_offset + k
-    if cfg.inputs != "truth":
-        if obs_mode != "state":
-            raise ValueError(f"--inputs perceived applies to state policies and baselines; {cfg.policy} reads "
-                             f"the {obs_mode} observation")
-        obs_mode = "perceived"
+    obs_mode = _observation_mode(cfg, policy)
+    size = getattr(policy, "image_size", 64)
     env = LaneKeepingEnv(observation=obs_mode, town=towns[index % len(towns)], friction=cfg.friction, snow=cfg.snow,
-                         hidden_markers=cfg.hidden_markers, width=image_size, height=image_size,
+                         hidden_markers=cfg.hidden_markers, width=size, height=size,
                          max_episode_s=cfg.max_route_s, map_in_junctions=cfg.inputs == "perceived+map")
     wrapped = env
     if cfg.dead_time_s > 0:
@@ -104,7 +88,7 @@ def _run_route(cfg: EvalConfig, k: int, policy, obs_mode: str, image_size: int) 
         from snowlane.logs.episode import EpisodeRecorder, session_metadata
 
         recorder = EpisodeRecorder(cfg.record, f"route_{index:03d}", session_metadata(asdict(cfg), cfg.policy, seed,
-                                                                                   _checkpoint_path(cfg.policy)))
+                                                                                   checkpoint_path(cfg.policy)))
     from snowlane.eval.rollout import run_episode
 
     try:
@@ -131,13 +115,14 @@ def _run_route(cfg: EvalConfig, k: int, policy, obs_mode: str, image_size: int) 
             "x": info["x"], "y": info["y"]}
 
 
-def _checkpoint_path(policy: str) -> str | None:
-    if policy in CLASSICAL:
-        return None
-    from snowlane.agents.config import ALGORITHMS
-    from snowlane.agents.policy import shipped_policy_path
-
-    return str(shipped_policy_path(policy)) if policy in ALGORITHMS else policy
+def _observation_mode(cfg: EvalConfig, policy) -> str:
+    """The env observation for ``policy`` under ``cfg.inputs`` (perceived inputs replace the state)."""
+    if cfg.inputs == "truth":
+        return policy.observation
+    if policy.observation != "state":
+        raise ValueError(f"--inputs perceived applies to state policies and baselines; {cfg.policy} reads "
+                         f"the {policy.observation} observation")
+    return "perceived"
 
 
 def _worker(args) -> list[dict]:
@@ -145,8 +130,8 @@ def _worker(args) -> list[dict]:
 
     torch.set_num_threads(1)
     cfg, ks = args
-    policy, obs_mode, size = _make_policy(cfg.policy)
-    return [_run_route(cfg, k, policy, obs_mode, size) for k in ks]
+    policy = make_policy(cfg.policy)
+    return [_run_route(cfg, k, policy) for k in ks]
 
 
 def bootstrap_ci(values: np.ndarray, seed: int = 0, resamples: int = 2000) -> tuple[float, float]:
@@ -195,10 +180,7 @@ def evaluate_policy(cfg: EvalConfig) -> dict:
             pooled[k] = float(np.mean([part[k] for part in parts]))
         return pooled
     cfg.validate()
-    _, obs_mode, _ = _make_policy(cfg.policy)  # fail fast (unknown name, bad checkpoint) before forking
-    if cfg.inputs != "truth" and obs_mode != "state":
-        raise ValueError(f"--inputs perceived applies to state policies and baselines; {cfg.policy} reads "
-                         f"the {obs_mode} observation")
+    _observation_mode(cfg, make_policy(cfg.policy))  # fail fast (unknown name, bad checkpoint) before forking
     workers = cfg.workers or os.cpu_count() or 1
     chunks = [list(range(i, cfg.routes, workers)) for i in range(min(workers, cfg.routes))]
     if workers == 1:

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from snowlane.eval.protocol import CLASSICAL, EvalConfig, _make_policy, evaluate_policy
+from snowlane.agents.registry import CLASSICAL, make_policy, shipped_policy_path
+from snowlane.eval.protocol import EvalConfig, evaluate_policy
 from snowlane.seeds import EVALUATION_SEED_BASE
 
 PAPER_TABLE_II = {  # RMSE (m), nRMSE, sigma (m); CARLA, 3.5 m lanes, mu = 0.5
@@ -88,9 +89,10 @@ def _trace(name: str, cfg: TableConfig) -> dict:
     from snowlane.sim.env import LaneKeepingEnv
     from snowlane.sim.town import TOWN_NAMES
 
-    policy, obs_mode, size = _make_policy(name)
+    policy = make_policy(name)
+    size = getattr(policy, "image_size", 64)
     k = cfg.command_route
-    env = LaneKeepingEnv(observation=obs_mode, town=TOWN_NAMES[k % 4], friction=cfg.friction, snow=cfg.snow,
+    env = LaneKeepingEnv(observation=policy.observation, town=TOWN_NAMES[k % 4], friction=cfg.friction, snow=cfg.snow,
                          hidden_markers=2, width=size, height=size, max_episode_s=cfg.max_route_s)
     log = run_episode(env, policy, seed=EVALUATION_SEED_BASE + k)
     trace = {"x": log.x, "y": log.y, "steering": log.steering, "throttle": log.throttle, "event": log.event,
@@ -172,7 +174,6 @@ def _figure_paths(traces: dict, path: Path, cfg: TableConfig) -> None:
 def _figure_training(names: list[str], path: Path) -> list[str]:
     """Overlay the shipped policies' training curves (their metrics.csv ships beside them)."""
     from snowlane.agents.curves import plot_training
-    from snowlane.agents.policy import shipped_policy_path
 
     runs = []
     for n in names:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from snowlane.agents.registry import make_policy, policy_hash
 from snowlane.hil import codec
 from snowlane.hil.link import ChannelReader, guarded_subscriber
 from snowlane.hil.sched import check_priority, realtime
@@ -166,30 +167,6 @@ class CarNodeConfig:
         if self.inputs not in ("perception", "perception+map"):
             raise ValueError(f"inputs must be 'perception' or 'perception+map', got {self.inputs!r}")
         check_priority(self.rt_priority)
-
-
-def policy_hash(name: str) -> str:
-    """sha256 prefix of the checkpoint file behind a policy name ('' for classical controllers)."""
-    from snowlane.agents.config import ALGORITHMS
-    from snowlane.logs.episode import file_hash
-
-    if name in ALGORITHMS:
-        from snowlane.agents.policy import shipped_policy_path
-
-        return file_hash(shipped_policy_path(name))
-    return file_hash(name) if name not in ("none", "stanley", "pure-pursuit") else ""
-
-
-def make_policy(name: str):
-    if name == "none":
-        return None
-    from snowlane.agents.classical import CONTROLLERS
-
-    if name in CONTROLLERS:
-        return CONTROLLERS[name]()
-    from snowlane.agents.policy import load_policy
-
-    return load_policy(name)
 
 
 class CarNode:

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
 import numpy as np
 
+from snowlane.agents.common import file_hash
+from snowlane.contract.observation import state_vector
 from snowlane.logs.recorder import SessionRecorder, StepRecord
 
 
@@ -26,12 +27,6 @@ def cubic_pixels(camera, coef, samples: int = 30) -> np.ndarray:
     xs = np.linspace(0.15, 1.5, samples)
     ys = np.polynomial.polynomial.polyval(xs, np.asarray(coef, np.float64))
     return project_ground(camera, (0.0, 0.0, 0.0), np.c_[xs, ys])
-
-
-def file_hash(path: str | Path | None) -> str:
-    if not path or not Path(path).exists():
-        return ""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
 class EpisodeRecorder:
@@ -61,7 +56,7 @@ class EpisodeRecorder:
         frame = e.camera_image(snowy=True)
         coef = e.coefficients()
         inputs = np.asarray(obs, float) if not isinstance(obs, dict) else \
-            np.concatenate([[info["lateral_error_m"], info["heading_error_rad"], info["speed_mps"]], coef])
+            state_vector(info["lateral_error_m"], info["heading_error_rad"], info["speed_mps"], coef)
         rewards = {k[len("reward_"):]: v for k, v in info.items() if k.startswith("reward_")}
         sent = np.asarray(action, float)[:2]
         applied = (info["steering"], info["throttle"])
