@@ -223,6 +223,7 @@ def test_checkpoint_round_trip_loads_without_code(tmp_path):
 LEARN_BUDGET = {"ddpg": 1500, "ar-ddpg": 1500, "ar-rdpg": 1500, "ar-cadpg": 2000}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ALGORITHMS)
 def test_each_algorithm_learns_the_small_task(algo):
     """Seeded; lr 1e-3 for this tiny task. Random policy scores about -6.7, the optimum about -1.3."""

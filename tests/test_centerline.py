@@ -7,8 +7,16 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 from snowlane.cli import main
-from snowlane.perception.centerline import (SHIPPED_WEIGHTS, CenterlineNet, lateral_offsets, load_centerline,
-                                            load_split, pose_from_coefficients, predict, scores)
+from snowlane.perception.centerline import (
+    SHIPPED_WEIGHTS,
+    CenterlineNet,
+    lateral_offsets,
+    load_centerline,
+    load_split,
+    pose_from_coefficients,
+    predict,
+    scores,
+)
 from snowlane.perception.desnow import flops
 from snowlane.perception.pipeline import PerceptionPipeline
 from snowlane.sim.env import LaneKeepingEnv
@@ -51,6 +59,7 @@ def small_dataset(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_training_fits_its_data_and_writes_figures(small_dataset, tmp_path, capsys):
     capsys.readouterr()
     assert main(["perception", "train", "centerline", "--dataset", str(small_dataset), "--out", str(tmp_path),
@@ -67,6 +76,7 @@ def test_training_fits_its_data_and_writes_figures(small_dataset, tmp_path, caps
     assert res["best_val_offset_rmse_m"] > 0
 
 
+@pytest.mark.slow
 def test_shipped_networks_on_an_unseen_town(small_dataset, tmp_path, capsys):
     assert SHIPPED_WEIGHTS.exists() and SHIPPED_WEIGHTS.stat().st_size < 5e6
     fig = tmp_path / "samples.png"
@@ -83,6 +93,7 @@ def test_shipped_networks_on_an_unseen_town(small_dataset, tmp_path, capsys):
     assert set(snowy) == {"raw", "desnowed"} and snowy["desnowed"]["frames"] > 0
 
 
+@pytest.mark.slow
 def test_perceived_observation_tracks_the_truth():
     pipe = PerceptionPipeline()
     env = LaneKeepingEnv(observation="perceived", town="alder", snow="light", pipeline=pipe)
@@ -120,6 +131,7 @@ def test_bench_perception_prints_json(capsys):
     assert res["threads"] == 1 and res["pipeline_ms"]["p50"] > 0 and res["desnow_params"] > 0
 
 
+@pytest.mark.slow
 def test_map_in_junctions_serves_the_route_where_the_camera_cannot():
     pipe = PerceptionPipeline()
     env = LaneKeepingEnv(observation="perceived", town="alder", snow="none", pipeline=pipe, map_in_junctions=True)

@@ -42,6 +42,7 @@ def test_bad_arguments_give_a_clear_error(args, match, capsys, tmp_path):
     assert match in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_console_script_runs():
     res = subprocess.run([sys.executable, "-m", "snowlane.cli", "drive", "--friction", "abc"],
                          capture_output=True, text=True)

@@ -3,10 +3,12 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 
 from snowlane.cli import main
 
 
+@pytest.mark.slow
 def test_dataset_pairs_labels_and_town_splits(tmp_path, capsys):
     assert main(["perception", "dataset", "--snowy", "14", "--sunny", "14", "--per-episode", "4",
                  "--size", "48", "--out", str(tmp_path)]) == 0

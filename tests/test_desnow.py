@@ -36,6 +36,7 @@ def tiny_dataset(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_training_writes_weights_that_beat_the_snowy_input(tiny_dataset, tmp_path, capsys):
     capsys.readouterr()
     assert main(["perception", "train", "desnow", "--dataset", str(tiny_dataset), "--out", str(tmp_path),
@@ -47,6 +48,7 @@ def test_training_writes_weights_that_beat_the_snowy_input(tiny_dataset, tmp_pat
     assert scores["psnr_desnowed"] > scores["psnr_snowy"] - 1.0  # 60 steps: at least not much worse
 
 
+@pytest.mark.slow
 def test_shipped_weights_remove_snow_on_unseen_town(tiny_dataset, capsys):
     assert SHIPPED_WEIGHTS.exists() and SHIPPED_WEIGHTS.stat().st_size < 5e6
     assert main(["perception", "eval", "--dataset", str(tiny_dataset), "--json"]) == 0

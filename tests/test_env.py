@@ -84,7 +84,7 @@ def test_reward_terms_are_in_info_and_sum_to_the_reward():
 def test_lane_departure_terminates_with_a_penalty_and_reset_gives_a_valid_start():
     env = LaneKeepingEnv(low_friction_patches=0)
     env.reset(seed=3)
-    for t in range(300):
+    for _t in range(300):
         _, r, term, trunc, info = env.step(np.array([1.0, 0.5]))  # full right lock
         if term or trunc:
             break
@@ -99,7 +99,7 @@ def test_time_limit_truncates():
     env = LaneKeepingEnv(max_episode_s=0.5)
     obs, _ = env.reset(seed=2)
     ctrl = Stanley()
-    for t in range(100):
+    for t in range(100):  # noqa: B007 - t counts the steps taken
         obs, _, term, trunc, info = env.step(ctrl(obs))
         if term or trunc:
             break
@@ -170,7 +170,7 @@ def test_rgb_render_is_a_picture():
 def test_standing_still_ends_the_episode_as_a_stall():
     env = LaneKeepingEnv(low_friction_patches=0)
     env.reset(seed=5)
-    for t in range(400):
+    for t in range(400):  # noqa: B007 - t counts the steps taken
         _, r, term, trunc, info = env.step(np.array([0.0, 0.0]))
         if term or trunc:
             break

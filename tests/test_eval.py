@@ -111,6 +111,7 @@ def test_every_evaluation_route_can_be_recorded(tmp_path):
         assert (tmp_path / f"route_{k:03d}.rrd").exists() and (tmp_path / f"route_{k:03d}.truth.mcap").exists()
 
 
+@pytest.mark.slow
 def test_perceived_episodes_record_the_perceived_centreline(tmp_path):
     from snowlane.logs.reader import read_session
     from snowlane.logs.rerun_log import rrd_entities
@@ -139,6 +140,7 @@ def test_several_checkpoints_get_intervals_over_training_seeds(capsys):
     assert lo <= res["rmse_m"] <= hi
 
 
+@pytest.mark.slow
 def test_perceived_inputs_run_state_policies_and_refuse_image_ones(capsys):
     assert main(["eval", "stanley", "--routes", "1", "--max-route-s", "2", "--inputs", "perceived", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)

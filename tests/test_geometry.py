@@ -3,8 +3,15 @@ import math
 import numpy as np
 import pytest
 
-from snowlane.sim.geometry import (SAMPLE_SPACING_M, connector, integrate_curvature, rounded_polyline,
-                                   turn_pieces, turn_tangent_length, wrap_angle)
+from snowlane.sim.geometry import (
+    SAMPLE_SPACING_M,
+    connector,
+    integrate_curvature,
+    rounded_polyline,
+    turn_pieces,
+    turn_tangent_length,
+    wrap_angle,
+)
 
 
 def test_rounded_polyline_reaches_each_waypoint_leg_and_ends_on_the_last():

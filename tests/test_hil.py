@@ -4,9 +4,10 @@ import dataclasses
 import json
 
 import numpy as np
+import pytest
 
-from snowlane.cli import main
 from snowlane.agents.registry import make_policy
+from snowlane.cli import main
 from snowlane.hil.car import CarNodeConfig
 from snowlane.hil.faults import parse_fault
 from snowlane.hil.session import SessionConfig, run_session
@@ -22,6 +23,7 @@ NODE = TwinNodeConfig(progress=False)
 CAR = CarNodeConfig(policy="stanley")
 
 
+@pytest.mark.slow
 def test_lockstep_session_equals_the_in_process_run(tmp_path):
     res = run_session(TWIN, dataclasses.replace(NODE, record=str(tmp_path)), CAR, SessionConfig(), quiet=True)
     assert res["exit_codes"] == {"twin": 0, "car": 0} and res["ended"] == "duration"
@@ -44,6 +46,7 @@ def test_lockstep_session_equals_the_in_process_run(tmp_path):
     assert rows["/map/town"] >= 1
 
 
+@pytest.mark.slow
 def test_commands_stop_then_the_twin_failsafe_brakes_within_0_2_s():
     twin = dataclasses.replace(TWIN, duration_s=3.0)
     res = run_session(twin, dataclasses.replace(NODE, clock="realtime"), CAR, SessionConfig(),
@@ -55,6 +58,7 @@ def test_commands_stop_then_the_twin_failsafe_brakes_within_0_2_s():
     assert first["brake_after_s"] <= 0.2 and first["last_command_t"] >= 1.0
 
 
+@pytest.mark.slow
 def test_frames_stop_then_the_car_stops_and_reports_it():
     twin = dataclasses.replace(TWIN, duration_s=3.0)
     res = run_session(twin, dataclasses.replace(NODE, clock="realtime"),
@@ -65,6 +69,7 @@ def test_frames_stop_then_the_car_stops_and_reports_it():
     assert any(w["reason"] == "frames" for w in car["watchdog"]) and res["watchdog_trips"] >= 1
 
 
+@pytest.mark.slow
 def test_t265_stops_then_the_car_watchdog_stops_the_car_without_waiting_on_every_frame():
     twin = dataclasses.replace(TWIN, duration_s=3.0)
     res = run_session(twin, dataclasses.replace(NODE, clock="realtime"), CAR, SessionConfig(),
@@ -75,6 +80,7 @@ def test_t265_stops_then_the_car_watchdog_stops_the_car_without_waiting_on_every
     assert car["odometry_waits_timed_out"] == 1  # one wait for the lost sample, then the watchdog acts
 
 
+@pytest.mark.slow
 def test_corrupted_and_duplicated_messages_are_counted_and_crash_nothing(tmp_path):
     res = run_session(TWIN, dataclasses.replace(NODE, record=str(tmp_path)), CAR, SessionConfig(),
                       [parse_fault("camera/image:corrupt=0.2"), parse_fault("cmd:corrupt=0.2,duplicate=0.2"),
@@ -86,6 +92,7 @@ def test_corrupted_and_duplicated_messages_are_counted_and_crash_nothing(tmp_pat
     assert rec["events"].get("drop", 0) > 0 and rec["topics"]["/reward"] == rec["steps"] == 60
 
 
+@pytest.mark.slow
 def test_killed_car_ends_the_session_with_the_car_braked(capsys):
     argv = ["hil", "session", "--policy", "stanley", "--town", "alder", "--duration-s", "30", "--camera-size", "128",
             "--clock", "realtime", "--kill", "car@8", "--car-lost-s", "1.0", "--json"]
@@ -95,6 +102,7 @@ def test_killed_car_ends_the_session_with_the_car_braked(capsys):
     assert res["failsafe_trips"] >= 1 and res["twin"]["failsafe"][0]["brake_after_s"] <= 0.2
 
 
+@pytest.mark.slow
 def test_killed_twin_trips_the_car_watchdog_and_the_car_ends_cleanly(capsys):
     argv = ["hil", "session", "--policy", "stanley", "--town", "alder", "--duration-s", "30", "--camera-size", "128",
             "--clock", "realtime", "--kill", "twin@6", "--json"]

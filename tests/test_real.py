@@ -6,8 +6,19 @@ import pytest
 
 from snowlane.real.calibration import Calibration, CommandLimiter
 from snowlane.real.devices import Frame, T265Pose
-from snowlane.real.emulated import (ActuatorEmulator, ActuatorProfile, Backlash, CameraJitter, Chain, DeadTime,
-                                    FirstOrderLag, Offset, RateLimit, T265Emulator, T265Profile)
+from snowlane.real.emulated import (
+    ActuatorEmulator,
+    ActuatorProfile,
+    Backlash,
+    CameraJitter,
+    Chain,
+    DeadTime,
+    FirstOrderLag,
+    Offset,
+    RateLimit,
+    T265Emulator,
+    T265Profile,
+)
 from snowlane.real.estimator import SpeedPoseEstimator
 from snowlane.real.stack import CarStack, WatchdogConfig
 

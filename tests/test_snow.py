@@ -57,7 +57,8 @@ def test_hidden_markers_remove_paint_along_the_route():
     cfg = dataclasses.replace(snow_preset("none"), hidden_markers=2)
     removed = hide_markers(tex, frame, route, town, cfg, np.random.default_rng(1))
     assert len(removed) == 2 and all(r["side"] in ("left", "right", "both") for r in removed)
-    paint = lambda im: (np.abs(im.astype(int) - LINE_RGB).sum(axis=2) < 30).sum()
+    def paint(im):
+        return (np.abs(im.astype(int) - LINE_RGB).sum(axis=2) < 30).sum()
     assert paint(tex) < paint(base)
 
 

@@ -14,6 +14,7 @@ from snowlane.sim.env import LaneKeepingEnv
 TINY = dict(steps=240, learning_starts=120, eval_every=120, eval_episodes=1, eval_max_steps=40, progress=False)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["ar-rdpg", "ar-cadpg"])
 def test_train_writes_config_metrics_checkpoints_policy_and_curve(algo, tmp_path):
     res = train(TrainConfig(algo=algo, out=str(tmp_path), image_size=32, batch_size=8, **TINY))
@@ -47,6 +48,7 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
                           **TINY))
 
 
+@pytest.mark.slow
 def test_train_cli_on_any_gymnasium_env_and_curves(tmp_path, capsys):
     assert main(["train", "ar-ddpg", "--env", "Pendulum-v1", "--steps", "300", "--learning-starts", "100",
                  "--eval-every", "150", "--eval-episodes", "1", "--out", str(tmp_path / "p"), "--no-progress"]) == 0
@@ -86,6 +88,7 @@ def test_bad_training_arguments(tmp_path, capsys):
         load_policy(str(tmp_path / "missing.pt"))
 
 
+@pytest.mark.slow
 def test_bench_train_prints_every_algorithm(capsys):
     assert main(["bench", "train", "--seconds", "0.3", "--forward-calls", "5", "--image-size", "32"]) == 0
     out = json.loads(capsys.readouterr().out)

@@ -52,11 +52,11 @@ def main(argv: list[str] | None = None) -> int:
     from snowlane.eval.drive import DriveConfig
     from snowlane.eval.protocol import EvalConfig
     from snowlane.eval.sweep import SweepConfig
-    from snowlane.perception.dataset import DatasetConfig
+    from snowlane.eval.table import TableConfig
     from snowlane.perception.bench import PerceptionBenchConfig
     from snowlane.perception.centerline import CenterlineTrainConfig
+    from snowlane.perception.dataset import DatasetConfig
     from snowlane.perception.desnow import DesnowTrainConfig
-    from snowlane.eval.table import TableConfig
     from snowlane.sim.bench import EnvBenchConfig
 
     parser = argparse.ArgumentParser(prog="snowlane", description=__doc__)

@@ -42,7 +42,7 @@ def bench_perception(cfg: PerceptionBenchConfig) -> dict:
     env = LaneKeepingEnv(observation="state", town=cfg.town, snow="heavy", width=w, height=h)
     obs, _ = env.reset(seed=0)
     frames = []
-    for k in range(cfg.frames + 5):
+    for _ in range(cfg.frames + 5):
         obs, *_ = env.step(lane_follower(obs))
         frames.append(env.camera_image(snowy=True))
     env.close()

@@ -23,8 +23,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from torch import nn
 import torch.nn.functional as F
+from torch import nn
 
 SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "centerline.pt"
 """Trained by ``snowlane perception train centerline`` (see README); loaded with ``weights_only=True``."""
@@ -214,7 +214,8 @@ def _augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
 
 
 def _desnow_model(path: str):
-    from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW, load_desnow
+    from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW
+    from snowlane.perception.desnow import load_desnow
 
     return load_desnow(path or DESNOW)
 

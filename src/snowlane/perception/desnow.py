@@ -18,9 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from torch import nn
 import torch.nn.functional as F
-
+from torch import nn
 
 SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "desnow.pt"
 """Trained by ``snowlane perception train desnow`` (see README); loaded with ``weights_only=True``."""

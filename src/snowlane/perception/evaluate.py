@@ -4,8 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from snowlane.perception.centerline import (SHIPPED_WEIGHTS as CENTERLINE_WEIGHTS, category, desnow_all,
-                                            evaluate_centerline, load_centerline, load_split, predict)
+from snowlane.perception.centerline import SHIPPED_WEIGHTS as CENTERLINE_WEIGHTS
+from snowlane.perception.centerline import (
+    category,
+    desnow_all,
+    evaluate_centerline,
+    load_centerline,
+    load_split,
+    predict,
+)
 from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW_WEIGHTS
 from snowlane.perception.desnow import evaluate, load_desnow, load_pairs
 

@@ -21,7 +21,6 @@ from filterpy.kalman import update as kf_update
 
 from snowlane.real.devices import T265Pose
 
-
 _H = np.eye(4)
 
 

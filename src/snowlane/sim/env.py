@@ -11,7 +11,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from snowlane.contract import lane, observation as obs_contract
+from snowlane.contract import lane
+from snowlane.contract import observation as obs_contract
 from snowlane.sim.camera import CameraConfig, FastRenderer, PyBulletRenderer
 from snowlane.sim.car import CarParams
 from snowlane.sim.route import Route, random_route

@@ -21,9 +21,8 @@ and without the per-step cost standing still is a safe local optimum that DDPG a
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
