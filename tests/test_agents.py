@@ -7,8 +7,9 @@ import torch
 
 from snowlane.agents import robust
 from snowlane.agents.common import ObsSpec, ReplayBuffer, load_checkpoint, save_checkpoint, soft_update
-from snowlane.agents.config import ALGORITHMS, make_agent, preset
+from snowlane.agents.config import ALGORITHMS, preset
 from snowlane.agents.networks import CNNAttentionEncoder, SpatialAttention, conv_flops, count_parameters
+from snowlane.agents.registry import make_agent
 from snowlane.agents.train import evaluate
 
 

@@ -4,7 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from snowlane.sim.camera import SKY_RGB, CameraConfig, FastRenderer, PyBulletRenderer
+from snowlane.contract.camera import CameraConfig
+from snowlane.sim.camera import SKY_RGB, FastRenderer, PyBulletRenderer
 from snowlane.sim.texture import town_texture
 from snowlane.sim.town import load_town
 from snowlane.sim.world import World

@@ -3,7 +3,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from snowlane.sim.camera import CameraConfig
+from snowlane.contract.camera import CameraConfig
 from snowlane.sim.env import LaneKeepingEnv
 from snowlane.sim.route import random_route
 from snowlane.sim.snow import SnowConfig, Snowfall, hide_markers, snow_preset

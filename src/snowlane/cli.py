@@ -53,11 +53,10 @@ def main(argv: list[str] | None = None) -> int:
     from snowlane.eval.protocol import EvalConfig
     from snowlane.eval.sweep import SweepConfig
     from snowlane.eval.table import TableConfig
-    from snowlane.perception.bench import PerceptionBenchConfig
     from snowlane.perception.centerline import CenterlineTrainConfig
-    from snowlane.perception.dataset import DatasetConfig
     from snowlane.perception.desnow import DesnowTrainConfig
-    from snowlane.sim.bench import EnvBenchConfig
+    from snowlane.sim.bench import EnvBenchConfig, PerceptionBenchConfig
+    from snowlane.sim.dataset import DatasetConfig
 
     parser = argparse.ArgumentParser(prog="snowlane", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -209,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
             rrd, cmd = review(args.path, web=args.web, open_viewer=args.open_viewer)
             print(" ".join(cmd))
         elif args.command == "perception" and args.perception_command == "dataset":
-            from snowlane.perception.dataset import generate
+            from snowlane.sim.dataset import generate
 
             print(json.dumps(generate(_build(DatasetConfig, args))))
         elif args.command == "perception" and args.perception_command == "train" and args.network == "desnow":
@@ -282,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
 
             print(json.dumps(bench_hil(_build(HilBenchConfig, args))))
         elif args.command == "bench" and args.target == "perception":
-            from snowlane.perception.bench import bench_perception
+            from snowlane.sim.bench import bench_perception
 
             print(json.dumps(bench_perception(_build(PerceptionBenchConfig, args))))
         elif args.command == "bench" and args.target == "train":

@@ -11,8 +11,9 @@ import torch
 
 import snowlane  # noqa: F401  (registers the env)
 from snowlane.agents.common import ReplayBuffer
-from snowlane.agents.config import ALGORITHMS, make_agent, preset
+from snowlane.agents.config import ALGORITHMS, preset
 from snowlane.agents.networks import conv_flops, count_parameters
+from snowlane.agents.registry import make_agent
 
 
 @dataclass(frozen=True)

@@ -11,8 +11,6 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-import gymnasium as gym
-
 from snowlane.agents.robust import MIXINGS
 
 ALGORITHMS = ("ddpg", "ar-ddpg", "ar-rdpg", "ar-cadpg")
@@ -96,18 +94,3 @@ def preset(algo: str, **overrides) -> AgentConfig:
     cfg = dataclasses.replace(PRESETS[algo], **overrides)
     cfg.validate()
     return cfg
-
-
-def make_agent(cfg: AgentConfig, observation_space: gym.Space, action_space: gym.Space, seed: int = 0,
-               device: str = "cpu"):
-    """The agent for ``cfg`` on any env with a Box action space and a Box or Dict observation."""
-    cfg.validate()
-    if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
-        raise ValueError(f"agents need a 1-D Box action space, got {action_space}")
-    if cfg.encoder == "recurrent":
-        from snowlane.agents.rdpg import RecurrentAgent
-
-        return RecurrentAgent(cfg, observation_space, action_space, seed, device)
-    from snowlane.agents.ddpg import FeedForwardAgent
-
-    return FeedForwardAgent(cfg, observation_space, action_space, seed, device)

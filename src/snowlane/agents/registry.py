@@ -27,7 +27,9 @@ import numpy as np
 from snowlane.agents.base import config_from_checkpoint
 from snowlane.agents.classical import CONTROLLERS
 from snowlane.agents.common import file_hash, load_checkpoint
-from snowlane.agents.config import ALGORITHMS, make_agent
+from snowlane.agents.config import ALGORITHMS, AgentConfig
+from snowlane.agents.feedforward import FeedForwardAgent
+from snowlane.agents.recurrent import RecurrentAgent
 from snowlane.contract import observation as obs_contract
 
 CLASSICAL = tuple(CONTROLLERS)
@@ -45,6 +47,18 @@ def checkpoint_path(name: str) -> Path | None:
     if name in CLASSICAL or name == "none":
         return None
     return shipped_policy_path(name) if name in ALGORITHMS else Path(name)
+
+
+def make_agent(cfg: AgentConfig, observation_space: gym.Space, action_space: gym.Space, seed: int = 0,
+               device: str = "cpu"):
+    """The agent for ``cfg`` on any env with a Box action space and a Box or Dict observation:
+    :class:`RecurrentAgent` (AR-RDPG) for the recurrent encoder, :class:`FeedForwardAgent` (DDPG,
+    AR-DDPG, and AR-CADPG on the CNN-attention encoder) otherwise."""
+    cfg.validate()
+    if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
+        raise ValueError(f"agents need a 1-D Box action space, got {action_space}")
+    cls = RecurrentAgent if cfg.encoder == "recurrent" else FeedForwardAgent
+    return cls(cfg, observation_space, action_space, seed, device)
 
 
 # ---------------------------------------------------------------------------- spaces in checkpoints

@@ -18,12 +18,14 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
+from tqdm import tqdm
 
 import snowlane  # noqa: F401  (registers the envs)
 from snowlane.agents.base import config_from_checkpoint
 from snowlane.agents.common import ReplayBuffer, load_checkpoint, save_checkpoint
 from snowlane.agents.config import ALGORITHMS, preset
-from snowlane.agents.registry import space_to_json
+from snowlane.agents.curves import plot_training
+from snowlane.agents.registry import make_agent, space_to_json
 from snowlane.seeds import VALIDATION_SEED_BASE, train_seed
 
 SNOWLANE_ENV = "snowlane/LaneKeeping-v0"
@@ -140,8 +142,6 @@ def evaluate(agent, env, episodes: int, seed_base: int, max_steps: int) -> dict:
 
 def train(cfg: TrainConfig) -> dict:
     """Train, evaluate periodically, write checkpoints, metrics, config and the training curve."""
-    from snowlane.agents.config import make_agent
-
     cfg.validate()
     torch.set_num_threads(1)
     out = cfg.out_dir()
@@ -167,7 +167,6 @@ def train(cfg: TrainConfig) -> dict:
         writer.writerow(["step", "kind", "return", "rmse_m", "length", "departures", "wall_s"])
     bar = None
     if cfg.progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=cfg.steps, initial=start_step, desc=cfg.algo, unit="step", dynamic_ncols=True)
     rng = np.random.default_rng(cfg.seed)
@@ -231,7 +230,6 @@ def train(cfg: TrainConfig) -> dict:
     if not (out / "best.pt").exists():
         _save(agent, out / "best.pt", cfg.steps, cfg, env)
     export_policy(out / "best.pt", out / "policy.pt")
-    from snowlane.agents.curves import plot_training
 
     plot_training([out], out / "training.png")
     env.close()

@@ -13,6 +13,7 @@ import numpy as np
 from snowlane.agents.classical import CONTROLLERS
 from snowlane.eval.metrics import lateral_metrics
 from snowlane.eval.rollout import EpisodeLog, run_episode
+from snowlane.logs.episode import EpisodeRecorder, session_metadata
 from snowlane.sim.env import LaneKeepingEnv
 
 
@@ -55,7 +56,6 @@ def drive(cfg: DriveConfig) -> dict:
     try:
         recorder = None
         if cfg.record:
-            from snowlane.logs.episode import EpisodeRecorder, session_metadata
 
             recorder = EpisodeRecorder(out, "drive", session_metadata(dataclasses.asdict(cfg), cfg.controller, cfg.seed))
         try:

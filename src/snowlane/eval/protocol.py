@@ -15,10 +15,15 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
+import torch
 
 from snowlane.agents.registry import checkpoint_path, make_policy
+from snowlane.eval.rollout import run_episode
+from snowlane.logs.episode import EpisodeRecorder, session_metadata
 from snowlane.seeds import EVALUATION_SEED_BASE
+from snowlane.sim.env import LaneKeepingEnv
 from snowlane.sim.town import TOWN_NAMES
+from snowlane.sim.wrappers import ActionDeadTime, RandomActionPerturbation
 
 
 @dataclass(frozen=True)
@@ -67,8 +72,6 @@ class EvalConfig:
 
 
 def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
-    from snowlane.sim.env import LaneKeepingEnv
-    from snowlane.sim.wrappers import ActionDeadTime, RandomActionPerturbation
 
     towns = [t.strip() for t in cfg.towns.split(",")]
     index = cfg.seed_offset + k
@@ -85,11 +88,9 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
     seed = EVALUATION_SEED_BASE + index
     recorder = None
     if cfg.record:
-        from snowlane.logs.episode import EpisodeRecorder, session_metadata
 
         recorder = EpisodeRecorder(cfg.record, f"route_{index:03d}", session_metadata(asdict(cfg), cfg.policy, seed,
                                                                                    checkpoint_path(cfg.policy)))
-    from snowlane.eval.rollout import run_episode
 
     try:
         log = run_episode(wrapped, policy, seed=seed, recorder=recorder)
@@ -126,7 +127,6 @@ def _observation_mode(cfg: EvalConfig, policy) -> str:
 
 
 def _worker(args) -> list[dict]:
-    import torch
 
     torch.set_num_threads(1)
     cfg, ks = args

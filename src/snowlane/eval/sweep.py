@@ -6,6 +6,8 @@ import json
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+import numpy as np
+
 from snowlane.eval.protocol import EvalConfig, evaluate_policy
 from snowlane.eval.table import ALL_POLICIES
 
@@ -67,7 +69,6 @@ def _figure(sweep: str, field: str, rows: dict, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
     for name, pts in rows.items():

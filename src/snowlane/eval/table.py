@@ -8,9 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
+from snowlane.agents.curves import plot_training
 from snowlane.agents.registry import CLASSICAL, make_policy, shipped_policy_path
 from snowlane.eval.protocol import EvalConfig, evaluate_policy
+from snowlane.eval.rollout import run_episode
 from snowlane.seeds import EVALUATION_SEED_BASE
+from snowlane.sim.env import LaneKeepingEnv
+from snowlane.sim.town import TOWN_NAMES
 
 PAPER_TABLE_II = {  # RMSE (m), nRMSE, sigma (m); CARLA, 3.5 m lanes, mu = 0.5
     "ddpg": (0.42, 0.120, 0.22), "ar-ddpg": (0.34, 0.097, 0.17),
@@ -85,9 +89,6 @@ def markdown(results: dict, cfg: TableConfig) -> str:
 
 
 def _trace(name: str, cfg: TableConfig) -> dict:
-    from snowlane.eval.rollout import run_episode
-    from snowlane.sim.env import LaneKeepingEnv
-    from snowlane.sim.town import TOWN_NAMES
 
     policy = make_policy(name)
     size = getattr(policy, "image_size", 64)
@@ -173,7 +174,6 @@ def _figure_paths(traces: dict, path: Path, cfg: TableConfig) -> None:
 
 def _figure_training(names: list[str], path: Path) -> list[str]:
     """Overlay the shipped policies' training curves (their metrics.csv ships beside them)."""
-    from snowlane.agents.curves import plot_training
 
     runs = []
     for n in names:

@@ -14,13 +14,22 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from snowlane.agents.registry import make_policy, policy_hash
 from snowlane.hil import codec
-from snowlane.hil.link import ChannelReader, guarded_subscriber
+from snowlane.hil.faults import FaultyPublisher
+from snowlane.hil.keys import Keys
+from snowlane.hil.link import ChannelReader, Peers, close_node, guarded_subscriber, open_session
 from snowlane.hil.sched import check_priority, realtime
+from snowlane.hil.stats import percentiles
 from snowlane.hil.stats import quiet_gc as _quiet_gc
+from snowlane.logs.messages import INPUT_LABELS
+from snowlane.perception.pipeline import PerceptionPipeline
+from snowlane.real.calibration import Calibration
 from snowlane.real.devices import Command, Frame, T265Pose
+from snowlane.real.stack import CarStack, WatchdogConfig
+from snowlane.real.trackmap import MapAidedInputs
 
 
 class ZenohCamera(ChannelReader):
@@ -171,13 +180,7 @@ class CarNodeConfig:
 
 class CarNode:
     def __init__(self, cfg: CarNodeConfig, link, faults=()):
-        import zenoh
 
-        from snowlane.hil.faults import FaultyPublisher
-        from snowlane.hil.keys import Keys
-        from snowlane.hil.link import Peers, open_session
-        from snowlane.real.calibration import Calibration
-        from snowlane.real.stack import CarStack, WatchdogConfig
 
         cfg.validate()
         self.cfg = cfg
@@ -187,10 +190,8 @@ class CarNode:
         self.policy_hash = policy_hash(cfg.policy)
         pipeline = None
         if policy is not None:
-            from snowlane.perception.pipeline import PerceptionPipeline
 
             pipeline = PerceptionPipeline(desnow=cfg.desnow, threads=1)
-        from snowlane.real.trackmap import MapAidedInputs
 
         aid = MapAidedInputs() if cfg.inputs == "perception+map" and policy is not None else None
         self.stack = CarStack(policy, cal, pipeline, WatchdogConfig(cfg.frame_timeout_s, cfg.odom_timeout_s),
@@ -242,7 +243,6 @@ class CarNode:
             self.twin_state = st
 
     def _status(self, state: str) -> dict:
-        from snowlane.hil.stats import percentiles
 
         s = self.stack.stats
         out = {"node": "car", "state": state, "policy": self.cfg.policy, "policy_sha256": self.policy_hash,
@@ -275,7 +275,6 @@ class CarNode:
     # ------------------------------------------------------------ the frame thread
     def _frames(self) -> None:
         """Camera -> perception -> policy -> command, for each newest frame as it comes."""
-        from snowlane.logs.messages import INPUT_LABELS
 
         while True:
             sample = self.camera.recv()
@@ -377,6 +376,5 @@ class CarNode:
         return out
 
     def close(self) -> None:
-        from snowlane.hil.link import close_node
 
         close_node(self.token, self.session)

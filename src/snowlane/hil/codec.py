@@ -23,6 +23,7 @@ import numpy as np
 
 from snowlane.logs import messages as m
 from snowlane.real.devices import Frame, T265Pose
+from snowlane.real.trackmap import TrackMap
 
 ATTACHMENT = struct.Struct("<QqQII")
 MAX_SIDE = 2048
@@ -91,7 +92,7 @@ def encode_image(image: np.ndarray, sim_time_s: float) -> bytes:
     ts = m.typestore()
     h, w = image.shape[:2]
     ch = 1 if image.ndim == 2 else 3
-    msg = ts.types[IMAGE_T](header=m._header(sim_time_s, "camera"), height=h, width=w,
+    msg = ts.types[IMAGE_T](header=m.header(sim_time_s, "camera"), height=h, width=w,
                             encoding="rgb8" if ch == 3 else "mono8", is_bigendian=0, step=w * ch,
                             data=np.ascontiguousarray(image, np.uint8).reshape(-1))
     return m.serialize(msg, IMAGE_T)
@@ -143,7 +144,7 @@ def encode_imu(p: T265Pose) -> bytes:
     q = g["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(p.yaw / 2), w=math.cos(p.yaw / 2))
     v3 = g["geometry_msgs/msg/Vector3"]
     z9 = np.zeros(9, np.float64)
-    msg = g["sensor_msgs/msg/Imu"](header=m._header(p.stamp_s, "odom"), orientation=q, orientation_covariance=z9,
+    msg = g["sensor_msgs/msg/Imu"](header=m.header(p.stamp_s, "odom"), orientation=q, orientation_covariance=z9,
                                    angular_velocity=v3(x=0.0, y=0.0, z=p.yaw_rate), angular_velocity_covariance=z9,
                                    linear_acceleration=v3(x=p.ax, y=p.ay, z=0.0), linear_acceleration_covariance=z9)
     return m.serialize(msg, "sensor_msgs/msg/Imu")
@@ -205,7 +206,7 @@ def encode_map(xy: np.ndarray, junction: np.ndarray, sim_time_s: float) -> bytes
     ts = m.typestore()
     g = ts.types
     q = g["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
-    head = m._header(sim_time_s, "map")
+    head = m.header(sim_time_s, "map")
     poses = [g["geometry_msgs/msg/PoseStamped"](header=head, pose=g["geometry_msgs/msg/Pose"](
         position=g["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=float(j)), orientation=q))
         for (x, y), j in zip(xy, junction)]
@@ -214,7 +215,6 @@ def encode_map(xy: np.ndarray, junction: np.ndarray, sim_time_s: float) -> bytes
 
 def decode_map(data: bytes, drops: DropCounter, key: str = "map"):
     """A :class:`~snowlane.real.trackmap.TrackMap`, or None (dropped and counted)."""
-    from snowlane.real.trackmap import TrackMap
 
     msg = _parse(data, PATH_T, drops, key)
     if msg is None:

@@ -14,7 +14,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from snowlane.hil.car import CarNodeConfig
 from snowlane.hil.faults import FaultSpec
+from snowlane.hil.twin import TwinConfig, TwinNodeConfig
 
 TWIN_KEYS = ("camera/image", "t265/odom", "t265/imu", "clock", "truth", "status/twin", "map")
 
@@ -179,8 +181,6 @@ class DemoConfig:
 
 def run_demo(cfg: DemoConfig, quiet: bool = False) -> dict:
     """A HIL session: twin + car stack over Zenoh, T265 emulation, 80 ms actuator dead time, recorded."""
-    from snowlane.hil.car import CarNodeConfig
-    from snowlane.hil.twin import TwinConfig, TwinNodeConfig
 
     twin = TwinConfig(town=cfg.town, duration_s=cfg.duration_s)
     return run_session(twin, TwinNodeConfig(clock=cfg.clock, record=cfg.out), CarNodeConfig(policy=cfg.policy),

@@ -8,25 +8,10 @@ from pathlib import Path
 import numpy as np
 
 from snowlane.agents.common import file_hash
+from snowlane.contract.camera import cubic_pixels, project_ground
 from snowlane.contract.observation import state_vector
 from snowlane.logs.recorder import SessionRecorder, StepRecord
-
-
-def project_ground(camera, pose, xy: np.ndarray) -> np.ndarray:
-    """Image pixels of ground points ``xy`` (N, 2) seen from car pose ``(x, y, yaw)``; points behind dropped."""
-    h = camera.ground_homography(*pose)
-    p = np.c_[xy, np.ones(len(xy))] @ h.T
-    ok = p[:, 2] > 1e-6
-    px = p[ok, :2] / p[ok, 2:3]
-    inside = (px[:, 0] > -50) & (px[:, 0] < camera.width + 50) & (px[:, 1] > -50) & (px[:, 1] < camera.height + 50)
-    return px[inside]
-
-
-def cubic_pixels(camera, coef, samples: int = 30) -> np.ndarray:
-    """Image pixels of the vehicle-frame centreline cubic ``coef`` (c0..c3) from 0.15 to 1.5 m ahead."""
-    xs = np.linspace(0.15, 1.5, samples)
-    ys = np.polynomial.polynomial.polyval(xs, np.asarray(coef, np.float64))
-    return project_ground(camera, (0.0, 0.0, 0.0), np.c_[xs, ys])
+from snowlane.logs.rerun_log import RerunRecorder
 
 
 class EpisodeRecorder:
@@ -38,7 +23,6 @@ class EpisodeRecorder:
         self.mcap = SessionRecorder(self.folder / f"{name}.mcap", metadata) if mcap else None
         self.rrd = None
         if rrd:
-            from snowlane.logs.rerun_log import RerunRecorder
 
             self.rrd = RerunRecorder(self.folder / f"{name}.rrd")
 

@@ -53,7 +53,7 @@ def _t(name: str):
     return typestore().types[name]
 
 
-def _header(sim_time_s: float, frame: str):
+def header(sim_time_s: float, frame: str):
     ts = typestore()
     sec, nanosec = divmod(int(round(sim_time_s * 1e9)), 1_000_000_000)
     stamp = ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
@@ -73,12 +73,12 @@ def deserialize(data: bytes, typename: str):
 
 
 def compressed_image(sim_time_s: float, jpeg: bytes):
-    return _t("sensor_msgs/msg/CompressedImage")(header=_header(sim_time_s, "camera"), format="jpeg",
+    return _t("sensor_msgs/msg/CompressedImage")(header=header(sim_time_s, "camera"), format="jpeg",
                                                  data=np.frombuffer(jpeg, np.uint8))
 
 
 def joy(sim_time_s: float, steering: float, throttle: float):
-    return _t("sensor_msgs/msg/Joy")(header=_header(sim_time_s, "base_link"),
+    return _t("sensor_msgs/msg/Joy")(header=header(sim_time_s, "base_link"),
                                      axes=np.array([steering, throttle], np.float32), buttons=np.zeros(0, np.int32))
 
 
@@ -108,7 +108,7 @@ def odometry(sim_time_s: float, x: float, y: float, yaw: float, vx: float, vy: f
     twist = g["geometry_msgs/msg/Twist"](linear=g["geometry_msgs/msg/Vector3"](x=vx, y=vy, z=0.0),
                                          angular=g["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=yaw_rate))
     return g["nav_msgs/msg/Odometry"](
-        header=_header(sim_time_s, frame), child_frame_id="base_link",
+        header=header(sim_time_s, frame), child_frame_id="base_link",
         pose=g["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
         twist=g["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov.copy()))
 

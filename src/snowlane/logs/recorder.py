@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from snowlane import __version__
 from snowlane.logs import messages as m
 
 
@@ -148,6 +149,5 @@ class SessionRecorder:
 
 
 def _version() -> str:
-    from snowlane import __version__
 
     return __version__

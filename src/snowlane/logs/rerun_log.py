@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.chunk import RrdReader
 
 MAP_SCALE = 0.25  # map image pixels per texture pixel
 
@@ -137,7 +138,6 @@ class RerunRecorder:
 
 def rrd_entities(path: str | Path) -> dict[str, int]:
     """Rows per entity of an ``.rrd``, read with rerun's own reader (works without a footer too)."""
-    from rerun.chunk import RrdReader
 
     rows: dict[str, int] = {}
     for chunk in RrdReader(path).stream():

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import rerun as rr
 
 from snowlane.logs.reader import read_session
 from snowlane.logs.rerun_log import RerunRecorder
@@ -30,7 +31,6 @@ def mcap_to_rrd(path: str | Path, out: str | Path | None = None) -> Path:
 
 
 def _points(xy: np.ndarray):
-    import rerun as rr
 
     return rr.LineStrips2D([xy * np.array([100.0, -100.0])], colors=[(230, 30, 30)], radii=1.0)  # 1 px per cm
 

@@ -26,6 +26,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW
+from snowlane.perception.desnow import load_desnow
+from snowlane.perception.figures import RunLog
+
 SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "centerline.pt"
 """Trained by ``snowlane perception train centerline`` (see README); loaded with ``weights_only=True``."""
 
@@ -214,8 +218,6 @@ def _augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
 
 
 def _desnow_model(path: str):
-    from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW
-    from snowlane.perception.desnow import load_desnow
 
     return load_desnow(path or DESNOW)
 
@@ -241,7 +243,6 @@ def train_centerline(cfg: CenterlineTrainConfig, progress: bool = True) -> dict:
     model.label_std.copy_(torch.as_tensor(ys.std(0) + 1e-6))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=0.1)
-    from snowlane.perception.figures import RunLog
 
     log = RunLog(out, cfg.steps, "centerline", progress)
     best, t0 = math.inf, time.time()

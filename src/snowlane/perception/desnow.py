@@ -21,6 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from snowlane.perception.figures import RunLog, desnow_grid
+
 SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "desnow.pt"
 """Trained by ``snowlane perception train desnow`` (see README); loaded with ``weights_only=True``."""
 
@@ -138,7 +140,6 @@ def train_desnow(cfg: DesnowTrainConfig, progress: bool = True) -> dict:
     model = DesnowNet()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
-    from snowlane.perception.figures import RunLog, desnow_grid
 
     log = RunLog(out, cfg.steps, "desnow", progress)
     t0, best = time.time(), -math.inf

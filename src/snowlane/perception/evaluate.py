@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from snowlane.contract.camera import CameraConfig
 from snowlane.perception.centerline import SHIPPED_WEIGHTS as CENTERLINE_WEIGHTS
 from snowlane.perception.centerline import (
     category,
@@ -15,6 +16,7 @@ from snowlane.perception.centerline import (
 )
 from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW_WEIGHTS
 from snowlane.perception.desnow import evaluate, load_desnow, load_pairs
+from snowlane.perception.figures import prediction_grid
 
 
 def evaluate_perception(dataset: str, desnow_weights: str = "", centerline_weights: str = "",
@@ -32,8 +34,6 @@ def evaluate_perception(dataset: str, desnow_weights: str = "", centerline_weigh
 
 def sample_figure(dataset: str, desnow, dcnn, path: str, per_category: int = 4, seed: int = 0):
     """Test frames after desnowing, true (green) and predicted (magenta) centreline, 4 per category."""
-    from snowlane.perception.figures import prediction_grid
-    from snowlane.sim.camera import CameraConfig
 
     images, coef, rows = load_split(dataset, "test")
     rng = np.random.default_rng(seed)

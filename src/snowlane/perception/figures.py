@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
+
+from snowlane.contract.camera import cubic_pixels
 
 
 class RunLog:
@@ -15,7 +19,6 @@ class RunLog:
     def __init__(self, out: Path, total: int, desc: str, progress: bool):
         self.out, self.curve, self.bar = out, [], None
         if progress:
-            from tqdm import tqdm
 
             self.bar = tqdm(total=total, desc=desc, unit="step")
 
@@ -27,8 +30,6 @@ class RunLog:
 
     def finish(self, cfg, title: str, val_key: str) -> None:
         """Close the bar; write config.json, curve.json and loss.png next to the weights."""
-        import dataclasses
-        import json
 
         if self.bar is not None:
             self.bar.close()
@@ -74,7 +75,6 @@ def loss_figure(curve: list[dict], path: str | Path, title: str, val_key: str) -
 
 def draw_centerline(image: np.ndarray, coef, camera, color, thickness: int = 1) -> np.ndarray:
     """Draw the vehicle-frame cubic ``coef`` (4,) onto ``image`` seen by ``camera`` (in place)."""
-    from snowlane.logs.episode import cubic_pixels
 
     px = cubic_pixels(camera, coef, samples=40)
     if len(px) >= 2:

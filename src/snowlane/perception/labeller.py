@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from snowlane.sim.camera import CameraConfig
+from snowlane.contract.camera import CameraConfig
 
 
 @dataclass(frozen=True)

@@ -14,95 +14,16 @@ from __future__ import annotations
 import math
 import os
 import tempfile
-from dataclasses import dataclass
 from typing import Protocol
 
 import cv2
 import numpy as np
 import pybullet as pb
 
+from snowlane.contract.camera import CameraConfig
 from snowlane.sim.texture import TextureFrame
 
 SKY_RGB = (176, 188, 204)
-
-
-@dataclass(frozen=True)
-class CameraConfig:
-    """Front wide-angle camera as mounted on a JetRacer."""
-
-    width: int = 84
-    """Image width (px)."""
-    height: int = 84
-    """Image height (px)."""
-    hfov_deg: float = 100.0
-    """Horizontal field of view (deg)."""
-    mount_height_m: float = 0.14
-    """Lens height above the road (m)."""
-    mount_forward_m: float = 0.12
-    """Lens ahead of the car's reference point (mid-axles) (m)."""
-    pitch_deg: float = 22.0
-    """Downward tilt (deg)."""
-    far_m: float = 12.0
-    """Farthest rendered ground distance (m); beyond it is sky/fog."""
-
-    def validate(self) -> None:
-        if self.width <= 0 or self.height <= 0:
-            raise ValueError(f"camera resolution must be positive, got {self.width}x{self.height}")
-        if not 10.0 <= self.hfov_deg <= 170.0:
-            raise ValueError(f"camera hfov_deg must be in [10, 170], got {self.hfov_deg}")
-        if self.mount_height_m <= 0:
-            raise ValueError(f"camera mount_height_m must be positive, got {self.mount_height_m}")
-
-    @property
-    def fx(self) -> float:
-        return (self.width / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
-
-    @property
-    def vfov_deg(self) -> float:
-        return math.degrees(2.0 * math.atan((self.height / 2.0) / self.fx))
-
-    def intrinsics(self) -> np.ndarray:
-        f = self.fx
-        return np.array([[f, 0, self.width / 2.0 - 0.5], [0, f, self.height / 2.0 - 0.5], [0, 0, 1.0]])
-
-    def pose(self, x: float, y: float, yaw: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Eye position, forward and up unit vectors in the world for a car pose."""
-        p = math.radians(self.pitch_deg)
-        c, s = math.cos(yaw), math.sin(yaw)
-        eye = np.array([x + self.mount_forward_m * c, y + self.mount_forward_m * s, self.mount_height_m])
-        fwd = np.array([math.cos(p) * c, math.cos(p) * s, -math.sin(p)])
-        up = np.array([math.sin(p) * c, math.sin(p) * s, math.cos(p)])
-        return eye, fwd, up
-
-    def world_to_camera(self, x: float, y: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
-        """Rotation (rows: right, down, forward) and eye, OpenCV camera convention."""
-        eye, fwd, up = self.pose(x, y, yaw)
-        right = np.cross(fwd, up)
-        return np.stack([right, -up, fwd]), eye
-
-    def ground_homography(self, x: float, y: float, yaw: float) -> np.ndarray:
-        """3x3 map from world ground (X, Y, 1) to image pixels (u, v, 1)."""
-        rot, eye = self.world_to_camera(x, y, yaw)
-        m = np.stack([rot[:, 0], rot[:, 1], -rot @ eye], axis=1)
-        return self.intrinsics() @ m
-
-
-    def row_ground_depth(self) -> np.ndarray:
-        """Optical-axis depth of the ground seen by each image row (m; inf above the horizon)."""
-        v = np.arange(self.height, dtype=float)
-        p = math.radians(self.pitch_deg)
-        drop = math.sin(p) + math.cos(p) * (v - (self.height / 2.0 - 0.5)) / self.fx
-        with np.errstate(divide="ignore"):
-            depth = np.where(drop > 1e-6, self.mount_height_m / drop, np.inf)
-        return depth
-
-    def row_ground_range(self) -> np.ndarray:
-        """Horizontal distance to the ground seen by each row's centre pixel (m)."""
-        depth = self.row_ground_depth()
-        v = np.arange(self.height, dtype=float)
-        p = math.radians(self.pitch_deg)
-        along = math.cos(p) - math.sin(p) * (v - (self.height / 2.0 - 0.5)) / self.fx
-        return depth * along
 
 
 class GroundHomography:

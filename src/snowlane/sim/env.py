@@ -13,7 +13,8 @@ from gymnasium import spaces
 
 from snowlane.contract import lane
 from snowlane.contract import observation as obs_contract
-from snowlane.sim.camera import CameraConfig, FastRenderer, PyBulletRenderer
+from snowlane.contract.camera import CameraConfig
+from snowlane.sim.camera import FastRenderer, PyBulletRenderer
 from snowlane.sim.car import CarParams
 from snowlane.sim.route import Route, random_route
 from snowlane.sim.snow import SNOW_LEVELS, SnowConfig, Snowfall, cover_road, hide_markers, snow_preset

@@ -21,7 +21,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from snowlane.sim.camera import CameraConfig
+from snowlane.contract.camera import CameraConfig
 from snowlane.sim.route import Route
 from snowlane.sim.texture import ASPHALT_RGB, LINE_WIDTH_M, TextureFrame, draw_polyline
 from snowlane.sim.town import Town

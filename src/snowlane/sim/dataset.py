@@ -1,4 +1,5 @@
-"""``snowlane perception dataset``: the pre-training set (paper: 1000 snowy + 1000 sunny images).
+"""``snowlane perception dataset``: the perception pre-training set (paper: 1000 snowy + 1000 sunny
+images), rendered by the twin (so it lives in ``sim/``; ``perception/`` trains on the folder it writes).
 
 Each sample is a camera frame from the twin, its clean twin (the same frame without snowfall
 and haze: the desnowing target), the ground-truth centreline cubic c0..c3 in the vehicle frame
@@ -21,6 +22,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from snowlane.agents.classical import Stanley
 from snowlane.sim.env import LaneKeepingEnv
@@ -74,7 +76,6 @@ def generate(cfg: DatasetConfig, progress: bool = True) -> dict:
             plan.append((weather, split, int(round(total * share))))
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=sum(n for *_, n in plan), desc="dataset", unit="img")
     episode = 0

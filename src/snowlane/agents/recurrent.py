@@ -9,7 +9,7 @@ Each update samples windows of ``burn_in + sequence_length`` steps from single e
    starts from a zero state, which is exact at an episode's start);
 2. run it over the window with gradient, and the target encoder over the whole window;
 3. TD loss, actor and adversary losses over the window's real steps only (padding past the
-   episode's end is masked), exactly as in :mod:`snowlane.agents.ddpg`.
+   episode's end is masked), exactly as in :mod:`snowlane.agents.feedforward`.
 
 While acting, the state is reset at every episode start (``initial_state``).
 """
