@@ -375,6 +375,12 @@ class CarNode:
             Path(self.cfg.summary).write_text(json.dumps(out))
         return out
 
+    def __enter__(self) -> CarNode:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def close(self) -> None:
 
         close_node(self.token, self.session)

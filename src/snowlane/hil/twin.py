@@ -564,6 +564,12 @@ class TwinNode:
             Path(self.node.summary).write_text(json.dumps(out))
         return out
 
+    def __enter__(self) -> TwinNode:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def close(self) -> None:
         from snowlane.hil.link import close_node
 

@@ -185,3 +185,13 @@ def info(path: str | Path) -> dict:
             "drops": kinds.get("drop", 0), "truncated": s.truncated, "errors": s.errors,
             "metadata": {k: (v if len(v) < 200 else v[:200] + "...") for k, v in s.metadata.items()},
             "ground_truth_file": str(tp) if tp.exists() else None}
+
+
+def format_info(res: dict) -> str:
+    """:func:`info` as ``snowlane logs info`` prints it."""
+    lines = [f"{res['path']}: {res['episodes']} episode(s), {res['steps']} steps, {res['duration_s']:.1f} s sim time, "
+             f"{res['bytes'] / 1e6:.1f} MB, drops {res['drops']}"
+             + ("  [TRUNCATED: its writer died; read up to the last complete chunk]" if res["truncated"] else "")]
+    lines += [f"  {k:<28}{v:>8}" for k, v in res["topics"].items()]
+    lines += [f"  events: {res['events']}", f"  ground truth: {res['ground_truth_file'] or 'none'}"]
+    return "\n".join(lines)
