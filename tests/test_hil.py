@@ -11,7 +11,8 @@ from snowlane.cli import main
 from snowlane.hil.car import CarNodeConfig
 from snowlane.hil.faults import parse_fault
 from snowlane.hil.session import SessionConfig, run_session
-from snowlane.hil.twin import TwinConfig, TwinCore, TwinNodeConfig, run_inprocess
+from snowlane.hil.twin import TwinConfig, TwinCore, run_inprocess
+from snowlane.hil.twin_node import TwinNodeConfig
 from snowlane.logs.reader import info, read_truth
 from snowlane.logs.rerun_log import rrd_entities
 from snowlane.perception.pipeline import PerceptionPipeline

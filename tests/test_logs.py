@@ -12,8 +12,8 @@ import pytest
 from snowlane.agents.classical import Stanley
 from snowlane.cli import main
 from snowlane.eval.rollout import run_episode
-from snowlane.logs.episode import EpisodeRecorder, session_metadata
 from snowlane.logs.reader import read_session, read_truth
+from snowlane.logs.recording import RolloutRecorder, session_metadata
 from snowlane.logs.rerun_log import rrd_entities
 from snowlane.logs.review import review
 from snowlane.sim.env import LaneKeepingEnv
@@ -23,7 +23,7 @@ from snowlane.sim.env import LaneKeepingEnv
 def recorded(tmp_path_factory):
     folder = tmp_path_factory.mktemp("rec")
     env = LaneKeepingEnv(width=224, height=224)
-    rec = EpisodeRecorder(folder, "ep", session_metadata({"town": "maple"}, "stanley", 3))
+    rec = RolloutRecorder(folder, "ep", session_metadata({"town": "maple"}, "stanley", 3))
     log = run_episode(env, Stanley(), seed=3, max_steps=150, recorder=rec)
     rec.close()
     return folder, log

@@ -7,7 +7,7 @@ import pytest
 
 from snowlane.hil import sched
 from snowlane.hil.car import CarNodeConfig
-from snowlane.hil.twin import TwinNodeConfig
+from snowlane.hil.twin_node import TwinNodeConfig
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux scheduling API")
 

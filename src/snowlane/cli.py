@@ -33,7 +33,8 @@ from snowlane.hil.car import CarNode, CarNodeConfig
 from snowlane.hil.faults import parse_fault
 from snowlane.hil.link import LinkConfig
 from snowlane.hil.session import DemoConfig, SessionConfig, format_summary, run_demo, run_session
-from snowlane.hil.twin import TwinConfig, TwinNode, TwinNodeConfig
+from snowlane.hil.twin import TwinConfig
+from snowlane.hil.twin_node import TwinNode, TwinNodeConfig
 from snowlane.logs.reader import format_info, info
 from snowlane.logs.review import review
 from snowlane.perception.centerline import CenterlineTrainConfig, train_centerline

@@ -13,7 +13,7 @@ import numpy as np
 from snowlane.agents.classical import CONTROLLERS
 from snowlane.eval.metrics import lateral_metrics
 from snowlane.eval.rollout import EpisodeLog, run_episode
-from snowlane.logs.episode import EpisodeRecorder, session_metadata
+from snowlane.logs.recording import RolloutRecorder, session_metadata
 from snowlane.sim.env import LaneKeepingEnv
 
 
@@ -57,7 +57,7 @@ def drive(cfg: DriveConfig) -> dict:
         recorder = None
         if cfg.record:
 
-            recorder = EpisodeRecorder(out, "drive", session_metadata(dataclasses.asdict(cfg), cfg.controller, cfg.seed))
+            recorder = RolloutRecorder(out, "drive", session_metadata(dataclasses.asdict(cfg), cfg.controller, cfg.seed))
         try:
             log = run_episode(env, policy, seed=cfg.seed, max_steps=cfg.max_steps, recorder=recorder)
         finally:

@@ -19,7 +19,7 @@ import torch
 
 from snowlane.agents.registry import checkpoint_path, make_policy
 from snowlane.eval.rollout import run_episode
-from snowlane.logs.episode import EpisodeRecorder, session_metadata
+from snowlane.logs.recording import RolloutRecorder, session_metadata
 from snowlane.seeds import EVALUATION_SEED_BASE
 from snowlane.sim.env import LaneKeepingEnv
 from snowlane.sim.town import TOWN_NAMES
@@ -89,7 +89,7 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
     recorder = None
     if cfg.record:
 
-        recorder = EpisodeRecorder(cfg.record, f"route_{index:03d}", session_metadata(asdict(cfg), cfg.policy, seed,
+        recorder = RolloutRecorder(cfg.record, f"route_{index:03d}", session_metadata(asdict(cfg), cfg.policy, seed,
                                                                                    checkpoint_path(cfg.policy)))
 
     try:

@@ -37,7 +37,7 @@ def run_episode(env, policy: Callable[[object], np.ndarray], seed: int | None = 
     """Roll out ``policy`` (observation -> action) for one episode and log what the metrics need.
 
     ``recorder`` (an
-    :class:`snowlane.logs.episode.EpisodeRecorder`) writes the MCAP dataset and/or the ``.rrd``.
+    :class:`snowlane.logs.recording.RolloutRecorder`) writes the MCAP dataset and/or the ``.rrd``.
     """
     obs, info = env.reset(seed=seed)
     if hasattr(policy, "reset"):  # recurrent policies start every episode from a fresh state

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 
 from snowlane.hil.car import CarNodeConfig
 from snowlane.hil.session import SessionConfig, run_session
-from snowlane.hil.twin import TwinConfig, TwinNodeConfig
+from snowlane.hil.twin import TwinConfig
+from snowlane.hil.twin_node import TwinNodeConfig
 
 
 @dataclass(frozen=True)

@@ -64,11 +64,6 @@ class Keys:
         """rosgraph_msgs/msg/Clock, the twin's sim time."""
         return self._k("clock")
 
-    @property
-    def truth(self) -> str:
-        """std_msgs/msg/Float32MultiArray ground truth (evaluation only; the car never subscribes)."""
-        return self._k("truth")
-
     def status(self, node: str) -> str:
         """std_msgs/msg/String JSON status of a node, 1 Hz and at exit."""
         return self._k(f"status/{node}")

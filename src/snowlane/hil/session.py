@@ -16,9 +16,10 @@ from pathlib import Path
 
 from snowlane.hil.car import CarNodeConfig
 from snowlane.hil.faults import FaultSpec
-from snowlane.hil.twin import TwinConfig, TwinNodeConfig
+from snowlane.hil.twin import TwinConfig
+from snowlane.hil.twin_node import TwinNodeConfig
 
-TWIN_KEYS = ("camera/image", "t265/odom", "t265/imu", "clock", "truth", "status/twin", "map")
+TWIN_KEYS = ("camera/image", "t265/odom", "t265/imu", "clock", "status/twin", "map")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,105 @@
+"""The twin's clocks, and the inbox the car's commands land in.
+
+Zenoh's callback thread offers each command to the :class:`CommandInbox`; the twin's loop waits
+on it through a clock:
+
+* :class:`LockstepClock` steps as soon as the command answering the frame just sent arrived
+  (or the car's watchdog stop), so a session is reproducible whatever the machine's speed; it
+  steps without one after ``timeout_s`` of wall time (the failsafe then acts).
+* :class:`RealtimeClock` steps at the end of each control period, wall-clock paced, with the
+  newest command however early it came.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+CLOCKS = ("lockstep", "realtime")
+
+
+class CommandInbox:
+    """The newest accepted command and the frame it answers; latency of each answer."""
+
+    def __init__(self):
+        self.cond = threading.Condition()
+        self.cmd: tuple[float, float] | None = None
+        """(servo, esc) of the newest accepted command."""
+        self.ref = -2
+        """Frame sequence number the newest command answers."""
+        self.new = False
+        self.is_stop = False
+        """The newest command is the car's watchdog stop (it answers no frame)."""
+        self.sent_wall: dict[int, int] = {}
+        self.latency_ms: list[float] = []
+        self.transport_ms: list[float] = []
+
+    def sent(self, seq: int) -> int:
+        """Remember when frame ``seq`` went out (wall ns, for the latency of its answer)."""
+        with self.cond:
+            wall = self.sent_wall[seq] = time.time_ns()
+            self.sent_wall.pop(seq - 300, None)
+        return wall
+
+    def offer(self, ref: int, compute_us: float, cmd: tuple[float, float], now_ns: int) -> str | None:
+        """Accept a command answering frame ``ref`` (< 0: a stop); the drop reason if it is refused."""
+        with self.cond:
+            if 0 <= ref <= self.ref:
+                return "stale"  # a duplicate or an old, reordered command
+            if ref >= 0:
+                self.ref = ref
+                sent = self.sent_wall.get(ref)
+                if sent is not None:
+                    self.latency_ms.append((now_ns - sent) / 1e6)
+                    self.transport_ms.append((now_ns - sent) / 1e6 - compute_us / 1e3)
+            self.cmd = cmd
+            self.is_stop = ref < 0
+            self.new = True
+            self.cond.notify_all()
+        return None
+
+    def take(self) -> tuple[float, float] | None:
+        """The command that came since the last take (None: none came). Call with ``cond`` held."""
+        cmd = self.cmd if self.new else None
+        self.new = False
+        return cmd
+
+
+class LockstepClock:
+    def __init__(self, timeout_s: float):
+        self.timeout_s = timeout_s
+        self.timeouts = 0
+        """Frames stepped without their answer."""
+
+    def wait(self, inbox: CommandInbox, seq: int, steps: int, dt: float) -> tuple[float, float] | None:
+        with inbox.cond:
+            deadline = time.monotonic() + self.timeout_s
+            while not (inbox.new and (inbox.ref >= seq or inbox.is_stop)):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self.timeouts += 1
+                    break
+                inbox.cond.wait(left)
+            return inbox.take()
+
+
+class RealtimeClock:
+    timeouts = 0  # a real-time twin never waits for an answer
+
+    def __init__(self, start: float):
+        self.start = start
+
+    def wait(self, inbox: CommandInbox, seq: int, steps: int, dt: float) -> tuple[float, float] | None:
+        deadline = self.start + (steps + 1) * dt
+        with inbox.cond:
+            while (left := deadline - time.monotonic()) > 0:
+                inbox.cond.wait(left)
+            return inbox.take()
+
+
+def make_clock(name: str, lockstep_timeout_s: float):
+    if name == "lockstep":
+        return LockstepClock(lockstep_timeout_s)
+    if name == "realtime":
+        return RealtimeClock(time.monotonic())
+    raise ValueError(f"clock must be one of {CLOCKS}, got {name!r}")
