@@ -8,9 +8,9 @@ import torch
 from snowlane.agents import robust
 from snowlane.agents.common import ObsSpec, ReplayBuffer, load_checkpoint, save_checkpoint, soft_update
 from snowlane.agents.config import ALGORITHMS, preset
+from snowlane.agents.loop import OffPolicyLoop, evaluate
 from snowlane.agents.networks import CNNAttentionEncoder, SpatialAttention, conv_flops, count_parameters
 from snowlane.agents.registry import make_agent
-from snowlane.agents.train import evaluate
 
 
 class Target1D(gym.Env):
@@ -234,18 +234,7 @@ def test_each_algorithm_learns_the_small_task(algo):
                        env.action_space, seed=0)
     before = evaluate(agent, eval_env, 10, 10_000, 20)["return"]
     rb = ReplayBuffer(10_000, agent.spec, 1, seed=0)
-    _fill(rb, env, 300, np.random.default_rng(0))
-    agent.fit_normalizer(rb)
-    obs, _ = env.reset(seed=1)
-    state = agent.initial_state()
-    for k in range(LEARN_BUDGET[algo]):
-        a, state = agent.act(obs, state, explore=True)
-        nxt, r, term, trunc, _ = env.step(agent.to_env(a))
-        rb.add(obs, a, r, nxt, term, trunc)
-        obs = nxt
-        if term or trunc:
-            obs, _ = env.reset(seed=100 + k)
-            state = agent.initial_state()
-        agent.update(rb)
+    # the training loop itself: 300 random steps (they fix the normaliser), then explore and update
+    OffPolicyLoop(agent, env, rb, lambda k: 100 + k, random_until=300).run(300 + LEARN_BUDGET[algo])
     after = evaluate(agent, eval_env, 10, 10_000, 20)["return"]
     assert after > before + 2.0 and after > -3.0, (before, after)

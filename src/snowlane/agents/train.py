@@ -16,7 +16,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
-import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -25,6 +24,7 @@ from snowlane.agents.base import config_from_checkpoint
 from snowlane.agents.common import ReplayBuffer, load_checkpoint, save_checkpoint
 from snowlane.agents.config import ALGORITHMS, preset
 from snowlane.agents.curves import plot_training
+from snowlane.agents.loop import EpisodeEnd, Hook, OffPolicyLoop, evaluate
 from snowlane.agents.registry import make_agent, space_to_json
 from snowlane.seeds import VALIDATION_SEED_BASE, train_seed
 
@@ -114,30 +114,79 @@ def agent_config(cfg: TrainConfig):
     return preset(cfg.algo, **over)
 
 
-def evaluate(agent, env, episodes: int, seed_base: int, max_steps: int) -> dict:
-    """Deterministic actor, no adversary; returns mean return and (snowlane) lateral RMSE."""
-    returns, rmses, departures = [], [], 0
-    for k in range(episodes):
-        obs, _ = env.reset(seed=seed_base + k)
-        state = agent.initial_state()
-        ret, errs = 0.0, []
-        for _ in range(max_steps):
-            a, state = agent.act(obs, state, explore=False)
-            obs, r, term, trunc, info = env.step(agent.to_env(a))
-            ret += float(r)
-            if "lateral_error_m" in info:
-                errs.append(info["lateral_error_m"])
-            if term or trunc:
-                departures += info.get("event") in ("departure", "collision", "stall")
-                break
-        returns.append(ret)
-        if errs:
-            rmses.append(math.sqrt(float(np.mean(np.square(errs)))))
-    out = {"return": float(np.mean(returns)), "return_std": float(np.std(returns))}
-    if rmses:
-        out["rmse_m"] = float(np.mean(rmses))
-        out["departures"] = departures
-    return out
+class MetricsLog(Hook):
+    """``metrics.csv``: a 'train' row per episode, an 'eval' row per evaluation."""
+
+    COLUMNS = ["step", "kind", "return", "rmse_m", "length", "departures", "wall_s"]
+
+    def __init__(self, path: Path, append: bool):
+        self.f = open(path, "a" if append else "w", newline="")
+        self.writer = csv.writer(self.f)
+        if not append:
+            self.writer.writerow(self.COLUMNS)
+        self.t0 = time.time()
+
+    def on_episode(self, loop, end: EpisodeEnd) -> None:
+        self.writer.writerow([end.step, "train", round(end.ret, 4), round(end.rmse_m, 5), end.length, int(end.failed),
+                              round(time.time() - self.t0, 1)])
+
+    def evaluation(self, step: int, ev: dict) -> None:
+        self.writer.writerow([step, "eval", round(ev["return"], 4), round(ev.get("rmse_m", float("nan")), 5), "",
+                              ev.get("departures", ""), round(time.time() - self.t0, 1)])
+        self.f.flush()
+
+    def close(self) -> None:
+        self.f.close()
+
+
+class Evaluation(Hook):
+    """Every ``every`` steps once learning began: evaluate on held-out seeds, log it, save ``checkpoint.pt``
+    and, on a new best validation return, ``best.pt``."""
+
+    def __init__(self, every: int, env, episodes: int, max_steps: int, log: MetricsLog, save, best: float,
+                 during_warmup: bool = False):
+        self.every, self.env, self.episodes, self.max_steps = every, env, episodes, max_steps
+        self.log, self.save, self.best, self.during_warmup = log, save, best, during_warmup
+
+    def on_step(self, loop) -> None:
+        if loop.step % self.every or not (loop.ready or self.during_warmup):
+            return
+        ev = evaluate(loop.agent, self.env, self.episodes, VALIDATION_SEED_BASE, self.max_steps)
+        self.log.evaluation(loop.step, ev)
+        self.save("checkpoint.pt", loop.step)
+        if ev["return"] > self.best:
+            self.best = ev["return"]
+            self.save("best.pt", loop.step)
+        loop.last.update(eval_ret=ev["return"], eval_rmse=ev.get("rmse_m"))
+
+
+class ProgressBar(Hook):
+    def __init__(self, total: int, initial: int, desc: str):
+        self.bar = tqdm(total=total, initial=initial, desc=desc, unit="step", dynamic_ncols=True)
+
+    def on_step(self, loop) -> None:
+        self.bar.update(1)
+        if loop.step % 200 == 0 and loop.last:
+            self.bar.set_postfix({k: f"{v:.3g}" for k, v in loop.last.items() if v is not None}, refresh=False)
+
+    def on_end(self, loop) -> None:
+        self.bar.close()
+
+
+def build_agent(cfg: TrainConfig, env):
+    """A fresh agent, or the one in ``cfg.resume`` with the env steps it had taken."""
+    acfg = agent_config(cfg)
+    ck = None
+    if cfg.resume:
+        ck = load_checkpoint(cfg.resume, cfg.device)
+        acfg = config_from_checkpoint(ck)
+        if acfg.algo != cfg.algo:
+            raise ValueError(f"checkpoint {cfg.resume} is {acfg.algo}, not {cfg.algo}")
+    agent = make_agent(acfg, env.observation_space, env.action_space, cfg.seed, cfg.device)
+    if ck is None:
+        return agent, 0
+    agent.load_state_dict(ck)
+    return agent, int(ck.get("env_steps", 0))
 
 
 def train(cfg: TrainConfig) -> dict:
@@ -147,95 +196,34 @@ def train(cfg: TrainConfig) -> dict:
     out = cfg.out_dir()
     out.mkdir(parents=True, exist_ok=True)
     env, eval_env = make_env(cfg), make_env(cfg)
-    acfg = agent_config(cfg)
-    start_step = 0
-    if cfg.resume:
-        ck = load_checkpoint(cfg.resume, cfg.device)
-        acfg = config_from_checkpoint(ck)
-        if acfg.algo != cfg.algo:
-            raise ValueError(f"checkpoint {cfg.resume} is {acfg.algo}, not {cfg.algo}")
-    agent = make_agent(acfg, env.observation_space, env.action_space, cfg.seed, cfg.device)
-    if cfg.resume:
-        agent.load_state_dict(ck)
-        start_step = int(ck.get("env_steps", 0))
+    agent, start = build_agent(cfg, env)
     replay = ReplayBuffer(cfg.replay_size, agent.spec, agent.action_dim, cfg.seed)
-    (out / "config.json").write_text(json.dumps({"train": dataclasses.asdict(cfg), "agent": dataclasses.asdict(acfg),
+    (out / "config.json").write_text(json.dumps({"train": dataclasses.asdict(cfg), "agent": dataclasses.asdict(agent.cfg),
                                                  "bytes_per_transition": replay.bytes_per_transition}, indent=2))
-    metrics_f = open(out / "metrics.csv", "a" if cfg.resume else "w", newline="")
-    writer = csv.writer(metrics_f)
-    if not cfg.resume:
-        writer.writerow(["step", "kind", "return", "rmse_m", "length", "departures", "wall_s"])
-    bar = None
+    save = lambda name, step: _save(agent, out / name, step, cfg, env)  # noqa: E731
+    log = MetricsLog(out / "metrics.csv", append=bool(cfg.resume))
+    hooks = [log, Evaluation(cfg.eval_every, eval_env, cfg.eval_episodes, cfg.eval_max_steps, log, save,
+                             _best_so_far(out) if cfg.resume else -math.inf, during_warmup=bool(cfg.resume))]
     if cfg.progress:
-
-        bar = tqdm(total=cfg.steps, initial=start_step, desc=cfg.algo, unit="step", dynamic_ncols=True)
-    rng = np.random.default_rng(cfg.seed)
-    episode = start_step // 1000  # a resumed run continues with fresh training seeds
-    obs, _ = env.reset(seed=train_seed(cfg.seed, episode))
-    state, agent_ready = agent.initial_state(), bool(cfg.resume)
-    ep_ret, ep_err, ep_len = 0.0, [], 0
-    warm = start_step + cfg.learning_starts if not cfg.resume else start_step + min(cfg.learning_starts, 1000)
-    debt, t0, best = 0.0, time.time(), _best_so_far(out) if cfg.resume else -math.inf
-    last = {}
+        hooks.append(ProgressBar(cfg.steps, start, cfg.algo))
+    warm = min(cfg.learning_starts, 1000) if cfg.resume else cfg.learning_starts  # a resumed run refills replay
+    loop = OffPolicyLoop(agent, env, replay, lambda k: train_seed(cfg.seed, k), random_until=start + warm,
+                         fit_normalizer=not cfg.resume, updates_per_step=cfg.updates_per_step, hooks=hooks,
+                         seed=cfg.seed, episode=start // 1000, step=start)  # a resumed run gets fresh episode seeds
+    t0 = time.time()
     try:
-        for step in range(start_step, cfg.steps):
-            if step < warm:
-                a = rng.uniform(-1, 1, agent.action_dim).astype(np.float32)
-            else:
-                a, state = agent.act(obs, state, explore=True)
-            next_obs, r, term, trunc, info = env.step(agent.to_env(a))
-            replay.add(obs, a, float(r), next_obs, term, trunc)
-            ep_ret += float(r)
-            ep_len += 1
-            if "lateral_error_m" in info:
-                ep_err.append(info["lateral_error_m"])
-            obs = next_obs
-            if term or trunc:
-                rmse = math.sqrt(float(np.mean(np.square(ep_err)))) if ep_err else float("nan")
-                writer.writerow([step + 1, "train", round(ep_ret, 4), round(rmse, 5), ep_len,
-                                 int(info.get("event") in ("departure", "collision", "stall")), round(time.time() - t0, 1)])
-                last.update(ret=ep_ret, rmse=rmse)
-                episode += 1
-                obs, _ = env.reset(seed=train_seed(cfg.seed, episode))
-                state = agent.initial_state()
-                agent.reset_noise()
-                ep_ret, ep_err, ep_len = 0.0, [], 0
-            if step + 1 == warm and not cfg.resume:
-                agent.fit_normalizer(replay)
-            if step + 1 >= warm:
-                agent_ready = True
-                debt += cfg.updates_per_step
-                while debt >= 1.0:
-                    agent.update(replay)
-                    debt -= 1.0
-            if (step + 1) % cfg.eval_every == 0 and agent_ready:
-                ev = evaluate(agent, eval_env, cfg.eval_episodes, VALIDATION_SEED_BASE, cfg.eval_max_steps)
-                writer.writerow([step + 1, "eval", round(ev["return"], 4), round(ev.get("rmse_m", float("nan")), 5),
-                                 "", ev.get("departures", ""), round(time.time() - t0, 1)])
-                metrics_f.flush()
-                _save(agent, out / "checkpoint.pt", step + 1, cfg, env)
-                if ev["return"] > best:
-                    best = ev["return"]
-                    _save(agent, out / "best.pt", step + 1, cfg, env)
-                last.update(eval_ret=ev["return"], eval_rmse=ev.get("rmse_m"))
-            if bar is not None:
-                bar.update(1)
-                if (step + 1) % 200 == 0 and last:
-                    bar.set_postfix({k: f"{v:.3g}" for k, v in last.items() if v is not None}, refresh=False)
+        loop.run(cfg.steps)
     finally:
-        if bar is not None:
-            bar.close()
-        metrics_f.close()
-    _save(agent, out / "checkpoint.pt", cfg.steps, cfg, env)
+        log.close()
+    save("checkpoint.pt", cfg.steps)
     if not (out / "best.pt").exists():
-        _save(agent, out / "best.pt", cfg.steps, cfg, env)
+        save("best.pt", cfg.steps)
     export_policy(out / "best.pt", out / "policy.pt")
-
     plot_training([out], out / "training.png")
     env.close()
     eval_env.close()
     return {"out": str(out), "steps": cfg.steps, "wall_s": round(time.time() - t0, 1),
-            "updates": agent.updates, "bytes_per_transition": replay.bytes_per_transition, **last}
+            "updates": agent.updates, "bytes_per_transition": replay.bytes_per_transition, **loop.last}
 
 
 def _best_so_far(out: Path) -> float:
