@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from snowlane.cli import main
-from snowlane.eval.metrics import lateral_metrics
+from snowlane.contract.metrics import lateral_metrics
 from snowlane.eval.protocol import EvalConfig, bootstrap_ci, evaluate_policy
 from snowlane.seeds import EVALUATION_SEED_BASE, VALIDATION_SEED_BASE, train_seed
 from snowlane.sim.env import LaneKeepingEnv

@@ -2,11 +2,18 @@
 
 * training: ``run_seed * 1_000_000 + episode`` for run seeds 0-99 (< 1e8);
 * validation during training: ``VALIDATION_SEED_BASE + k``;
-* evaluation (the 50-route Table II protocol, sweeps): ``EVALUATION_SEED_BASE + k``.
+* evaluation (the 50-route Table II protocol, sweeps): ``EVALUATION_SEED_BASE + k``;
+* HIL sessions: ``HIL_SEED_BASE`` + k by default (apart from all of the above);
+* the perception dataset draws each split from its own range (``DATASET_SEED_BASE``): the
+  training split from training seeds, validation and test from the validation and evaluation
+  ranges (in their own towns: cedar and alder), so no perception training frame comes from a
+  validation or evaluation episode.
 """
 
 VALIDATION_SEED_BASE = 500_000_000
+HIL_SEED_BASE = 700_000_000
 EVALUATION_SEED_BASE = 900_000_000
+DATASET_SEED_BASE = {"train": 0, "val": VALIDATION_SEED_BASE, "test": EVALUATION_SEED_BASE}
 MAX_RUN_SEED = 99
 
 

@@ -1,4 +1,5 @@
-"""What every agent shares: action scaling, the observation normaliser, optimisers, (de)serialisation."""
+"""The agent base class: action scaling, the observation normaliser, the actor/critic/adversary heads with
+their targets and optimisers, and the agent's state dict (what a checkpoint holds)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Shared plumbing of the DDPG family: observation specs, replay, noise, Polyak updates, checkpoints.
+"""Plumbing the agents use, apart from any agent: observation specs, replay buffers, exploration noise,
+Polyak updates, checkpoint files.
 
 Replay stores every observation once: row ``t`` holds the observation, the action taken
 from it and the reward; the next observation is row ``t + 1``. When an episode ends, its

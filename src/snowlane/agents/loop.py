@@ -8,10 +8,11 @@ progress bar) is a :class:`Hook` (SB3's callbacks), so a new loop reuses them.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from snowlane.contract.metrics import rmse
 
 FAILURES = ("departure", "collision", "stall")
 """Episode ends that count as a failure."""
@@ -81,7 +82,7 @@ class OffPolicyLoop:
                 errors.append(info["lateral_error_m"])
             self.step += 1
             if term or trunc:
-                self._episode_end(EpisodeEnd(self.step, ret, _rmse(errors), length, info.get("event") in FAILURES))
+                self._episode_end(EpisodeEnd(self.step, ret, rmse(errors), length, info.get("event") in FAILURES))
                 obs, _ = env.reset(seed=self.episode_seed(self.episode))
                 state = agent.initial_state()
                 agent.reset_noise()
@@ -110,10 +111,6 @@ class OffPolicyLoop:
             h.on_episode(self, end)
 
 
-def _rmse(errors: list[float]) -> float:
-    return math.sqrt(float(np.mean(np.square(errors)))) if errors else float("nan")
-
-
 def evaluate(agent, env, episodes: int, seed_base: int, max_steps: int) -> dict:
     """Deterministic actor, no adversary; mean return and, on the snowlane env, lateral RMSE and failures."""
     returns, rmses, failures = [], [], 0
@@ -132,7 +129,7 @@ def evaluate(agent, env, episodes: int, seed_base: int, max_steps: int) -> dict:
                 break
         returns.append(ret)
         if errs:
-            rmses.append(_rmse(errs))
+            rmses.append(rmse(errs))
     out = {"return": float(np.mean(returns)), "return_std": float(np.std(returns))}
     if rmses:
         out["rmse_m"] = float(np.mean(rmses))

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from snowlane.agents.classical import CONTROLLERS
-from snowlane.eval.metrics import lateral_metrics
+from snowlane.contract.metrics import lateral_metrics
 from snowlane.eval.rollout import EpisodeLog, run_episode
 from snowlane.logs.recording import RolloutRecorder, session_metadata
 from snowlane.sim.env import LaneKeepingEnv

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from snowlane.agents.registry import checkpoint_path, make_policy
+from snowlane.contract.metrics import lateral_metrics
 from snowlane.eval.rollout import run_episode
 from snowlane.logs.recording import RolloutRecorder, session_metadata
 from snowlane.seeds import EVALUATION_SEED_BASE
@@ -101,10 +102,7 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
     at_junction = bool(env.town.in_junction((info["x"], info["y"]), 0.5)[0])
     env.close()
     lat, speed, steer, trunc = log.lateral_error_m, log.speed_mps, log.steering, log.event == "time-limit"
-    e = np.asarray(lat)
-    rmse = float(np.sqrt(np.mean(e * e)))
-    return {"route": index, "seed": seed, "town": info["town"], "rmse_m": rmse,
-            "nrmse": rmse / info["lane_width_m"], "std_m": float(np.std(e)),
+    return {"route": index, "seed": seed, "town": info["town"], **lateral_metrics(lat, info["lane_width_m"]),
             "distance_m": float(info["progress_m"]), "route_length_m": float(info["route_length_m"]),
             "completion": float(info["progress_m"] / info["route_length_m"]),
             "departure": int(info["event"] == "departure"),

@@ -1,7 +1,8 @@
 """The car side of a HIL session: the car stack on emulated devices that Zenoh feeds.
 
-:class:`ZenohCamera`, :class:`ZenohOdometry` and :class:`ZenohActuators` implement the device
-interface of :mod:`snowlane.real.devices`; the car never subscribes to the twin's ground truth.
+:class:`ZenohOdometry` and :class:`ZenohActuators` implement the odometry and actuator interfaces
+of :mod:`snowlane.real.devices`; :class:`ZenohCamera` pushes each newest frame to the frame thread
+(a blocking ``recv``, not the polled ``Camera.latest``). The twin publishes no ground truth.
 """
 
 from __future__ import annotations

@@ -13,9 +13,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from snowlane.contract.metrics import rmse
 from snowlane.hil import codec
 from snowlane.real.devices import T265Pose
 from snowlane.real.emulated import ActuatorEmulator, ActuatorProfile, CameraJitter, T265Emulator, T265Profile
+from snowlane.seeds import HIL_SEED_BASE
 from snowlane.sim.env import LaneKeepingEnv
 
 
@@ -25,7 +27,7 @@ class TwinConfig:
 
     town: str = "alder"
     """Town (the test town by default: policies never trained there)."""
-    seed: int = 700_000_000
+    seed: int = HIL_SEED_BASE
     """Session seed; episode k uses seed + k (HIL seeds sit apart from training and evaluation seeds)."""
     snow: str = "heavy"
     friction: float = 0.5
@@ -155,9 +157,8 @@ class TwinCore:
         return xy, self.env.town.in_junction(xy)
 
     def summary(self) -> dict:
-        e = np.asarray(self.lateral)
         return {"sim_s": self.t, "steps": self.steps, "episodes": self.episode + 1,
-                "distance_m": self.distance_m, "rmse_m": float(np.sqrt(np.mean(e * e))) if len(e) else math.nan,
+                "distance_m": self.distance_m, "rmse_m": rmse(self.lateral),
                 "departures": self.events["departure"], "departures_at_junctions": self.departures_at_junctions,
                 "collisions": self.events["collision"],
                 "stalls": self.events["stall"], "goals": self.events["goal"],

@@ -1,1 +1,2 @@
-"""Perception: the clothoid/cubic centreline labeller (desnowing and the centreline DCNN: not yet)."""
+"""Perception: the desnowing network, the centreline-coefficient DCNN, the clothoid/cubic labeller and the
+pipeline that runs them on a camera frame (``PerceptionPipeline``: frame -> desnowed frame -> c0..c3, d, phi)."""

@@ -60,6 +60,11 @@ class Command:
 
 
 class Camera(Protocol):
+    """A polled camera (the hardware's :class:`~snowlane.real.hardware.CSICameraDevice`). The HIL car's
+    :class:`~snowlane.hil.car.ZenohCamera` pushes frames instead: its frame thread blocks in ``recv`` and
+    gets each newest frame as it comes, so it has no ``latest``. Either way the stack skips a frame
+    whose ``seq`` it has already handled."""
+
     def latest(self) -> Frame | None:
         """The newest frame (never an older buffered one), or None if none has arrived."""
 

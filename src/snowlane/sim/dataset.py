@@ -25,11 +25,11 @@ import numpy as np
 from tqdm import tqdm
 
 from snowlane.agents.classical import Stanley
+from snowlane.seeds import DATASET_SEED_BASE
 from snowlane.sim.env import LaneKeepingEnv
 
 SPLITS = {"train": ["maple", "birch", "random"], "val": ["cedar"], "test": ["alder"]}
 SPLIT_SHARE = {"train": 0.7, "val": 0.15, "test": 0.15}
-SEED_BASE = {"train": 0, "val": 500_000_000, "test": 900_000_000}
 COLUMNS = ["id", "split", "snowy", "clean", "c0", "c1", "c2", "c3", "d", "phi", "town", "seed", "step",
            "snow", "hidden_markers", "hidden_in_view", "friction", "lighting"]
 
@@ -91,7 +91,7 @@ def generate(cfg: DatasetConfig, progress: bool = True) -> dict:
             hidden = 0 if weather == "sunny" else int(rng.integers(3))
             friction = float(rng.uniform(0.4, 0.9))
             lighting = float(rng.uniform(0.75, 1.2))  # scene brightness gain, same for both frames of a pair
-            seed = SEED_BASE[split] + cfg.seed * 100_000 + episode
+            seed = DATASET_SEED_BASE[split] + cfg.seed * 100_000 + episode
             episode += 1
             env = LaneKeepingEnv(observation="state", town=town, snow=snow, hidden_markers=hidden, friction=friction,
                                  width=cfg.size, height=cfg.size, max_episode_s=40.0)
