@@ -149,7 +149,7 @@ class ActuatorEmulator:
 
 @dataclass(frozen=True)
 class T265Profile:
-    """Noise, drift, confidence drops and gaps of the emulated T265 (REFERENCE.md figures)."""
+    """Noise, drift, confidence drops and gaps of the emulated T265 (docs/reference.md)."""
 
     rate_hz: float = 200.0
     position_noise_m: float = 0.003

@@ -1,7 +1,7 @@
 """Hardware devices for a real JetRacer: NvidiaRacecar, jetcam's CSICamera, a pyrealsense2 T265.
 
 Each library is imported only when its device is built, so nothing here is needed off the car.
-Written against the libraries' public APIs (REFERENCE.md) and tested here with small fakes of
+Written against the libraries' public APIs (docs/reference.md) and tested here with small fakes of
 those classes; **untested on hardware**. Install on the Jetson: NVIDIA-AI-IOT/jetracer and
 jetcam from source, librealsense 2.53.1 (the last release with T265 support) with its Python
 bindings (pyrealsense2).
