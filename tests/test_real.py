@@ -6,7 +6,9 @@ import pytest
 
 from snowlane.real.calibration import Calibration, CommandLimiter
 from snowlane.real.devices import Frame, T265Pose
-from snowlane.real.emulated import (
+from snowlane.real.estimator import SpeedPoseEstimator
+from snowlane.real.stack import CarStack, WatchdogConfig
+from snowlane.sim.emulated import (
     ActuatorEmulator,
     ActuatorProfile,
     Backlash,
@@ -19,8 +21,6 @@ from snowlane.real.emulated import (
     T265Emulator,
     T265Profile,
 )
-from snowlane.real.estimator import SpeedPoseEstimator
-from snowlane.real.stack import CarStack, WatchdogConfig
 
 DT = 1 / 30
 

@@ -40,9 +40,9 @@ from snowlane.logs.review import review
 from snowlane.perception.centerline import CenterlineTrainConfig, train_centerline
 from snowlane.perception.desnow import DesnowTrainConfig, train_desnow
 from snowlane.perception.evaluate import evaluate_perception, format_perception
-from snowlane.real.emulated import ActuatorProfile, T265Profile
 from snowlane.sim.bench import EnvBenchConfig, PerceptionBenchConfig, bench_env, bench_perception
 from snowlane.sim.dataset import DatasetConfig, generate
+from snowlane.sim.emulated import ActuatorProfile, T265Profile
 from snowlane.sim.towns_figure import draw_towns
 
 

@@ -16,8 +16,8 @@ import numpy as np
 from snowlane.contract.metrics import rmse
 from snowlane.hil import codec
 from snowlane.real.devices import T265Pose
-from snowlane.real.emulated import ActuatorEmulator, ActuatorProfile, CameraJitter, T265Emulator, T265Profile
 from snowlane.seeds import HIL_SEED_BASE
+from snowlane.sim.emulated import ActuatorEmulator, ActuatorProfile, CameraJitter, T265Emulator, T265Profile
 from snowlane.sim.env import LaneKeepingEnv
 
 

@@ -1,7 +1,7 @@
 """Emulated devices: the servo, the ESC, the T265 and the camera, each effect a small model.
 
 Every model is a callable on sim time, composable with :class:`Chain`, seeded where random, and
-has its own test. The twin (:mod:`snowlane.hil.twin`) applies the actuator chains to the
+has its own test. The twin (:mod:`snowlane.hil.twin`, and the env under a reality profile) applies the actuator chains to the
 commands it receives and the T265 model to its true pose; the car sees only the results.
 """
 
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from snowlane.real.devices import T265Pose
+from snowlane.contract.devices import T265Pose
 
 
 class DeadTime:
