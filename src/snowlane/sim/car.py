@@ -53,6 +53,16 @@ class CarParams:
     """Reverse speed at throttle = -1 when stopped (m/s)."""
     drive: str = "rear"
     """'rear' (open differential on the rear axle) or 'all' (locked, all four wheels)."""
+    cog_forward_m: float = 0.0
+    """Chassis centre of mass ahead of mid-axles (m)."""
+    steer_asymmetry: float = 0.0
+    """Left lock minus right lock over their mean (a reality profile's uneven linkage)."""
+    rolling_resistance: float = 0.0
+    """Rolling-resistance coefficient: a force c * m * g against the motion (N per N of weight)."""
+    esc_deadband: float = 0.0
+    """|throttle| below this does nothing (the ESC's neutral band)."""
+    battery_sag_per_min: float = 0.0
+    """Throttle authority lost per minute the car has been driven (fraction)."""
 
 
 @dataclass(frozen=True)
@@ -103,6 +113,8 @@ class JetRacerBody:
         self._torques = None
         self._mu = None
         self._braking = False
+        self.driven_s = 0.0
+        """Seconds driven since the body was built (battery sag)."""
         hl, ht = params.wheelbase_m / 2, params.track_m / 2
         self._wheel_local = np.array([[hl, ht], [hl, -ht], [-hl, ht], [-hl, -ht]])
 
@@ -131,7 +143,7 @@ class JetRacerBody:
         axes = [[0, 0, 1], [0, 0, 1], [0, 0, 1], [0, 0, 1], [0, 0, 1], [0, 0, 1]]
         body = pb.createMultiBody(
             baseMass=p.mass_kg, baseCollisionShapeIndex=chassis_col, baseVisualShapeIndex=chassis_vis,
-            basePosition=[0, 0, p.wheel_radius_m], baseInertialFramePosition=[0, 0, zc],
+            basePosition=[0, 0, p.wheel_radius_m], baseInertialFramePosition=[p.cog_forward_m, 0, zc],
             linkMasses=masses, linkCollisionShapeIndices=cols, linkVisualShapeIndices=vis,
             linkPositions=pos, linkOrientations=orn,
             linkInertialFramePositions=[[0, 0, 0]] * 6, linkInertialFrameOrientations=[[0, 0, 0, 1]] * 6,
@@ -184,6 +196,8 @@ class JetRacerBody:
         p, c, b = self.p, self.client, self.body
         # servo: slew-rate-limited road-wheel angle, Ackermann split between the knuckles
         target = min(max(steering, -1.0), 1.0) * p.max_steer_rad
+        if p.steer_asymmetry:  # JetRacer: steering < 0 turns left
+            target *= 1.0 + (0.5 if target < 0 else -0.5) * p.steer_asymmetry
         step = p.steer_rate_rad_s * dt
         self._steer_target += min(max(target - self._steer_target, -step), step)
         delta = self._steer_target
@@ -197,6 +211,11 @@ class JetRacerBody:
         # wheel joint axis is body -y after the +90 deg roll, so forward rolling is a negative rate
         rear_speed = -0.5 * (wheels[0][1] + wheels[1][1]) * p.wheel_radius_m
         throttle = min(max(throttle, -1.0), 1.0)
+        if p.esc_deadband and abs(throttle) < p.esc_deadband:
+            throttle = 0.0
+        if p.battery_sag_per_min:  # the body's driving time is not reset between episodes: a session's battery
+            self.driven_s += dt
+            throttle *= max(1.0 - p.battery_sag_per_min * self.driven_s / 60.0, 0.2)
         r = p.wheel_radius_m
         if throttle >= 0.0:
             force = p.stall_force_n * (throttle - rear_speed / p.max_speed_mps)
@@ -209,6 +228,9 @@ class JetRacerBody:
                                        - rear_speed / p.max_speed_mps)
             force = min(max(force, -p.stall_force_n), p.stall_force_n)
             brake = 0.0
+        if p.rolling_resistance and abs(rear_speed) > 0.01:  # against the motion, through the drive
+            total = p.mass_kg + 4 * p.wheel_mass_kg
+            force -= math.copysign(p.rolling_resistance * total * 9.81, rear_speed)
         driven = [_WHEEL_RL, _WHEEL_RR] if p.drive == "rear" else list(WHEELS)
         self._torques = None
         if p.drive == "rear":  # open differential: equal torque on both rear wheels

@@ -111,7 +111,7 @@ class ActuatorProfile:
     servo_tau_s: float = 0.05
     """Servo first-order lag (s)."""
     servo_rate: float = 8.0
-    """Servo slew rate (full-scale units per s)."""
+    """Servo slew rate (full-scale units per s; 0: no limit)."""
     servo_backlash: float = 0.02
     """Steering linkage play (full-scale units)."""
     steering_offset: float = 0.03
@@ -127,8 +127,8 @@ class ActuatorProfile:
         for name in ("dead_time_s", "servo_tau_s", "servo_backlash", "esc_tau_s"):
             if getattr(self, name) < 0:
                 raise ValueError(f"actuator {name} must be >= 0, got {getattr(self, name)}")
-        if self.servo_rate <= 0:
-            raise ValueError(f"actuator servo_rate must be positive, got {self.servo_rate}")
+        if self.servo_rate < 0:
+            raise ValueError(f"actuator servo_rate must be >= 0 (0: no limit), got {self.servo_rate}")
 
 
 class ActuatorEmulator:
@@ -137,14 +137,18 @@ class ActuatorEmulator:
     def __init__(self, profile: ActuatorProfile):
         profile.validate()
         p = self.profile = profile
-        self.servo = Chain(DeadTime(p.dead_time_s), RateLimit(p.servo_rate), FirstOrderLag(p.servo_tau_s),
+        rate = (RateLimit(p.servo_rate),) if p.servo_rate > 0 else ()
+        self.servo = Chain(DeadTime(p.dead_time_s), *rate, FirstOrderLag(p.servo_tau_s),
                            Backlash(p.servo_backlash), Offset(p.steering_offset))
         self.esc = Chain(DeadTime(p.dead_time_s), FirstOrderLag(p.esc_tau_s))
 
     def __call__(self, servo: float, esc: float, t: float) -> tuple[float, float]:
-        steer = self.servo(servo / self.profile.nominal_steering_gain, t)
-        throttle = self.esc(esc / self.profile.nominal_throttle_gain, t)
-        return steer, throttle
+        """Raw channel values (the car's calibration applied) -> executed steering and throttle."""
+        return self.apply(servo / self.profile.nominal_steering_gain, esc / self.profile.nominal_throttle_gain, t)
+
+    def apply(self, steering: float, throttle: float, t: float) -> tuple[float, float]:
+        """JetRacer steering and throttle in [-1, 1] -> what the servo and the ESC execute."""
+        return self.servo(steering, t), self.esc(throttle, t)
 
 
 @dataclass(frozen=True)
@@ -167,13 +171,15 @@ class T265Profile:
     drop_s: float = 0.5
     gap_rate_hz: float = 0.05
     """Rate of pose gaps (no samples) lasting 0.1-0.3 s."""
+    latency_s: float = 0.0
+    """Output latency: a sample reaches the car this long after its stamp (s)."""
 
     def validate(self) -> None:
         if self.rate_hz <= 0:
             raise ValueError(f"T265 rate_hz must be positive, got {self.rate_hz}")
         for name in ("position_noise_m", "yaw_noise_rad", "velocity_noise_mps", "yaw_rate_noise", "accel_noise",
                      "drift_fraction",
-                     "yaw_drift_rad_per_m", "confidence_drop_rate_hz", "drop_s", "gap_rate_hz"):
+                     "yaw_drift_rad_per_m", "confidence_drop_rate_hz", "drop_s", "gap_rate_hz", "latency_s"):
             if getattr(self, name) < 0:
                 raise ValueError(f"T265 {name} must be >= 0, got {getattr(self, name)}")
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -16,11 +17,15 @@ from snowlane.contract import observation as obs_contract
 from snowlane.contract.camera import CameraConfig
 from snowlane.sim.camera import FastRenderer, PyBulletRenderer
 from snowlane.sim.car import CarParams
+from snowlane.sim.emulated import ActuatorEmulator
+from snowlane.sim.lens import Lens
+from snowlane.sim.reality import RealityProfile, car_params, draw_profile, draws_per_episode, load_profile, load_ranges
 from snowlane.sim.route import Route, random_route
 from snowlane.sim.snow import SNOW_LEVELS, SnowConfig, Snowfall, cover_road, hide_markers, snow_preset
 from snowlane.sim.task import LaneKeepingTask, RewardConfig
-from snowlane.sim.texture import town_texture
+from snowlane.sim.texture import Surface, bare_texture, town_texture
 from snowlane.sim.town import TOWN_NAMES, load_town
+from snowlane.sim.track import oil_patches, paint_features
 from snowlane.sim.world import FrictionPatch, PhysicsConfig, World
 
 OBSERVATIONS = obs_contract.OBSERVATION_MODES
@@ -83,6 +88,14 @@ class LaneKeepingConfig:
     """Reward weights."""
     camera_mount: CameraConfig = field(default_factory=CameraConfig)
     """Camera mount and lens (its width/height are replaced by ``width``/``height``)."""
+    reality: str = ""
+    """Reality profile the twin plays (:mod:`snowlane.sim.reality`): 'twin', 'jetracer-tatami', 'random:<seed>',
+    a profile file or a RealityProfile; empty: the plain twin. Its car, camera and track replace ``car``,
+    ``camera_mount`` and (when the track sets one) ``friction``."""
+    randomize: str = ""
+    """Domain randomisation: 'default' or a ranges file; every episode draws its own reality profile."""
+    reality_devices: bool = True
+    """Apply the profile's actuator models to the actions (False where the HIL twin applies them itself)."""
 
     def validate(self) -> None:
         if self.observation not in OBSERVATIONS:
@@ -106,6 +119,8 @@ class LaneKeepingConfig:
                 load_town(name)  # raises ValueError naming the town
         self.physics.substeps()
         self.camera().validate()
+        if self.reality and self.randomize:
+            raise ValueError("give either reality (one profile) or randomize (a profile per episode), not both")
 
     def town_choices(self) -> list[str]:
         if not isinstance(self.town, str) or not self.town.strip():
@@ -161,6 +176,11 @@ class LaneKeepingEnv(gym.Env):
                                                            config.desnow, threads=0)
             h, w = self.pipeline.input_hw
             self.cam = dataclasses.replace(self.cam, width=w, height=h)
+        self.reality = load_profile(config.reality) if config.reality else None
+        self.ranges = load_ranges(config.randomize) if config.randomize else None
+        self.profile: RealityProfile | None = self.reality
+        """This episode's reality profile (None: the plain twin)."""
+        self.lens: Lens | None = None
         self.world = World(config.physics, config.car)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.observation_space = obs_contract.observation_space(config.observation, self.cam.height, self.cam.width)
@@ -173,6 +193,9 @@ class LaneKeepingEnv(gym.Env):
         super().reset(seed=seed)
         rng = self.np_random
         cfg = self.config
+        if self.ranges is not None:  # domain randomisation: this episode's reality
+            self.profile = draw_profile(rng, self.ranges, name="randomized")
+        profile = self.profile
         choices = cfg.town_choices()
         name = choices[int(rng.integers(len(choices)))]
         if name == "random":
@@ -189,9 +212,24 @@ class LaneKeepingEnv(gym.Env):
             x, y, _ = self.route.path.at(s)
             kind = "ice" if rng.random() < 0.5 else "oil"
             patches.append(FrictionPatch(x, y, float(rng.uniform(0.15, 0.35)), cfg.patch_friction, kind))
+        # a profile's own random parts draw from their own generator, so the plain draws above stay the same
+        self.profile_rng = np.random.default_rng(int(rng.integers(2**31))) \
+            if profile is not None and draws_per_episode(profile) else None
+        wheel_factor, friction = (1.0, 1.0, 1.0, 1.0), cfg.friction
+        self.oil = []
+        if profile is not None:
+            d, tr = profile.dynamics, profile.track
+            self.world.set_car(car_params(cfg.car, d))
+            friction = tr.mu if tr.mu > 0 else cfg.friction
+            wheel_factor = np.asarray(d.wheel_mu, float)
+            if self.profile_rng is not None:
+                wheel_factor = np.maximum(wheel_factor * (1 + d.mu_spread * self.profile_rng.normal(size=4)), 0.3)
+                self.oil = oil_patches(self.route, tr.oil_patches, tr.oil_mu, self.profile_rng)
+            patches = patches + self.oil
         self.patches = patches
         self.world.restore()  # fresh PyBullet state: the same seed gives the same episode bit for bit
-        self.world.configure_road(cfg.friction, patches)
+        self.world.configure_road(friction, patches, wheel_factor)
+        self.actuation = ActuatorEmulator(profile.actuators) if profile is not None and cfg.reality_devices else None
         x, y, yaw = self.route.path.at(0.0)
         if cfg.start_noise:
             off, dyaw = float(rng.uniform(-0.04, 0.04)), float(rng.uniform(-0.05, 0.05))
@@ -206,6 +244,12 @@ class LaneKeepingEnv(gym.Env):
         self._renderer = None
         self.snowfall = None
         self.hidden = []
+        self.features = []
+        if profile is not None:
+            self.lens = _lens(profile.camera, self.cam.width, self.cam.height, self.config.camera_mount.far_m)
+        self._history = [(0.0, self.state.x, self.state.y, self.state.yaw)]  # poses for the camera's latency
+        self._frames: dict = {}
+        self._delivered = None
         obs = self._observation()
         return obs, self._info(None, {})
 
@@ -218,7 +262,13 @@ class LaneKeepingEnv(gym.Env):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action must be finite, got {a.tolist()}")
         a = np.minimum(np.maximum(a, -1.0), 1.0).astype(np.float32)
-        self.state = self.world.step(float(a[0]), float(a[1]))
+        steer, throttle = float(a[0]), float(a[1])
+        if self.actuation is not None:  # the profile's servo and ESC between the command and the wheels
+            steer, throttle = self.actuation.apply(steer, throttle, self.world.time_s)
+        self.state = self.world.step(steer, throttle)
+        if self.lens is not None:
+            self._history.append((self.world.time_s, self.state.x, self.state.y, self.state.yaw))
+            del self._history[:-16]
         prev_s = self.proj.progress_m
         self.proj = self.route.project(self.state.x, self.state.y, self.state.yaw, hint=self.proj.index)
         at_goal = self.proj.progress_m >= self.route.length - 0.05
@@ -278,12 +328,19 @@ class LaneKeepingEnv(gym.Env):
 
     # ---------------------------------------------------------------- camera
     def road_texture(self) -> np.ndarray:
-        """This episode's road texture: the town's, with snow cover and hidden markers."""
+        """This episode's road texture: the town's (or the profile's track), with the track's features,
+        snow cover and hidden markers."""
         if self._texture is None:
-            base, frame = town_texture(self.town.name, self.config.texel_m, winter=self.config.snow != "none")
+            tr = self.profile.track if self.profile is not None else None
+            surface = Surface(tr.surface, tr.line_rgb, tr.line_width_m) if tr is not None else Surface()
+            winter = self.config.snow != "none" and surface.kind == "asphalt"
+            base, frame = town_texture(self.town.name, self.config.texel_m, winter=winter, surface=surface)
+            bare = bare_texture(self.town.name, self.config.texel_m) if surface.kind == "tatami" else None
             tex = base.copy()
             rng = np.random.default_rng(self.scene_seed)
-            self.hidden = hide_markers(tex, frame, self.route, self.town, self.snow_cfg, rng)
+            self.hidden = hide_markers(tex, frame, self.route, self.town, self.snow_cfg, rng, surface.line_width_m, bare)
+            if tr is not None and self.profile_rng is not None:
+                self.features = paint_features(tex, frame, self.route, self.town, tr, self.oil, self.profile_rng, bare)
             cover_road(tex, frame, self.route, self.town, self.snow_cfg, rng)
             self._texture, self._frame = tex, frame
             self.snowfall = Snowfall(self.snow_cfg, self.cam, self.scene_seed)
@@ -298,17 +355,52 @@ class LaneKeepingEnv(gym.Env):
     def renderer(self):
         if self._renderer is None:
             tex = self.road_texture()
+            cam = self.lens.render_camera if self.lens is not None else self.cam
             if self.config.renderer == "fast":
-                self._renderer = FastRenderer(self.cam, tex, self._frame)
+                self._renderer = FastRenderer(cam, tex, self._frame)
             else:
-                self._renderer = PyBulletRenderer(self.cam, tex, self._frame, self.world.client)
+                self._renderer = PyBulletRenderer(cam, tex, self._frame, self.world.client)
         return self._renderer
 
     def camera_image(self, snowy: bool = True) -> np.ndarray:
-        """The front camera's RGB frame now; ``snowy=False`` gives the same frame without snowfall."""
-        st = self.state
-        img = self.renderer().render(st.x, st.y, st.yaw)
-        return self.snowfall.apply(img, self.steps) if snowy else img
+        """The front camera's RGB frame now; ``snowy=False`` gives the same frame without snowfall.
+
+        Under a reality profile it is what the real camera delivers: the scene its latency ago, through
+        its lens and sensor, and on a dropped frame the previous one again."""
+        if self.lens is None:
+            st = self.state
+            img = self.renderer().render(st.x, st.y, st.yaw)
+            return self.snowfall.apply(img, self.steps) if snowy else img
+        key = (self.steps, snowy)
+        if key not in self._frames:  # one delivered frame per step, however often it is asked for
+            self._frames = {k: v for k, v in self._frames.items() if k[0] == self.steps}
+            self._frames[key] = self._real_frame(snowy)
+        return self._frames[key]
+
+    def _real_frame(self, snowy: bool) -> np.ndarray:
+        c, prng = self.profile.camera, self.profile_rng
+        if snowy and self._delivered is not None and prng is not None and c.drop_rate and prng.random() < c.drop_rate:
+            return self._delivered  # the camera delivered nothing new
+        late = c.latency_s + (abs(float(prng.normal(0.0, c.jitter_s))) if prng is not None and c.jitter_s else 0.0)
+        x, y, yaw = self._pose_at(self.world.time_s - late)
+        img = self.renderer().render(x, y, yaw)
+        img = self.snowfall.apply(img, self.steps) if snowy else img
+        img = self.lens(img, self.state.vx, prng)
+        if snowy:
+            self._delivered = img
+        return img
+
+    def _pose_at(self, t: float) -> tuple[float, float, float]:
+        """The car's pose at sim time ``t`` (linear between control steps; the oldest kept before them)."""
+        h = self._history
+        if t >= h[-1][0]:
+            return h[-1][1:]
+        for (t0, *a), (t1, *b) in zip(h[-2::-1], h[::-1]):
+            if t >= t0:
+                w = (t - t0) / (t1 - t0)
+                return (a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]),
+                        a[2] + w * math.remainder(b[2] - a[2], math.tau))
+        return h[0][1:]
 
     def render(self):
         """A top-down chase view (heading up, 4 m across) beside the camera image."""
@@ -340,3 +432,9 @@ class LaneKeepingEnv(gym.Env):
         text = f"d={self.proj.lateral_m:+.3f} m  phi={self.proj.heading_rad:+.2f}  v={st.vx:.2f} m/s"
         cv2.putText(img, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
         return img
+
+
+@functools.lru_cache(maxsize=16)
+def _lens(camera, width: int, height: int, far_m: float) -> Lens:
+    """One lens per camera profile and size (its remap is precomputed once)."""
+    return Lens(camera, width, height, far_m)

@@ -23,7 +23,7 @@ import numpy as np
 
 from snowlane.contract.camera import CameraConfig
 from snowlane.sim.route import Route
-from snowlane.sim.texture import ASPHALT_RGB, LINE_WIDTH_M, TextureFrame, draw_polyline
+from snowlane.sim.texture import LINE_WIDTH_M, TextureFrame, draw_polyline, erase_line
 from snowlane.sim.town import Town
 
 SNOW_RGB = (232, 235, 240)
@@ -164,7 +164,8 @@ def _route_stretch(route: Route, rng: np.random.Generator, length_m: float) -> t
 
 
 def hide_markers(img: np.ndarray, frame: TextureFrame, route: Route, town: Town, cfg: SnowConfig,
-                 rng: np.random.Generator) -> list[dict]:
+                 rng: np.random.Generator, line_width_m: float = LINE_WIDTH_M, bare: np.ndarray | None = None,
+                 count: int | None = None) -> list[dict]:
     """Paint over ``cfg.hidden_markers`` stretches of lane marking along the route.
 
     Each removal takes the left, the right or both boundaries of the route's lane
@@ -172,13 +173,13 @@ def hide_markers(img: np.ndarray, frame: TextureFrame, route: Route, town: Town,
     """
     removed = []
     w = town.lane_width_m
-    for _ in range(cfg.hidden_markers):
+    for _ in range(cfg.hidden_markers if count is None else count):
         side = ("left", "right", "both")[int(rng.integers(3))]
         s0, s1 = _route_stretch(route, rng, float(rng.uniform(0.6, 2.0)))
         part = route.path.slice(s0, s1)
         for name, off in (("left", w / 2), ("right", -w / 2)):
             if side in (name, "both"):
-                draw_polyline(img, frame, part.offset(off).points(), ASPHALT_RGB, 2.2 * LINE_WIDTH_M)
+                erase_line(img, frame, part.offset(off).points(), 2.2 * line_width_m, bare)
         removed.append({"side": side, "s0": s0, "s1": s1})
     return removed
 

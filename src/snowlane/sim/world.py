@@ -59,7 +59,17 @@ class World:
         self._patch_arr = None
         self._patch_reach = []
         self.wheel_mu = None
+        self.wheel_factor = np.ones(4)
         self.time_s = 0.0
+
+    def set_car(self, car: CarParams) -> None:
+        """Rebuild the world for another car (a reality profile's body); nothing happens for the same one."""
+        if car == self.car_params:
+            return
+        pb.resetSimulation(physicsClientId=self.client)
+        self.car_params = car
+        self._populate()
+        self._initial_state = None
 
     def _populate(self) -> None:
         c = self.client
@@ -96,11 +106,14 @@ class World:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def configure_road(self, mu: float, patches: list[FrictionPatch] = ()) -> None:
+    def configure_road(self, mu: float, patches: list[FrictionPatch] = (), wheel_factor=(1.0, 1.0, 1.0, 1.0)) -> None:
+        """The road's friction, its low-friction patches, and each tyre's factor on them (FL, FR, RL, RR)."""
         if not (math.isfinite(mu) and mu > 0):
             raise ValueError(f"friction must be a positive number, got {mu}")
         self.mu = float(mu)
-        self._base_mu = np.full(4, self.mu)
+        self.wheel_factor = np.asarray(wheel_factor, float)
+        self._uniform = bool(np.all(self.wheel_factor == 1.0))
+        self._base_mu = self.mu * self.wheel_factor
         self.patches = list(patches)
         for q in self.patches:
             if not (q.mu > 0 and q.radius_m > 0):
@@ -135,11 +148,11 @@ class World:
                 near = True
                 break
         if near:
-            self.wheel_mu = self.friction_at(self.car.wheel_positions(st))
+            self.wheel_mu = self.friction_at(self.car.wheel_positions(st)) * self.wheel_factor
             self.car.set_friction(tuple(self.wheel_mu.tolist()))
         elif self.wheel_mu is not self._base_mu:  # no patch within reach of any wheel
             self.wheel_mu = self._base_mu
-            self.car.set_friction(self.mu)
+            self.car.set_friction(self.mu if self._uniform else tuple(self._base_mu.tolist()))
 
     def step(self, steering: float, throttle: float) -> CarState:
         """Advance one control period with constant commands."""

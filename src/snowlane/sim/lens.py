@@ -1,0 +1,123 @@
+"""A real camera's optics and sensor, applied to the twin's rendered pinhole frame.
+
+The renderer draws an ideal pinhole image (square pixels) from :attr:`Lens.render_camera`: the
+profile's mount height, forward offset and pitch, and a field of view wide enough to cover the
+real lens. :meth:`Lens.__call__` then turns it into what the real camera delivers, each step a
+small model that is skipped when its parameter is neutral:
+
+1. geometry, one precomputed ``cv2.remap``: radial distortion ``x_u = x_d / (1 + k1 r^2 + k2 r^4)``
+   (``x_d`` the delivered frame's normalised coordinates, ``r`` its radius in half-widths: 1 at the
+   side edges; k1 < 0 is barrel distortion, as in OpenCV's sign convention),
+   the mount's yaw and roll (a pure rotation of the camera, exactly a homography), and the
+   capture aspect (jetcam squeezes a 640x480 capture into a square frame);
+2. motion blur along the image's vertical, as long as the ground moves during the exposure;
+3. exposure, white balance and gamma as one per-channel lookup table;
+4. vignetting (a fixed radial gain);
+5. sensor noise from a seeded bank of noise frames;
+6. JPEG compression.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from snowlane.contract.camera import CameraConfig
+from snowlane.sim.reality import CameraProfile
+
+_MAX_RENDER_HFOV = 160.0
+
+
+def distortion_factor(r2: np.ndarray, k1: float, k2: float) -> np.ndarray:
+    """``1 + k1 r^2 + k2 r^4`` (``r`` in half-widths of the delivered frame)."""
+    return 1.0 + k1 * r2 + k2 * r2 * r2
+
+
+def mount_rotation(yaw_deg: float, roll_deg: float) -> np.ndarray:
+    """The real camera's axes in the nominal camera's frame (OpenCV: x right, y down, z forward)."""
+    a, b = math.radians(yaw_deg), math.radians(roll_deg)
+    yaw = np.array([[math.cos(a), 0, -math.sin(a)], [0, 1, 0], [math.sin(a), 0, math.cos(a)]])  # + looks left
+    roll = np.array([[math.cos(b), -math.sin(b), 0], [math.sin(b), math.cos(b), 0], [0, 0, 1]])
+    return yaw @ roll
+
+
+class Lens:
+    """The camera of a reality profile for frames of ``width`` x ``height``."""
+
+    def __init__(self, profile: CameraProfile, width: int, height: int, far_m: float = 12.0):
+        p = self.p = profile
+        self.width, self.height = width, height
+        # the delivered frame's intrinsics: hfov across the width, the capture's aspect down the height
+        half_x = math.tan(math.radians(p.hfov_deg) / 2)
+        half_y = half_x / p.capture_aspect
+        fx, fy = (width / 2) / half_x, (height / 2) / half_y
+        cx, cy = width / 2 - 0.5, height / 2 - 0.5
+        geometric = p.k1 != 0 or p.k2 != 0 or p.yaw_deg != 0 or p.roll_deg != 0 or p.capture_aspect != 1.0
+        render_hfov = p.hfov_deg
+        self.maps = None
+        if geometric:
+            u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+            factor = distortion_factor(((u - cx) ** 2 + (v - cy) ** 2) / (width / 2) ** 2, p.k1, p.k2)
+            xu, yu = (u - cx) / fx / factor, (v - cy) / fy / factor
+            rays = np.stack([xu, yu, np.ones_like(xu)], axis=-1) @ mount_rotation(p.yaw_deg, p.roll_deg).T
+            ahead = rays[..., 2] > 1e-3
+            xr = np.where(ahead, rays[..., 0] / np.maximum(rays[..., 2], 1e-3), 0.0)
+            yr = np.where(ahead, rays[..., 1] / np.maximum(rays[..., 2], 1e-3), 0.0)
+            need = max(np.abs(xr).max() / (width / 2), np.abs(yr).max() / (height / 2)) * 1.02  # per pixel
+            render_hfov = min(math.degrees(2 * math.atan(need * width / 2)), _MAX_RENDER_HFOV)
+            f_r = (width / 2) / math.tan(math.radians(render_hfov) / 2)
+            mx = np.where(ahead, f_r * xr + cx, -1).astype(np.float32)
+            my = np.where(ahead, f_r * yr + cy, -1).astype(np.float32)
+            self.maps = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+        self.render_camera = CameraConfig(width=width, height=height, hfov_deg=render_hfov,
+                                          mount_height_m=p.mount_height_m, mount_forward_m=p.mount_forward_m,
+                                          pitch_deg=p.pitch_deg, far_m=far_m)
+        # ground speed in pixels at the image's centre row, per m/s of driving (for motion blur)
+        self.blur_px_per_mps = 0.0
+        if p.motion_blur_s > 0:
+            rows = self.render_camera.row_ground_range()
+            mid = height * 3 // 4
+            if np.isfinite(rows[mid]) and np.isfinite(rows[mid - 1]):
+                self.blur_px_per_mps = 1.0 / max(abs(rows[mid - 1] - rows[mid]), 1e-6) * p.motion_blur_s
+        photometric = p.exposure != 1.0 or p.gamma != 1.0 or tuple(p.white_balance) != (1.0, 1.0, 1.0)
+        self.lut = None
+        if photometric:
+            x = np.arange(256) / 255.0
+            lut = np.stack([np.clip(255.0 * np.clip(p.exposure * g * x, 0, 1) ** p.gamma + 0.5, 0, 255)
+                            for g in p.white_balance], axis=-1)
+            self.lut = lut.astype(np.uint8)[None]  # (1, 256, 3): one table per channel
+        self.vignette = None
+        if p.vignetting > 0:
+            u, v = np.meshgrid(np.arange(width), np.arange(height))
+            r2 = ((u - cx) / (width / 2)) ** 2 + ((v - cy) / (height / 2)) ** 2
+            gain = 1.0 - p.vignetting * r2 / 2.0  # corners (r^2 = 2) lose the full fraction
+            self.vignette = np.repeat(np.clip(gain * 255.0, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+        self.noise_bank = None
+        if p.noise > 0:  # a fixed bank; each frame takes one at a random offset
+            bank = np.random.default_rng(0).normal(0.0, p.noise, (4, height + 16, width + 16, 3))
+            self.noise_bank = (np.clip(bank, 0, 255).astype(np.uint8), np.clip(-bank, 0, 255).astype(np.uint8))
+
+    def __call__(self, image: np.ndarray, speed_mps: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
+        """The delivered frame for a rendered one (``image`` from :attr:`render_camera`); ``rng`` picks the
+        sensor noise (needed when the profile has noise)."""
+        p, out = self.p, image
+        if self.maps is not None:
+            out = cv2.remap(out, self.maps[0], self.maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        length = int(round(abs(speed_mps) * self.blur_px_per_mps))
+        if length >= 2:
+            out = cv2.blur(out, (1, length))
+        if self.lut is not None:
+            out = cv2.LUT(out, self.lut)
+        if self.vignette is not None:
+            out = cv2.multiply(out, self.vignette, scale=1 / 255)
+        if self.noise_bank is not None:
+            k = int(rng.integers(len(self.noise_bank[0])))
+            dy, dx = (int(v) for v in rng.integers(0, 16, 2))
+            pos, neg = (b[k, dy:dy + self.height, dx:dx + self.width] for b in self.noise_bank)
+            out = cv2.subtract(cv2.add(out, pos), neg)
+        if p.jpeg_quality > 0:  # RGB through a BGR codec: the round trip is consistent, chroma weights swap
+            ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(p.jpeg_quality)])
+            out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        return out
