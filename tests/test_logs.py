@@ -37,11 +37,12 @@ def test_session_round_trip_gives_episodes_as_arrays(recorded):
     assert len(e) == log.steps == 150
     assert e.frames.shape == (150, 224, 224, 3) and e.frames.dtype == np.uint8
     assert np.allclose(e.odom[:, 0], log.x, atol=1e-9) and np.allclose(e.odom[:, 1], log.y, atol=1e-9)
-    assert np.allclose(e.cmd_applied[:, 0], log.steering, atol=1e-6)
+    applied = read_truth(folder / "ep.mcap")  # what the actuators executed is the twin's truth, not the car's
+    assert np.allclose([applied[int(k)]["applied"][0] for k in e.step], log.steering, atol=1e-6)
     assert np.allclose(e.inputs[:, 0], log.lateral_error_m, atol=1e-6)
     assert np.allclose(e.reward, log.reward, atol=1e-4)
     assert np.allclose(np.diff(e.time_s), 1 / 30, atol=1e-6)
-    assert json.loads(s.metadata["config"]) == {"town": "maple"} and s.metadata["schema_version"] == "1"
+    assert json.loads(s.metadata["config"]) == {"town": "maple"} and s.metadata["schema_version"] == "2"
 
 
 def test_ground_truth_lives_in_its_own_file(recorded):

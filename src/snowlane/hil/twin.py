@@ -19,6 +19,7 @@ from snowlane.real.devices import T265Pose
 from snowlane.seeds import HIL_SEED_BASE
 from snowlane.sim.emulated import ActuatorEmulator, ActuatorProfile, CameraJitter, T265Emulator, T265Profile
 from snowlane.sim.env import LaneKeepingEnv
+from snowlane.sim.reality import load_profile
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,13 @@ class TwinConfig:
     """Camera capture-time jitter (s, 1 sigma)."""
     actuators: ActuatorProfile = field(default_factory=ActuatorProfile)
     t265: T265Profile = field(default_factory=T265Profile)
+    reality: str = ""
+    """Reality profile the twin plays ('jetracer-tatami', 'random:<seed>', a file; the car never sees it): its car,
+    camera and track, and its actuators, T265 and camera jitter in place of the flags above."""
+
+    def profile(self):
+        """The reality profile, or None for the plain twin with these flags' devices."""
+        return load_profile(self.reality) if self.reality else None
 
     def validate(self) -> None:
         if self.duration_s <= 0 or self.failsafe_s <= 0:
@@ -50,19 +58,24 @@ class TwinConfig:
             raise ValueError(f"camera_size must be in [16, 1024], got {self.camera_size}")
         self.actuators.validate()
         self.t265.validate()
+        self.profile()
 
 
 class TwinCore:
     def __init__(self, cfg: TwinConfig):
         cfg.validate()
         self.cfg = cfg
+        self.reality = profile = cfg.profile()
         self.env = LaneKeepingEnv(observation="state", town=cfg.town, snow=cfg.snow, friction=cfg.friction,
                                   hidden_markers=cfg.hidden_markers, width=cfg.camera_size, height=cfg.camera_size,
-                                  max_episode_s=cfg.duration_s + 60.0)
+                                  max_episode_s=cfg.duration_s + 60.0, reality=profile or "",
+                                  reality_devices=False)  # the twin applies the devices to what it receives
         self.dt = self.env.config.physics.control_dt_s
-        self.actuators = ActuatorEmulator(cfg.actuators)
-        self.t265 = T265Emulator(cfg.t265, seed=cfg.seed)
-        self.jitter = CameraJitter(cfg.camera_jitter_s, seed=cfg.seed + 1)
+        self.t265_profile = profile.t265 if profile else cfg.t265
+        self.actuators = ActuatorEmulator(profile.actuators if profile else cfg.actuators)
+        self.t265 = T265Emulator(self.t265_profile, seed=cfg.seed)
+        self.jitter = CameraJitter(profile.camera.jitter_s if profile else cfg.camera_jitter_s, seed=cfg.seed + 1)
+        self._pending: list[T265Pose] = []  # samples on their way to the car (the T265's output latency)
         self.t = 0.0
         self.steps = 0
         self.episode = -1
@@ -92,8 +105,8 @@ class TwinCore:
 
     def _poses(self, a: np.ndarray, b: np.ndarray, include_start: bool = False) -> list[T265Pose]:
         """T265 samples at rate_hz in (t - dt, t], linearly interpolated between the two states."""
-        out = []
-        period = 1.0 / self.cfg.t265.rate_hz
+        out = self._pending
+        period = 1.0 / self.t265_profile.rate_hz
         t0 = self.t - (0.0 if include_start else self.dt)
         while self._next_pose_t <= self.t + 1e-9:
             ts = self._next_pose_t
@@ -104,10 +117,15 @@ class TwinCore:
             if sample is not None:
                 out.append(sample)
             self._next_pose_t += period
-        return out
+        due = self.t - self.t265_profile.latency_s + 1e-9
+        k = next((i for i, p in enumerate(out) if p.stamp_s > due), len(out))
+        self._pending = out[k:]
+        return out[:k]
 
-    def frame(self) -> np.ndarray:
-        return self.env.camera_image(snowy=True)
+    def frame(self) -> np.ndarray | None:
+        """The camera frame of this period, or None when the camera dropped it."""
+        img = self.env.camera_image(snowy=True)
+        return None if self.env.frame_dropped else img
 
     def frame_stamp(self) -> float:
         return self.t + self.jitter()
@@ -182,8 +200,11 @@ def run_inprocess(core: TwinCore, stack, steps: int) -> list[dict]:
             episode = core.episode
             if stack.map_aid is not None:
                 stack.map_aid.set_map(codec.decode_map(codec.encode_map(*core.track_map(), core.t), drops))
-        stamp = core.frame_stamp()
-        frame = codec.decode_image(codec.encode_image(core.frame(), stamp), k, drops)
+        stamp, image = core.frame_stamp(), core.frame()
+        if image is None:  # the camera dropped this frame: the car gets nothing and answers nothing
+            truths.append(core.step(None))
+            continue
+        frame = codec.decode_image(codec.encode_image(image, stamp), k, drops)
         poses = [codec.decode_pose(codec.encode_pose(p), p.seq, drops) for p in core.poses]
         cmd = stack.step(frame, [p for p in poses if p is not None], now=core.t)
         servo, esc = stack.servo_esc(cmd)

@@ -143,8 +143,9 @@ class TwinNode:
             self.car.attention = a
 
     # ------------------------------------------------------------ publishing
-    def _publish(self) -> int:
-        """The period's T265 samples, the clock and the camera frame; returns the frame's sequence number."""
+    def _publish(self) -> int | None:
+        """The period's T265 samples, the clock and the camera frame; returns the frame's sequence number
+        (None when the camera dropped the frame: nothing to answer)."""
         core = self.core
         wall = time.time_ns()
         for p in core.poses:
@@ -153,9 +154,11 @@ class TwinNode:
             self.pubs["odom"].put(codec.encode_pose(p), att, core.t)
             self.pubs["imu"].put(codec.encode_imu(p), att, core.t)
         self.pubs["clock"].put(codec.encode_clock(core.t), codec.attachment(core.steps, wall), core.t)
-        self.frame_img = core.frame()
+        self.frame_img, stamp = core.frame(), core.frame_stamp()
         self.true_coef = core.env.coefficients()
-        payload = codec.encode_image(self.frame_img, core.frame_stamp())
+        if self.frame_img is None:
+            return None
+        payload = codec.encode_image(self.frame_img, stamp)
         seq = self.frame_seq
         sent = self.inbox.sent(seq)
         # ref = the last T265 sample sent before this frame, so the car can wait for it
@@ -185,8 +188,12 @@ class TwinNode:
     def run(self) -> dict:
         self._wait_for_car()
         if self.node.record:
-            self.recording = TwinRecording(self.node.record, {"source": "hil", "twin": dataclasses.asdict(self.cfg),
-                                                              "node": dataclasses.asdict(self.node)}, self.core)
+            c = self.cfg  # what a user with a real car knows of its session; the devices and the profile are truth
+            seen = {"source": "hil", "node": dataclasses.asdict(self.node),
+                    "session": {k: getattr(c, k) for k in ("town", "seed", "snow", "hidden_markers", "duration_s",
+                                                           "camera_size")}}
+            truth = {"twin": dataclasses.asdict(c), "reality": self.core.reality.to_dict() if self.core.reality else None}
+            self.recording = TwinRecording(self.node.record, seen, self.core, truth)
         quiet_gc()
         self.scheduling = realtime(self.node.rt_priority)
         time.sleep(0.2)  # let the car's subscriptions settle
@@ -195,7 +202,7 @@ class TwinNode:
         start, last_status, lost_since, ended = time.monotonic(), 0.0, None, "duration"
         while self.core.t < self.cfg.duration_s - 1e-9:
             seq = self._publish()
-            cmd = clock.wait(self.inbox, seq, self.core.steps, self.core.dt)
+            cmd = None if seq is None else clock.wait(self.inbox, seq, self.core.steps, self.core.dt)
             self._step(cmd)
             now = time.monotonic()
             if now - last_status >= 1.0:

@@ -33,10 +33,10 @@ class CarView:
 class TwinRecording:
     """The session recording of one twin node; ``step`` after every control period."""
 
-    def __init__(self, folder: str, metadata: dict, core: TwinCore):
+    def __init__(self, folder: str, metadata: dict, core: TwinCore, truth_metadata: dict | None = None):
         self.core = core
         e = core.env
-        self.rec = Recording(folder, "session", metadata)
+        self.rec = Recording(folder, "session", metadata, truth_metadata=truth_metadata)
         self.rec.begin_episode(0.0, e, town=core.cfg.town, seed=core.cfg.seed)
         self.reward_task = LaneKeepingTask(e.config.reward, e.town.lane_width_m, e.config.car.width_m,
                                            e.town.lane_width_m / 2, core.dt)

@@ -7,11 +7,11 @@ Every message carries sim time in its header stamp; the MCAP record adds the wal
 | --- | --- | --- |
 | ``/camera/image/compressed`` | sensor_msgs/msg/CompressedImage | JPEG camera frame |
 | ``/t265/odom`` | nav_msgs/msg/Odometry | odometry as the car sees it (pose, twist) |
-| ``/cmd/sent``, ``/cmd/applied`` | sensor_msgs/msg/Joy | axes = [steering, throttle] in [-1, 1] |
+| ``/cmd/sent`` | sensor_msgs/msg/Joy | axes = [steering, throttle] in [-1, 1] |
 | ``/policy/inputs`` | std_msgs/msg/Float32MultiArray | [d, phi, v, c0, c1, c2, c3] as perceived |
 | ``/reward`` | std_msgs/msg/Float32MultiArray | reward terms computable on the car, labelled |
 | ``/events`` | std_msgs/msg/String | JSON: episode starts/ends, departures, watchdog, drops |
-| ``/truth/...`` | (separate ``.truth.mcap`` file) | the twin's ground truth, never read by fine-tuning |
+| ``/truth/...``, ``/cmd/applied`` | (separate ``.truth.mcap`` file) | the truth and the executed commands, never read by transfer |
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ from rosbags.typesys import Stores, get_typestore
 
 from snowlane.contract.observation import STATE_NAMES
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: ``/cmd/applied`` moved to the truth file (a real car cannot measure what its servo did)."""
 CAMERA, ODOM, CMD_SENT, CMD_APPLIED = "/camera/image/compressed", "/t265/odom", "/cmd/sent", "/cmd/applied"
 INPUTS, REWARD, EVENTS = "/policy/inputs", "/reward", "/events"
 TRUTH_POSE, TRUTH_LANE = "/truth/pose", "/truth/lane"

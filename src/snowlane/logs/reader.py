@@ -30,7 +30,6 @@ class Episode:
     odom: np.ndarray
     """(N, 6): x, y, yaw, vx, vy, yaw rate as the car had them."""
     cmd_sent: np.ndarray
-    cmd_applied: np.ndarray
     inputs: np.ndarray
     """(N, 7): d, phi, v, c0..c3 as perceived."""
     reward_terms: dict[str, np.ndarray]
@@ -109,7 +108,7 @@ def read_raw(path: str | Path, topics: set[str] | None = None):
 def read_session(path: str | Path, frames: bool = True) -> Session:
     """The car-side recording as episodes of arrays (never the ground truth: see :func:`read_truth`)."""
     path = Path(path)
-    wanted = {m.ODOM, m.CMD_SENT, m.CMD_APPLIED, m.INPUTS, m.REWARD, m.EVENTS, m.CAMERA}
+    wanted = {m.ODOM, m.CMD_SENT, m.INPUTS, m.REWARD, m.EVENTS, m.CAMERA}
     msgs, meta, truncated, errors = read_raw(path, wanted)
     events, counts = [], {}
     per_episode: dict[int, dict] = {}
@@ -135,7 +134,7 @@ def read_session(path: str | Path, frames: bool = True) -> Session:
                                         cv2.COLOR_BGR2RGB)
         elif topic == m.ODOM:
             row["odom"], row["t"] = m.odometry_array(msg), m.stamp_seconds(msg)
-        elif topic in (m.CMD_SENT, m.CMD_APPLIED):
+        elif topic == m.CMD_SENT:
             row[topic] = np.asarray(msg.axes, np.float32)
         elif topic == m.INPUTS:
             row["inputs"] = np.asarray(msg.data, np.float32)
@@ -147,19 +146,20 @@ def read_session(path: str | Path, frames: bool = True) -> Session:
 
 def _episode(index: int, d: dict) -> Episode:
     # a step counts once its odometry, commands and inputs all arrived (a torn end drops the partial one)
-    rows = [r for _, r in sorted(d["steps"].items()) if {"odom", m.CMD_SENT, m.CMD_APPLIED, "inputs"} <= set(r)]
+    rows = [r for _, r in sorted(d["steps"].items()) if {"odom", m.CMD_SENT, "inputs"} <= set(r)]
     steps = np.array(sorted(s for s, r in d["steps"].items() if r in rows), np.int64)
     col = lambda k, w: np.stack([r[k] for r in rows]) if rows else np.zeros((0, w), np.float32)  # noqa: E731
     names = list(rows[0].get("reward", {})) if rows else []
     terms = {n: np.array([r.get("reward", {}).get(n, np.nan) for r in rows]) for n in names}
     frames = np.stack([r["frame"] for r in rows]) if rows and all("frame" in r for r in rows) else None
     return Episode(index, steps, np.array([r["t"] for r in rows]), np.array([r["wall"] for r in rows]),
-                   col("odom", 6), col(m.CMD_SENT, 2), col(m.CMD_APPLIED, 2), col("inputs", 7), terms, frames,
+                   col("odom", 6), col(m.CMD_SENT, 2), col("inputs", 7), terms, frames,
                    d["end"])
 
 
 def read_truth(path: str | Path) -> dict[int, dict]:
-    """Ground truth by step number: {'pose': [x, y, yaw, vx, vy, yaw_rate], 'lane': {...}} (evaluation only)."""
+    """Ground truth by step number: {'pose': [x, y, yaw, vx, vy, yaw_rate], 'lane': {...}, 'applied': [steering,
+    throttle]} (evaluation and review only)."""
     msgs, _, _, _ = read_raw(truth_path(path))
     out: dict[int, dict] = {}
     for topic, seq, _, msg in msgs:
@@ -168,6 +168,8 @@ def read_truth(path: str | Path) -> dict[int, dict]:
             row["pose"] = m.odometry_array(msg)
         elif topic == m.TRUTH_LANE:
             row["lane"] = dict(zip(m.labels_of(msg), np.asarray(msg.data, float)))
+        elif topic == m.CMD_APPLIED:
+            row["applied"] = np.asarray(msg.axes, np.float32)
     return out
 
 

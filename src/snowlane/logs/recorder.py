@@ -36,7 +36,7 @@ class StepRecord:
     cmd_sent: tuple[float, float]
     """[steering, throttle] the policy sent."""
     cmd_applied: tuple[float, float]
-    """[steering, throttle] the actuators applied."""
+    """[steering, throttle] the actuators applied (the twin's truth: it goes to the truth file)."""
     inputs: np.ndarray
     """Policy inputs [d, phi, v, c0..c3] as the car perceived them."""
     reward_terms: dict[str, float] = field(default_factory=dict)
@@ -79,7 +79,8 @@ class SessionRecorder:
     """Context manager: ``with SessionRecorder(path, metadata) as rec: rec.start_episode(0); rec.step(...)``."""
 
     def __init__(self, path: str | Path, metadata: dict, jpeg_quality: int = 85, flush_every_s: float = 1.0,
-                 chunk_size: int = 256 * 1024):
+                 chunk_size: int = 256 * 1024, truth_metadata: dict | None = None):
+        """``metadata`` goes into both files; ``truth_metadata`` (e.g. the reality profile) only into the truth file."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.main = _Mcap(self.path, chunk_size)
@@ -88,6 +89,10 @@ class SessionRecorder:
                 **{k: v if isinstance(v, str) else json.dumps(v) for k, v in metadata.items()}}
         for rec in (self.main, self.truth):
             rec.w.add_metadata("snowlane", meta)
+        if truth_metadata:
+            self.truth.w.add_metadata("truth", {k: v if isinstance(v, str) else json.dumps(v)
+                                                for k, v in truth_metadata.items()})
+        for rec in (self.main, self.truth):
             rec.w.flush()
         self.jpeg = [int(cv2.IMWRITE_JPEG_QUALITY), int(jpeg_quality)]
         self.flush_every_s = flush_every_s
@@ -122,7 +127,7 @@ class SessionRecorder:
             self.main.write(m.CAMERA, m.compressed_image(t, jpeg.tobytes()), t, seq)
         self.main.write(m.ODOM, m.odometry(t, *map(float, r.odom)), t, seq)
         self.main.write(m.CMD_SENT, m.joy(t, *map(float, r.cmd_sent)), t, seq)
-        self.main.write(m.CMD_APPLIED, m.joy(t, *map(float, r.cmd_applied)), t, seq)
+        self.truth.write(m.CMD_APPLIED, m.joy(t, *map(float, r.cmd_applied)), t, seq)  # no car can measure it
         self.main.write(m.INPUTS, m.float_array(r.inputs, m.INPUT_LABELS), t, seq)
         if r.reward_terms:
             self.main.write(m.REWARD, m.float_array(list(r.reward_terms.values()), tuple(r.reward_terms)), t, seq)

@@ -23,10 +23,11 @@ from snowlane.logs.rerun_log import RerunRecorder
 class Recording:
     """``folder/name.mcap`` (+ ``.truth.mcap``) and/or ``folder/name.rrd``; a context manager."""
 
-    def __init__(self, folder: str | Path, name: str, metadata: dict, mcap: bool = True, rrd: bool = True):
+    def __init__(self, folder: str | Path, name: str, metadata: dict, mcap: bool = True, rrd: bool = True,
+                 truth_metadata: dict | None = None):
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        self.mcap = SessionRecorder(folder / f"{name}.mcap", metadata) if mcap else None
+        self.mcap = SessionRecorder(folder / f"{name}.mcap", metadata, truth_metadata=truth_metadata) if mcap else None
         self.rrd = RerunRecorder(folder / f"{name}.rrd") if rrd else None
 
     def begin_episode(self, sim_time_s: float, env, **info) -> None:

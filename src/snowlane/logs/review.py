@@ -10,13 +10,14 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
-from snowlane.logs.reader import read_session
+from snowlane.logs.reader import read_session, read_truth, truth_path
 from snowlane.logs.rerun_log import RerunRecorder
 
 
 def mcap_to_rrd(path: str | Path, out: str | Path | None = None) -> Path:
     """Convert a session's MCAP dataset into an ``.rrd`` (camera, path, series, events)."""
     s = read_session(path)
+    truth = read_truth(path) if truth_path(path).exists() else {}  # a twin's recording: show what was applied
     out = Path(out) if out else Path(path).with_suffix(".review.rrd")
     with RerunRecorder(out) as rec:
         for ep in s.episodes:
@@ -25,7 +26,8 @@ def mcap_to_rrd(path: str | Path, out: str | Path | None = None) -> Path:
                 rec.log_step(int(ep.step[i]), float(ep.time_s[i]),
                              image=ep.frames[i] if ep.frames is not None else None,
                              lane={"d": ep.inputs[i, 0], "phi": ep.inputs[i, 1], "v": ep.inputs[i, 2]},
-                             command=ep.cmd_sent[i], applied=ep.cmd_applied[i], rewards=terms)
+                             command=ep.cmd_sent[i], applied=truth.get(int(ep.step[i]), {}).get("applied"),
+                             rewards=terms)
                 rec.rec.log("map/odometry", _points(ep.odom[: i + 1, :2]))
     return out
 

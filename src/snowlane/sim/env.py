@@ -250,6 +250,8 @@ class LaneKeepingEnv(gym.Env):
         self._history = [(0.0, self.state.x, self.state.y, self.state.yaw)]  # poses for the camera's latency
         self._frames: dict = {}
         self._delivered = None
+        self.frame_dropped = False
+        """Whether the camera dropped the frame :meth:`camera_image` last delivered (it repeated the one before)."""
         obs = self._observation()
         return obs, self._info(None, {})
 
@@ -375,12 +377,13 @@ class LaneKeepingEnv(gym.Env):
         if key not in self._frames:  # one delivered frame per step, however often it is asked for
             self._frames = {k: v for k, v in self._frames.items() if k[0] == self.steps}
             self._frames[key] = self._real_frame(snowy)
-        return self._frames[key]
+        self.frame_dropped = self._frames[key][1]
+        return self._frames[key][0]
 
-    def _real_frame(self, snowy: bool) -> np.ndarray:
+    def _real_frame(self, snowy: bool) -> tuple[np.ndarray, bool]:
         c, prng = self.profile.camera, self.profile_rng
         if snowy and self._delivered is not None and prng is not None and c.drop_rate and prng.random() < c.drop_rate:
-            return self._delivered  # the camera delivered nothing new
+            return self._delivered, True  # the camera delivered nothing new
         late = c.latency_s + (abs(float(prng.normal(0.0, c.jitter_s))) if prng is not None and c.jitter_s else 0.0)
         x, y, yaw = self._pose_at(self.world.time_s - late)
         img = self.renderer().render(x, y, yaw)
@@ -388,7 +391,7 @@ class LaneKeepingEnv(gym.Env):
         img = self.lens(img, self.state.vx, prng)
         if snowy:
             self._delivered = img
-        return img
+        return img, False
 
     def _pose_at(self, t: float) -> tuple[float, float, float]:
         """The car's pose at sim time ``t`` (linear between control steps; the oldest kept before them)."""
