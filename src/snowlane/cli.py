@@ -43,6 +43,8 @@ from snowlane.perception.evaluate import evaluate_perception, format_perception
 from snowlane.sim.bench import EnvBenchConfig, PerceptionBenchConfig, bench_env, bench_perception
 from snowlane.sim.dataset import DatasetConfig, generate
 from snowlane.sim.emulated import ActuatorProfile, T265Profile
+from snowlane.sim.reality import format_profile, load_profile, profile_from_dict
+from snowlane.sim.reality_figure import RealityFrameConfig, draw_reality_frame
 from snowlane.sim.towns_figure import draw_towns
 
 
@@ -224,6 +226,12 @@ COMMANDS: dict[str, Command] = {
                         lambda r: json.dumps(r, indent=1), (_FAULT,)),
     "hil car": Command("run the car stack only (for two machines, e.g. on the Jetson)", _hil_car,
                        (CarNodeConfig, LinkConfig), json.dumps, (_FAULT,)),
+    "reality show": Command("print a reality profile (--json: the profile file's schema, to save and edit)",
+                            lambda p: load_profile(p.name).to_dict(), show=lambda d: format_profile(profile_from_dict(d)),
+                            args=(Arg(("name",), {"help": "twin, jetracer-tatami, random:<seed> or a profile file"}),)),
+    "reality frame": Command("render the same pose in the twin and in a reality profile, side by side",
+                             lambda p: draw_reality_frame(p[RealityFrameConfig]), (RealityFrameConfig,), str,
+                             positional=("profile",)),
     "bench env": Command("env steps/s (state and 84x84 image) and renderer ms", lambda p: bench_env(p[EnvBenchConfig]),
                          (EnvBenchConfig,)),
     "bench hil": Command("camera->command latency over the Zenoh link, without and with the policy",
@@ -235,7 +243,7 @@ COMMANDS: dict[str, Command] = {
 }
 GROUPS = {"perception": "perception data and models", "perception train": "train a perception network",
           "logs": "recorded sessions", "hil": "hardware-in-the-loop: the twin and the car stack over Zenoh",
-          "bench": "benchmarks that print JSON"}
+          "bench": "benchmarks that print JSON", "reality": "reality profiles: the car and track the twin plays"}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -77,6 +77,9 @@ class TrainConfig:
     """Override the critic learning rate (0 keeps the paper's 2e-4)."""
     progress: bool = True
     """Show a progress bar."""
+    randomize: str = ""
+    """Domain randomisation (snowlane env): 'default' or a ranges file; every training episode draws a reality
+    profile (car, actuators, camera, track) from the ranges (snowlane.sim.reality.DEFAULT_RANGES)."""
 
     def validate(self) -> None:
         if self.algo not in ALGORITHMS:
@@ -95,8 +98,10 @@ class TrainConfig:
 def make_env(cfg: TrainConfig):
     """The training env; snowlane options only apply to the snowlane env."""
     if cfg.env == SNOWLANE_ENV:
-        return gym.make(cfg.env, observation=preset(cfg.algo).observation_mode(), town=cfg.town, friction=cfg.friction, snow=cfg.snow,
-                        width=cfg.image_size, height=cfg.image_size)
+        return gym.make(cfg.env, observation=preset(cfg.algo).observation_mode(), town=cfg.town, friction=cfg.friction,
+                        snow=cfg.snow, width=cfg.image_size, height=cfg.image_size, randomize=cfg.randomize)
+    if cfg.randomize:
+        raise ValueError(f"--randomize applies to the snowlane env, not {cfg.env!r}")
     try:
         return gym.make(cfg.env)
     except gym.error.Error as e:

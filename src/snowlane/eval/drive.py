@@ -15,6 +15,7 @@ from snowlane.contract.metrics import lateral_metrics
 from snowlane.eval.rollout import EpisodeLog, run_episode
 from snowlane.logs.recording import RolloutRecorder, session_metadata
 from snowlane.sim.env import LaneKeepingEnv
+from snowlane.sim.reality import load_profile
 
 
 @dataclass(frozen=True)
@@ -37,12 +38,16 @@ class DriveConfig:
     """Output folder for drive.png and summary.json."""
     record: bool = False
     """Also write drive.mcap (+ .truth.mcap) and drive.rrd into the output folder."""
+    reality: str = ""
+    """Reality profile the twin plays: 'twin', 'jetracer-tatami', 'random:<seed>' or a profile file (empty: plain)."""
 
     def validate(self) -> None:
         if self.controller not in CONTROLLERS:
             raise ValueError(f"unknown controller {self.controller!r}: choose one of {sorted(CONTROLLERS)}")
         if self.max_steps <= 0:
             raise ValueError(f"max_steps must be positive, got {self.max_steps}")
+        if self.reality:
+            load_profile(self.reality)
 
 
 def drive(cfg: DriveConfig) -> dict:
@@ -52,7 +57,7 @@ def drive(cfg: DriveConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     policy = CONTROLLERS[cfg.controller]()
     env = LaneKeepingEnv(render_mode="rgb_array", observation="state", town=cfg.town, snow=cfg.snow,
-                         friction=cfg.friction, width=224, height=224)
+                         friction=cfg.friction, width=224, height=224, reality=cfg.reality)
     try:
         recorder = None
         if cfg.record:

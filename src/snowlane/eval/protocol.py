@@ -23,6 +23,7 @@ from snowlane.eval.rollout import run_episode
 from snowlane.logs.recording import RolloutRecorder, session_metadata
 from snowlane.seeds import EVALUATION_SEED_BASE
 from snowlane.sim.env import LaneKeepingEnv
+from snowlane.sim.reality import load_profile
 from snowlane.sim.town import TOWN_NAMES
 from snowlane.sim.wrappers import ActionDeadTime, RandomActionPerturbation
 
@@ -60,6 +61,8 @@ class EvalConfig:
     which way the route turns)."""
     record: str = ""
     """Folder to record every route into (route_NNN.mcap + .truth.mcap + .rrd); empty: no recording."""
+    reality: str = ""
+    """Reality profile the twin plays: 'twin', 'jetracer-tatami', 'random:<seed>' or a profile file (empty: plain)."""
 
     def validate(self) -> None:
         if self.routes <= 0:
@@ -70,6 +73,8 @@ class EvalConfig:
             raise ValueError(f"dead_time_s must be >= 0, got {self.dead_time_s}")
         if self.inputs not in ("truth", "perceived", "perceived+map"):
             raise ValueError(f"inputs must be 'truth', 'perceived' or 'perceived+map', got {self.inputs!r}")
+        if self.reality:
+            load_profile(self.reality)
 
 
 def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
@@ -80,7 +85,8 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
     size = getattr(policy, "image_size", 64)
     env = LaneKeepingEnv(observation=obs_mode, town=towns[index % len(towns)], friction=cfg.friction, snow=cfg.snow,
                          hidden_markers=cfg.hidden_markers, width=size, height=size,
-                         max_episode_s=cfg.max_route_s, map_in_junctions=cfg.inputs == "perceived+map")
+                         max_episode_s=cfg.max_route_s, map_in_junctions=cfg.inputs == "perceived+map",
+                         reality=cfg.reality)
     wrapped = env
     if cfg.dead_time_s > 0:
         wrapped = ActionDeadTime(wrapped, cfg.dead_time_s)
@@ -193,7 +199,8 @@ def evaluate_policy(cfg: EvalConfig) -> dict:
 def aggregate(cfg: EvalConfig, per_route: list[dict]) -> dict:
     col = lambda k: np.array([r[k] for r in per_route], float)  # noqa: E731
     km = col("distance_m").sum() / 1000.0
-    out = {"policy": cfg.policy, "routes": len(per_route), "friction": cfg.friction, "snow": cfg.snow,
+    out = {"policy": cfg.policy, "routes": len(per_route), "reality": cfg.reality or "none", "friction": cfg.friction,
+           "snow": cfg.snow,
            "hidden_markers": cfg.hidden_markers, "inputs": cfg.inputs, "test_alpha": cfg.test_alpha,
            "dead_time_s": cfg.dead_time_s,
            "seeds": [EVALUATION_SEED_BASE + cfg.seed_offset, EVALUATION_SEED_BASE + cfg.seed_offset + len(per_route) - 1]}
@@ -216,7 +223,7 @@ def aggregate(cfg: EvalConfig, per_route: list[dict]) -> dict:
 def format_table(res: dict) -> str:
     ci = res["ci95"]
     lines = [f"{res['policy']}: {res['routes']} routes, mu {res['friction']}, snow {res['snow']}, "
-             f"inputs {res.get('inputs', 'truth')}, "
+             f"inputs {res.get('inputs', 'truth')}, reality {res.get('reality', 'none')}, "
              f"seeds {res['seeds'][0]}..{res['seeds'][1]}",
              f"{'metric':<22}{'mean':>10}   95% CI",
              ]

@@ -178,11 +178,13 @@ class DemoConfig:
     """'lockstep' (reproducible) or 'realtime'."""
     out: str = "runs/demo"
     """Recording folder."""
+    reality: str = ""
+    """Reality profile the twin plays: 'twin', 'jetracer-tatami', 'random:<seed>' or a profile file (empty: plain)."""
 
 
 def run_demo(cfg: DemoConfig, quiet: bool = False) -> dict:
     """A HIL session: twin + car stack over Zenoh, T265 emulation, 80 ms actuator dead time, recorded."""
 
-    twin = TwinConfig(town=cfg.town, duration_s=cfg.duration_s)
+    twin = TwinConfig(town=cfg.town, duration_s=cfg.duration_s, reality=cfg.reality)
     return run_session(twin, TwinNodeConfig(clock=cfg.clock, record=cfg.out), CarNodeConfig(policy=cfg.policy),
                        SessionConfig(), quiet=quiet)

@@ -295,25 +295,28 @@ TATAMI_SOURCES = {
     "dynamics.steer_asymmetry": "assumed: uneven linkage, a common RC car fault",
     "dynamics.steer_rate_rad_s": "assumed: a standard analog servo (~0.12 s/60 deg at the horn)",
     "dynamics.wheel_mu": "assumed: uneven tyre wear",
+    "dynamics.mu_spread": "assumed: tyre and mat variation from run to run",
     "dynamics.rolling_resistance": "assumed: rubber on woven straw",
     "dynamics.esc_deadband": "assumed: typical RC ESC neutral band",
     "dynamics.battery_sag_per_min": "assumed: pack voltage falling over a run",
     "actuators": "the emulated stock JetRacer (sim/emulated.py ActuatorProfile defaults: 80 ms dead time)",
     "camera.hfov_deg": "JetRacer's IMX219-160 wide-angle lens, horizontal field after jetcam's 640x480 capture (assumed)",
     "camera.capture_aspect": "jetcam CSICamera defaults: capture 640x480 resized to 224x224",
-    "camera.k1, camera.k2": "assumed: barrel distortion of a wide-angle lens",
-    "camera.mount_height_m, pitch_deg, yaw_deg, roll_deg": "assumed: a hand-mounted camera, small offsets",
-    "camera.exposure, gamma, white_balance": "assumed: indoor light on straw-coloured mats",
-    "camera.vignetting, noise": "assumed: a small sensor behind a wide lens",
+    "camera.k1 camera.k2": "assumed: barrel distortion of a wide-angle lens",
+    "camera.mount_height_m camera.mount_forward_m camera.pitch_deg camera.yaw_deg camera.roll_deg":
+        "assumed: a hand-mounted camera, small offsets",
+    "camera.exposure camera.gamma camera.white_balance": "assumed: indoor light on straw-coloured mats",
+    "camera.vignetting camera.noise": "assumed: a small sensor behind a wide lens",
     "camera.motion_blur_s": "assumed: indoor exposure time",
     "camera.jpeg_quality": "jetcam's CSI pipeline delivers raw frames (no JPEG)",
     "camera.latency_s": "docs/reference.md: about 32 ms per frame through jetcam",
-    "camera.drop_rate": "assumed",
+    "camera.jitter_s camera.drop_rate": "assumed",
     "track": "the paper's section V: tatami mats with lane markings, reflective surfaces, occlusions, missing lane "
              "segments and oil patches; friction and tape sizes assumed",
     "t265.latency_s": "docs/reference.md: ~6 ms T265 latency",
-    "t265 (noise, drift, gaps)": "docs/reference.md via sim/emulated.py T265Profile defaults",
+    "t265": "noise, drift, gaps: docs/reference.md, via sim/emulated.py's T265Profile defaults",
 }
+"""Where each value of ``jetracer-tatami`` comes from (a key names one or more fields, or a whole part)."""
 
 DEFAULT_RANGES = {
     "dynamics.mass_kg": (2.4, 3.4), "dynamics.cog_height_m": (0.04, 0.09), "dynamics.cog_forward_m": (-0.04, 0.02),
@@ -427,3 +430,18 @@ def draws_per_episode(p: RealityProfile) -> bool:
     t, c = p.track, p.camera
     return bool(p.dynamics.mu_spread or t.glare_spots or t.occluders or t.missing_segments or t.oil_patches
                 or c.noise or c.drop_rate or c.jitter_s)
+
+
+def format_profile(p: RealityProfile) -> str:
+    """A profile as ``snowlane reality show`` prints it: each part's fields, tatami's sources beside them."""
+    lines = [f"reality profile {p.name}"]
+    sources = {k: v for keys, v in TATAMI_SOURCES.items() for k in keys.split()} if p.name == TATAMI.name else {}
+    for part in _PARTS:
+        lines.append(f"  {part}:")
+        obj = getattr(p, part)
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            shown = ", ".join(f"{x:g}" for x in v) if isinstance(v, tuple) else (f"{v:g}" if isinstance(v, float) else v)
+            src = sources.get(f"{part}.{f.name}") or sources.get(part, "")
+            lines.append(f"    {f.name:<24}{shown!s:<22}{src}")
+    return "\n".join(lines)
