@@ -141,9 +141,16 @@ def test_several_checkpoints_get_intervals_over_training_seeds(capsys):
 
 
 @pytest.mark.slow
-def test_perceived_inputs_run_state_policies_and_refuse_image_ones(capsys):
+def test_perceived_inputs_run_state_and_image_policies(capsys):
     assert main(["eval", "stanley", "--routes", "1", "--max-route-s", "2", "--inputs", "perceived", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["inputs"] == "perceived" and res["routes"] == 1
-    assert main(["eval", "ar-cadpg", "--routes", "1", "--inputs", "perceived"]) == 2
-    assert "state policies" in capsys.readouterr().err
+    assert main(["eval", "ar-cadpg", "--routes", "1", "--max-route-s", "2", "--inputs", "perceived", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["routes"] == 1
+    # AR-CADPG on the car's inputs: its image at its own size, d and phi from the perception pipeline
+    env = LaneKeepingEnv(observation="image", width=64, height=64, perceived_kinematics=True, town="alder")
+    obs, info = env.reset(seed=EVALUATION_SEED_BASE)
+    assert obs["image"].shape == (64, 64, 3) and env.cam.width == env.pipeline.input_hw[1]
+    assert obs["kinematics"][1] == np.float32(info["perceived_lateral_m"])
+    assert obs["kinematics"][1] != np.float32(info["lateral_error_m"])
+    env.close()

@@ -86,7 +86,7 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
     env = LaneKeepingEnv(observation=obs_mode, town=towns[index % len(towns)], friction=cfg.friction, snow=cfg.snow,
                          hidden_markers=cfg.hidden_markers, width=size, height=size,
                          max_episode_s=cfg.max_route_s, map_in_junctions=cfg.inputs == "perceived+map",
-                         reality=cfg.reality)
+                         perceived_kinematics=cfg.inputs != "truth" and obs_mode == "image", reality=cfg.reality)
     wrapped = env
     if cfg.dead_time_s > 0:
         wrapped = ActionDeadTime(wrapped, cfg.dead_time_s)
@@ -121,11 +121,12 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
 
 
 def _observation_mode(cfg: EvalConfig, policy) -> str:
-    """The env observation for ``policy`` under ``cfg.inputs`` (perceived inputs replace the state)."""
-    if cfg.inputs == "truth":
+    """The env observation for ``policy`` under ``cfg.inputs`` (perceived inputs replace the state; an image
+    policy keeps its image and gets perceived kinematics)."""
+    if cfg.inputs == "truth" or policy.observation == "image":
         return policy.observation
     if policy.observation != "state":
-        raise ValueError(f"--inputs perceived applies to state policies and baselines; {cfg.policy} reads "
+        raise ValueError(f"--inputs perceived applies to state and image policies; {cfg.policy} reads "
                          f"the {policy.observation} observation")
     return "perceived"
 

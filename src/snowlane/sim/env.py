@@ -88,6 +88,9 @@ class LaneKeepingConfig:
     """Reward weights."""
     camera_mount: CameraConfig = field(default_factory=CameraConfig)
     """Camera mount and lens (its width/height are replaced by ``width``/``height``)."""
+    perceived_kinematics: bool = False
+    """'image' mode: d and phi of the kinematics come from the perception pipeline, as on the car (the camera
+    renders at the pipeline's input size, the policy's image is that frame resized to ``width`` x ``height``)."""
     reality: str = ""
     """Reality profile the twin plays (:mod:`snowlane.sim.reality`): 'twin', 'jetracer-tatami', 'random:<seed>',
     a profile file or a RealityProfile; empty: the plain twin. Its car, camera and track replace ``car``,
@@ -169,7 +172,8 @@ class LaneKeepingEnv(gym.Env):
         self.cam = config.camera()
         self.pipeline = None
         self.perceived = None
-        if config.observation == "perceived":
+        self.policy_hw = (self.cam.height, self.cam.width)
+        if config.observation == "perceived" or (config.observation == "image" and config.perceived_kinematics):
             from snowlane.perception.pipeline import PerceptionPipeline
 
             self.pipeline = pipeline or PerceptionPipeline(config.desnow_weights, config.centerline_weights,
@@ -183,7 +187,7 @@ class LaneKeepingEnv(gym.Env):
         self.lens: Lens | None = None
         self.world = World(config.physics, config.car)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self.observation_space = obs_contract.observation_space(config.observation, self.cam.height, self.cam.width)
+        self.observation_space = obs_contract.observation_space(config.observation, *self.policy_hw)
         self.route: Route | None = None
         self._renderer = None
         self._texture = None
@@ -293,8 +297,16 @@ class LaneKeepingEnv(gym.Env):
     def _observation(self):
         st, pr = self.state, self.proj
         if self.config.observation == "image":  # no centreline fit: the kinematics need d, phi, v only
-            state = obs_contract.state_vector(pr.lateral_m, pr.heading_rad, st.vx, np.zeros(4))
-            return obs_contract.image_observation(self.camera_image(snowy=True), state)
+            frame = self.camera_image(snowy=True)
+            d, phi = pr.lateral_m, pr.heading_rad
+            if self.pipeline is not None:  # the car's inputs: perceived d and phi, the map inside junctions
+                p = self.perceived = self.pipeline(frame)
+                if not (self.config.map_in_junctions and self._in_junction()):
+                    d, phi = p.lateral_m, p.heading_rad
+                if frame.shape[:2] != self.policy_hw:
+                    frame = cv2.resize(frame, self.policy_hw[::-1], interpolation=cv2.INTER_AREA)  # as the car stack
+            state = obs_contract.state_vector(d, phi, st.vx, np.zeros(4))
+            return obs_contract.image_observation(frame, state)
         d, phi, coef = pr.lateral_m, pr.heading_rad, None
         if self.config.observation == "perceived":
             p = self.perceived = self.pipeline(self.camera_image(snowy=True))
