@@ -13,7 +13,7 @@ from snowlane.hil.faults import parse_fault
 from snowlane.hil.session import SessionConfig, run_session
 from snowlane.hil.twin import TwinConfig, TwinCore, run_inprocess
 from snowlane.hil.twin_node import TwinNodeConfig
-from snowlane.logs.reader import info, read_truth
+from snowlane.logs.reader import info, read_session, read_truth
 from snowlane.logs.rerun_log import rrd_entities
 from snowlane.perception.pipeline import PerceptionPipeline
 from snowlane.real.stack import CarStack
@@ -123,3 +123,27 @@ def test_bad_session_arguments_are_named(capsys):
 def test_a_missing_peer_is_a_clear_error(capsys):
     assert main(["hil", "car", "--policy", "none", "--start-timeout-s", "0.5", "--connect", "tcp/127.0.0.1:1"]) == 1
     assert "no twin came alive" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_session_under_a_profile_records_what_the_car_saw_and_keeps_the_profile_to_the_truth(tmp_path):
+    twin = dataclasses.replace(TWIN, reality="jetracer-tatami", duration_s=3.0)
+    res = run_session(twin, dataclasses.replace(NODE, record=str(tmp_path)), CAR, SessionConfig(), quiet=True)
+    assert res["exit_codes"] == {"twin": 0, "car": 0} and res["ended"] == "duration"
+    # the tatami camera drops ~2 % of frames: those are not sent, so fewer commands than steps, none waited for
+    assert res["twin"]["frames"] <= res["twin"]["steps"] and res["twin"]["lockstep_timeouts"] == 0
+    main_bytes = (tmp_path / "session.mcap").read_bytes()
+    for secret in (b"jetracer-tatami", b"dead_time_s", b"steer_asymmetry", b"capture_aspect", b"drift_fraction", b"/cmd/applied"):
+        assert secret not in main_bytes, secret
+    truth_bytes = (tmp_path / "session.truth.mcap").read_bytes()
+    assert b"jetracer-tatami" in truth_bytes and b"steer_asymmetry" in truth_bytes and b"/cmd/applied" in truth_bytes
+    s = read_session(tmp_path / "session.mcap")
+    assert sum(len(e) for e in s.episodes) >= 80
+    # the same session in one process, through the same codecs, drives the same path
+    core = TwinCore(twin)
+    stack = CarStack(make_policy("stanley"), pipeline=PerceptionPipeline(threads=1), map_aid=MapAidedInputs())
+    ref = run_inprocess(core, stack, 90)
+    core.close()
+    truth = read_truth(tmp_path / "session.mcap")
+    assert np.array_equal(np.array([truth[k]["pose"][:2] for k in sorted(truth)]),
+                          np.array([[t["x"], t["y"]] for t in ref]))

@@ -42,11 +42,17 @@ def shipped_policy_path(name: str) -> Path:
     return Path(str(resources.files("snowlane") / "policies" / f"{name}.pt"))
 
 
+def shipped_names() -> tuple[str, ...]:
+    """Every shipped policy: the four algorithms and their variants (e.g. 'ar-rdpg-dr', domain-randomised)."""
+    return tuple(sorted(p.stem for p in shipped_policy_path("x").parent.glob("*.pt")))
+
+
 def checkpoint_path(name: str) -> Path | None:
     """The file behind a policy name (None for classical controllers and 'none')."""
     if name in CLASSICAL or name == "none":
         return None
-    return shipped_policy_path(name) if name in ALGORITHMS else Path(name)
+    is_shipped = name in ALGORITHMS or ("/" not in name and not name.endswith(".pt") and shipped_policy_path(name).exists())
+    return shipped_policy_path(name) if is_shipped else Path(name)
 
 
 def make_agent(cfg: AgentConfig, observation_space: gym.Space, action_space: gym.Space, seed: int = 0,
@@ -157,7 +163,9 @@ class Policy:
 
 def load_policy(name_or_path: str, device: str = "cpu") -> Policy:
     loaded = load_agent(name_or_path, device)
-    return Policy(loaded.agent, loaded.observation, loaded.image_size, loaded.agent.cfg.algo)
+    name = str(name_or_path)
+    shipped = checkpoint_path(name) == shipped_policy_path(name)
+    return Policy(loaded.agent, loaded.observation, loaded.image_size, name if shipped else loaded.agent.cfg.algo)
 
 
 def make_policy(name: str):

@@ -201,11 +201,12 @@ def run_inprocess(core: TwinCore, stack, steps: int) -> list[dict]:
             if stack.map_aid is not None:
                 stack.map_aid.set_map(codec.decode_map(codec.encode_map(*core.track_map(), core.t), drops))
         stamp, image = core.frame_stamp(), core.frame()
-        if image is None:  # the camera dropped this frame: the car gets nothing and answers nothing
+        poses = [codec.decode_pose(codec.encode_pose(p), p.seq, drops) for p in core.poses]
+        if image is None:  # the camera dropped this frame: the T265 samples still come, no frame, no answer
+            stack.odometry([p for p in poses if p is not None], now=core.t)
             truths.append(core.step(None))
             continue
         frame = codec.decode_image(codec.encode_image(image, stamp), k, drops)
-        poses = [codec.decode_pose(codec.encode_pose(p), p.seq, drops) for p in core.poses]
         cmd = stack.step(frame, [p for p in poses if p is not None], now=core.t)
         servo, esc = stack.servo_esc(cmd)
         got = codec.decode_command(codec.encode_command(servo, esc, cmd.stamp_s), drops)

@@ -19,7 +19,7 @@ from snowlane.sim.camera import FastRenderer, PyBulletRenderer
 from snowlane.sim.env import LaneKeepingEnv
 from snowlane.sim.texture import town_texture
 from snowlane.sim.town import load_town
-from snowlane.sim.world import World
+from snowlane.sim.world import PhysicsConfig, World
 
 
 @dataclass(frozen=True)
@@ -32,6 +32,8 @@ class EnvBenchConfig:
     """Frames rendered per renderer and resolution."""
     town: str = "maple"
     """Town used for stepping and rendering."""
+    reality: str = "jetracer-tatami"
+    """Reality profile of the ``reality_*`` figures."""
 
 
 def lane_follower(obs) -> np.ndarray:
@@ -67,14 +69,40 @@ def _render_ms(renderer, poses) -> float:
     return (time.perf_counter() - t0) / len(poses) * 1e3
 
 
+def _frame_ms(env: LaneKeepingEnv, frames: int) -> float:
+    """ms per delivered camera frame (render, snow and, under a profile, the lens), the car driving."""
+    obs, _ = env.reset(seed=0)
+    total = 0.0
+    for k in range(frames + 3):
+        obs, _, term, trunc, _ = env.step(lane_follower(obs))
+        if term or trunc:
+            obs, _ = env.reset(seed=k + 1)
+        env._frames = {}  # time the frame itself, not the cache
+        t0 = time.perf_counter()
+        env.camera_image(snowy=True)
+        if k >= 3:
+            total += time.perf_counter() - t0
+    return total / frames * 1e3
+
+
+def _measure(observation: str, cfg: EnvBenchConfig, size: int = 84, reality: str = "") -> dict:
+    env = LaneKeepingEnv(observation=observation, town=cfg.town, snow="heavy", width=size, height=size, reality=reality)
+    res = _steps_per_s(env, cfg.seconds)
+    env.close()
+    return res
+
+
 def bench_env(cfg: EnvBenchConfig) -> dict:
     """Run the benchmark and return the JSON-ready result."""
-    state_env = LaneKeepingEnv(observation="state", town=cfg.town, snow="heavy")
-    state = _steps_per_s(state_env, cfg.seconds)
-    state_env.close()
-    image_env = LaneKeepingEnv(observation="image", town=cfg.town, snow="heavy", width=84, height=84)
-    image = _steps_per_s(image_env, cfg.seconds)
-    image_env.close()
+    state = _measure("state", cfg)
+    image = _measure("image", cfg)
+    reality_state = _measure("state", cfg, reality=cfg.reality)
+    reality_image = _measure("image", cfg, reality=cfg.reality)
+    frame_ms = {}
+    for name, reality in (("plain", ""), ("reality", cfg.reality)):
+        env = LaneKeepingEnv(observation="state", town=cfg.town, snow="heavy", width=224, height=224, reality=reality)
+        frame_ms[name] = _frame_ms(env, cfg.renders)
+        env.close()
     town = load_town(cfg.town)
     tex, frame = town_texture(cfg.town)
     lane = max(town.lanes, key=lambda l: l.path.length)
@@ -88,13 +116,19 @@ def bench_env(cfg: EnvBenchConfig) -> dict:
     return {
         "state_steps_per_s": round(state["steps_per_s"], 1),
         "image_steps_per_s": round(image["steps_per_s"], 1),
+        "reality": cfg.reality,
+        "reality_state_steps_per_s": round(reality_state["steps_per_s"], 1),
+        "reality_image_steps_per_s": round(reality_image["steps_per_s"], 1),
+        "plain_frame_ms": round(frame_ms["plain"], 4),
+        "reality_frame_ms": round(frame_ms["reality"], 4),
+        "reality_frame_ratio": round(frame_ms["reality"] / frame_ms["plain"], 3),
+        "reality_state_step_ratio": round(reality_state["steps_per_s"] / state["steps_per_s"], 3),
         "fast_renderer_ms": fast,
         "pybullet_renderer_ms": ref,
         "speedup": {k: round(ref[k] / fast[k], 1) for k in fast},
         "details": {
             "state": state, "image": image, "image_size": "84x84", "snow": "heavy", "town": cfg.town,
-            "physics_dt_s": state_env.config.physics.physics_dt_s,
-            "control_dt_s": state_env.config.physics.control_dt_s,
+            "physics_dt_s": PhysicsConfig().physics_dt_s, "control_dt_s": PhysicsConfig().control_dt_s,
             "renders_per_size": cfg.renders, "cpu": platform.processor() or platform.machine(),
             "cores": os.cpu_count(), "threads": "one process, one thread",
         },

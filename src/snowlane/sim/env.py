@@ -216,9 +216,12 @@ class LaneKeepingEnv(gym.Env):
             x, y, _ = self.route.path.at(s)
             kind = "ice" if rng.random() < 0.5 else "oil"
             patches.append(FrictionPatch(x, y, float(rng.uniform(0.15, 0.35)), cfg.patch_friction, kind))
-        # a profile's own random parts draw from their own generator, so the plain draws above stay the same
-        self.profile_rng = np.random.default_rng(int(rng.integers(2**31))) \
-            if profile is not None and draws_per_episode(profile) else None
+        # a profile's own random parts draw from their own generators, so the plain draws above stay the same:
+        # one for the track (laid once, whenever the texture is first built), one for each camera frame
+        self.profile_rng = self.camera_rng = None
+        if profile is not None and draws_per_episode(profile):
+            self.profile_rng, self.camera_rng = (np.random.default_rng(s) for s in
+                                                 np.random.SeedSequence(int(rng.integers(2**31))).spawn(2))
         wheel_factor, friction = (1.0, 1.0, 1.0, 1.0), cfg.friction
         self.oil = []
         if profile is not None:
@@ -393,7 +396,7 @@ class LaneKeepingEnv(gym.Env):
         return self._frames[key][0]
 
     def _real_frame(self, snowy: bool) -> tuple[np.ndarray, bool]:
-        c, prng = self.profile.camera, self.profile_rng
+        c, prng = self.profile.camera, self.camera_rng
         if snowy and self._delivered is not None and prng is not None and c.drop_rate and prng.random() < c.drop_rate:
             return self._delivered, True  # the camera delivered nothing new
         late = c.latency_s + (abs(float(prng.normal(0.0, c.jitter_s))) if prng is not None and c.jitter_s else 0.0)

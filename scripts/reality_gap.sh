@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The sim->real gap table: every shipped controller on the car's inputs (perceived centreline, the map
+# inside junctions) under the twin profile and under a reality profile. Writes runs/gap/<profile>/<policy>.json;
+# scripts/gap_table.py turns them into the README's table.
+#   [MAX_S=30] scripts/reality_gap.sh [ROUTES] [WORKERS] [PROFILE ...]   (MAX_S: seconds a route may last)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+SNOWLANE=${SNOWLANE:-.venv/bin/snowlane}
+ROUTES=${1:-10}
+WORKERS=${2:-0}
+MAX_S=${MAX_S:-30}
+shift 2 || true
+PROFILES=${*:-twin jetracer-tatami}
+for profile in $PROFILES; do
+  mkdir -p "runs/gap/$profile"
+  for policy in stanley pure-pursuit ddpg ar-ddpg ar-rdpg ar-cadpg; do
+    out="runs/gap/$profile/$policy.json"
+    [ -s "$out" ] && continue
+    $SNOWLANE eval "$policy" --routes "$ROUTES" --workers "$WORKERS" --inputs perceived+map --reality "$profile" \
+      --max-route-s "$MAX_S" \
+      --per-route --json > "$out.tmp" && mv "$out.tmp" "$out"
+    echo "$profile $policy done $(date +%T)"
+  done
+done
