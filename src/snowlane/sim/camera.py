@@ -60,6 +60,7 @@ class FastRenderer:
         camera.validate()
         self.camera = camera
         self.frame = frame
+        self.sky_rgb = SKY_RGB
         self.set_texture(texture, levels)
         rng = camera.row_ground_range()
         self.sky_rows = int(np.count_nonzero(~(rng < camera.far_m)))  # leading rows beyond far_m
@@ -100,7 +101,7 @@ class FastRenderer:
     def render(self, x: float, y: float, yaw: float) -> np.ndarray:
         cam = self.camera
         out = np.empty((cam.height, cam.width, 3), np.uint8)
-        out[:self.sky_rows] = SKY_RGB
+        out[:self.sky_rows] = self.sky_rgb
         h = self.homography(x, y, yaw)
         for r0, r1, k, right, left in self.bands:
             m = left @ h @ right

@@ -15,7 +15,7 @@ from gymnasium import spaces
 from snowlane.contract import lane
 from snowlane.contract import observation as obs_contract
 from snowlane.contract.camera import CameraConfig
-from snowlane.sim.camera import FastRenderer, PyBulletRenderer
+from snowlane.sim.camera import SKY_RGB, FastRenderer, PyBulletRenderer
 from snowlane.sim.car import CarParams
 from snowlane.sim.emulated import ActuatorEmulator
 from snowlane.sim.lens import Lens
@@ -359,6 +359,8 @@ class LaneKeepingEnv(gym.Env):
             if tr is not None and self.profile_rng is not None:
                 self.features = paint_features(tex, frame, self.route, self.town, tr, self.oil, self.profile_rng, bare)
             cover_road(tex, frame, self.route, self.town, self.snow_cfg, rng)
+            if self.lens is not None:
+                tex = self.lens.tone(tex)  # the camera's exposure, white balance and gamma (see sim/lens.py)
             self._texture, self._frame = tex, frame
             self.snowfall = Snowfall(self.snow_cfg, self.cam, self.scene_seed)
         return self._texture
@@ -375,6 +377,8 @@ class LaneKeepingEnv(gym.Env):
             cam = self.lens.render_camera if self.lens is not None else self.cam
             if self.config.renderer == "fast":
                 self._renderer = FastRenderer(cam, tex, self._frame)
+                if self.lens is not None:
+                    self._renderer.sky_rgb = tuple(int(v) for v in self.lens.tone(np.array([[SKY_RGB]], np.uint8))[0, 0])
             else:
                 self._renderer = PyBulletRenderer(cam, tex, self._frame, self.world.client)
         return self._renderer

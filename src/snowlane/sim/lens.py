@@ -11,10 +11,14 @@ small model that is skipped when its parameter is neutral:
    the mount's yaw and roll (a pure rotation of the camera, exactly a homography), and the
    capture aspect (jetcam squeezes a 640x480 capture into a square frame);
 2. motion blur along the image's vertical, as long as the ground moves during the exposure;
-3. exposure, white balance and gamma as one per-channel lookup table;
-4. vignetting (a fixed radial gain);
-5. sensor noise from a seeded bank of noise frames;
-6. JPEG compression.
+3. vignetting (a fixed radial gain);
+4. sensor noise from a seeded bank of noise frames;
+5. JPEG compression.
+
+Exposure, white balance and gamma are one per-channel lookup table, :meth:`Lens.tone`; the env
+applies it to the scene (the episode's ground texture and the sky) once, not to every frame: a
+per-pixel tone curve commutes with the warps (up to interpolation), and falling snow, composited
+later, stays as bright as it is.
 """
 
 from __future__ import annotations
@@ -99,6 +103,10 @@ class Lens:
             bank = np.random.default_rng(0).normal(0.0, p.noise, (4, height + 16, width + 16, 3))
             self.noise_bank = (np.clip(bank, 0, 255).astype(np.uint8), np.clip(-bank, 0, 255).astype(np.uint8))
 
+    def tone(self, image: np.ndarray) -> np.ndarray:
+        """Exposure, white balance and gamma of ``image`` (RGB uint8; itself when they are neutral)."""
+        return image if self.lut is None else cv2.LUT(image, self.lut)
+
     def __call__(self, image: np.ndarray, speed_mps: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
         """The delivered frame for a rendered one (``image`` from :attr:`render_camera`); ``rng`` picks the
         sensor noise (needed when the profile has noise)."""
@@ -108,8 +116,6 @@ class Lens:
         length = int(round(abs(speed_mps) * self.blur_px_per_mps))
         if length >= 2:
             out = cv2.blur(out, (1, length))
-        if self.lut is not None:
-            out = cv2.LUT(out, self.lut)
         if self.vignette is not None:
             out = cv2.multiply(out, self.vignette, scale=1 / 255)
         if self.noise_bank is not None:
