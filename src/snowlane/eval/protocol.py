@@ -200,7 +200,9 @@ def evaluate_policy(cfg: EvalConfig) -> dict:
 def aggregate(cfg: EvalConfig, per_route: list[dict]) -> dict:
     col = lambda k: np.array([r[k] for r in per_route], float)  # noqa: E731
     km = col("distance_m").sum() / 1000.0
-    out = {"policy": cfg.policy, "routes": len(per_route), "reality": cfg.reality or "none", "friction": cfg.friction,
+    track_mu = load_profile(cfg.reality).track.mu if cfg.reality else 0.0  # a profile's track sets its own
+    out = {"policy": cfg.policy, "routes": len(per_route), "reality": cfg.reality or "none",
+           "friction": track_mu or cfg.friction,
            "snow": cfg.snow,
            "hidden_markers": cfg.hidden_markers, "inputs": cfg.inputs, "test_alpha": cfg.test_alpha,
            "dead_time_s": cfg.dead_time_s,
