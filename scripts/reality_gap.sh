@@ -2,7 +2,8 @@
 # The sim->real gap table: every shipped controller on the car's inputs (perceived centreline, the map
 # inside junctions) under the twin profile and under a reality profile. Writes runs/gap/<profile>/<policy>.json;
 # scripts/gap_table.py turns them into the README's table.
-#   [MAX_S=30] scripts/reality_gap.sh [ROUTES] [WORKERS] [PROFILE ...]   (MAX_S: seconds a route may last)
+#   [MAX_S=30] [POLICIES="..."] scripts/reality_gap.sh [ROUTES] [WORKERS] [PROFILE ...]
+#   (MAX_S: seconds a route may last; POLICIES: default the six shipped controllers, e.g. "ar-rdpg-dr ar-cadpg-dr")
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SNOWLANE=${SNOWLANE:-.venv/bin/snowlane}
@@ -13,7 +14,7 @@ shift 2 || true
 PROFILES=${*:-twin jetracer-tatami}
 for profile in $PROFILES; do
   mkdir -p "runs/gap/$profile"
-  for policy in stanley pure-pursuit ddpg ar-ddpg ar-rdpg ar-cadpg; do
+  for policy in ${POLICIES:-stanley pure-pursuit ddpg ar-ddpg ar-rdpg ar-cadpg}; do
     out="runs/gap/$profile/$policy.json"
     [ -s "$out" ] && continue
     $SNOWLANE eval "$policy" --routes "$ROUTES" --workers "$WORKERS" --inputs perceived+map --reality "$profile" \
