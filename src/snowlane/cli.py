@@ -221,7 +221,7 @@ COMMANDS: dict[str, Command] = {
         "run the twin and the car stack as two processes; print a summary",
         lambda p: run_session(p[TwinConfig], p[TwinNodeConfig], p[CarNodeConfig], p[SessionConfig], _faults(p),
                               quiet=p.json),
-        (*_TWIN, CarNodeConfig, SessionConfig), format_summary, (_FAULT,), set_by_command=("summary",)),
+        (*_TWIN, CarNodeConfig, SessionConfig), format_summary, (_FAULT,), set_by_command=("summary", "started_file")),
     "hil twin": Command("run the twin side only (for two machines)", _hil_twin, (*_TWIN, LinkConfig),
                         lambda r: json.dumps(r, indent=1), (_FAULT,)),
     "hil car": Command("run the car stack only (for two machines, e.g. on the Jetson)", _hil_car,

@@ -27,7 +27,7 @@ class SessionConfig:
     """Arguments of ``snowlane hil session`` beyond the twin's and the car's own."""
 
     kill: str = ""
-    """Kill a process mid-session: 'car@SECONDS' or 'twin@SECONDS' (wall seconds after both are up)."""
+    """Kill a process mid-session: 'car@SECONDS' or 'twin@SECONDS' (wall seconds after the twin starts stepping)."""
     port: int = 0
     """Loopback TCP port of the link (0: a free one)."""
 
@@ -79,7 +79,9 @@ def run_session(twin, node, car, session: SessionConfig, faults: list[FaultSpec]
     endpoint = f"tcp/127.0.0.1:{port}"
     tmp = Path(tempfile.mkdtemp(prefix="snowlane-hil-"))
     twin_json, car_json = tmp / "twin.json", tmp / "car.json"
-    node = dataclasses.replace(node, summary=str(twin_json), car_id=car.car_id, progress=node.progress and not quiet)
+    started = tmp / "twin.started"
+    node = dataclasses.replace(node, summary=str(twin_json), car_id=car.car_id, progress=node.progress and not quiet,
+                               started_file=str(started))
     car = dataclasses.replace(car, summary=str(car_json), debug_images=car.debug_images or bool(node.record))
     py = [sys.executable, "-m", "snowlane.cli", "hil"]
     twin_cmd = py + ["twin", "--listen", endpoint] + to_argv(twin) + to_argv(node)
@@ -94,8 +96,10 @@ def run_session(twin, node, car, session: SessionConfig, faults: list[FaultSpec]
     if session.kill:
         def _kill():
             nonlocal killed
-            # wall seconds after the twin starts stepping: wait for its first status
+            # wall seconds after the twin starts stepping (not after launch: start-up time varies with load)
             target = car_p if who == "car" else twin_p
+            while not started.exists() and twin_p.poll() is None:
+                time.sleep(0.05)
             time.sleep(kill_at)
             if target.poll() is None:
                 target.send_signal(signal.SIGKILL)

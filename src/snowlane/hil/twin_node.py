@@ -47,6 +47,8 @@ class TwinNodeConfig:
     """Folder to record the session into (session.mcap + session.truth.mcap)."""
     summary: str = ""
     """Write the twin's summary JSON here."""
+    started_file: str = ""
+    """Create this file when the twin starts stepping (``hil session`` times ``--kill`` from it)."""
     progress: bool = True
     """Print a status line every second to stderr."""
     rt_priority: int = 10
@@ -199,6 +201,8 @@ class TwinNode:
         time.sleep(0.2)  # let the car's subscriptions settle
         self._publish_map()
         clock = make_clock(self.node.clock, self.node.lockstep_timeout_s)
+        if self.node.started_file:
+            Path(self.node.started_file).touch()
         start, last_status, lost_since, ended = time.monotonic(), 0.0, None, "duration"
         while self.core.t < self.cfg.duration_s - 1e-9:
             seq = self._publish()
