@@ -2,7 +2,7 @@
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test test-fast lint bench towns policies perception table clean
+.PHONY: demo test test-fast lint bench towns policies dr-policies gap perception table clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -32,6 +32,15 @@ towns: $(VENV)/.installed
 
 policies: $(VENV)/.installed
 	scripts/train_policies.sh
+
+dr-policies: $(VENV)/.installed
+	scripts/train_dr_policies.sh
+
+gap: $(VENV)/.installed
+	scripts/reality_gap.sh 10
+	POLICIES="ar-rdpg-dr ar-cadpg-dr" scripts/reality_gap.sh 10
+	scripts/reality_ablation.sh 5
+	$(PY) scripts/gap_table.py table runs/gap
 
 perception: $(VENV)/.installed
 	scripts/train_perception.sh

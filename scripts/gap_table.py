@@ -54,9 +54,9 @@ def _row(res: dict) -> str:
 
 def table(folder: Path) -> str:
     out = []
-    for profile in sorted(p for p in folder.iterdir() if p.is_dir()):
-        rows = [json.loads(f.read_text()) for f in sorted(profile.glob("*.json"))]
-        if not rows:
+    for profile in sorted(p for p in folder.rglob("*") if p.is_dir()):
+        rows = [r for r in (json.loads(f.read_text()) for f in sorted(profile.glob("*.json"))) if "ci95" in r]
+        if not rows:  # not a folder of eval results (e.g. the ablation's profile files)
             continue
         r0 = rows[0]
         out += [f"\n**{profile.name}** — {r0['routes']} routes, seeds {r0['seeds'][0]}..{r0['seeds'][1]}, "
