@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from snowlane.agents.config import ALGORITHMS
-from snowlane.agents.registry import load_policy, shipped_policy_path
+from snowlane.agents.registry import load_agent, load_policy, shipped_names, shipped_policy_path
 from snowlane.eval.rollout import run_episode
 from snowlane.seeds import EVALUATION_SEED_BASE
 from snowlane.sim.env import LaneKeepingEnv
@@ -25,3 +25,13 @@ def test_shipped_policy_is_small_and_drives_a_held_out_route(algo):
     if algo == "ar-cadpg":
         m = policy.attention_map()
         assert m is not None and 0.0 <= m.min() and m.max() <= 1.0
+
+
+def test_every_shipped_policy_file_loads_by_name_and_is_small():
+    names = shipped_names()
+    assert set(ALGORITHMS) <= set(names)
+    for name in names:
+        assert shipped_policy_path(name).stat().st_size < 5e6, name
+        loaded = load_agent(name)
+        assert {"actor", "encoder"} <= set(loaded.trained), name
+        assert load_policy(name).name == name
