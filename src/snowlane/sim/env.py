@@ -292,6 +292,13 @@ class LaneKeepingEnv(gym.Env):
     def close(self):
         self.world.close()
 
+    def place(self, x: float, y: float, yaw: float) -> None:
+        """Put the car at rest at a pose on this episode's route (pictures of one pose under several profiles)."""
+        self.state = self.world.reset_car(x, y, yaw)
+        self.proj = self.route.project(x, y, yaw)
+        self._history = [(self.world.time_s, x, y, yaw)]
+        self._frames = {}
+
     # ---------------------------------------------------------------- observation
     def coefficients(self) -> np.ndarray:
         st = self.state

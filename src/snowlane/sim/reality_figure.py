@@ -43,11 +43,10 @@ def draw_reality_frame(cfg: RealityFrameConfig) -> str:
             env.step(np.array([0.0, 0.3], np.float32))
         pose = (env.state.x, env.state.y, env.state.yaw)
         frames.append((env, pose))
-    # both frames from the first env's pose (the bodies differ, so the drives drift apart)
+    # both frames from the twin's pose (the bodies differ, so their drives drift apart)
     (twin_env, pose), (real_env, _) = frames
-    real_env.state = twin_env.state
-    real_env._history = [(real_env.world.time_s, *pose)]
-    real_env._frames = {}
+    twin_env.place(*pose)
+    real_env.place(*pose)
     a = twin_env.camera_image(snowy=cfg.snow != "none")
     b = real_env.camera_image(snowy=cfg.snow != "none")
     pad = np.full((cfg.size, 8, 3), 255, np.uint8)
