@@ -17,7 +17,7 @@ ALLOWED = {
     "logs": {"contract", "agents"},
     "eval": {"contract", "sim", "agents", "perception", "logs", "seeds"},
 }
-"""Package -> the snowlane packages it may import ('' is the package root, allowed everywhere)."""
+"""Package -> the snowlane packages it may import (the package root and plotting.py are allowed everywhere)."""
 
 
 def snowlane_imports(path: Path) -> set[str]:
@@ -37,7 +37,7 @@ def test_each_package_imports_only_what_lies_upstream(package):
     files = sorted((SRC / package).rglob("*.py")) if (SRC / package).is_dir() else [SRC / f"{package}.py"]
     assert files
     for f in files:
-        wrong = snowlane_imports(f) - ALLOWED[package] - {package, "", "__version__"}
+        wrong = snowlane_imports(f) - ALLOWED[package] - {package, "", "plotting"}
         assert not wrong, f"{f.relative_to(SRC)} imports {sorted(wrong)}"
 
 

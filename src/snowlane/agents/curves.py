@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from snowlane.plotting import pyplot
+
 
 def read_metrics(run: Path) -> dict:
     rows = list(csv.DictReader(open(Path(run) / "metrics.csv")))
@@ -32,10 +34,7 @@ def moving_average(x: np.ndarray, window: int) -> np.ndarray:
 
 
 def plot_training(runs: list[Path], out: Path, window: int = 20) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
     for run in runs:

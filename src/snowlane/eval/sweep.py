@@ -10,6 +10,7 @@ import numpy as np
 
 from snowlane.eval.protocol import EvalConfig, evaluate_policy
 from snowlane.eval.table import ALL_POLICIES
+from snowlane.plotting import pyplot
 
 SWEEPS = {
     "friction": ("friction", [0.3, 0.5, 0.7, 0.9]),
@@ -65,10 +66,7 @@ def run_sweeps(cfg: SweepConfig) -> dict:
 
 
 def _figure(sweep: str, field: str, rows: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
     for name, pts in rows.items():

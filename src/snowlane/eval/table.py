@@ -12,6 +12,7 @@ from snowlane.agents.curves import plot_training
 from snowlane.agents.registry import CLASSICAL, make_policy, shipped_policy_path
 from snowlane.eval.protocol import EvalConfig, evaluate_policy
 from snowlane.eval.rollout import run_episode
+from snowlane.plotting import pyplot
 from snowlane.seeds import EVALUATION_SEED_BASE
 from snowlane.sim.env import LaneKeepingEnv
 from snowlane.sim.town import TOWN_NAMES
@@ -104,12 +105,7 @@ def _trace(name: str, cfg: TableConfig) -> dict:
 
 
 def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return pyplot()
 
 
 def _figure_table(results: dict, path: Path) -> None:

@@ -11,6 +11,7 @@ import numpy as np
 from tqdm import tqdm
 
 from snowlane.contract.camera import cubic_pixels
+from snowlane.plotting import pyplot
 
 
 class RunLog:
@@ -40,10 +41,7 @@ class RunLog:
 
 def loss_figure(curve: list[dict], path: str | Path, title: str, val_key: str) -> Path:
     """Training loss (raw and a 50-step running mean) and the validation score, one figure."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     steps = np.array([r["step"] for r in curve])
     loss = np.array([r["loss"] for r in curve])

@@ -174,7 +174,7 @@ class LaneKeepingEnv(gym.Env):
         self.perceived = None
         self.policy_hw = (self.cam.height, self.cam.width)
         if config.observation == "perceived" or (config.observation == "image" and config.perceived_kinematics):
-            from snowlane.perception.pipeline import PerceptionPipeline
+            from snowlane.perception.pipeline import PerceptionPipeline  # lazy: torch, only for perceived inputs
 
             self.pipeline = pipeline or PerceptionPipeline(config.desnow_weights, config.centerline_weights,
                                                            config.desnow, threads=0)

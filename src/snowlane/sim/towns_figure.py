@@ -6,15 +6,13 @@ from pathlib import Path
 
 import numpy as np
 
+from snowlane.plotting import pyplot
 from snowlane.sim.texture import town_texture
 from snowlane.sim.town import TOWN_NAMES, load_town
 
 
 def draw_towns(out: str, names: tuple[str, ...] = TOWN_NAMES) -> str:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 5))
     for ax, name in zip(np.atleast_1d(axes), names):
