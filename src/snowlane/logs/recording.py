@@ -61,10 +61,6 @@ class Recording:
                               centerline_perceived_px=None if perceived_coef is None else cubic_pixels(camera, perceived_coef),
                               desnowed=desnowed, attention=attention, latency_ms=latency_ms, confidence=confidence)
 
-    @property
-    def paths(self) -> list[str]:
-        return [str(r.path) for r in (self.mcap, self.rrd) if r is not None]
-
     def close(self) -> None:
         if self.mcap:
             self.mcap.close()

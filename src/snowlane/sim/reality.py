@@ -154,8 +154,7 @@ class RealityProfile:
                         raise ValueError(f"reality profile field {part}.{f.name} must be finite, got {v!r}")
         d, c, t = self.dynamics, self.camera, self.track
         _positive("dynamics", d, ("mass_kg", "stall_force_n", "max_speed_mps", "max_steer_rad", "steer_rate_rad_s"))
-        _at_least("dynamics", d, ("cog_height_m", "mu_spread", "rolling_resistance", "esc_deadband",
-                                  "battery_sag_per_min"))
+        _at_least("dynamics", d, ("cog_height_m", "rolling_resistance"))
         if any(m <= 0 for m in d.wheel_mu):
             raise ValueError(f"reality profile field dynamics.wheel_mu must be positive, got {d.wheel_mu}")
         _within("dynamics", d, {"steer_asymmetry": (-0.5, 0.5), "esc_deadband": (0, 0.5),
@@ -416,13 +415,14 @@ def load_profile(spec: str | RealityProfile) -> RealityProfile:
     return profile_from_dict(raw, str(path))
 
 
+_TYRE_FIELDS = ("wheel_mu", "mu_spread")
+"""Dynamics fields the world applies (tyre friction); every other one is a CarParams field of the same name."""
+
+
 def car_params(base, d: DynamicsProfile):
-    """The twin's :class:`~snowlane.sim.car.CarParams` with the profile's body, motor and steering."""
-    return dataclasses.replace(base, mass_kg=d.mass_kg, cog_height_m=d.cog_height_m, cog_forward_m=d.cog_forward_m,
-                               stall_force_n=d.stall_force_n, max_speed_mps=d.max_speed_mps,
-                               max_steer_rad=d.max_steer_rad, steer_asymmetry=d.steer_asymmetry,
-                               steer_rate_rad_s=d.steer_rate_rad_s, rolling_resistance=d.rolling_resistance,
-                               esc_deadband=d.esc_deadband, battery_sag_per_min=d.battery_sag_per_min)
+    """The twin's :class:`~snowlane.sim.car.CarParams` with the profile's body, motor, steering and ESC."""
+    return dataclasses.replace(base, **{f.name: getattr(d, f.name) for f in dataclasses.fields(d)
+                                        if f.name not in _TYRE_FIELDS})
 
 
 def draws_per_episode(p: RealityProfile) -> bool:
