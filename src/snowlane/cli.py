@@ -32,6 +32,7 @@ from snowlane.hil.bench import HilBenchConfig, bench_hil
 from snowlane.hil.car import CarNode, CarNodeConfig
 from snowlane.hil.faults import parse_fault
 from snowlane.hil.link import LinkConfig
+from snowlane.hil.record import TRANSPORTS, RecordConfig, format_record, record
 from snowlane.hil.session import DemoConfig, SessionConfig, format_summary, run_demo, run_session
 from snowlane.hil.twin import TwinConfig
 from snowlane.hil.twin_node import TwinNode, TwinNodeConfig
@@ -226,6 +227,9 @@ COMMANDS: dict[str, Command] = {
                         lambda r: json.dumps(r, indent=1), (_FAULT,)),
     "hil car": Command("run the car stack only (for two machines, e.g. on the Jetson)", _hil_car,
                        (CarNodeConfig, LinkConfig), json.dumps, (_FAULT,)),
+    "record": Command("record drives against a reality for transfer (recorded HIL sessions, optionally excited)",
+                      lambda p: record(p[RecordConfig]), (RecordConfig,), format_record,
+                      choices={"transport": TRANSPORTS}),
     "reality show": Command("print a reality profile (--json: the profile file's schema, to save and edit)",
                             lambda p: load_profile(p.name).to_dict(), show=lambda d: format_profile(profile_from_dict(d)),
                             args=(Arg(("name",), {"help": "twin, jetracer-tatami, random:<seed> or a profile file"}),)),

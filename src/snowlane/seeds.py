@@ -4,6 +4,8 @@
 * validation during training: ``VALIDATION_SEED_BASE + k``;
 * evaluation (the 50-route Table II protocol, sweeps): ``EVALUATION_SEED_BASE + k``;
 * HIL sessions: ``HIL_SEED_BASE`` + k by default (apart from all of the above);
+* recordings for transfer (``snowlane record``): ``RECORD_SEED_BASE`` + k, apart from the HIL
+  sessions and the evaluation seeds a transfer experiment scores on;
 * the perception dataset draws each split from its own range (``DATASET_SEED_BASE``): the
   training split from training seeds, validation and test from the validation and evaluation
   ranges (in their own towns: cedar and alder), so no perception training frame comes from a
@@ -12,6 +14,7 @@
 
 VALIDATION_SEED_BASE = 500_000_000
 HIL_SEED_BASE = 700_000_000
+RECORD_SEED_BASE = 800_000_000
 EVALUATION_SEED_BASE = 900_000_000
 DATASET_SEED_BASE = {"train": 0, "val": VALIDATION_SEED_BASE, "test": EVALUATION_SEED_BASE}
 MAX_RUN_SEED = 99

@@ -29,8 +29,12 @@ from snowlane.logs.messages import INPUT_LABELS
 from snowlane.perception.pipeline import PerceptionPipeline
 from snowlane.real.calibration import Calibration
 from snowlane.real.devices import Command, Frame, T265Pose
+from snowlane.real.excite import ExciteConfig, Exciter
+from snowlane.real.gamepad import GamepadPolicy, Joystick
 from snowlane.real.stack import CarStack, WatchdogConfig
 from snowlane.real.trackmap import MapAidedInputs
+
+GAMEPAD = "gamepad"
 
 
 class ZenohCamera(ChannelReader):
@@ -149,7 +153,8 @@ class CarNodeConfig:
     """Arguments of ``snowlane hil car``."""
 
     policy: str = "ar-cadpg"
-    """ddpg, ar-ddpg, ar-rdpg, ar-cadpg, stanley, pure-pursuit, a checkpoint path, or 'none' (link benchmark)."""
+    """ddpg, ar-ddpg, ar-rdpg, ar-cadpg, stanley, pure-pursuit, a checkpoint path, 'gamepad' (a person drives),
+    or 'none' (link benchmark)."""
     car_id: str = "jetracer"
     calibration: str = ""
     """Calibration JSON (steering_gain, steering_offset, throttle_gain, limits); empty: JetRacer defaults."""
@@ -172,6 +177,12 @@ class CarNodeConfig:
     rt_priority: int = 10
     """SCHED_FIFO priority of Zenoh's threads (0: normal scheduling; perception and the policy always run
     on the normal scheduler); falls back to normal scheduling where the kernel refuses (see snowlane.hil.sched)."""
+    excite: bool = False
+    """Superimpose the identification signal (snowlane.real.excite) on the policy's commands."""
+    gamepad_device: str = "/dev/input/js0"
+    """The pad that policy 'gamepad' reads (Linux joystick API)."""
+    excite_seed: int = 0
+    """Seed of the identification signal."""
 
     def validate(self) -> None:
         if self.inputs not in ("perception", "perception+map"):
@@ -179,24 +190,31 @@ class CarNodeConfig:
         check_priority(self.rt_priority)
 
 
+def build_stack(cfg: CarNodeConfig, gamepad=None) -> CarStack:
+    """The car stack a :class:`CarNodeConfig` describes (policy, calibration, perception, map aid, excitation).
+    Policy 'gamepad' drives by the pad at ``cfg.gamepad_device``, or by ``gamepad() -> (steering, throttle)``."""
+    cfg.validate()
+    cal = Calibration.load(cfg.calibration) if cfg.calibration else Calibration()
+    if cfg.policy == GAMEPAD:
+        policy = GamepadPolicy(gamepad) if gamepad is not None else GamepadPolicy.from_joystick(Joystick(cfg.gamepad_device))
+    else:
+        policy = make_policy(cfg.policy)
+    pipeline = PerceptionPipeline(desnow=cfg.desnow, threads=1) if policy is not None else None
+    aid = MapAidedInputs() if cfg.inputs == "perception+map" and policy is not None else None
+    exciter = Exciter(ExciteConfig(seed=cfg.excite_seed)) if cfg.excite and policy is not None else None
+    return CarStack(policy, cal, pipeline, WatchdogConfig(cfg.frame_timeout_s, cfg.odom_timeout_s), map_aid=aid,
+                    exciter=exciter)
+
+
 class CarNode:
     def __init__(self, cfg: CarNodeConfig, link, faults=()):
 
 
-        cfg.validate()
         self.cfg = cfg
         self.keys = k = Keys(cfg.car_id)
-        cal = Calibration.load(cfg.calibration) if cfg.calibration else Calibration()
-        policy = make_policy(cfg.policy)
-        self.policy_hash = policy_hash(cfg.policy)
-        pipeline = None
-        if policy is not None:
-
-            pipeline = PerceptionPipeline(desnow=cfg.desnow, threads=1)
-
-        aid = MapAidedInputs() if cfg.inputs == "perception+map" and policy is not None else None
-        self.stack = CarStack(policy, cal, pipeline, WatchdogConfig(cfg.frame_timeout_s, cfg.odom_timeout_s),
-                              map_aid=aid)
+        self.stack = build_stack(cfg)
+        self.policy_hash = "" if cfg.policy == GAMEPAD else policy_hash(cfg.policy)
+        aid = self.stack.map_aid
         spec = {f.key: f for f in faults}
         unknown = set(spec) - {"cmd", "policy/inputs", "status/car"}
         if unknown:

@@ -135,27 +135,36 @@ class TwinCore:
         """Advance one period with the command received for the current frame (None: none came)."""
         if servo_esc is not None:
             self.cmd, self.last_cmd_t = servo_esc, self.t
-        steer, throttle = self.actuators(self.cmd[0], self.cmd[1], self.t)
         stale = self.last_cmd_t is not None and self.t - self.last_cmd_t > self.cfg.failsafe_s + 1e-9
         if stale and not self.failsafe:
             self.failsafe_trips.append({"t": self.t, "last_command_t": self.last_cmd_t,
                                         "brake_after_s": self.t - self.last_cmd_t})
         self.failsafe = stale
         v = self.env.state.vx
-        if stale:  # the ESC's failsafe: brake while rolling, then neutral
-            throttle = -1.0 if v > 0.05 else 0.0
-        elif self.last_cmd_t is None:
-            throttle = 0.0  # no command yet: the ESC idles
+        idle = self.last_cmd_t is None
+
+        def actuate(s: float) -> tuple[float, float]:
+            """The servo and the ESC at each physics step, ``s`` into the period (their dead time and lags act
+            within it)."""
+            steer, throttle = self.actuators(self.cmd[0], self.cmd[1], self.t + s)
+            if stale:  # the ESC's failsafe: brake while rolling, then neutral
+                throttle = -1.0 if v > 0.05 else 0.0
+            elif idle:
+                throttle = 0.0  # no command yet: the ESC idles
+            self.applied = (steer, throttle)
+            return steer, throttle
+
+        a = self.actuators.profile
+        sent = np.clip([self.cmd[0] / a.nominal_steering_gain, self.cmd[1] / a.nominal_throttle_gain], -1, 1)
         before = self._pose_now()
-        _, _, terminated, truncated, info = self.env.step(np.array([steer, throttle], np.float32))
-        self.applied = (steer, throttle)
+        _, _, terminated, truncated, info = self.env.step(sent.astype(np.float32), actuate=actuate)
         self.steps += 1
         self.t = self.steps * self.dt
         self.lateral.append(info["lateral_error_m"])
         self.distance_m += abs(info["speed_mps"]) * self.dt
         truth = {"x": info["x"], "y": info["y"], "yaw": info["yaw"], "v": info["speed_mps"],
-                 "d": info["lateral_error_m"], "phi": info["heading_error_rad"], "steering_applied": steer,
-                 "throttle_applied": throttle, "episode": float(self.episode), "event": info["event"]}
+                 "d": info["lateral_error_m"], "phi": info["heading_error_rad"], "steering_applied": self.applied[0],
+                 "throttle_applied": self.applied[1], "episode": float(self.episode), "event": info["event"]}
         after = self._pose_now()
         if terminated or truncated:
             if info["event"] in self.events:
@@ -187,9 +196,10 @@ class TwinCore:
         self.env.close()
 
 
-def run_inprocess(core: TwinCore, stack, steps: int) -> list[dict]:
+def run_inprocess(core: TwinCore, stack, steps: int, after_step=None) -> list[dict]:
     """The same session without Zenoh: every message still goes through the codecs (for the
-    lock-step equivalence test and for quick local runs)."""
+    lock-step equivalence test, quick local runs and ``snowlane record``). ``after_step(truth, frame,
+    frame_stamp, true_coef, stack)`` sees each period once it ran (frame None: the camera dropped it)."""
     drops = codec.DropCounter()
     episode = -1
     truths = []
@@ -201,14 +211,17 @@ def run_inprocess(core: TwinCore, stack, steps: int) -> list[dict]:
             if stack.map_aid is not None:
                 stack.map_aid.set_map(codec.decode_map(codec.encode_map(*core.track_map(), core.t), drops))
         stamp, image = core.frame_stamp(), core.frame()
+        coef = core.env.coefficients() if after_step is not None else None
         poses = [codec.decode_pose(codec.encode_pose(p), p.seq, drops) for p in core.poses]
         if image is None:  # the camera dropped this frame: the T265 samples still come, no frame, no answer
             stack.odometry([p for p in poses if p is not None], now=core.t)
             truths.append(core.step(None))
-            continue
-        frame = codec.decode_image(codec.encode_image(image, stamp), k, drops)
-        cmd = stack.step(frame, [p for p in poses if p is not None], now=core.t)
-        servo, esc = stack.servo_esc(cmd)
-        got = codec.decode_command(codec.encode_command(servo, esc, cmd.stamp_s), drops)
-        truths.append(core.step(got[:2]))
+        else:
+            frame = codec.decode_image(codec.encode_image(image, stamp), k, drops)
+            cmd = stack.step(frame, [p for p in poses if p is not None], now=core.t)
+            servo, esc = stack.servo_esc(cmd)
+            got = codec.decode_command(codec.encode_command(servo, esc, cmd.stamp_s), drops)
+            truths.append(core.step(got[:2]))
+        if after_step is not None:
+            after_step(truths[-1], image, stamp, coef, stack)
     return truths

@@ -26,7 +26,7 @@ from snowlane.hil.link import Peers, close_node, guarded_subscriber, open_sessio
 from snowlane.hil.sched import check_priority, realtime
 from snowlane.hil.stats import percentiles, quiet_gc
 from snowlane.hil.twin import TwinConfig, TwinCore
-from snowlane.hil.twin_recording import CarView, TwinRecording
+from snowlane.hil.twin_recording import CarView, TwinRecording, session_metadata
 from snowlane.logs.messages import INPUT_LABELS
 
 
@@ -157,6 +157,7 @@ class TwinNode:
             self.pubs["imu"].put(codec.encode_imu(p), att, core.t)
         self.pubs["clock"].put(codec.encode_clock(core.t), codec.attachment(core.steps, wall), core.t)
         self.frame_img, stamp = core.frame(), core.frame_stamp()
+        self.frame_stamp = stamp
         self.true_coef = core.env.coefficients()
         if self.frame_img is None:
             return None
@@ -190,11 +191,7 @@ class TwinNode:
     def run(self) -> dict:
         self._wait_for_car()
         if self.node.record:
-            c = self.cfg  # what a user with a real car knows of its session; the devices and the profile are truth
-            seen = {"source": "hil", "node": dataclasses.asdict(self.node),
-                    "session": {k: getattr(c, k) for k in ("town", "seed", "snow", "hidden_markers", "duration_s",
-                                                           "camera_size")}}
-            truth = {"twin": dataclasses.asdict(c), "reality": self.core.reality.to_dict() if self.core.reality else None}
+            seen, truth = session_metadata(self.core, dataclasses.asdict(self.node))
             self.recording = TwinRecording(self.node.record, seen, self.core, truth)
         quiet_gc()
         self.scheduling = realtime(self.node.rt_priority)
@@ -233,7 +230,7 @@ class TwinNode:
         truth = core.step(cmd)
         if self.recording is not None:
             latency = self.inbox.latency_ms[-1] if self.inbox.latency_ms else None
-            self.recording.step(truth, self.frame_img, self.true_coef, self.car, latency)
+            self.recording.step(truth, self.frame_img, self.true_coef, self.car, latency, self.frame_stamp)
             self.recording.events(failsafe_before, self.car.status, self.drops)
         if core.episode != episode or time.monotonic() - self.map_sent > 2.0:
             self._publish_map()  # a new route, or a reminder for a car that came late

@@ -4,6 +4,7 @@ the twin's truth, ``session.rrd`` both for review. Written through :class:`snowl
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from types import SimpleNamespace
@@ -30,6 +31,16 @@ class CarView:
     """uint8 attention map (0-255)."""
 
 
+def session_metadata(core: TwinCore, node: dict) -> tuple[dict, dict]:
+    """(what ``session.mcap`` says of its session, what only the truth file holds). A user with a real car
+    knows the session (town, seeds, car id, the node's settings); the devices and the profile are truth."""
+    c = core.cfg
+    seen = {"source": "hil", "car_id": node.get("car_id", ""), "node": node,
+            "session": {k: getattr(c, k) for k in ("town", "seed", "snow", "hidden_markers", "duration_s", "camera_size")}}
+    truth = {"twin": dataclasses.asdict(c), "reality": core.reality.to_dict() if core.reality else None}
+    return seen, truth
+
+
 class TwinRecording:
     """The session recording of one twin node; ``step`` after every control period."""
 
@@ -42,6 +53,7 @@ class TwinRecording:
                                            e.town.lane_width_m / 2, core.dt)
         self.prev_action = np.zeros(2)
         self.car_meta_written, self.car_trips, self.drops_seen = False, 0, {}
+        self.last_pose = None
 
     def sent_command(self) -> tuple[float, float]:
         """The car's latest command in JetRacer units (its servo/ESC values over the nominal gains)."""
@@ -59,14 +71,19 @@ class TwinRecording:
         self.prev_action = action
         return out.terms
 
-    def step(self, truth: dict, frame: np.ndarray, true_coef: np.ndarray, car: CarView, latency_ms) -> None:
+    def step(self, truth: dict, frame: np.ndarray | None, true_coef: np.ndarray, car: CarView, latency_ms,
+             frame_stamp_s: float | None = None) -> None:
+        """The period that ``core.step`` just ran: the frame it began with (None: dropped), the command it
+        executed (in effect from the period's start) and the T265 samples that reach the car at its end."""
         core = self.core
-        p = core.poses[-1] if core.poses else None
+        p = core.poses[-1] if core.poses else self.last_pose
+        self.last_pose = p
         odom = (p.x, p.y, p.yaw, p.vx, p.vy, p.yaw_rate) if p else (0.0,) * 6
         inp = car.inputs
         rec = StepRecord(
             sim_time_s=core.t, step=core.steps, odom=odom, cmd_sent=self.sent_command(), cmd_applied=core.applied,
-            inputs=inp, reward_terms=self.car_rewards(inp), frame=frame,
+            inputs=inp, reward_terms=self.car_rewards(inp), frame=frame, t265=list(core.poses),
+            frame_stamp_s=frame_stamp_s, cmd_stamp_s=core.t - core.dt,
             truth={k: float(truth[k]) for k in ("x", "y", "yaw", "v", "d", "phi")} | {"vx": truth["v"], "vy": 0.0,
                                                                                      "yaw_rate": 0.0})
         cam = core.env.cam

@@ -98,14 +98,20 @@ def text(s: str):
     return _t("std_msgs/msg/String")(data=s)
 
 
+CONFIDENCE_BASE_COV = 1e-6
+"""Tracker confidence rides in the pose covariance as realsense-ros encodes it: diagonal = base * 10^(3 - confidence)."""
+
+
 def odometry(sim_time_s: float, x: float, y: float, yaw: float, vx: float, vy: float, yaw_rate: float,
-             frame: str = "odom"):
-    """Planar odometry: position, yaw quaternion, body-frame twist."""
+             frame: str = "odom", confidence: int | None = None):
+    """Planar odometry: position, yaw quaternion, body-frame twist (and the T265's tracker confidence, 0-3)."""
     ts = typestore()
     g = ts.types
     q = g["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
     pose = g["geometry_msgs/msg/Pose"](position=g["geometry_msgs/msg/Point"](x=x, y=y, z=0.0), orientation=q)
     cov = np.zeros(36, np.float64)
+    if confidence is not None:
+        cov[::7] = CONFIDENCE_BASE_COV * 10.0 ** (3 - int(confidence))
     twist = g["geometry_msgs/msg/Twist"](linear=g["geometry_msgs/msg/Vector3"](x=vx, y=vy, z=0.0),
                                          angular=g["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=yaw_rate))
     return g["nav_msgs/msg/Odometry"](
@@ -119,3 +125,9 @@ def odometry_array(msg) -> np.ndarray:
     p, q, t = msg.pose.pose.position, msg.pose.pose.orientation, msg.twist.twist
     yaw = math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
     return np.array([p.x, p.y, yaw, t.linear.x, t.linear.y, t.angular.z])
+
+
+def confidence_of(msg) -> int:
+    """The tracker confidence of an :func:`odometry` message (3 when none was recorded)."""
+    c = float(msg.pose.covariance[0])
+    return 3 if c <= 0 else int(min(max(round(3 - math.log10(c / CONFIDENCE_BASE_COV)), 0), 3))

@@ -28,7 +28,7 @@ class Episode:
     time_s: np.ndarray
     wall_s: np.ndarray
     odom: np.ndarray
-    """(N, 6): x, y, yaw, vx, vy, yaw rate as the car had them."""
+    """(N, 6): x, y, yaw, vx, vy, yaw rate as the car had them (the newest T265 sample of the step)."""
     cmd_sent: np.ndarray
     inputs: np.ndarray
     """(N, 7): d, phi, v, c0..c3 as perceived."""
@@ -145,6 +145,12 @@ def read_session(path: str | Path, frames: bool = True) -> Session:
 
 
 def _episode(index: int, d: dict) -> Episode:
+    last = None  # a period in which no T265 sample arrived (a gap) keeps the car's last odometry
+    for _, r in sorted(d["steps"].items()):
+        if "odom" in r:
+            last = r["odom"], r["t"]
+        elif last is not None and m.CMD_SENT in r:
+            r["odom"], r["t"] = last
     # a step counts once its odometry, commands and inputs all arrived (a torn end drops the partial one)
     rows = [r for _, r in sorted(d["steps"].items()) if {"odom", m.CMD_SENT, "inputs"} <= set(r)]
     steps = np.array(sorted(s for s, r in d["steps"].items() if r in rows), np.int64)

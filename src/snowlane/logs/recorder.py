@@ -6,7 +6,9 @@ chunk. The recorder closes a chunk and flushes it to the OS at least once per wa
 second, so a SIGKILL loses at most the last second; the metadata record is written first.
 
 ``<name>.mcap`` holds what the car has (camera, odometry, commands, its policy inputs,
-rewards it can compute, events); ``<name>.truth.mcap`` holds the twin's ground truth, in a
+rewards it can compute, events). Each record's ``sequence`` is the control step, its ``publish_time``
+the car's clock when the message was made or arrived (sim time in HIL), its header stamp the
+sensor's own stamp (a T265 sample's, a camera frame's); ``<name>.truth.mcap`` holds the twin's ground truth, in a
 file of its own so that a fine-tuning run cannot read it by accident.
 """
 
@@ -44,6 +46,13 @@ class StepRecord:
     """RGB uint8 camera frame, or None on steps without one."""
     truth: dict[str, float] | None = None
     """Ground truth (x, y, yaw, vx, vy, yaw_rate, d, phi, c0..c3): goes to the truth file only."""
+    t265: list | None = None
+    """The T265 samples that reached the car in this period (``T265Pose``), each stamped by the device and
+    recorded with its arrival time (``sim_time_s``); None: ``odom`` once (rollouts, which have no T265)."""
+    frame_stamp_s: float | None = None
+    """The camera frame's stamp as the car had it (None: ``sim_time_s``)."""
+    cmd_stamp_s: float | None = None
+    """When the command took effect at the servo/ESC input, on the car's clock (None: ``sim_time_s``)."""
 
 
 class _Mcap:
@@ -124,10 +133,17 @@ class SessionRecorder:
         t, seq = r.sim_time_s, r.step
         if r.frame is not None:
             ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(r.frame, cv2.COLOR_RGB2BGR), self.jpeg)
-            self.main.write(m.CAMERA, m.compressed_image(t, jpeg.tobytes()), t, seq)
-        self.main.write(m.ODOM, m.odometry(t, *map(float, r.odom)), t, seq)
-        self.main.write(m.CMD_SENT, m.joy(t, *map(float, r.cmd_sent)), t, seq)
-        self.truth.write(m.CMD_APPLIED, m.joy(t, *map(float, r.cmd_applied)), t, seq)  # no car can measure it
+            stamp = t if r.frame_stamp_s is None else r.frame_stamp_s
+            self.main.write(m.CAMERA, m.compressed_image(stamp, jpeg.tobytes()), t, seq)
+        if r.t265 is None:
+            self.main.write(m.ODOM, m.odometry(t, *map(float, r.odom)), t, seq)
+        else:  # every sample, stamped by the device; the record's publish time is when it reached the car
+            for p in r.t265:
+                self.main.write(m.ODOM, m.odometry(p.stamp_s, p.x, p.y, p.yaw, p.vx, p.vy, p.yaw_rate,
+                                                   confidence=p.confidence), t, seq)
+        cmd_t = t if r.cmd_stamp_s is None else r.cmd_stamp_s
+        self.main.write(m.CMD_SENT, m.joy(cmd_t, *map(float, r.cmd_sent)), t, seq)
+        self.truth.write(m.CMD_APPLIED, m.joy(cmd_t, *map(float, r.cmd_applied)), t, seq)  # no car can measure it
         self.main.write(m.INPUTS, m.float_array(r.inputs, m.INPUT_LABELS), t, seq)
         if r.reward_terms:
             self.main.write(m.REWARD, m.float_array(list(r.reward_terms.values()), tuple(r.reward_terms)), t, seq)

@@ -84,7 +84,7 @@ class CarStack:
 
     def __init__(self, policy, calibration: Calibration | None = None, pipeline=None,
                  watchdog: WatchdogConfig | None = None, estimator: SpeedPoseEstimator | None = None,
-                 map_aid=None):
+                 map_aid=None, exciter=None):
         self.policy = policy
         self.cal = calibration or Calibration()
         self.cal.validate()
@@ -103,11 +103,15 @@ class CarStack:
         self.map_aid = map_aid
         """:class:`~snowlane.real.trackmap.MapAidedInputs`: the map inside junctions (None: perception only)."""
         self.last_perceived = None
+        self.exciter = exciter
+        """:class:`~snowlane.real.excite.Exciter`: an identification signal on the policy's commands (None: off)."""
 
     def reset(self) -> None:
         """A new episode (the car was put back at a start)."""
         if hasattr(self.policy, "reset"):
             self.policy.reset()
+        if self.exciter is not None:
+            self.exciter.reset()
         self.limiter.reset()
         self.kf.reset()
 
@@ -131,9 +135,9 @@ class CarStack:
             steering, throttle = 0.0, 0.0
         else:
             p = self.last_perceived = self.pipeline(frame.image)
-            d, phi, coef = p.lateral_m, p.heading_rad, p.coefficients
+            d, phi, coef, from_map = p.lateral_m, p.heading_rad, p.coefficients, False
             if self.map_aid is not None:
-                d, phi, coef, _ = self.map_aid(self.kf.pose, d, phi, coef)
+                d, phi, coef, from_map = self.map_aid(self.kf.pose, d, phi, coef)
             inputs = self.last_inputs = obs_contract.state_vector(d, phi, v, coef)
             if self.observation == "state":
                 obs = inputs
@@ -143,6 +147,8 @@ class CarStack:
                     cv2.resize(frame.image, (size, size), interpolation=cv2.INTER_AREA)
                 obs = obs_contract.image_observation(img, inputs)
             steering, throttle = (float(a) for a in np.asarray(self.policy(obs)).reshape(-1)[:2])
+            if self.exciter is not None:
+                steering, throttle = self.exciter(steering, throttle, inputs, from_map, frame.stamp_s)
         reason = self.watchdog.check(now, frame.stamp_s)
         if reason:
             return self.stop(now, frame.stamp_s)

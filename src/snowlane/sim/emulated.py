@@ -123,6 +123,12 @@ class ActuatorProfile:
     nominal_throttle_gain: float = 0.8
     """ESC value per unit of throttle the twin assumes."""
 
+    @property
+    def neutral(self) -> bool:
+        """Whether the servo and the ESC pass commands through unchanged."""
+        return not any((self.dead_time_s, self.servo_tau_s, self.servo_rate, self.servo_backlash,
+                        self.steering_offset, self.esc_tau_s))
+
     def validate(self) -> None:
         for name in ("dead_time_s", "servo_tau_s", "servo_backlash", "esc_tau_s"):
             if getattr(self, name) < 0:

@@ -236,7 +236,8 @@ class LaneKeepingEnv(gym.Env):
         self.patches = patches
         self.world.restore()  # fresh PyBullet state: the same seed gives the same episode bit for bit
         self.world.configure_road(friction, patches, wheel_factor)
-        self.actuation = ActuatorEmulator(profile.actuators) if profile is not None and cfg.reality_devices else None
+        self.actuation = ActuatorEmulator(profile.actuators) \
+            if profile is not None and cfg.reality_devices and not profile.actuators.neutral else None
         x, y, yaw = self.route.path.at(0.0)
         if cfg.start_noise:
             off, dyaw = float(rng.uniform(-0.04, 0.04)), float(rng.uniform(-0.05, 0.05))
@@ -262,7 +263,10 @@ class LaneKeepingEnv(gym.Env):
         obs = self._observation()
         return obs, self._info(None, {})
 
-    def step(self, action):
+    def step(self, action, actuate=None):
+        """One control period. ``actuate(s) -> (steering, throttle)``, when given, is what the wheels execute at each
+        physics step, ``s`` seconds into the period (the HIL twin's servo and ESC models); ``action`` is then the
+        command they were sent."""
         if self.route is None:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -272,9 +276,10 @@ class LaneKeepingEnv(gym.Env):
             raise ValueError(f"action must be finite, got {a.tolist()}")
         a = np.minimum(np.maximum(a, -1.0), 1.0).astype(np.float32)
         steer, throttle = float(a[0]), float(a[1])
-        if self.actuation is not None:  # the profile's servo and ESC between the command and the wheels
-            steer, throttle = self.actuation.apply(steer, throttle, self.world.time_s)
-        self.state = self.world.step(steer, throttle)
+        if actuate is None and self.actuation is not None:  # the profile's servo and ESC, at the physics rate
+            t0 = self.world.time_s
+            actuate = lambda s: self.actuation.apply(steer, throttle, t0 + s)  # noqa: E731
+        self.state = self.world.step(steer, throttle, actuate)
         if self.lens is not None:
             self._history.append((self.world.time_s, self.state.x, self.state.y, self.state.yaw))
             del self._history[:-16]

@@ -154,12 +154,18 @@ class World:
             self.wheel_mu = self._base_mu
             self.car.set_friction(self.mu if self._uniform else tuple(self._base_mu.tolist()))
 
-    def step(self, steering: float, throttle: float) -> CarState:
-        """Advance one control period with constant commands."""
-        # motor and servo targets are set once per control period: the motor's speed time
-        # constant (~1 s) and the servo's slew are far slower than the 33 ms period
-        self.car.apply(steering, throttle, self.physics.control_dt_s)
-        for _ in range(self.substeps):
+    def step(self, steering: float, throttle: float, actuate=None) -> CarState:
+        """Advance one control period with constant commands, or with ``actuate(s) -> (steering, throttle)``
+        evaluated at every physics step, ``s`` seconds into the period (actuator models whose dead time and
+        lags act within the period)."""
+        if actuate is None:
+            # motor and servo targets are set once per control period: the motor's speed time
+            # constant (~1 s) and the servo's slew are far slower than the 33 ms period
+            self.car.apply(steering, throttle, self.physics.control_dt_s)
+        dt = self.physics.physics_dt_s
+        for i in range(self.substeps):
+            if actuate is not None:
+                self.car.apply(*actuate(i * dt), dt)
             self.car.hold()
             pb.stepSimulation(physicsClientId=self.client)
         self.time_s += self.physics.control_dt_s
