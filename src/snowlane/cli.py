@@ -47,6 +47,9 @@ from snowlane.sim.emulated import ActuatorProfile, T265Profile
 from snowlane.sim.reality import format_profile, load_profile, profile_from_dict
 from snowlane.sim.reality_figure import RealityFrameConfig, draw_reality_frame
 from snowlane.sim.towns_figure import draw_towns
+from snowlane.transfer.dataset import format_info as format_data_info
+from snowlane.transfer.dataset import info as data_info
+from snowlane.transfer.export import export_minari
 
 
 @dataclass(frozen=True)
@@ -230,6 +233,19 @@ COMMANDS: dict[str, Command] = {
     "record": Command("record drives against a reality for transfer (recorded HIL sessions, optionally excited)",
                       lambda p: record(p[RecordConfig]), (RecordConfig,), format_record,
                       choices={"transport": TRANSPORTS}),
+    "data info": Command("minutes, transitions, gaps of recordings, and what was skipped and why",
+                         lambda p: data_info(p.paths), show=format_data_info,
+                         args=(Arg(("paths",), {"nargs": "+", "help": "session .mcap files or folders of them"}),)),
+    "data export": Command("write recordings as a Minari dataset (for d3rlpy, CORL, torchrl)",
+                           lambda p: export_minari(p.paths, p.minari, p.root or None, p.images, p.image_size),
+                           show=lambda r: f"Minari dataset {r['name']}: {r['episodes']} episodes, {r['steps']} steps, "
+                                          f"{r['minutes']:.2f} min -> {r['path']}",
+                           args=(Arg(("paths",), {"nargs": "+", "help": "session .mcap files or folders of them"}),
+                                 Arg(("--minari",), {"required": True, "help": "dataset id, e.g. snowlane/tatami-v0"}),
+                                 Arg(("--root",), {"default": "", "help": "datasets folder (default: Minari's, "
+                                                   "$MINARI_DATASETS_PATH or ~/.minari/datasets)"}),
+                                 Arg(("--images",), {"action": "store_true", "help": "include the camera frames"}),
+                                 Arg(("--image-size",), {"type": int, "default": 64, "help": "frame side with --images"}))),
     "reality show": Command("print a reality profile (--json: the profile file's schema, to save and edit)",
                             lambda p: load_profile(p.name).to_dict(), show=lambda d: format_profile(profile_from_dict(d)),
                             args=(Arg(("name",), {"help": "twin, jetracer-tatami, random:<seed> or a profile file"}),)),
@@ -247,7 +263,8 @@ COMMANDS: dict[str, Command] = {
 }
 GROUPS = {"perception": "perception data and models", "perception train": "train a perception network",
           "logs": "recorded sessions", "hil": "hardware-in-the-loop: the twin and the car stack over Zenoh",
-          "bench": "benchmarks that print JSON", "reality": "reality profiles: the car and track the twin plays"}
+          "bench": "benchmarks that print JSON", "reality": "reality profiles: the car and track the twin plays",
+          "data": "recorded drives as data (for transfer and offline RL)"}
 
 
 def build_parser() -> argparse.ArgumentParser:

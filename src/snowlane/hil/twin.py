@@ -89,6 +89,8 @@ class TwinCore:
         self.failsafe_trips: list[dict] = []
         self.applied = (0.0, 0.0)
         self._next_pose_t = 0.0
+        self.episode_split: int | None = None
+        """Where in ``poses`` the samples of a new episode begin (None: all of this episode)."""
         self._new_episode()
         self.poses = self._poses(self._pose_now(), self._pose_now(), include_start=True)
 
@@ -172,10 +174,12 @@ class TwinCore:
             if info["event"] == "departure" and self.env.town.in_junction((info["x"], info["y"]), 0.5)[0]:
                 self.departures_at_junctions += 1
             self._new_episode()
-            self.poses = self._poses(before, after) + self._poses(self._pose_now(), self._pose_now(),
-                                                                  include_start=True)
+            ended = self._poses(before, after)
+            self.poses = ended + self._poses(self._pose_now(), self._pose_now(), include_start=True)
+            self.episode_split = len(ended)
         else:
             self.poses = self._poses(before, after)
+            self.episode_split = None
         return truth
 
     def track_map(self) -> tuple[np.ndarray, np.ndarray]:
@@ -204,15 +208,17 @@ def run_inprocess(core: TwinCore, stack, steps: int, after_step=None) -> list[di
     episode = -1
     truths = []
     for k in range(steps):
+        poses = [codec.decode_pose(codec.encode_pose(p), p.seq, drops) for p in core.poses]
         if core.episode != episode:
-            if episode >= 0:
+            if episode >= 0:  # the old episode's last samples, then the reset (the car's episode tags do this)
+                stack.odometry([p for p in poses[:core.episode_split] if p is not None], now=core.t)
+                poses = poses[core.episode_split:]
                 stack.reset()
             episode = core.episode
             if stack.map_aid is not None:
                 stack.map_aid.set_map(codec.decode_map(codec.encode_map(*core.track_map(), core.t), drops))
         stamp, image = core.frame_stamp(), core.frame()
         coef = core.env.coefficients() if after_step is not None else None
-        poses = [codec.decode_pose(codec.encode_pose(p), p.seq, drops) for p in core.poses]
         if image is None:  # the camera dropped this frame: the T265 samples still come, no frame, no answer
             stack.odometry([p for p in poses if p is not None], now=core.t)
             truths.append(core.step(None))

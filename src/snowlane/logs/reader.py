@@ -12,7 +12,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from snowlane.logs import messages as m
@@ -76,22 +76,34 @@ def _check(path: Path) -> None:
         raise ValueError(f"{path}: not an MCAP file (expected the MCAP magic, got {head!r})")
 
 
-def read_raw(path: str | Path, topics: set[str] | None = None):
-    """Messages as (topic, sequence, log_time_ns, decoded message), plus metadata, truncation, errors."""
+@dataclass
+class Raw:
+    """Every decoded message of a file, what could not be read, and its metadata records."""
+
+    messages: list[tuple[str, int, int, int, object]]
+    """(topic, sequence, log_time_ns, publish_time_ns, decoded message) in file order."""
+    metadata: dict[str, dict[str, str]]
+    """Metadata records by name ('snowlane': the session, 'car': the car stack)."""
+    truncated: bool
+    errors: list[str]
+    """A torn end, then each message that did not decode (topic, sequence, error)."""
+
+
+def read_messages(path: str | Path, topics: set[str] | None = None) -> Raw:
+    """Stream a recording; a torn end and corrupt messages are reported in the result, never raised."""
     path = Path(path)
     _check(path)
-    schemas, channels, meta, out, errors = {}, {}, {}, [], []
+    channels, meta, out, errors = {}, {}, [], []
     truncated = False
     for rec, err in _records(path):
         if err is not None:
-            truncated, errors = True, [err]
+            truncated = True
+            errors.insert(0, f"torn end: {err}")
             break
-        if isinstance(rec, Schema):
-            schemas[rec.id] = rec
-        elif isinstance(rec, Channel):
+        if isinstance(rec, Channel):
             channels[rec.id] = rec
-        elif isinstance(rec, Metadata) and rec.name == "snowlane":
-            meta = dict(rec.metadata)
+        elif isinstance(rec, Metadata):
+            meta[rec.name] = dict(rec.metadata)
         elif isinstance(rec, Message):
             ch = channels.get(rec.channel_id)
             if ch is None or (topics is not None and ch.topic not in topics):
@@ -101,8 +113,16 @@ def read_raw(path: str | Path, topics: set[str] | None = None):
             except Exception as e:  # noqa: BLE001 - a corrupt message is skipped and reported
                 errors.append(f"{ch.topic} seq {rec.sequence}: {type(e).__name__}")
                 continue
-            out.append((ch.topic, rec.sequence, rec.log_time, msg))
-    return out, meta, truncated, errors
+            out.append((ch.topic, rec.sequence, rec.log_time, rec.publish_time, msg))
+    return Raw(out, meta, truncated, errors)
+
+
+def read_raw(path: str | Path, topics: set[str] | None = None):
+    """Messages as (topic, sequence, log_time_ns, decoded message), plus metadata, truncation, errors."""
+    raw = read_messages(path, topics)
+    errors = [e[len("torn end: "):] if e.startswith("torn end: ") else e for e in raw.errors]
+    return ([(t, q, lt, msg) for t, q, lt, _, msg in raw.messages], raw.metadata.get("snowlane", {}),
+            raw.truncated, errors)
 
 
 def read_session(path: str | Path, frames: bool = True) -> Session:

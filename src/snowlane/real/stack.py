@@ -136,7 +136,7 @@ class CarStack:
         else:
             p = self.last_perceived = self.pipeline(frame.image)
             d, phi, coef, from_map = p.lateral_m, p.heading_rad, p.coefficients, False
-            if self.map_aid is not None:
+            if self.map_aid is not None and self.kf.initialised:  # no pose yet: no place on the map either
                 d, phi, coef, from_map = self.map_aid(self.kf.pose, d, phi, coef)
             inputs = self.last_inputs = obs_contract.state_vector(d, phi, v, coef)
             if self.observation == "state":
