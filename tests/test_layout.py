@@ -16,6 +16,7 @@ ALLOWED = {
     "hil": {"contract", "sim", "real", "agents", "perception", "logs", "seeds"},
     "logs": {"contract", "agents"},
     "eval": {"contract", "sim", "agents", "perception", "logs", "seeds"},
+    "transfer": {"contract", "sim", "agents", "perception", "logs", "seeds"},
 }
 """Package -> the snowlane packages it may import (the package root and plotting.py are allowed everywhere)."""
 

@@ -7,14 +7,13 @@ import time
 
 import numpy as np
 import pytest
+from conftest import synthetic_recording
 
 from snowlane.cli import main
-from snowlane.contract.devices import T265Pose
 from snowlane.hil.car import CarNodeConfig, build_stack
 from snowlane.hil.record import RecordConfig, record_inprocess
 from snowlane.logs import messages as m
 from snowlane.logs.reader import read_messages, read_truth
-from snowlane.logs.recorder import SessionRecorder, StepRecord
 from snowlane.real.excite import ExciteConfig, Exciter
 from snowlane.real.gamepad import JS_AXIS, JS_BUTTON, JS_EVENT, JS_INIT, GamepadConfig, GamepadPolicy, Joystick
 from snowlane.transfer.dataset import load
@@ -72,30 +71,11 @@ def test_the_dataset_aligns_transitions_windows_and_frames(drive):
     assert pose.shape == (1, 6) and np.isfinite(pose).all()
 
 
-def _synthetic(path, car_id="jetracer", corrupt=False, jump_at=None, steps=60):
-    """A hand-written recording: straight driving, every T265 sample, optional faults."""
-    meta = {"source": "hil", "car_id": car_id}
-    with SessionRecorder(path, meta) as rec:
-        rec.start_episode(0.0)
-        t = 0.0
-        for k in range(steps):
-            t = k / 30 + (100.0 if jump_at is not None and k >= jump_at else 0.0)
-            poses = [T265Pose(t + j / 200, 0.5 * (t + j / 200), 0.0, 0.0, 0.5, 0.0, 0.0, 3) for j in range(6)]
-            rec.step(StepRecord(t + 1 / 30, k, (0,) * 6, (0.0, 0.3), (0.0, 0.3), np.zeros(7, np.float32),
-                                {"progress": 0.1}, np.zeros((32, 32, 3), np.uint8), t265=poses, frame_stamp_s=t,
-                                cmd_stamp_s=t))
-            if corrupt and k == 10:
-                rec.main.w.add_message(rec.main.channel(m.CMD_SENT), log_time=0, publish_time=0, data=b"\x00garbage",
-                                       sequence=k)
-        rec.end_episode(t, "duration")
-    return path
-
-
 def test_faults_in_recordings_are_reported_and_skipped_never_fatal(tmp_path):
-    good = _synthetic(tmp_path / "a" / "session.mcap")
-    _synthetic(tmp_path / "b" / "session.mcap", corrupt=True)
-    _synthetic(tmp_path / "c" / "session.mcap", jump_at=30)
-    _synthetic(tmp_path / "d" / "session.mcap", car_id="another-car")
+    good = synthetic_recording(tmp_path / "a" / "session.mcap")
+    synthetic_recording(tmp_path / "b" / "session.mcap", corrupt=True)
+    synthetic_recording(tmp_path / "c" / "session.mcap", jump_at=30)
+    synthetic_recording(tmp_path / "d" / "session.mcap", car_id="another-car")
     torn = tmp_path / "e" / "session.mcap"
     torn.parent.mkdir()
     data = good.read_bytes()

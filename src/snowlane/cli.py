@@ -50,6 +50,7 @@ from snowlane.sim.towns_figure import draw_towns
 from snowlane.transfer.dataset import format_info as format_data_info
 from snowlane.transfer.dataset import info as data_info
 from snowlane.transfer.export import export_minari
+from snowlane.transfer.identify import IdentifyConfig, format_identify, run_identify
 
 
 @dataclass(frozen=True)
@@ -246,6 +247,12 @@ COMMANDS: dict[str, Command] = {
                                                    "$MINARI_DATASETS_PATH or ~/.minari/datasets)"}),
                                  Arg(("--images",), {"action": "store_true", "help": "include the camera frames"}),
                                  Arg(("--image-size",), {"type": int, "default": 64, "help": "frame side with --images"}))),
+    "identify": Command("system identification from recordings: a calibrated reality profile with intervals, and the "
+                        "fidelity check (stock vs calibrated twin on held-out drives)",
+                        lambda p: run_identify(p.paths, p[IdentifyConfig],
+                                               None if p.json else (lambda msg: print(msg, file=sys.stderr, flush=True))),
+                        (IdentifyConfig,), format_identify,
+                        args=(Arg(("paths",), {"nargs": "+", "help": "session .mcap files or folders of them"}),)),
     "reality show": Command("print a reality profile (--json: the profile file's schema, to save and edit)",
                             lambda p: load_profile(p.name).to_dict(), show=lambda d: format_profile(profile_from_dict(d)),
                             args=(Arg(("name",), {"help": "twin, jetracer-tatami, random:<seed> or a profile file"}),)),

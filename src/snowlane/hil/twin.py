@@ -72,7 +72,8 @@ class TwinCore:
                                   reality_devices=False)  # the twin applies the devices to what it receives
         self.dt = self.env.config.physics.control_dt_s
         self.t265_profile = profile.t265 if profile else cfg.t265
-        self.actuators = ActuatorEmulator(profile.actuators if profile else cfg.actuators)
+        self.actuators = ActuatorEmulator(profile.actuators if profile else cfg.actuators,
+                                          self.env.config.physics.physics_dt_s)  # called at every physics step
         self.t265 = T265Emulator(self.t265_profile, seed=cfg.seed)
         self.jitter = CameraJitter(profile.camera.jitter_s if profile else cfg.camera_jitter_s, seed=cfg.seed + 1)
         self._pending: list[T265Pose] = []  # samples on their way to the car (the T265's output latency)
@@ -92,7 +93,8 @@ class TwinCore:
         self.episode_split: int | None = None
         """Where in ``poses`` the samples of a new episode begin (None: all of this episode)."""
         self._new_episode()
-        self.poses = self._poses(self._pose_now(), self._pose_now(), include_start=True)
+        self.env.world.trace = []  # the car after every physics step, for the T265
+        self.poses = self._poses([(0.0, self._pose_now())], include_start=True)
 
     # ------------------------------------------------------------ episode handling
     def _new_episode(self) -> None:
@@ -101,20 +103,24 @@ class TwinCore:
         self.t265.reset_origin()
 
     def _pose_now(self) -> np.ndarray:
-        st = self.env.state
-        c, s = math.cos(st.yaw), math.sin(st.yaw)
-        return np.array([st.x, st.y, st.yaw, st.vx * c - st.vy * s, st.vx * s + st.vy * c, st.yaw_rate])
+        return _world_pose(self.env.state)
 
-    def _poses(self, a: np.ndarray, b: np.ndarray, include_start: bool = False) -> list[T265Pose]:
-        """T265 samples at rate_hz in (t - dt, t], linearly interpolated between the two states."""
+    def _poses(self, knots: list[tuple[float, np.ndarray]], include_start: bool = False) -> list[T265Pose]:
+        """T265 samples at rate_hz in (t - dt, t], linearly interpolated between the states at ``knots`` (the
+        car after each physics step of the period: a T265 sees the motion inside a control period)."""
         out = self._pending
         period = 1.0 / self.t265_profile.rate_hz
-        t0 = self.t - (0.0 if include_start else self.dt)
+        times = np.array([k[0] for k in knots])
         while self._next_pose_t <= self.t + 1e-9:
             ts = self._next_pose_t
-            w = 1.0 if include_start else min(max((ts - t0) / self.dt, 0.0), 1.0)
-            yaw = a[2] + w * math.remainder(b[2] - a[2], math.tau)
-            p = a + w * (b - a)
+            if include_start:
+                p, yaw = knots[-1][1], knots[-1][1][2]
+            else:
+                j = int(np.clip(np.searchsorted(times, ts) - 1, 0, len(knots) - 2))
+                (ta, a), (tb, b) = knots[j], knots[j + 1]
+                w = min(max((ts - ta) / (tb - ta), 0.0), 1.0)
+                yaw = a[2] + w * math.remainder(b[2] - a[2], math.tau)
+                p = a + w * (b - a)
             sample = self.t265(ts, p[0], p[1], yaw, p[3], p[4], p[5])
             if sample is not None:
                 out.append(sample)
@@ -168,17 +174,20 @@ class TwinCore:
                  "d": info["lateral_error_m"], "phi": info["heading_error_rad"], "steering_applied": self.applied[0],
                  "throttle_applied": self.applied[1], "episode": float(self.episode), "event": info["event"]}
         after = self._pose_now()
+        h = self.env.config.physics.physics_dt_s
+        knots = [(self.t - self.dt, before)] + [(self.t - self.dt + (i + 1) * h, _world_pose(st))
+                                                 for i, (_, st) in enumerate(self.env.world.trace)] + [(self.t, after)]
         if terminated or truncated:
             if info["event"] in self.events:
                 self.events[info["event"]] += 1
             if info["event"] == "departure" and self.env.town.in_junction((info["x"], info["y"]), 0.5)[0]:
                 self.departures_at_junctions += 1
             self._new_episode()
-            ended = self._poses(before, after)
-            self.poses = ended + self._poses(self._pose_now(), self._pose_now(), include_start=True)
+            ended = self._poses(knots)
+            self.poses = ended + self._poses([(self.t, self._pose_now())], include_start=True)
             self.episode_split = len(ended)
         else:
-            self.poses = self._poses(before, after)
+            self.poses = self._poses(knots)
             self.episode_split = None
         return truth
 
@@ -198,6 +207,12 @@ class TwinCore:
 
     def close(self) -> None:
         self.env.close()
+
+
+def _world_pose(st) -> np.ndarray:
+    """[x, y, yaw, vx, vy, yaw rate] with the velocity in the world frame (as a T265 reports it)."""
+    c, s = math.cos(st.yaw), math.sin(st.yaw)
+    return np.array([st.x, st.y, st.yaw, st.vx * c - st.vy * s, st.vx * s + st.vy * c, st.yaw_rate])
 
 
 def run_inprocess(core: TwinCore, stack, steps: int, after_step=None) -> list[dict]:

@@ -168,16 +168,21 @@ class JetRacerBody:
             pb.changeDynamics(self.body, w, lateralFriction=float(m), physicsClientId=self.client)
         self._mu = mu
 
-    def reset(self, x: float, y: float, yaw: float, speed: float = 0.0) -> None:
+    def reset(self, x: float, y: float, yaw: float, speed: float = 0.0, yaw_rate: float = 0.0,
+              steer_rad: float = 0.0) -> None:
+        """Put the car at a pose, rolling forward at ``speed``, turning at ``yaw_rate``, its road wheels at
+        ``steer_rad`` (+ left; a replay starts mid-drive from a measured state)."""
         c = self.client
         pb.resetBasePositionAndOrientation(self.body, [x, y, self.p.wheel_radius_m],
                                            pb.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=c)
         v = [speed * math.cos(yaw), speed * math.sin(yaw), 0]
-        pb.resetBaseVelocity(self.body, v, [0, 0, 0], physicsClientId=c)
+        pb.resetBaseVelocity(self.body, v, [0, 0, yaw_rate], physicsClientId=c)
+        left, right = _ackermann(steer_rad, self.p.wheelbase_m, self.p.track_m)
         for j in range(6):
             wv = speed / self.p.wheel_radius_m if j in WHEELS else 0.0
-            pb.resetJointState(self.body, j, 0.0, wv, physicsClientId=c)
-        self._steer_target = 0.0
+            angle = left if j == _STEER_L else right if j == _STEER_R else 0.0
+            pb.resetJointState(self.body, j, angle, wv, physicsClientId=c)
+        self._steer_target = -steer_rad  # the servo's target is kept in JetRacer's sign (+ right)
 
     def reset_commands(self) -> None:
         """Forget servo position, drive torques and tyre friction (after a state restore)."""

@@ -17,18 +17,20 @@ from snowlane.contract.devices import T265Pose
 
 
 class DeadTime:
-    """Output = input ``delay_s`` ago (holds the initial value until then)."""
+    """Output = input ``delay_s`` ago (holds the initial value until then). Called every ``step_s``, an input
+    comes out at the call nearest its due time (not the first one after it: no half-step bias)."""
 
-    def __init__(self, delay_s: float, initial: float = 0.0):
+    def __init__(self, delay_s: float, initial: float = 0.0, step_s: float = 0.0):
         if delay_s < 0:
             raise ValueError(f"dead time must be >= 0, got {delay_s}")
         self.delay_s = delay_s
         self.queue: deque[tuple[float, float]] = deque()
         self.out = initial
+        self.early = step_s / 2 if delay_s >= step_s / 2 else 0.0
 
     def __call__(self, u: float, t: float) -> float:
         self.queue.append((t, u))
-        while self.queue and self.queue[0][0] <= t - self.delay_s + 1e-9:
+        while self.queue and self.queue[0][0] <= t - self.delay_s + self.early + 1e-9:
             self.out = self.queue.popleft()[1]
         return self.out
 
@@ -140,13 +142,14 @@ class ActuatorProfile:
 class ActuatorEmulator:
     """Raw servo/ESC channel values in -> the steering and throttle the twin's car executes."""
 
-    def __init__(self, profile: ActuatorProfile):
+    def __init__(self, profile: ActuatorProfile, step_s: float = 0.0):
+        """``step_s``: the interval at which the twin calls it (its physics step)."""
         profile.validate()
         p = self.profile = profile
         rate = (RateLimit(p.servo_rate),) if p.servo_rate > 0 else ()
-        self.servo = Chain(DeadTime(p.dead_time_s), *rate, FirstOrderLag(p.servo_tau_s),
+        self.servo = Chain(DeadTime(p.dead_time_s, step_s=step_s), *rate, FirstOrderLag(p.servo_tau_s),
                            Backlash(p.servo_backlash), Offset(p.steering_offset))
-        self.esc = Chain(DeadTime(p.dead_time_s), FirstOrderLag(p.esc_tau_s))
+        self.esc = Chain(DeadTime(p.dead_time_s, step_s=step_s), FirstOrderLag(p.esc_tau_s))
 
     def __call__(self, servo: float, esc: float, t: float) -> tuple[float, float]:
         """Raw channel values (the car's calibration applied) -> executed steering and throttle."""

@@ -236,7 +236,7 @@ class LaneKeepingEnv(gym.Env):
         self.patches = patches
         self.world.restore()  # fresh PyBullet state: the same seed gives the same episode bit for bit
         self.world.configure_road(friction, patches, wheel_factor)
-        self.actuation = ActuatorEmulator(profile.actuators) \
+        self.actuation = ActuatorEmulator(profile.actuators, cfg.physics.physics_dt_s) \
             if profile is not None and cfg.reality_devices and not profile.actuators.neutral else None
         x, y, yaw = self.route.path.at(0.0)
         if cfg.start_noise:

@@ -61,6 +61,9 @@ class World:
         self.wheel_mu = None
         self.wheel_factor = np.ones(4)
         self.time_s = 0.0
+        self.trace: list | None = None
+        """Set to a list to get the car's state after each physics step but the last of every control
+        period, as (time, CarState) (the HIL twin samples its T265 from them)."""
 
     def set_car(self, car: CarParams) -> None:
         """Rebuild the world for another car (a reality profile's body); nothing happens for the same one."""
@@ -134,8 +137,9 @@ class World:
             mu = np.minimum(mu, pm)
         return mu
 
-    def reset_car(self, x: float, y: float, yaw: float, speed: float = 0.0) -> CarState:
-        self.car.reset(x, y, yaw, speed)
+    def reset_car(self, x: float, y: float, yaw: float, speed: float = 0.0, yaw_rate: float = 0.0,
+                  steer_rad: float = 0.0) -> CarState:
+        self.car.reset(x, y, yaw, speed, yaw_rate, steer_rad)
         self.time_s = 0.0
         st = self.car.state()
         self._update_tyres(st)
@@ -163,11 +167,15 @@ class World:
             # constant (~1 s) and the servo's slew are far slower than the 33 ms period
             self.car.apply(steering, throttle, self.physics.control_dt_s)
         dt = self.physics.physics_dt_s
+        if self.trace is not None:
+            self.trace.clear()
         for i in range(self.substeps):
             if actuate is not None:
                 self.car.apply(*actuate(i * dt), dt)
             self.car.hold()
             pb.stepSimulation(physicsClientId=self.client)
+            if self.trace is not None and i < self.substeps - 1:  # the last one is the state returned below
+                self.trace.append((self.time_s + (i + 1) * dt, self.car.state()))
         self.time_s += self.physics.control_dt_s
         st = self.car.state()
         self._update_tyres(st)  # tyre friction follows the patch under each wheel, once per period

@@ -1,0 +1,950 @@
+"""System identification: from recorded commands, T265 samples and camera stamps to a calibrated twin.
+
+``snowlane identify DIR --out calibrated.json`` estimates what the car's own data can tell, each
+with a 95 % confidence interval and the minutes it used, and writes a reality profile (the schema
+of ``snowlane reality show --json``): the twin with the identified values in the fields of the
+same name; the fields it cannot identify keep the twin's values and are listed.
+
+* **Steering** (curvature against the command): actuator dead time, servo lag, servo rate,
+  linkage backlash, trim offset, road-wheel gain (``max_steer_rad``) and its left/right asymmetry.
+  A grey-box model (command held between stamps -> dead time -> rate limit -> first-order lag ->
+  backlash -> offset -> gain -> yaw rate = v tan(delta) / L) is fitted to the T265 yaw rate by
+  output error (``scipy.optimize.least_squares``) over 3-s windows (multiple shooting, so a
+  window's error never carries into the next), started from a dead time found by
+  cross-correlating the command's steps with the yaw rate's (``scipy.signal.correlate``).
+* **Drive** (speed against the throttle): ESC lag, dead band, motor free speed, stall force,
+  rolling resistance and battery sag, by the same output-error fit of the T265 speed over 2-s
+  windows, each started from the measured speed.
+* **Camera**: frame rate, capture jitter and dropped frames from the frame stamps; capture
+  latency by cross-correlating the heading the car perceived in each frame with the T265 yaw.
+* **T265**: rate, output latency (arrival minus device stamp), white noise and random-walk drift
+  (from 200-Hz differences at several lags), confidence drops and gaps.
+
+Every model fit runs twice: on the recording, and on the same commands replayed open-loop in the
+stock twin, whose values are known. The stock fit calibrates what the grey-box model does not
+capture (PyBullet's tyres, the physics step): an identified value is reported relative to the
+stock one (dead time minus the stock fit's, gains scaled by stock true over stock fit).
+
+Only what the car recorded is read (:mod:`snowlane.transfer.dataset`); the twin used for the
+stock replay and the fidelity check is the training twin, never the reality the data came from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import optimize, signal
+
+from snowlane.sim.car import CarParams
+from snowlane.sim.emulated import ActuatorEmulator
+from snowlane.sim.reality import TWIN, RealityProfile, car_params, profile_from_dict
+from snowlane.sim.world import PhysicsConfig, World
+from snowlane.transfer.dataset import Drive, load
+
+GRID_HZ = 180.0
+"""Rate of the grey-box models (s^-1): fine against the 30-Hz commands and the 90-Hz twin physics."""
+WHEELBASE_M = CarParams().wheelbase_m
+"""The car's wheelbase (a ruler measures it; the model needs it to turn curvature into road-wheel angle)."""
+STOCK_MU = 0.5
+"""Friction of the stock and calibrated replays (the twin's validation friction; not identifiable here)."""
+Z95 = 1.96
+LOSS, F_SCALE = "soft_l1", 0.3
+"""Robust loss of the fits (oil patches, a slide, a bump: a few windows the grey box cannot follow)."""
+
+
+@dataclass(frozen=True)
+class IdentifyConfig:
+    """Arguments of ``snowlane identify``."""
+
+    out: str = "calibrated.json"
+    """The calibrated reality profile (the report goes beside it, as <name>.report.json)."""
+    holdout: float = 0.2
+    """Fraction of the data (the last part of each recording's driving) kept out of the fits for the fidelity check."""
+    camera_minutes: float = 2.0
+    """Minutes of frames run through perception for the camera latency (0: skip it)."""
+    min_speed_mps: float = 0.3
+    """Steering is fitted where the car moves at least this fast."""
+    figure: str = ""
+    """Also draw the fidelity check (measured vs stock vs calibrated) to this PNG (default: beside --out)."""
+    rrd: str = ""
+    """Also write the fidelity traces as a rerun recording (default: beside --out)."""
+    car_id: str = ""
+    """Only recordings of this car (default: the first recording's)."""
+    minutes: float = 0.0
+    """Use only the first this many minutes of each recording (0: all of it)."""
+
+    def validate(self) -> None:
+        if self.minutes < 0:
+            raise ValueError(f"minutes must be >= 0 (0: all), got {self.minutes}")
+        if not 0 <= self.holdout < 0.9:
+            raise ValueError(f"holdout must be in [0, 0.9), got {self.holdout}")
+        if self.camera_minutes < 0 or self.min_speed_mps < 0:
+            raise ValueError("camera_minutes and min_speed_mps must be >= 0")
+
+
+@dataclass
+class Estimate:
+    """One identified value: the profile field it fills, a 95 % interval, the minutes of data it used."""
+
+    field: str
+    value: float
+    low: float
+    high: float
+    minutes: float
+    method: str
+
+    def to_dict(self) -> dict:
+        return {"field": self.field, "value": self.value, "ci95": [self.low, self.high], "minutes": round(self.minutes, 2),
+                "method": self.method}
+
+
+@dataclass
+class Identification:
+    estimates: dict[str, Estimate]
+    profile: RealityProfile
+    not_identified: dict[str, str]
+    """Fields kept at the twin's value, with why (not identifiable from these data, too little excitation)."""
+    minutes: float
+    fit_minutes: float
+    fidelity: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    traces: dict = field(default_factory=dict, repr=False)
+
+    def to_dict(self) -> dict:
+        return {"minutes": round(self.minutes, 2), "fit_minutes": round(self.fit_minutes, 2),
+                "estimates": {k: e.to_dict() for k, e in self.estimates.items()},
+                "not_identified": self.not_identified, "fidelity": self.fidelity, "warnings": self.warnings,
+                "profile": self.profile.to_dict()}
+
+
+# ---------------------------------------------------------------------------- windows of data
+@dataclass
+class _Window:
+    drive: Drive
+    t0: float
+    """First modelled instant (the warm-up starts here); samples count from ``t0 + warm``."""
+    t_meas: np.ndarray
+    """T265 stamps compared with the model."""
+    y_meas: np.ndarray
+    speed_grid: np.ndarray
+    """Measured forward speed on the model grid."""
+
+
+def _speed(t265: np.ndarray) -> np.ndarray:
+    return t265[:, 5] * np.cos(t265[:, 4]) + t265[:, 6] * np.sin(t265[:, 4])
+
+
+def _windows(drives, spans, length: float, warm: float, channel: str, min_speed: float) -> list[_Window]:
+    """Windows of ``length`` s (after ``warm`` s of warm-up) inside each drive's fitting span."""
+    h = 1.0 / GRID_HZ
+    n = int(round((length + warm) / h))
+    out = []
+    for d, (lo, hi) in zip(drives, spans):
+        tr = d.t265
+        if len(tr) < 10:
+            continue
+        ok = tr[:, 8] >= 3  # confident samples only
+        v = _speed(tr)
+        start = max(lo, d.cmd_stamp[0]) + 0.0
+        while start + warm + length <= min(hi, d.cmd_stamp[-1]):
+            a, b = start + warm, start + warm + length
+            sel = ok & (tr[:, 0] >= a) & (tr[:, 0] < b)
+            if channel == "steer":
+                sel &= (v > min_speed) & (np.abs(tr[:, 7] * v) < 1.5)  # well below the tyres' grip
+            if sel.sum() >= 0.5 * length * 100:
+                grid = start + h * np.arange(1, n + 1)
+                y = tr[sel, 7] if channel == "steer" else v[sel]
+                out.append(_Window(d, start, tr[sel, 0], y, np.interp(grid, tr[:, 0], v)))
+            start += length
+    return out
+
+
+def _zoh(d: Drive, column: int) -> tuple[np.ndarray, np.ndarray]:
+    """Knots and running integral of a command held from each stamp to the next."""
+    knots = np.append(d.cmd_stamp, d.cmd_stamp[-1] + d.period_s)
+    vals = d.action[:, column].astype(float)
+    return knots, np.concatenate([[0.0], np.cumsum(vals * np.diff(knots))])
+
+
+def _delayed(windows: list[_Window], column: int, delay: float) -> np.ndarray:
+    """(W, K) the command averaged over each grid cell, ``delay`` s late (continuous in the delay)."""
+    h = 1.0 / GRID_HZ
+    k = int(round(len(windows[0].speed_grid)))
+    cache = {}
+    rows = []
+    for w in windows:
+        key = id(w.drive)
+        if key not in cache:
+            cache[key] = _zoh(w.drive, column)
+        knots, integral = cache[key]
+        t = w.t0 + h * np.arange(1, k + 1) - delay
+        first = w.drive.action[0, column]  # before the first stamp, the first command (not zero)
+        hi = np.interp(t, knots, integral) + np.minimum(t - knots[0], 0) * first
+        lo = np.interp(t - h, knots, integral) + np.minimum(t - h - knots[0], 0) * first
+        rows.append((hi - lo) / h)
+    return np.array(rows)
+
+
+def _sample(windows: list[_Window], model: np.ndarray) -> np.ndarray:
+    """The model's grid values at each window's measurement stamps, concatenated."""
+    h = 1.0 / GRID_HZ
+    out = []
+    for w, row in zip(windows, model):
+        grid = w.t0 + h * np.arange(1, len(row) + 1)
+        out.append(np.interp(w.t_meas, grid, row))
+    return np.concatenate(out)
+
+
+# ---------------------------------------------------------------------------- steering model
+STEER_PARAMS = ("dead_time_s", "servo_tau_s", "servo_rate", "servo_backlash", "steering_offset", "max_steer_rad",
+                "steer_asymmetry")
+STEER_BOUNDS = ([0.0, 0.0, 1.0, 0.0, -0.2, 0.1, -0.4], [0.3, 0.3, 40.0, 0.1, 0.2, 0.9, 0.4])
+
+
+def steer_model(windows: list[_Window], p: np.ndarray, post: tuple[float, float, float] | None = None) -> np.ndarray:
+    """Yaw rate (W, K) the grey-box steering model gives for parameters ``p`` (see STEER_PARAMS). ``post``: the
+    stock twin's own dead time, lag and road-wheel slew (rad/s) after the gain (its fit on the stock replay)."""
+    T, tau, rate, play, offset, gain, asym = p
+    T0, tau0, slew0 = post or (0.0, 0.0, 0.0)
+    h = 1.0 / GRID_HZ
+    u = _delayed(windows, 0, T + T0)
+    a = math.exp(-h / tau) if tau > 1e-4 else 0.0
+    a0 = math.exp(-h / tau0) if tau0 > 1e-4 else 0.0
+    step, step0 = rate * h, slew0 * h
+    y_rate = u[:, 0].copy()
+    y_lag = y_rate.copy()
+    y_bl = y_rate.copy()
+    wheel = wheel_lag = None
+    out = np.empty_like(u)
+    for k in range(u.shape[1]):
+        y_rate = y_rate + np.clip(u[:, k] - y_rate, -step, step)
+        y_lag = y_rate + (y_lag - y_rate) * a
+        y_bl = np.where(y_lag > y_bl + play / 2, y_lag - play / 2, np.where(y_lag < y_bl - play / 2, y_lag + play / 2, y_bl))
+        s = np.clip(y_bl + offset, -1.0, 1.0)
+        target = s * gain * np.where(s < 0, 1 + 0.5 * asym, 1 - 0.5 * asym)  # JetRacer: + steers right
+        if post is None:
+            out[:, k] = target
+            continue
+        if wheel is None:
+            wheel, wheel_lag = target.copy(), target.copy()
+        wheel = wheel + np.clip(target - wheel, -step0, step0) if slew0 > 0 else target
+        wheel_lag = wheel + (wheel_lag - wheel) * a0
+        out[:, k] = wheel_lag
+    v = np.array([w.speed_grid for w in windows])
+    return -v * np.tan(out) / WHEELBASE_M
+
+
+# ---------------------------------------------------------------------------- drive model
+DRIVE_PARAMS = ("esc_tau_s", "esc_deadband", "accel_mps2", "max_speed_mps", "drag_mps2", "battery_sag_per_min")
+DRIVE_BOUNDS = ([0.0, 0.0, 0.5, 0.5, -0.5, 0.0], [0.6, 0.3, 15.0, 10.0, 2.0, 0.3])
+BRAKE_MPS2 = 14.0 / (2.6 + 0.24)
+"""Deceleration per unit of negative throttle (the twin's brake over its mass; braking is rare in the data)."""
+
+
+def drive_model(windows: list[_Window], p: np.ndarray, dead_time: float, post: tuple[float, float] | None = None) -> np.ndarray:
+    """Forward speed (W, K) from each window's measured starting speed, for parameters ``p`` (DRIVE_PARAMS);
+    ``post``: the stock twin's own dead time and lag (its fit on the stock replay). The dead band is a steep
+    smooth step (a hard one gives the fit no gradient)."""
+    tau, band, accel, vmax, drag, sag = p
+    T0, tau0 = post or (0.0, 0.0)
+    h = 1.0 / GRID_HZ
+    u = _delayed(windows, 1, dead_time + T0)
+    a = math.exp(-h / tau) if tau > 1e-4 else 0.0
+    a0 = math.exp(-h / tau0) if tau0 > 1e-4 else 0.0
+    t_abs = np.array([w.t0 for w in windows])
+    v = np.array([w.speed_grid[0] for w in windows])
+    y = u[:, 0].copy()
+    y0 = y.copy()
+    out = np.empty_like(u)
+    for k in range(u.shape[1]):
+        y = u[:, k] + (y - u[:, k]) * a
+        y0 = y + (y0 - y) * a0
+        gate = 0.5 * (1 + np.tanh((np.abs(y0) - band) / DEADBAND_EDGE))
+        thr = y0 * gate * np.maximum(1 - sag * (t_abs + k * h) / 60.0, 0.2)
+        motor = accel * np.clip(thr - v / vmax, -1.0, 1.0)
+        braking = (thr < 0) & (v > 0.05)  # negative throttle while rolling brakes (the JetRacer ESC)
+        dv = np.where(braking, BRAKE_MPS2 * thr, motor) - np.where(v > 0.01, drag, 0.0)
+        v = np.maximum(v + h * dv, 0.0)
+        out[:, k] = v
+    return out
+
+
+DEADBAND_EDGE = 0.004
+"""Half-width of the model's dead-band step (throttle units)."""
+
+
+# ---------------------------------------------------------------------------- fitting
+def _fit(fun, x0, bounds, names, n_eff_of):
+    """least_squares with a 95 % interval from the Jacobian, widened for correlated residuals."""
+    x0 = np.clip(x0, np.array(bounds[0]) + 1e-6, np.array(bounds[1]) - 1e-6)
+    res = optimize.least_squares(fun, x0, bounds=bounds, x_scale="jac", diff_step=1e-3, max_nfev=200, loss=LOSS, f_scale=F_SCALE)
+    r = res.fun
+    n, k = len(r), len(x0)
+    dof = max(n - k, 1)
+    s2 = float(r @ r) / dof
+    inflate = n / max(n_eff_of(r), 1.0)
+    try:
+        cov = np.linalg.pinv(res.jac.T @ res.jac) * s2 * inflate
+        se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    except np.linalg.LinAlgError:
+        se = np.full(k, np.inf)
+    return dict(zip(names, res.x)), dict(zip(names, se)), float(np.sqrt(np.mean(r ** 2)))
+
+
+def _n_eff(r: np.ndarray) -> float:
+    """Effective sample count of autocorrelated residuals (1 + 2 sum of positive autocorrelations)."""
+    r = r - r.mean()
+    if len(r) < 10 or not np.any(r):
+        return float(len(r))
+    ac = signal.correlate(r, r, mode="full", method="fft")[len(r) - 1:]
+    ac = ac / ac[0]
+    lag = int(np.argmax(ac < 0.05)) if np.any(ac < 0.05) else len(ac)
+    return len(r) / (1 + 2 * float(np.sum(ac[1:max(lag, 1)])))
+
+
+def _xcorr_delay(drives, spans, column: int, target) -> float | None:
+    """Dead time by cross-correlating the command's changes with the response's (parabolic refinement)."""
+    h = 1.0 / GRID_HZ
+    num = []
+    for d, (lo, hi) in zip(drives, spans):
+        tr = d.t265
+        if len(tr) < 50 or hi - lo < 2:
+            continue
+        t = np.arange(max(lo, d.cmd_stamp[0]), min(hi, d.cmd_stamp[-1]), h)
+        knots, integral = _zoh(d, column)
+        u = np.diff(np.interp(t, knots, integral)) / h
+        y = target(d, t[1:])
+        du, dy = np.diff(u), np.diff(y)
+        if np.std(du) == 0 or np.std(dy) == 0:
+            continue
+        num.append((du, dy))
+    if not num:
+        return None
+    lags = np.arange(0, int(0.4 * GRID_HZ))
+    total = np.zeros(len(lags))
+    for du, dy in num:
+        c = signal.correlate(dy, du, mode="full", method="fft")
+        zero = len(du) - 1
+        total += c[zero + lags]
+    k = int(np.argmax(np.abs(total)))
+    if 0 < k < len(lags) - 1:
+        a, b, c = np.abs(total[k - 1:k + 2])
+        k = k + 0.5 * (a - c) / (a - 2 * b + c) if a - 2 * b + c != 0 else k
+    return float(k * h)
+
+
+# ---------------------------------------------------------------------------- the stock replay
+def replay(d: Drive, profile: RealityProfile, t0: float, t1: float, mu: float = STOCK_MU,
+           state0: tuple[float, float, float] | None = None, world: World | None = None) -> np.ndarray:
+    """Drive ``d``'s commands open-loop from ``t0`` to ``t1`` in the twin with ``profile``'s car and actuators:
+    (n, 4) rows of time, forward speed, yaw rate and steering angle at every physics step.
+    ``state0``: starting (speed, yaw rate, road-wheel angle); default the recording's speed and yaw rate."""
+    physics = PhysicsConfig()
+    h = physics.physics_dt_s
+    own = world is None
+    w = world or World(physics, car_params(CarParams(), profile.dynamics))
+    try:
+        w.set_car(car_params(CarParams(), profile.dynamics))
+        w.restore()
+        w.configure_road(profile.track.mu or mu)
+        tr = d.t265
+        if state0 is None:
+            i = int(np.clip(np.searchsorted(tr[:, 0], t0), 0, len(tr) - 1))
+            state0 = (float(_speed(tr[i:i + 1])[0]), float(tr[i, 7]), 0.0)
+        w.reset_car(0.0, 0.0, 0.0, *state0)
+        act = ActuatorEmulator(profile.actuators, h) if not profile.actuators.neutral else None
+        cmd = lambda t: d.action[int(np.clip(np.searchsorted(d.cmd_stamp, t, "right") - 1, 0, len(d) - 1))]  # noqa: E731
+        if act is not None:  # the actuators' state: the commands of the last half second
+            for t in np.arange(t0 - 0.5, t0, h):
+                act.apply(*map(float, cmd(t)), t)
+        rows = []
+        w.trace = []
+        t = t0
+        while t < t1 - 1e-9:
+            def actuate(s, t=t):
+                u = cmd(t + s)
+                return act.apply(float(u[0]), float(u[1]), t + s) if act is not None else (float(u[0]), float(u[1]))
+            st = w.step(0.0, 0.0, actuate)
+            for k, (_, s_) in enumerate(w.trace):
+                rows.append((t + (k + 1) * h, s_.vx, s_.yaw_rate, s_.steer_rad))
+            t += physics.control_dt_s
+            rows.append((t, st.vx, st.yaw_rate, st.steer_rad))
+        return np.array(rows)
+    finally:
+        if own:
+            w.close()
+
+
+def _stock_drive(d: Drive, lo: float, hi: float, world: World) -> Drive:
+    """The drive as the stock twin answers its commands: T265-like samples (no noise) of a replay."""
+    rows = replay(d, TWIN, lo, hi, world=world)
+    n = len(rows)
+    t265 = np.zeros((n, 9))
+    t265[:, 0] = t265[:, 1] = rows[:, 0]
+    t265[:, 5] = rows[:, 1]  # yaw 0 in column 4: the forward speed is vx
+    t265[:, 7] = rows[:, 2]
+    t265[:, 8] = 3
+    return dataclasses.replace(d, t265=t265)
+
+
+# ---------------------------------------------------------------------------- the parts
+STOCK_STEER = ("dead_time_s", "lag_s", "slew_rad_s", "max_steer_rad")
+STOCK_DRIVE = ("lag_s", "accel_mps2", "max_speed_mps", "drag_mps2")
+
+
+def _stock_steering(stock, spans, cfg):
+    """The stock twin's own steering response, fitted with its actuators as they are (neutral): dead time,
+    lag and road-wheel slew after the gain, and the gain the model sees."""
+    wins = _windows(stock, spans, 3.0, 0.5, "steer", cfg.min_speed_mps)
+    if len(wins) < 5:
+        return None
+    y = np.concatenate([w.y_meas for w in wins])
+    scale = max(float(np.std(y)), 1e-3)
+
+    def fun(q):
+        neutral = np.array([0.0, 0.0, 1e6, 0.0, 0.0, q[3], 0.0])
+        return (_sample(wins, steer_model(wins, neutral, (q[0], q[1], q[2]))) - y) / scale
+
+    best, _, _ = _fit(fun, np.array([0.01, 0.01, 6.0, 0.44]), ([0.0, 0.0, 0.5, 0.1], [0.1, 0.1, 30.0, 0.9]),
+                      STOCK_STEER, _n_eff)
+    return best
+
+
+def _bias(check: dict, known: dict, fitted: dict) -> dict:
+    """How far the method lands from known values on the stock replay: absolute for values known to be zero,
+    relative (applied to ``fitted``) for the gains."""
+    out = {}
+    for k, truth in known.items():
+        out[k] = abs(check[k] - truth) if truth == 0 else abs(check[k] / truth - 1) * abs(fitted[k])
+    return out
+
+
+def _interval(v: float, se: float, bias: float) -> tuple[float, float]:
+    """A 95 % interval from the fit's standard error and the method's error on known data, together."""
+    half = math.hypot(Z95 * se, bias)
+    return v - half, v + half
+
+
+def _stock_drive_fit(stock, spans):
+    """The stock twin's own drive response (its ESC neutral): the lag after the throttle and the motor figures
+    the model sees."""
+    wins = _windows(stock, spans, 2.0, 0.0, "speed", 0.0)
+    if len(wins) < 5:
+        return None
+    y = np.concatenate([w.y_meas for w in wins])
+    scale = max(float(np.std(y)), 1e-3)
+
+    def fun(q):
+        return (_sample(wins, drive_model(wins, np.array([0.0, 0.0, q[1], q[2], q[3], 0.0]), 0.0, (0.0, q[0]))) - y) / scale
+
+    best, _, _ = _fit(fun, np.array([0.02, 4.0, 4.0, 0.0]), ([0.0, 0.5, 0.5, -0.5], [0.3, 15.0, 10.0, 2.0]),
+                      STOCK_DRIVE, _n_eff)
+    return best
+
+
+def _steering(drives, spans, cfg, post=None):
+    """The steering fit (parameters, standard errors, RMS residual, windows), or None with too little data."""
+    wins = _windows(drives, spans, 3.0, 0.5, "steer", cfg.min_speed_mps)
+    if len(wins) < 5:
+        return None
+    yaw = lambda d, t: np.interp(t, d.t265[:, 0], d.t265[:, 7])  # noqa: E731
+    T0 = _xcorr_delay(drives, spans, 0, yaw)
+    T0 = 0.05 if T0 is None else max(T0 - (post[0] if post else 0.0), 0.0)
+    y = np.concatenate([w.y_meas for w in wins])
+    scale = max(float(np.std(y)), 1e-3)
+
+    def fun(p):
+        return (_sample(wins, steer_model(wins, p, post)) - y) / scale
+
+    x0 = np.array([T0, 0.03, 10.0, 0.01, 0.0, 0.44, 0.0])
+    best, se, rms = _fit(fun, x0, STEER_BOUNDS, STEER_PARAMS, _n_eff)
+    return best, se, rms * scale, wins
+
+
+def _drive(drives, spans, dead_time: float, post=None):
+    """The drive fit (parameters, standard errors, RMS residual, windows), or None with too little data; started
+    from several dead bands (the fit is local)."""
+    wins = _windows(drives, spans, 2.0, 0.0, "speed", 0.0)
+    if len(wins) < 5:
+        return None
+    y = np.concatenate([w.y_meas for w in wins])
+    scale = max(float(np.std(y)), 1e-3)
+
+    def fun(p):
+        return (_sample(wins, drive_model(wins, p, dead_time, post)) - y) / scale
+
+    fits = [_fit(fun, np.array([0.1, band, 4.0, 4.0, 0.1, 0.0]), DRIVE_BOUNDS, DRIVE_PARAMS, _n_eff)
+            for band in (0.0, 0.06, 0.12)]
+    best, se, rms = min(fits, key=lambda f: f[2])
+    return best, se, rms * scale, wins
+
+
+def t265_stats(drives: list[Drive]) -> tuple[dict[str, tuple[float, float, float]], dict[str, str]]:
+    """(value, low, high) of the T265 profile fields these samples show, and why others could not be seen."""
+    out, why = {}, {}
+    all_t = [d.t265 for d in drives if len(d.t265) > 20]
+    if not all_t:
+        return out, why
+    dts = np.concatenate([np.diff(t[:, 0]) for t in all_t])
+    period = float(np.median(dts))
+    regular = dts[np.abs(dts - period) < 0.2 * period]
+    se = float(np.std(regular) / math.sqrt(len(regular))) / period ** 2
+    out["rate_hz"] = (1 / period, 1 / period - Z95 * se, 1 / period + Z95 * se)
+    late = np.concatenate([t[:, 1] - t[:, 0] for t in all_t])
+    boot = _bootstrap(late, lambda x: np.quantile(x, 0.002))
+    out["latency_s"] = (float(np.quantile(late, 0.002)), *boot)  # no sample arrives sooner than the latency
+    dur = sum(float(t[-1, 0] - t[0, 0]) for t in all_t)
+    out["gap_rate_hz"] = _rate(int(np.sum(dts > 2.5 * period)), dur)
+    runs = []
+    for t in all_t:  # confidence drops: runs of samples below 3
+        low = np.concatenate([[False], t[:, 8] < 3, [False]]).astype(int)
+        starts, ends = np.flatnonzero(np.diff(low) == 1), np.flatnonzero(np.diff(low) == -1)
+        runs += [float(t[min(e, len(t) - 1), 0] - t[b, 0]) + period for b, e in zip(starts, ends)]
+    out["confidence_drop_rate_hz"] = _rate(len(runs), dur)
+    if len(runs) >= 2:
+        m, s = float(np.mean(runs)), float(np.std(runs, ddof=1) / math.sqrt(len(runs)))
+        out["drop_s"] = (m, max(m - Z95 * s, 0.0), m + Z95 * s)
+    else:
+        why["t265.drop_s"] = f"{len(runs)} confidence drop(s) in the data: too few to time"
+    # white noise s and random-walk drift q per sample: var(x[i+k] - 2x[i] + x[i-k]) = 6 s^2 + 2 k q
+    pos = [_noise(all_t, c, period) for c in (2, 3)]
+    for name, fits, drift, per in (("position_noise_m", pos, "drift_fraction", 1 / math.sqrt(25.0)),
+                                   ("yaw_noise_rad", [_noise(all_t, 4, period)], "yaw_drift_rad_per_m", 1.0),
+                                   ("velocity_noise_mps", [_noise(all_t, c, period) for c in (5, 6)], None, 0),
+                                   ("yaw_rate_noise", [_noise(all_t, 7, period)], None, 0)):
+        fits = [f for f in fits if f is not None]
+        if not fits:
+            why[f"t265.{name}"] = "too few confident samples in a row"
+            continue
+        s2 = np.mean([f[0] for f in fits]); s2_se = np.mean([f[1] for f in fits]) / math.sqrt(len(fits))
+        val = math.sqrt(max(s2, 0.0))
+        out[name] = (val, math.sqrt(max(s2 - Z95 * s2_se, 0.0)), math.sqrt(s2 + Z95 * s2_se))
+        if drift:
+            q = np.mean([f[2] for f in fits]); q_se = np.mean([f[3] for f in fits]) / math.sqrt(len(fits))
+            ds = np.mean([f[4] for f in fits])
+            if q - Z95 * q_se > 0 and ds > 0:  # the walk stands out of the noise
+                out[drift] = tuple(math.sqrt(max(x, 0.0) / ds) * per for x in (q, q - Z95 * q_se, q + Z95 * q_se))
+            else:
+                why[f"t265.{drift}"] = "the drift is too small against the noise over these minutes (needs longer drives)"
+    return out, why
+
+
+def _noise(all_t, col: int, period: float):
+    """(s^2, its s.e., q, its s.e., metres per sample) from second differences at lags 1-4 of one column."""
+    pts = []
+    dist = []
+    for t in all_t:
+        good = t[:, 8] >= 3
+        v = np.hypot(t[:, 5], t[:, 6])
+        dist.append(v[good] * period)
+    for k in (1, 2, 3, 4):
+        parts = []
+        for t in all_t:
+            x = np.unwrap(t[:, col]) if col == 4 else t[:, col]
+            if len(x) <= 2 * k + 1:
+                continue
+            d2 = x[2 * k:] - 2 * x[k:-k] + x[:-2 * k]
+            good = t[:, 8] >= 3
+            ok = good[2 * k:] & good[k:-k] & good[:-2 * k]
+            span = t[2 * k:, 0] - t[:-2 * k, 0]  # no gap inside the stencil
+            ok &= np.abs(span - 2 * k * period) < 0.5 * period
+            parts.append(d2[ok])
+        d2 = np.concatenate(parts) if parts else np.zeros(0)
+        if len(d2) < 200:
+            return None
+        mad = float(np.median(np.abs(d2 - np.median(d2))))
+        var = (1.4826 * mad) ** 2
+        pts.append((k, var, var * math.sqrt(2 / (0.37 * len(d2)))))  # MAD's variance is ~37 % efficient
+    ks, vs, ses = (np.array(a) for a in zip(*pts))
+    (slope, icpt), cov = np.polyfit(ks, vs, 1, w=1 / ses, cov="unscaled")
+    return icpt / 6.0, math.sqrt(cov[1, 1]) / 6.0, slope / 2.0, math.sqrt(cov[0, 0]) / 2.0, float(np.mean(np.concatenate(dist)))
+
+
+def _rate(count: int, duration: float) -> tuple[float, float, float]:
+    """A Poisson rate with its 95 % interval (normal approximation, 0 floor)."""
+    if duration <= 0:
+        return 0.0, 0.0, 0.0
+    r = count / duration
+    half = Z95 * math.sqrt(max(count, 1)) / duration
+    return r, max(r - half, 0.0), r + half
+
+
+def _bootstrap(x: np.ndarray, stat, n: int = 200, seed: int = 0) -> tuple[float, float]:
+    rng = np.random.default_rng(seed)
+    vals = [stat(x[rng.integers(0, len(x), len(x))]) for _ in range(n)]
+    return float(np.quantile(vals, 0.025)), float(np.quantile(vals, 0.975))
+
+
+def camera_stats(drives: list[Drive]) -> dict[str, tuple[float, float, float]]:
+    out = {}
+    stamps = [d.frame_stamp[d.has_frame] for d in drives if d.has_frame.sum() > 30]
+    if not stamps:
+        return out
+    periods = np.concatenate([np.diff(s) for s in stamps])
+    period = float(np.median(periods))
+    missing = sum(int(np.sum(np.maximum(np.round(np.diff(s) / period) - 1, 0))) for s in stamps)
+    total = sum(len(s) for s in stamps) + missing
+    r, lo, hi = _rate(missing, total)
+    out["drop_rate"] = (r, lo, hi)
+    # jitter: residual of each stamp from a straight line through them (a half-normal delay on a grid)
+    res = []
+    for s in stamps:
+        k = np.concatenate([[0], np.cumsum(np.round(np.diff(s) / period))])  # frame numbers, drops counted
+        slope, icpt = np.polyfit(k, s, 1)
+        res.append(s - (slope * k + icpt))
+    res = np.concatenate(res)
+    sigma = float(np.std(res) / math.sqrt(1 - 2 / math.pi))
+    out["jitter_s"] = (sigma, *_bootstrap(res, lambda x: float(np.std(x) / math.sqrt(1 - 2 / math.pi))))
+    out["frame_rate_hz"] = (1 / period,) * 3
+    return out
+
+
+def camera_latency(drives: list[Drive], spans, minutes: float, jitter_s: float):
+    """(latency, low, high, minutes used) or (None, why): the lag of the heading the camera shows behind the T265
+    yaw, by cross-correlating the two high-passed (the perception pipeline reads each frame's heading). Reported
+    only where the correlation peak stands out: with snow and an unfamiliar surface the perceived heading can be
+    too noisy to time."""
+    from snowlane.perception.pipeline import PerceptionPipeline
+
+    pipe = PerceptionPipeline(desnow=False, threads=1)
+    budget = int(minutes * 60 * 30)
+    pairs = []
+    for d, (lo, hi) in zip(drives, spans):
+        idx = [i for i in np.flatnonzero(d.has_frame) if lo <= d.frame_stamp[i] < hi]
+        if len(idx) < 60 or budget <= 0 or not d.jpeg or d.jpeg[idx[0]] is None:
+            continue
+        idx = idx[:budget]
+        budget -= len(idx)
+        phi = np.array([pipe(d.frame(i)).heading_rad for i in idx])
+        pairs.append((d, d.frame_stamp[idx], phi))
+    if not pairs:
+        return None, "no frames in the fitted part of the data"
+    hp = lambda x: x - np.convolve(x, np.ones(15) / 15, "same")  # noqa: E731 - a 0.5-s high-pass
+    lags = np.arange(0.0, 0.25, 0.0025)
+    num, den_p, den_y = np.zeros(len(lags)), 0.0, np.zeros(len(lags))
+    used = 0.0
+    for d, ts, phi in pairs:
+        yaw = np.unwrap(d.t265[:, 4])
+        p = hp(phi)[10:-10]
+        den_p += float(p @ p)
+        for j, lag in enumerate(lags):
+            y = hp(np.interp(ts - lag, d.t265[:, 0], yaw))[10:-10]
+            num[j] += float(p @ y)
+            den_y[j] += float(y @ y)
+        used += (ts[-1] - ts[0]) / 60
+    corr = num / np.sqrt(den_p * den_y + 1e-18)
+    k = int(np.argmax(corr))
+    if corr[k] < 0.3 or corr[k] - np.median(corr) < 0.1:
+        return None, (f"the perceived heading does not follow the T265 yaw closely enough to time it (peak correlation "
+                      f"{corr[k]:.2f}; perception needs adapting first, or measure the latency with a flashing LED in view)")
+    if 0 < k < len(lags) - 1:
+        a, b, c = corr[k - 1:k + 2]
+        frac = 0.5 * (a - c) / (a - 2 * b + c) if a - 2 * b + c != 0 else 0.0
+    else:
+        frac = 0.0
+    lag = float(lags[k] + frac * (lags[1] - lags[0]))
+    near = lags[corr >= corr[k] - 0.01]
+    # the frame's stamp is late by the capture jitter's mean too: that part is the jitter, not the latency
+    shift = jitter_s * math.sqrt(2 / math.pi)
+    return (lag - shift, float(near.min()) - shift, float(near.max()) - shift, used), None
+
+
+# ---------------------------------------------------------------------------- the whole
+def _spans(drives: list[Drive], holdout: float) -> tuple[list, list]:
+    """Per drive: the (start, end) fitted and the (start, end) held out (the last ``holdout`` of each recording)."""
+    by_source: dict[str, list[Drive]] = {}
+    for d in drives:
+        by_source.setdefault(d.source, []).append(d)
+    fit, held = [], []
+    cut = {}
+    for ds in by_source.values():
+        total = sum(d.duration_s for d in ds)
+        target, acc = (1 - holdout) * total, 0.0
+        for d in ds:
+            if acc + d.duration_s <= target:
+                cut[id(d)] = d.cmd_stamp[-1] + 1.0
+            elif acc >= target:
+                cut[id(d)] = d.cmd_stamp[0] - 1.0
+            else:
+                cut[id(d)] = d.cmd_stamp[0] + (target - acc)
+            acc += d.duration_s
+    for d in drives:
+        c = cut[id(d)]
+        fit.append((d.cmd_stamp[0], min(c, d.cmd_stamp[-1])))
+        held.append((max(c, d.cmd_stamp[0]), d.cmd_stamp[-1]))
+    return fit, held
+
+
+def _first_minutes(drives: list[Drive], minutes: float) -> list[Drive]:
+    """Each recording's drives cut after ``minutes`` of driving."""
+    out, used = [], {}
+    for d in drives:
+        left = minutes * 60 - used.get(d.source, 0.0)
+        if left < 1.0:
+            continue
+        if d.duration_s > left:
+            n = int(left / d.period_s)
+            t_end = d.cmd_stamp[min(n, len(d) - 1)]
+            d = dataclasses.replace(d, step=d.step[:n], cmd_stamp=d.cmd_stamp[:n], action=d.action[:n], inputs=d.inputs[:n],
+                                    reward=d.reward[:n], has_frame=d.has_frame[:n], frame_stamp=d.frame_stamp[:n],
+                                    t265=d.t265[d.t265[:, 0] < t_end], jpeg=d.jpeg[:n], terminal=False,
+                                    end_reason="cut")
+        used[d.source] = used.get(d.source, 0.0) + d.duration_s
+        out.append(d)
+    return out
+
+
+def identify(paths, cfg: IdentifyConfig = IdentifyConfig(), progress=None) -> Identification:
+    """Identify what the recordings under ``paths`` show (see the module doc)."""
+    cfg.validate()
+    say = progress or (lambda msg: None)
+    ds = load(paths, car_id=cfg.car_id or None, frames=cfg.camera_minutes > 0)
+    drives = [d for d in ds.drives if len(d) >= 30]
+    if cfg.minutes > 0:
+        drives = _first_minutes(drives, cfg.minutes)
+    if not drives:
+        raise ValueError(f"{paths}: no drive of a second or more in these recordings (snowlane data info shows what "
+                         f"they hold); record some with 'snowlane record'")
+    if all(len(d.t265) < 20 for d in drives):
+        raise ValueError(f"{paths}: the recordings hold no T265 samples: identification needs the odometry "
+                         f"(/t265/odom). Record with the T265 running ('snowlane data info' shows what was recorded)")
+    fit, held = _spans(drives, cfg.holdout)
+    minutes = sum(d.duration_s for d in drives) / 60
+    fit_minutes = sum(b - a for a, b in fit) / 60
+    est: dict[str, Estimate] = {}
+    missing: dict[str, str] = {}
+    warnings: list[str] = []
+    steps = sum(int(np.sum(np.abs(np.diff(d.action[:, 0])) > 0.08)) for d in drives)
+    values: dict[str, float] = {}
+
+    def put(fld, v, lo, hi, mins, method):
+        est[fld] = Estimate(fld, float(v), float(lo), float(hi), float(mins), method)
+        values[fld] = float(v)
+
+    say("T265 and camera statistics")
+    stats, why = t265_stats(drives)
+    missing.update(why)
+    for k, (v, lo, hi) in stats.items():
+        put(f"t265.{k}", v, lo, hi, minutes, "T265 stamps, arrival times and 200-Hz differences")
+    cam = camera_stats(drives)
+    for k in ("drop_rate", "jitter_s"):
+        if k in cam:
+            put(f"camera.{k}", *cam[k], minutes, "frame stamps")
+    if cfg.camera_minutes > 0 and any(len(d.jpeg) and d.jpeg[0] is not None for d in drives):
+        say("camera latency (perception on recorded frames)")
+        got, why_not = camera_latency(drives, fit, cfg.camera_minutes, values.get("camera.jitter_s", 0.0))
+        if got is not None:
+            put("camera.latency_s", max(got[0], 0.0), max(got[1], 0.0), max(got[2], 0.0), got[3],
+                "perceived heading against T265 yaw, cross-correlated")
+        else:
+            missing["camera.latency_s"] = why_not
+    else:
+        missing["camera.latency_s"] = "no frames were read (--camera-minutes 0, or none recorded)"
+
+    world = World(PhysicsConfig(), car_params(CarParams(), TWIN.dynamics))
+    try:
+        say("stock replay of the commands (the stock twin's answers calibrate the models)")
+        t_start = time.monotonic()
+        stock = [_stock_drive(d, a, b, world) if b - a > 4 else dataclasses.replace(d, t265=d.t265[:0])
+                 for d, (a, b) in zip(drives, fit)]
+        say(f"  {time.monotonic() - t_start:.0f} s")
+        say("steering fit")
+        if steps < 20:
+            warnings.append(f"only {steps} steering steps in the data: record with --excite for the dead time and lags")
+        ref = _stock_steering(stock, fit, cfg)
+        post = (ref["dead_time_s"], ref["lag_s"], ref["slew_rad_s"]) if ref is not None else None
+        got = _steering(drives, fit, cfg, post) if ref is not None else None
+        if got is None:
+            for f in ("actuators.dead_time_s", "actuators.servo_tau_s", "actuators.steering_offset", "dynamics.max_steer_rad"):
+                missing[f] = "too little driving above the minimum speed with the T265 confident: record more"
+        else:
+            p, se, _, wins = got
+            p0 = ref
+            m = len(wins) * 3.0 / 60
+            # the method's own error: the same fit on the stock replay, whose actuators are known to be neutral
+            check = _steering(stock, fit, cfg, post)
+            bias = _bias(check[0], {"dead_time_s": 0.0, "servo_tau_s": 0.0, "steering_offset": 0.0, "servo_backlash": 0.0,
+                                    "steer_asymmetry": 0.0, "max_steer_rad": p0["max_steer_rad"]}, p)
+            ci = lambda k, v, s=1.0: _interval(v, se[k] * s, bias.get(k, 0.0) * s)  # noqa: E731
+            how = "steering output-error fit (the stock twin's own response after it)"
+            for k in ("dead_time_s", "servo_tau_s", "steering_offset", "servo_backlash"):
+                put(f"actuators.{k}", p[k], *ci(k, p[k]), m, how)
+            scale = TWIN.dynamics.max_steer_rad / p0["max_steer_rad"]
+            put("dynamics.max_steer_rad", p["max_steer_rad"] * scale, *(x * scale for x in ci("max_steer_rad", p["max_steer_rad"])),
+                m, "steering gain (curvature against the command), scaled by the stock twin's true over fitted gain")
+            put("dynamics.steer_asymmetry", p["steer_asymmetry"], *ci("steer_asymmetry", p["steer_asymmetry"]), m,
+                "left against right gain of the steering fit")
+            if p["servo_rate"] < 0.9 * STEER_BOUNDS[1][2]:
+                put("actuators.servo_rate", p["servo_rate"], *ci("servo_rate", p["servo_rate"]), m, how)
+            else:
+                missing["actuators.servo_rate"] = "no slew limit shows beyond the stock road wheels'"
+        say("drive fit")
+        dead = values.get("actuators.dead_time_s", 0.0)
+        thr_std = float(np.std(np.concatenate([d.action[:, 1] for d in drives])))
+        if thr_std < 0.02:
+            warnings.append("the throttle hardly varied: record with --excite for the ESC lag and gains")
+        ref = _stock_drive_fit(stock, fit)
+        got = _drive(drives, fit, dead, (0.0, ref["lag_s"])) if ref is not None else None
+        if got is None:
+            for f in ("actuators.esc_tau_s", "dynamics.max_speed_mps", "dynamics.stall_force_n"):
+                missing[f] = "too little driving with the T265 confident: record more"
+        else:
+            p, se, _, wins = got
+            p0 = ref
+            m = len(wins) * 2.0 / 60
+            check = _drive(stock, fit, 0.0, (0.0, ref["lag_s"]))
+            bias = _bias(check[0], {"esc_tau_s": 0.0, "esc_deadband": 0.0, "battery_sag_per_min": 0.0,
+                                    "accel_mps2": p0["accel_mps2"], "max_speed_mps": p0["max_speed_mps"],
+                                    "drag_mps2": p0["drag_mps2"]}, p)
+            ci = lambda k, v, s=1.0: _interval(v, se[k] * s, bias.get(k, 0.0) * s)  # noqa: E731
+            how = "speed output-error fit (the stock twin's own lag after it)"
+            put("actuators.esc_tau_s", p["esc_tau_s"], *ci("esc_tau_s", p["esc_tau_s"]), m, how)
+            low = np.concatenate([d.action[:, 1] for d in drives])
+            if np.sum((low > 0.005) & (low < 0.2)) * (1 / 30) >= 2.0:
+                put("dynamics.esc_deadband", p["esc_deadband"], *ci("esc_deadband", p["esc_deadband"]), m,
+                    how + ", over low throttles")
+            else:
+                missing["dynamics.esc_deadband"] = "no low throttles in the data (record with --excite: its coast pulses)"
+            s_ = TWIN.dynamics.max_speed_mps / p0["max_speed_mps"]
+            put("dynamics.max_speed_mps", p["max_speed_mps"] * s_, *(x * s_ for x in ci("max_speed_mps", p["max_speed_mps"])),
+                m, "speed fit, scaled by the stock twin's true over fitted free speed")
+            s_ = TWIN.dynamics.stall_force_n / p0["accel_mps2"]
+            put("dynamics.stall_force_n", p["accel_mps2"] * s_, *(x * s_ for x in ci("accel_mps2", p["accel_mps2"])), m,
+                "speed fit: acceleration at full throttle times the stock twin's mass (mass is not identifiable)")
+            body = CarParams()
+            s_ = (TWIN.dynamics.stall_force_n / p0["accel_mps2"]) / ((body.mass_kg + 4 * body.wheel_mass_kg) * 9.81)
+            v = max(p["drag_mps2"] - p0["drag_mps2"], 0.0)
+            put("dynamics.rolling_resistance", v * s_, *(max(x * s_, 0.0) for x in ci("drag_mps2", v)), m,
+                "speed fit: steady deceleration beyond the stock twin's")
+            v = p["battery_sag_per_min"]
+            put("dynamics.battery_sag_per_min", v, *ci("battery_sag_per_min", v), m, "speed fit over the session clock")
+    finally:
+        world.close()
+    profile = build_profile(values, name=f"calibrated:{Path(str(paths if isinstance(paths, (str, Path)) else paths[0])).name}")
+    for part in ("dynamics", "actuators", "camera", "track", "t265"):
+        for f in dataclasses.fields(getattr(TWIN, part)):
+            key = f"{part}.{f.name}"
+            if key not in values and key not in missing:
+                missing[key] = _WHY.get(key, _WHY.get(part, "not identifiable from commands, T265 and camera stamps"))
+    result = Identification(est, profile, missing, minutes, fit_minutes, warnings=warnings)
+    say("fidelity check on held-out drives")
+    result.fidelity, result.traces = fidelity(drives, held, profile)
+    return result
+
+
+_WHY = {
+    "dynamics.mass_kg": "mass and force scale together: the stall force carries their ratio",
+    "dynamics.cog_height_m": "needs load-transfer measurements", "dynamics.cog_forward_m": "needs wheel loads",
+    "dynamics.wheel_mu": "needs driving at the grip limit", "dynamics.mu_spread": "needs driving at the grip limit",
+    "dynamics.steer_rate_rad_s": "folded into actuators.servo_rate (the slower of the two shows)",
+    "actuators.nominal_steering_gain": "the car's calibration file, not a property of the car",
+    "actuators.nominal_throttle_gain": "the car's calibration file, not a property of the car",
+    "camera": "the camera's optics and mount need calibration images (a checkerboard), not drives",
+    "camera.latency_s": "needs recorded frames", "track": "the track is not identified from the car's motion",
+    "t265.accel_noise": "acceleration is not recorded (nav_msgs/Odometry has none)",
+}
+
+
+def build_profile(values: dict[str, float], name: str = "calibrated") -> RealityProfile:
+    """The twin with ``values`` ({'part.field': value}) in place, clipped to the profile's valid ranges."""
+    d = TWIN.to_dict()
+    d["name"] = name
+    for key, v in values.items():
+        part, fld = key.split(".")
+        if part in d and fld in d[part]:
+            d[part][fld] = float(v) if not isinstance(d[part][fld], int) else int(round(v))
+    for part, fld, lo, hi in _LIMITS:
+        d[part][fld] = float(min(max(d[part][fld], lo), hi))
+    return profile_from_dict(d, name)
+
+
+_LIMITS = [("dynamics", "steer_asymmetry", -0.5, 0.5), ("dynamics", "esc_deadband", 0.0, 0.5),
+           ("dynamics", "battery_sag_per_min", 0.0, 0.5), ("camera", "latency_s", 0.0, 0.3),
+           ("camera", "jitter_s", 0.0, 0.05), ("camera", "drop_rate", 0.0, 0.5), ("t265", "latency_s", 0.0, 0.3),
+           ("actuators", "dead_time_s", 0.0, 1.0), ("dynamics", "max_steer_rad", 0.05, 1.0),
+           ("dynamics", "max_speed_mps", 0.2, 20.0), ("dynamics", "stall_force_n", 0.5, 100.0)]
+
+
+# ---------------------------------------------------------------------------- fidelity
+def fidelity(drives: list[Drive], held, calibrated: RealityProfile, horizons=(1.0, 3.0)) -> tuple[dict, dict]:
+    """Open-loop replays of held-out commands in the stock and the calibrated twin: RMSE of yaw rate and speed
+    against the recording, per horizon, and a few traces for the figure."""
+    out, traces = {}, {}
+    worlds = {name: World(PhysicsConfig(), car_params(CarParams(), p.dynamics))
+              for name, p in (("stock", TWIN), ("calibrated", calibrated))}
+    try:
+        for horizon in horizons:
+            err = {"stock": {"yaw_rate": [], "speed": []}, "calibrated": {"yaw_rate": [], "speed": []}}
+            n = 0
+            for d, (lo, hi) in zip(drives, held):
+                t = lo + 0.6
+                while t + horizon <= hi and n < 60:
+                    tr = d.t265
+                    sel = (tr[:, 0] >= t) & (tr[:, 0] < t + horizon) & (tr[:, 8] >= 3)
+                    if sel.sum() < 20 or float(_speed(tr[sel])[0]) < 0.2:
+                        t += horizon
+                        continue
+                    meas_w, meas_v = tr[sel, 7], _speed(tr[sel])
+                    for name, prof in (("stock", TWIN), ("calibrated", calibrated)):
+                        rows = replay(d, prof, t, t + horizon, world=worlds[name])
+                        w_ = np.interp(tr[sel, 0], rows[:, 0], rows[:, 2])
+                        v_ = np.interp(tr[sel, 0], rows[:, 0], rows[:, 1])
+                        err[name]["yaw_rate"].append(w_ - meas_w)
+                        err[name]["speed"].append(v_ - meas_v)
+                        if horizon == horizons[-1] and n < 4:
+                            traces.setdefault(n, {"t": tr[sel, 0] - t, "yaw_rate": meas_w, "speed": meas_v})
+                            traces[n][f"{name}_yaw_rate"], traces[n][f"{name}_speed"] = w_, v_
+                    n += 1
+                    t += horizon
+            if n == 0:
+                continue
+            out[f"{horizon:g}s"] = {"segments": n, **{name: {k: float(np.sqrt(np.mean(np.concatenate(v) ** 2)))
+                                                          for k, v in e.items()} for name, e in err.items()}}
+    finally:
+        for w in worlds.values():
+            w.close()
+    return out, traces
+
+
+# ---------------------------------------------------------------------------- output
+def run_identify(paths, cfg: IdentifyConfig, progress=None) -> dict:
+    """``snowlane identify``: identify, write the profile, its report, the figure and the rerun recording."""
+    res = identify(paths, cfg, progress)
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(res.profile.to_json())
+    report = out.with_name(out.stem + ".report.json")
+    d = res.to_dict()
+    d["profile_file"] = str(out)
+    fig = cfg.figure or str(out.with_name(out.stem + ".fidelity.png"))
+    rrd = cfg.rrd or str(out.with_name(out.stem + ".fidelity.rrd"))
+    if res.traces:
+        from snowlane.transfer.figures import fidelity_figure, fidelity_rrd
+        d["figure"] = fidelity_figure(res, fig)
+        d["rrd"] = fidelity_rrd(res, rrd)
+    report.write_text(json.dumps(d, indent=1))
+    d["report"] = str(report)
+    return d
+
+
+def format_identify(d: dict) -> str:
+    lines = [f"identified from {d['minutes']:.1f} min ({d['fit_minutes']:.1f} fitted, the rest held out) -> "
+             f"{d['profile_file']}", f"  {'field':<34}{'value':>10}   {'95 % interval':<24}{'min':>5}"]
+    for k, e in d["estimates"].items():
+        lo, hi = e["ci95"]
+        lines.append(f"  {k:<34}{e['value']:>10.4g}   [{lo:.4g}, {hi:.4g}]".ljust(72) + f"{e['minutes']:>5.1f}")
+    for k, f in d["fidelity"].items():
+        s, c = f["stock"], f["calibrated"]
+        lines.append(f"  fidelity {k} ({f['segments']} held-out windows): yaw-rate RMSE stock {s['yaw_rate']:.3f} -> "
+                     f"calibrated {c['yaw_rate']:.3f} rad/s, speed RMSE {s['speed']:.3f} -> {c['speed']:.3f} m/s")
+    lines += [f"  warning: {w}" for w in d["warnings"]]
+    lines.append(f"  {len(d['not_identified'])} fields keep the twin's values (see {d['report']})")
+    if d.get("figure"):
+        lines.append(f"  figure: {d['figure']}   review: snowlane review {d['rrd']}")
+    return "\n".join(lines)

@@ -1,0 +1,111 @@
+"""System identification from recordings (snowlane identify): accuracy against the emulated truth, fidelity,
+the written profile, and bad input."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import synthetic_recording
+
+from snowlane.cli import main
+from snowlane.hil.record import RecordConfig, record_inprocess
+from snowlane.logs.recorder import truth_path
+from snowlane.sim.reality import load_profile
+from snowlane.transfer.identify import IdentifyConfig, identify
+
+MINUTES = 3.0
+
+
+@pytest.fixture(scope="module")
+def tatami(tmp_path_factory):
+    """Three minutes of an emulated driver with the identification signal on jetracer-tatami; the truth file is
+    deleted, so nothing below can have read it."""
+    folder = tmp_path_factory.mktemp("tatami")
+    cfg = RecordConfig(reality="jetracer-tatami", manual=True, excite=True, desnow=False, minutes=MINUTES, progress=False)
+    row = record_inprocess(cfg.twin(0), cfg.car(0), folder / "session-000")
+    truth_path(row["recording"]).unlink()
+    return folder
+
+
+@pytest.fixture(scope="module")
+def identified(tatami):
+    return identify(tatami, IdentifyConfig(camera_minutes=0.0))
+
+
+@pytest.mark.slow
+def test_identification_recovers_the_tatami_car(identified):
+    truth = load_profile("jetracer-tatami")
+    e = identified.estimates
+    assert identified.minutes == pytest.approx(MINUTES, abs=0.1)
+    assert e["actuators.dead_time_s"].value == pytest.approx(truth.actuators.dead_time_s, abs=0.010)
+    assert e["dynamics.max_steer_rad"].value == pytest.approx(truth.dynamics.max_steer_rad, rel=0.05)
+    assert e["actuators.steering_offset"].value == pytest.approx(truth.actuators.steering_offset, abs=0.01)
+    assert e["actuators.servo_tau_s"].value == pytest.approx(truth.actuators.servo_tau_s, rel=0.20)
+    assert e["actuators.esc_tau_s"].value == pytest.approx(truth.actuators.esc_tau_s, rel=0.20)
+    assert e["dynamics.max_speed_mps"].value == pytest.approx(truth.dynamics.max_speed_mps, rel=0.10)
+    t265 = truth.t265
+    assert e["t265.latency_s"].value == pytest.approx(t265.latency_s, abs=0.003)
+    assert e["t265.position_noise_m"].value == pytest.approx(t265.position_noise_m, rel=0.15)
+    assert e["t265.yaw_rate_noise"].value == pytest.approx(t265.yaw_rate_noise, rel=0.15)
+    assert e["camera.jitter_s"].value == pytest.approx(truth.camera.jitter_s, rel=0.25)
+    assert e["camera.drop_rate"].value == pytest.approx(truth.camera.drop_rate, abs=0.015)
+    for est in e.values():  # every value comes with an interval around it and the minutes it used
+        assert est.low <= est.value <= est.high and 0 < est.minutes <= MINUTES + 0.1
+
+
+@pytest.mark.slow
+def test_the_calibrated_twin_replays_held_out_drives_closer_than_the_stock_twin(identified):
+    for horizon in ("1s", "3s"):
+        f = identified.fidelity[horizon]
+        assert f["segments"] >= 3
+        assert f["calibrated"]["yaw_rate"] < 0.6 * f["stock"]["yaw_rate"]
+        assert f["calibrated"]["speed"] < 0.6 * f["stock"]["speed"]
+
+
+@pytest.mark.slow
+def test_identify_writes_a_profile_the_twin_loads_with_its_report(tatami, tmp_path, capsys):
+    out = tmp_path / "calibrated.json"
+    assert main(["identify", str(tatami), "--out", str(out), "--camera-minutes", "0"]) == 0
+    text = capsys.readouterr().out
+    assert "fidelity 1s" in text and "actuators.dead_time_s" in text
+    prof = load_profile(str(out))  # the schema of 'reality show --json'
+    report = json.loads(out.with_name("calibrated.report.json").read_text())
+    assert prof.actuators.dead_time_s == pytest.approx(report["estimates"]["actuators.dead_time_s"]["value"])
+    assert prof.camera.hfov_deg == load_profile("twin").camera.hfov_deg  # not identifiable: the twin's value
+    assert "camera.hfov_deg" in report["not_identified"] and "track.surface" in report["not_identified"]
+    assert out.with_name("calibrated.fidelity.png").stat().st_size > 20_000
+    assert out.with_name("calibrated.fidelity.rrd").stat().st_size > 1_000
+
+
+def test_a_recording_without_t265_says_what_is_missing(tmp_path):
+    synthetic_recording(tmp_path / "s" / "session.mcap", steps=120, t265=False)
+    with pytest.raises(ValueError, match="no T265 samples"):
+        identify(tmp_path, IdentifyConfig(camera_minutes=0.0))
+    assert main(["identify", str(tmp_path), "--out", str(tmp_path / "c.json")]) == 2
+
+
+def test_too_little_excitation_gives_partial_results_that_say_so(tmp_path):
+    synthetic_recording(tmp_path / "s" / "session.mcap", steps=900)  # 30 s straight at constant commands
+    res = identify(tmp_path, IdentifyConfig(camera_minutes=0.0))
+    assert any("steering steps" in w for w in res.warnings) and any("throttle hardly varied" in w for w in res.warnings)
+    assert "t265.latency_s" in res.estimates  # what the data do show is still identified
+    assert "dynamics.esc_deadband" in res.not_identified
+    assert res.profile.actuators.dead_time_s >= 0  # a profile comes out all the same
+
+
+def test_recordings_of_another_car_are_not_mixed_in(tmp_path):
+    synthetic_recording(tmp_path / "a" / "session.mcap", steps=120, car_id="car-a")
+    with pytest.raises(ValueError, match="no drive"):
+        identify(tmp_path, IdentifyConfig(camera_minutes=0.0, car_id="car-b"))
+
+
+def test_the_dead_time_acts_at_the_physics_step_not_the_control_period():
+    """The twin's servo model runs at the physics rate: a 45-ms dead time shows 45 ms late (to the nearest
+    physics step), not rounded up to two 33-ms control periods."""
+    from snowlane.sim.emulated import ActuatorEmulator, ActuatorProfile
+
+    emu = ActuatorEmulator(ActuatorProfile(dead_time_s=0.045, servo_tau_s=0.0, servo_rate=0.0, servo_backlash=0.0,
+                                           steering_offset=0.0, esc_tau_s=0.0), step_s=1 / 90)
+    out = [emu.apply(1.0 if k >= 0 else 0.0, 0.0, k / 90)[0] for k in range(-3, 12)]
+    first = np.flatnonzero(np.array(out) > 0.5)[0] - 3
+    assert first / 90 == pytest.approx(0.045, abs=0.5 / 90)
