@@ -51,6 +51,7 @@ from snowlane.transfer.dataset import format_info as format_data_info
 from snowlane.transfer.dataset import info as data_info
 from snowlane.transfer.export import export_minari
 from snowlane.transfer.identify import IdentifyConfig, format_identify, run_identify
+from snowlane.transfer.perception import PerceptionTuneConfig, fine_tune_perception, format_tune
 
 
 @dataclass(frozen=True)
@@ -253,6 +254,12 @@ COMMANDS: dict[str, Command] = {
                                                None if p.json else (lambda msg: print(msg, file=sys.stderr, flush=True))),
                         (IdentifyConfig,), format_identify,
                         args=(Arg(("paths",), {"nargs": "+", "help": "session .mcap files or folders of them"}),)),
+    "fine-tune perception": Command(
+        "adapt the centreline DCNN to recorded frames, self-labelled (classical labeller + T265 ego-motion)",
+        lambda p: fine_tune_perception(p.paths, p[PerceptionTuneConfig],
+                                       None if p.json else (lambda msg: print(msg, file=sys.stderr, flush=True))),
+        (PerceptionTuneConfig,), format_tune,
+        args=(Arg(("paths",), {"nargs": "+", "help": "session .mcap files or folders of them"}),)),
     "reality show": Command("print a reality profile (--json: the profile file's schema, to save and edit)",
                             lambda p: load_profile(p.name).to_dict(), show=lambda d: format_profile(profile_from_dict(d)),
                             args=(Arg(("name",), {"help": "twin, jetracer-tatami, random:<seed> or a profile file"}),)),
@@ -271,7 +278,8 @@ COMMANDS: dict[str, Command] = {
 GROUPS = {"perception": "perception data and models", "perception train": "train a perception network",
           "logs": "recorded sessions", "hil": "hardware-in-the-loop: the twin and the car stack over Zenoh",
           "bench": "benchmarks that print JSON", "reality": "reality profiles: the car and track the twin plays",
-          "data": "recorded drives as data (for transfer and offline RL)"}
+          "data": "recorded drives as data (for transfer and offline RL)",
+          "fine-tune": "adapt what was trained in the twin to recorded drives"}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -179,6 +179,8 @@ class CarNodeConfig:
     on the normal scheduler); falls back to normal scheduling where the kernel refuses (see snowlane.hil.sched)."""
     excite: bool = False
     """Superimpose the identification signal (snowlane.real.excite) on the policy's commands."""
+    centerline_weights: str = ""
+    """Centreline DCNN weights (default: the shipped ones; 'snowlane fine-tune perception' writes adapted ones)."""
     gamepad_device: str = "/dev/input/js0"
     """The pad that policy 'gamepad' reads (Linux joystick API)."""
     excite_seed: int = 0
@@ -199,7 +201,8 @@ def build_stack(cfg: CarNodeConfig, gamepad=None) -> CarStack:
         policy = GamepadPolicy(gamepad) if gamepad is not None else GamepadPolicy.from_joystick(Joystick(cfg.gamepad_device))
     else:
         policy = make_policy(cfg.policy)
-    pipeline = PerceptionPipeline(desnow=cfg.desnow, threads=1) if policy is not None else None
+    pipeline = PerceptionPipeline(centerline_weights=cfg.centerline_weights, desnow=cfg.desnow, threads=1) \
+        if policy is not None else None
     aid = MapAidedInputs() if cfg.inputs == "perception+map" and policy is not None else None
     exciter = Exciter(ExciteConfig(seed=cfg.excite_seed)) if cfg.excite and policy is not None else None
     return CarStack(policy, cal, pipeline, WatchdogConfig(cfg.frame_timeout_s, cfg.odom_timeout_s), map_aid=aid,

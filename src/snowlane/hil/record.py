@@ -59,6 +59,9 @@ class RecordConfig:
     inputs: str = "perception+map"
     desnow: bool = True
     snow: str = "heavy"
+    """Snowfall in the camera: none, light, heavy (the classical labeller that self-labels frames needs light snow)."""
+    hidden_markers: int = 2
+    """Lane markers removed per route (the labeller needs both markings: 0 for perception data)."""
     progress: bool = True
 
     def validate(self) -> None:
@@ -76,6 +79,7 @@ class RecordConfig:
 
     def twin(self, k: int) -> TwinConfig:
         return TwinConfig(town=self.town, seed=RECORD_SEED_BASE + 10_000 * self.seed + 1_000 * k, snow=self.snow,
+                          hidden_markers=self.hidden_markers,
                           duration_s=60.0 * self.minutes / self.sessions, reality=self.reality)
 
     def car(self, k: int) -> CarNodeConfig:

@@ -85,7 +85,8 @@ class TwinRecording:
             inputs=inp, reward_terms=self.car_rewards(inp), frame=frame, t265=list(core.poses),
             frame_stamp_s=frame_stamp_s, cmd_stamp_s=core.t - core.dt,
             truth={k: float(truth[k]) for k in ("x", "y", "yaw", "v", "d", "phi")} | {"vx": truth["v"], "vy": 0.0,
-                                                                                     "yaw_rate": 0.0})
+                                                                                     "yaw_rate": 0.0}
+            | {f"c{i}": float(c) for i, c in enumerate(true_coef)})  # the frame's true centreline, for scoring
         cam = core.env.cam
         self.rec.step(rec, camera=cam, pose=(truth["x"], truth["y"], truth["yaw"]),
                       lane={"d": truth["d"], "phi": truth["phi"], "v": truth["v"], "d_perceived": inp[0],

@@ -54,8 +54,8 @@ WHEELBASE_M = CarParams().wheelbase_m
 STOCK_MU = 0.5
 """Friction of the stock and calibrated replays (the twin's validation friction; not identifiable here)."""
 Z95 = 1.96
-LOSS, F_SCALE = "soft_l1", 0.3
-"""Robust loss of the fits (oil patches, a slide, a bump: a few windows the grey box cannot follow)."""
+LOSS, F_SCALE = "linear", 1.0
+"""Loss of the fits (a robust soft_l1 was tried: on four emulated cars it did not help the dead time on average)."""
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,150 @@
+"""``snowlane fine-tune perception``: adapt the centreline DCNN to a car's own frames (the paper's "modifying the
+perception layers").
+
+The recorded frames are labelled by :mod:`snowlane.transfer.selflabel` (the classical labeller,
+labels carried by T265 ego-motion, an odometry consistency check); the sim-trained DCNN is then
+fine-tuned on them with its own loss, a small learning rate and the colour augmentation it was
+trained with, and a tenth of the drives held out to pick the best step. It reads only what the
+car recorded. The weights it writes load wherever the shipped ones do
+(``hil car --centerline-weights``, ``PerceptionPipeline(centerline_weights=...)``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from snowlane.perception.centerline import SHIPPED_WEIGHTS, _augment, lateral_offsets, load_centerline, loss_fn, predict, to_tensor
+from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW_WEIGHTS
+from snowlane.perception.desnow import load_desnow
+from snowlane.transfer.dataset import load
+from snowlane.transfer.selflabel import SelfLabelConfig, frames_of, self_label
+
+
+@dataclass(frozen=True)
+class PerceptionTuneConfig:
+    """Arguments of ``snowlane fine-tune perception``."""
+
+    out: str = "runs/transfer/centerline.pt"
+    """The fine-tuned centreline weights (a report goes beside them, as <name>.report.json)."""
+    weights: str = ""
+    """Start from these centreline weights (default: the shipped, sim-trained ones)."""
+    desnow: bool = False
+    """Fine-tune on desnowed frames (for a car that runs the desnowing net; measure whether it earns its cost)."""
+    minutes: float = 5.0
+    """Use at most the first this many minutes of each recording."""
+    steps: int = 800
+    batch: int = 32
+    lr: float = 3e-4
+    seed: int = 0
+    every: int = 2
+    """Label every this many frames (neighbouring frames are nearly the same picture)."""
+    camera_latency_s: float = 0.0
+    """The camera's capture latency, for carrying labels by odometry (from 'snowlane identify' where it was identified)."""
+
+    def validate(self) -> None:
+        if self.steps < 1 or self.batch < 2 or self.every < 1:
+            raise ValueError("steps >= 1, batch >= 2 and every >= 1 are needed")
+        if not (self.lr > 0 and math.isfinite(self.lr)) or self.minutes <= 0:
+            raise ValueError("lr and minutes must be positive")
+
+
+def _inputs(frames: list[np.ndarray], size: int, desnow) -> np.ndarray:
+    """Frames as the DCNN sees them in the pipeline: resized (and desnowed)."""
+    out = np.stack([f if f.shape[:2] == (size, size) else cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA)
+                    for f in frames])
+    if desnow is None:
+        return out
+    with torch.inference_mode():
+        res = []
+        for k in range(0, len(out), 32):
+            x = desnow(to_tensor(out[k:k + 32]))
+            res.append((x.permute(0, 2, 3, 1).numpy() * 255.0 + 0.5).astype(np.uint8))
+    return np.concatenate(res)
+
+
+def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig(), progress=None) -> dict:
+    cfg.validate()
+    say = progress or (lambda msg: None)
+    t0 = time.time()
+    ds = load(paths)
+    if cfg.minutes:
+        from snowlane.transfer.identify import _first_minutes
+        ds.drives = _first_minutes(ds.drives, cfg.minutes)
+    say(f"self-labelling the frames of {len(ds.drives)} drive(s)")
+    labels = self_label(ds, SelfLabelConfig(every=cfg.every, camera_latency_s=cfg.camera_latency_s), progress=say)
+    c = labels.counts
+    if len(labels) < 50:
+        raise ValueError(f"only {len(labels)} frames could be labelled ({c['frames']} looked at; refused: {c['refused']}; "
+                         f"rejected: {c['rejected']}): record drives where the lane markings are visible most of the time")
+    model = load_centerline(cfg.weights or SHIPPED_WEIGHTS)
+    size = int(model.input_hw[0])
+    desnow = load_desnow(DESNOW_WEIGHTS) if cfg.desnow else None
+    say(f"{len(labels)} labels ({c['labelled']} by the labeller, {c['carried']} carried); preparing inputs")
+    x = _inputs(frames_of(ds, labels), size, desnow)
+    y = labels.coefficients.astype(np.float32)
+    # hold out a tenth of the drives (whole drives: neighbouring frames are near copies)
+    rng = np.random.default_rng(cfg.seed)
+    drives = np.unique(labels.drive)
+    held = set(rng.choice(drives, size=max(1, len(drives) // 10), replace=False).tolist()) if len(drives) > 1 else set()
+    val = np.isin(labels.drive, list(held)) if held else (np.arange(len(y)) % 10 == 0)
+    tx, ty, vx, vy = x[~val], y[~val], x[val], y[val]
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
+    yt = torch.as_tensor(ty)
+
+    def val_error() -> float:
+        """RMS lateral offset error (m) at 0, 0.5 and 1 m against the held-out self-labels."""
+        return float(np.sqrt(np.mean((lateral_offsets(predict(model, vx)) - lateral_offsets(vy)) ** 2)))
+
+    start = best = val_error()
+    best_state = {k: v.clone() for k, v in model.state_dict().items()}
+    history = [(0, start)]
+    for step in range(1, cfg.steps + 1):
+        i = rng.integers(len(tx), size=cfg.batch)
+        loss = loss_fn(model, _augment(to_tensor(tx[i]), gen), yt[i])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 100 == 0 or step == cfg.steps:
+            err = val_error()
+            history.append((step, err))
+            say(f"  step {step}/{cfg.steps}: loss {loss.item():.3f}, held-out label error {err * 100:.2f} cm")
+            if err < best:
+                best, best_state = err, {k: v.clone() for k, v in model.state_dict().items()}
+    model.load_state_dict(best_state)
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(model.state_dict(), out)
+    report = {"weights": str(out), "labels": c, "frames_labelled": int(len(labels)), "train_frames": int(len(tx)),
+              "held_out_frames": int(len(vx)), "held_out_label_error_m": {"before": start, "after": best},
+              "history": history, "minutes": round(ds.report.minutes if not cfg.minutes else
+                                                   sum(d.duration_s for d in ds.drives) / 60, 2),
+              "wall_s": round(time.time() - t0, 1), "config": asdict(cfg)}
+    out.with_name(out.stem + ".report.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def format_tune(r: dict) -> str:
+    c = r["labels"]
+    h = r["held_out_label_error_m"]
+    lines = [f"fine-tuned the centreline DCNN on {r['minutes']:.1f} min of frames -> {r['weights']}",
+             f"  frames looked at {c['frames']}: labelled {c['labelled']} by the labeller, {c['carried']} carried by "
+             f"odometry, rejected {sum(c['rejected'].values())} {c['rejected'] or ''}",
+             f"  the labeller refused: {c['refused'] or 'none'}",
+             f"  held-out self-label error (lateral offset at 0, 0.5, 1 m): {h['before'] * 100:.2f} -> {h['after'] * 100:.2f} cm "
+             f"({r['held_out_frames']} frames), {r['wall_s']:.0f} s",
+             f"  use it: snowlane hil car --centerline-weights {r['weights']} ...   "
+             f"(score it against an emulated reality: scripts/perception_transfer.py)"]
+    return "\n".join(lines)

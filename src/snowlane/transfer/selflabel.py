@@ -1,0 +1,156 @@
+"""Labels for recorded frames that the project makes itself: the classical labeller, carried by T265 ego-motion.
+
+A real car's frames have no ground truth. :class:`~snowlane.perception.labeller.ClothoidLabeller`
+labels the frames whose markings it can follow and refuses the rest (snow, hidden markers,
+glare). A refused frame takes its label from its labelled neighbours (within ``window_s``): each
+neighbour's centreline, as points in the neighbour's vehicle frame, is moved into this frame by
+the T265 poses of the two frames and a cubic is fitted to the points of all neighbours together
+(earlier frames saw the road under the car further ahead, later ones the far part nearer).
+
+The odometry also checks the labeller: a frame's own label that disagrees with what its
+neighbours' labels say once carried here (by more than ``tolerance_m`` at the look-ahead) is
+rejected, as is a carried label whose neighbours disagree among themselves. Only what the car
+recorded is used: frames, their stamps, T265 samples.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from snowlane.contract.camera import CameraConfig
+from snowlane.perception.labeller import ClothoidLabeller
+from snowlane.transfer.dataset import Dataset, Drive
+
+CHECK_X = np.array([0.3, 0.6, 0.9])
+"""Distances ahead (m) at which labels are compared."""
+
+
+@dataclass(frozen=True)
+class SelfLabelConfig:
+    every: int = 1
+    """Label every this many frames."""
+    window_s: float = 0.5
+    """Neighbours within this many seconds carry labels to a frame."""
+    tolerance_m: float = 0.03
+    """Largest disagreement (m, median over the check distances) between a label and what the odometry carries."""
+    min_neighbours: int = 2
+    """A carried label needs this many labelled neighbours."""
+    camera_latency_s: float = 0.0
+    """The camera's capture latency (from ``snowlane identify``, when it was identified)."""
+    x_range: tuple[float, float] = (0.2, 1.3)
+    """Look-ahead (m) over which labels are sampled and refitted."""
+
+
+@dataclass
+class SelfLabels:
+    drive: np.ndarray
+    """(N,) index into the dataset's drives."""
+    index: np.ndarray
+    """(N,) step index of the frame within its drive."""
+    coefficients: np.ndarray
+    """(N, 4) c0..c3 of each accepted label."""
+    carried: np.ndarray
+    """(N,) True where the label was carried from neighbours (the labeller refused the frame)."""
+    counts: dict = field(default_factory=dict)
+    """frames, labelled (by the labeller and kept), carried, rejected (by reason), refused (by the labeller's reasons)."""
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+
+def _points(coef: np.ndarray, xs: np.ndarray) -> np.ndarray:
+    return np.stack([xs, np.polynomial.polynomial.polyval(xs, coef)], axis=-1)
+
+
+def _move(points: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Vehicle-frame points of the pose ``src`` (x, y, yaw) into the vehicle frame of ``dst``."""
+    c, s = np.cos(src[2]), np.sin(src[2])
+    world = np.stack([src[0] + c * points[:, 0] - s * points[:, 1], src[1] + s * points[:, 0] + c * points[:, 1]], -1)
+    c, s = np.cos(dst[2]), np.sin(dst[2])
+    d = world - dst[:2]
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], -1)
+
+
+def self_label(ds: Dataset, cfg: SelfLabelConfig = SelfLabelConfig(), camera: CameraConfig | None = None,
+               progress=None) -> SelfLabels:
+    """Label the dataset's frames (see the module doc)."""
+    out = {"drive": [], "index": [], "coef": [], "carried": []}
+    counts = {"frames": 0, "labelled": 0, "carried": 0, "rejected": {}, "refused": {}}
+    labeller = None
+    xs = np.linspace(*cfg.x_range, 12)
+    for n, d in enumerate(ds.drives):
+        idx = np.flatnonzero(d.has_frame)[::cfg.every]
+        if len(idx) < 3 or len(d.t265) < 10:
+            continue
+        if labeller is None:
+            h, w = d.frame(int(idx[0])).shape[:2]
+            labeller = ClothoidLabeller(camera or CameraConfig(width=w, height=h))
+        own = {}
+        for i in idx:
+            lab = labeller.label(d.frame(int(i)))
+            if lab.ok:
+                own[int(i)] = np.asarray(lab.coefficients, float)
+            else:
+                reason = lab.reason.split(" (")[0].split(" spans")[0]
+                counts["refused"][reason] = counts["refused"].get(reason, 0) + 1
+        counts["frames"] += len(idx)
+        poses = d.t265_at(d.frame_stamp[idx] - cfg.camera_latency_s)[:, :3]
+        pose_of = {int(i): poses[k] for k, i in enumerate(idx)}
+        stamp = {int(i): float(d.frame_stamp[i]) for i in idx}
+        labelled = np.array(sorted(own))
+        for i in idx:
+            i = int(i)
+            near = labelled[(np.abs(np.array([stamp[j] for j in labelled]) - stamp[i]) <= cfg.window_s)
+                            & (labelled != i)] if len(labelled) else labelled
+            carried = [_move(_points(own[int(j)], xs), pose_of[int(j)], pose_of[i]) for j in near]
+            if i in own:
+                if len(carried) >= cfg.min_neighbours:
+                    preds = [np.interp(CHECK_X, p[:, 0], p[:, 1], left=np.nan, right=np.nan) for p in carried]
+                    mine = np.polynomial.polynomial.polyval(CHECK_X, own[i])
+                    dev = np.nanmedian(np.abs(np.nanmedian(np.array(preds), axis=0) - mine))
+                    if np.isfinite(dev) and dev > cfg.tolerance_m:
+                        _reject(counts, "the odometry contradicts the labeller")
+                        continue
+                _accept(out, counts, n, i, own[i], False)
+                continue
+            if len(carried) < cfg.min_neighbours:
+                _reject(counts, "too few labelled neighbours")
+                continue
+            preds = np.array([np.interp(CHECK_X, p[:, 0], p[:, 1], left=np.nan, right=np.nan) for p in carried])
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # a check distance only one neighbour reaches
+                spread = np.nanmax(np.nanstd(preds, axis=0)) if np.isfinite(preds).any() else np.inf
+            pts = np.concatenate(carried)
+            pts = pts[(pts[:, 0] >= 0.0) & (pts[:, 0] <= cfg.x_range[1] + 0.1)]
+            if not np.isfinite(spread) or spread > cfg.tolerance_m:
+                _reject(counts, "its neighbours' labels disagree once carried here")
+                continue
+            if len(pts) < 12 or pts[:, 0].max() - pts[:, 0].min() < 0.6 * (cfg.x_range[1] - cfg.x_range[0]):
+                _reject(counts, "the carried labels do not span the look-ahead")
+                continue
+            _accept(out, counts, n, i, np.polynomial.polynomial.polyfit(pts[:, 0], pts[:, 1], 3), True)
+        if progress:
+            progress(f"  drive {n + 1}/{len(ds.drives)}: {counts['labelled']} labelled, {counts['carried']} carried")
+    coef = np.array(out["coef"], float).reshape(-1, 4)
+    return SelfLabels(np.array(out["drive"], int), np.array(out["index"], int), coef, np.array(out["carried"], bool), counts)
+
+
+def _accept(out, counts, n, i, coef, carried) -> None:
+    out["drive"].append(n)
+    out["index"].append(i)
+    out["coef"].append(coef)
+    out["carried"].append(carried)
+    counts["carried" if carried else "labelled"] += 1
+
+
+def _reject(counts, reason: str) -> None:
+    counts["rejected"][reason] = counts["rejected"].get(reason, 0) + 1
+
+
+def frames_of(ds: Dataset, labels: SelfLabels) -> list[np.ndarray]:
+    """The labelled frames, in the labels' order."""
+    drives: list[Drive] = ds.drives
+    return [drives[n].frame(int(i)) for n, i in zip(labels.drive, labels.index)]

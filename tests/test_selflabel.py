@@ -1,0 +1,77 @@
+"""Self-labelling recorded frames: the classical labeller, labels carried by odometry, the consistency check."""
+
+import numpy as np
+import pytest
+
+from snowlane.agents.classical import Stanley
+from snowlane.eval.rollout import run_episode
+from snowlane.logs.reader import read_truth
+from snowlane.logs.recording import RolloutRecorder, session_metadata
+from snowlane.sim.env import LaneKeepingEnv
+from snowlane.transfer.dataset import load
+from snowlane.transfer.selflabel import SelfLabelConfig, self_label
+
+P = np.polynomial.polynomial
+
+
+@pytest.fixture(scope="module")
+def clear_drive(tmp_path_factory):
+    """A drive on clear markings (the labeller accepts about half the frames), recorded as a car would."""
+    folder = tmp_path_factory.mktemp("clear")
+    env = LaneKeepingEnv(width=224, height=224, snow="none", hidden_markers=0, town="maple", low_friction_patches=0)
+    rec = RolloutRecorder(folder, "session", session_metadata({"town": "maple"}, "stanley", 7), rrd=False)
+    run_episode(env, Stanley(), seed=7, max_steps=240, recorder=rec)
+    rec.close()
+    env.close()
+    return folder
+
+
+def _errors(ds, labels, truth):
+    out = []
+    for n, i, c in zip(labels.drive, labels.index, labels.coefficients):
+        lane = truth[int(ds.drives[n].step[i])]["lane"]
+        out.append(P.polyval(0.5, c) - P.polyval(0.5, [lane[f"c{k}"] for k in range(4)]))
+    return np.abs(np.array(out))
+
+
+def test_labels_come_from_the_labeller_and_are_carried_where_it_refuses(clear_drive):
+    ds = load(clear_drive)
+    labels = self_label(ds, SelfLabelConfig())
+    c = labels.counts
+    assert c["frames"] == 240 and c["labelled"] >= 60 and c["carried"] >= 10
+    assert c["labelled"] + c["carried"] + sum(c["rejected"].values()) == c["frames"]
+    err = _errors(ds, labels, read_truth(clear_drive / "session.mcap"))
+    assert np.median(err[~labels.carried]) < 0.01 and np.median(err[labels.carried]) < 0.02  # against the truth
+
+
+def test_labels_the_odometry_contradicts_are_rejected(clear_drive):
+    ds = load(clear_drive)
+    d = ds.drives[0]
+    d.t265[:, 3] += np.where(np.arange(len(d.t265)) % 2 == 0, 0.1, -0.1)  # odometry jumping 20 cm sideways
+    labels = self_label(ds, SelfLabelConfig())
+    assert labels.counts["rejected"].get("the odometry contradicts the labeller", 0) >= 30
+
+
+def test_fine_tune_perception_writes_weights_the_pipeline_loads(clear_drive, tmp_path, capsys):
+    from snowlane.cli import main
+    from snowlane.perception.pipeline import PerceptionPipeline
+
+    out = tmp_path / "centerline.pt"
+    assert main(["fine-tune", "perception", str(clear_drive), "--out", str(out), "--steps", "20", "--every", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "labelled" in text and "carried" in text
+    report = (tmp_path / "centerline.report.json").read_text()
+    assert '"frames_labelled"' in report
+    pipe = PerceptionPipeline(centerline_weights=out, desnow=False)
+    frame = load(clear_drive).drives[0].frame(0)
+    assert np.isfinite(pipe(frame).coefficients).all()
+
+
+def test_fine_tune_perception_says_when_too_few_frames_can_be_labelled(tmp_path):
+    from conftest import synthetic_recording
+
+    from snowlane.transfer.perception import PerceptionTuneConfig, fine_tune_perception
+
+    synthetic_recording(tmp_path / "s" / "session.mcap", steps=90)  # black frames: nothing to label
+    with pytest.raises(ValueError, match="could be labelled"):
+        fine_tune_perception(tmp_path, PerceptionTuneConfig(out=str(tmp_path / "w.pt")))
