@@ -2,7 +2,7 @@
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test test-fast lint bench towns policies dr-policies gap perception table clean
+.PHONY: demo test test-fast lint bench towns policies dr-policies gap transfer perception table clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -41,6 +41,9 @@ gap: $(VENV)/.installed
 	POLICIES="ar-rdpg-dr ar-cadpg-dr" scripts/reality_gap.sh 10
 	scripts/reality_ablation.sh 5
 	$(PY) scripts/gap_table.py table runs/gap
+
+transfer: $(VENV)/.installed
+	scripts/transfer_data.sh 5
 
 perception: $(VENV)/.installed
 	scripts/train_perception.sh

@@ -497,8 +497,11 @@ def t265_stats(drives: list[Drive]) -> tuple[dict[str, tuple[float, float, float
     se = float(np.std(regular) / math.sqrt(len(regular))) / period ** 2
     out["rate_hz"] = (1 / period, 1 / period - Z95 * se, 1 / period + Z95 * se)
     late = np.concatenate([t[:, 1] - t[:, 0] for t in all_t])
+    v = float(np.quantile(late, 0.002))  # no sample arrives sooner than the latency
+    levels = np.unique(np.round(late[late <= v + 0.02], 5))
+    step = float(levels[1] - levels[0]) if len(levels) > 1 else 0.0  # arrivals come on the car's own clock ticks
     boot = _bootstrap(late, lambda x: np.quantile(x, 0.002))
-    out["latency_s"] = (float(np.quantile(late, 0.002)), *boot)  # no sample arrives sooner than the latency
+    out["latency_s"] = (v, max(min(boot[0], v - step), 0.0), max(boot[1], v))
     dur = sum(float(t[-1, 0] - t[0, 0]) for t in all_t)
     out["gap_rate_hz"] = _rate(int(np.sum(dts > 2.5 * period)), dur)
     runs = []
