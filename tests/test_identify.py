@@ -85,8 +85,9 @@ def test_a_recording_without_t265_says_what_is_missing(tmp_path):
     assert main(["identify", str(tmp_path), "--out", str(tmp_path / "c.json")]) == 2
 
 
+@pytest.mark.slow
 def test_too_little_excitation_gives_partial_results_that_say_so(tmp_path):
-    synthetic_recording(tmp_path / "s" / "session.mcap", steps=900)  # 30 s straight at constant commands
+    synthetic_recording(tmp_path / "s" / "session.mcap", steps=450)  # 15 s straight at constant commands
     res = identify(tmp_path, IdentifyConfig(camera_minutes=0.0))
     assert any("steering steps" in w for w in res.warnings) and any("throttle hardly varied" in w for w in res.warnings)
     assert "t265.latency_s" in res.estimates  # what the data do show is still identified

@@ -398,18 +398,21 @@ STOCK_STEER = ("dead_time_s", "lag_s", "slew_rad_s", "max_steer_rad")
 STOCK_DRIVE = ("lag_s", "accel_mps2", "max_speed_mps", "drag_mps2")
 
 
+def _objective(wins: list[_Window], simulate):
+    """(residuals(p), scale): the model's grid output ``simulate(p)`` against the windows' measurements, scaled."""
+    y = np.concatenate([w.y_meas for w in wins])
+    scale = max(float(np.std(y)), 1e-3)
+    return (lambda p: (_sample(wins, simulate(p)) - y) / scale), scale
+
+
 def _stock_steering(stock, spans, cfg):
     """The stock twin's own steering response, fitted with its actuators as they are (neutral): dead time,
     lag and road-wheel slew after the gain, and the gain the model sees."""
     wins = _windows(stock, spans, 3.0, 0.5, "steer", cfg.min_speed_mps)
     if len(wins) < 5:
         return None
-    y = np.concatenate([w.y_meas for w in wins])
-    scale = max(float(np.std(y)), 1e-3)
-
-    def fun(q):
-        neutral = np.array([0.0, 0.0, 1e6, 0.0, 0.0, q[3], 0.0])
-        return (_sample(wins, steer_model(wins, neutral, (q[0], q[1], q[2]))) - y) / scale
+    fun, _ = _objective(wins, lambda q: steer_model(wins, np.array([0.0, 0.0, 1e6, 0.0, 0.0, q[3], 0.0]),
+                                                    (q[0], q[1], q[2])))
 
     best, _, _ = _fit(fun, np.array([0.01, 0.01, 6.0, 0.44]), ([0.0, 0.0, 0.5, 0.1], [0.1, 0.1, 30.0, 0.9]),
                       STOCK_STEER, _n_eff)
@@ -437,11 +440,7 @@ def _stock_drive_fit(stock, spans):
     wins = _windows(stock, spans, 2.0, 0.0, "speed", 0.0)
     if len(wins) < 5:
         return None
-    y = np.concatenate([w.y_meas for w in wins])
-    scale = max(float(np.std(y)), 1e-3)
-
-    def fun(q):
-        return (_sample(wins, drive_model(wins, np.array([0.0, 0.0, q[1], q[2], q[3], 0.0]), 0.0, (0.0, q[0]))) - y) / scale
+    fun, _ = _objective(wins, lambda q: drive_model(wins, np.array([0.0, 0.0, q[1], q[2], q[3], 0.0]), 0.0, (0.0, q[0])))
 
     best, _, _ = _fit(fun, np.array([0.02, 4.0, 4.0, 0.0]), ([0.0, 0.5, 0.5, -0.5], [0.3, 15.0, 10.0, 2.0]),
                       STOCK_DRIVE, _n_eff)
@@ -456,11 +455,7 @@ def _steering(drives, spans, cfg, post=None):
     yaw = lambda d, t: np.interp(t, d.t265[:, 0], d.t265[:, 7])  # noqa: E731
     T0 = _xcorr_delay(drives, spans, 0, yaw)
     T0 = 0.05 if T0 is None else max(T0 - (post[0] if post else 0.0), 0.0)
-    y = np.concatenate([w.y_meas for w in wins])
-    scale = max(float(np.std(y)), 1e-3)
-
-    def fun(p):
-        return (_sample(wins, steer_model(wins, p, post)) - y) / scale
+    fun, scale = _objective(wins, lambda p: steer_model(wins, p, post))
 
     x0 = np.array([T0, 0.03, 10.0, 0.01, 0.0, 0.44, 0.0])
     best, se, rms = _fit(fun, x0, STEER_BOUNDS, STEER_PARAMS, _n_eff)
@@ -473,11 +468,7 @@ def _drive(drives, spans, dead_time: float, post=None):
     wins = _windows(drives, spans, 2.0, 0.0, "speed", 0.0)
     if len(wins) < 5:
         return None
-    y = np.concatenate([w.y_meas for w in wins])
-    scale = max(float(np.std(y)), 1e-3)
-
-    def fun(p):
-        return (_sample(wins, drive_model(wins, p, dead_time, post)) - y) / scale
+    fun, scale = _objective(wins, lambda p: drive_model(wins, p, dead_time, post))
 
     fits = [_fit(fun, np.array([0.1, band, 4.0, 4.0, 0.1, 0.0]), DRIVE_BOUNDS, DRIVE_PARAMS, _n_eff)
             for band in (0.0, 0.06, 0.12)]
