@@ -51,3 +51,15 @@ def test_refuses_heavy_snow_rather_than_guessing():
     results = [ClothoidLabeller(env.cam).label(img) for env, img, _ in _frames("heavy", every=15)]
     assert sum(r.ok for r in results) <= 0.1 * len(results)
     assert all(r.reason for r in results)
+
+
+def test_one_side_labels_from_the_other_marking_and_the_lane_width():
+    from snowlane.perception.labeller import LabellerConfig
+
+    env, img, gt = next(_frames("none"))
+    blank = img.copy()
+    blank[:, : img.shape[1] // 2] = (86, 86, 90)  # no left marking
+    res = ClothoidLabeller(env.cam, LabellerConfig(one_side=True)).label(blank)
+    assert res.ok and res.reason == "ok (right marking only)"
+    xs = np.array([0.5, 1.0])
+    assert np.all(np.abs(P.polyval(xs, res.coefficients) - P.polyval(xs, gt)) < 0.02)

@@ -55,6 +55,9 @@ class LabellerConfig:
     """Largest allowed |fitted lane width - lane_width_m| along the look-ahead (m)."""
     max_residual_m: float = 0.012
     """Largest allowed RMS distance of a boundary's samples from its cubic (m)."""
+    one_side: bool = False
+    """Label from one boundary and the known lane width when only one is followed (a dashed centre line, a
+    missing marking); off by default: the paper's labeller needs both."""
 
 
 @dataclass(frozen=True)
@@ -115,7 +118,7 @@ class ClothoidLabeller:
         c = self.cfg
         mask = self.paint_mask(self.birdseye(image))
         near = mask[: max(5, len(self.xs) // 5)].sum(axis=0)
-        fits = {}
+        fits, samples, failed = {}, {}, {}
         for side, sign in (("left", 1.0), ("right", -1.0)):
             # start from the strongest paint column on this side of the car, near the expected offset
             cols = np.arange(len(self.ys))
@@ -126,15 +129,35 @@ class ClothoidLabeller:
                 y0 = self.ys[cols[sel][np.argmax(near[sel])]]
             x, y = self._track(mask, y0)
             if len(x) < c.min_coverage * len(self.xs):
-                return Label(None, f"{side} marking not visible ({len(x)} of {len(self.xs)} rows)")
+                failed[side] = f"{side} marking not visible ({len(x)} of {len(self.xs)} rows)"
+                continue
             if x.max() - x.min() < c.min_span * (c.x_far_m - c.x_near_m):
-                return Label(None, f"{side} marking spans only {x.max() - x.min():.2f} m of the look-ahead")
-            fits[side] = np.polynomial.polynomial.polyfit(x, y, 3)
-            resid = float(np.sqrt(np.mean((np.polynomial.polynomial.polyval(x, fits[side]) - y) ** 2)))
+                failed[side] = f"{side} marking spans only {x.max() - x.min():.2f} m of the look-ahead"
+                continue
+            fit = np.polynomial.polynomial.polyfit(x, y, 3)
+            resid = float(np.sqrt(np.mean((np.polynomial.polynomial.polyval(x, fit) - y) ** 2)))
             if resid > c.max_residual_m:
-                return Label(None, f"{side} marking is not one smooth curve (residual {resid * 100:.1f} cm)")
-        lx = np.linspace(c.x_near_m, c.x_far_m, 5)
-        width = np.polynomial.polynomial.polyval(lx, fits["left"]) - np.polynomial.polynomial.polyval(lx, fits["right"])
-        if np.max(np.abs(width - c.lane_width_m)) > c.width_tolerance_m:
-            return Label(None, f"fitted lane width {width.min():.3f}-{width.max():.3f} m disagrees with {c.lane_width_m} m")
-        return Label((fits["left"] + fits["right"]) / 2.0, "ok", fits["left"], fits["right"])
+                failed[side] = f"{side} marking is not one smooth curve (residual {resid * 100:.1f} cm)"
+                continue
+            fits[side], samples[side] = fit, (x, y)
+        if len(fits) == 2:
+            lx = np.linspace(c.x_near_m, c.x_far_m, 5)
+            width = np.polynomial.polynomial.polyval(lx, fits["left"]) - np.polynomial.polynomial.polyval(lx, fits["right"])
+            if np.max(np.abs(width - c.lane_width_m)) > c.width_tolerance_m:
+                return Label(None, f"fitted lane width {width.min():.3f}-{width.max():.3f} m disagrees with {c.lane_width_m} m")
+            return Label((fits["left"] + fits["right"]) / 2.0, "ok", fits["left"], fits["right"])
+        if len(fits) == 1 and c.one_side:
+            side = next(iter(fits))
+            return Label(self._from_one_side(fits[side], 1.0 if side == "left" else -1.0), f"ok ({side} marking only)",
+                         fits.get("left"), fits.get("right"))
+        return Label(None, failed.get("left") or failed["right"])
+
+    def _from_one_side(self, fit: np.ndarray, sign: float) -> np.ndarray:
+        """The centreline half a lane width inside one boundary, along its normal."""
+        c = self.cfg
+        x = np.linspace(c.x_near_m, c.x_far_m, 23)
+        y = np.polynomial.polynomial.polyval(x, fit)
+        slope = np.polynomial.polynomial.polyval(x, np.polynomial.polynomial.polyder(fit))
+        norm = np.sqrt(1 + slope ** 2)
+        half = -sign * c.lane_width_m / 2  # inward: right of the left marking, left of the right one
+        return np.polynomial.polynomial.polyfit(x - half * slope / norm, y + half / norm, 3)
