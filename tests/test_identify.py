@@ -75,7 +75,11 @@ def test_identify_writes_a_profile_the_twin_loads_with_its_report(tatami, tmp_pa
     assert prof.camera.hfov_deg == load_profile("twin").camera.hfov_deg  # not identifiable: the twin's value
     assert "camera.hfov_deg" in report["not_identified"] and "track.surface" in report["not_identified"]
     assert out.with_name("calibrated.fidelity.png").stat().st_size > 20_000
-    assert out.with_name("calibrated.fidelity.rrd").stat().st_size > 1_000
+    from snowlane.logs.rerun_log import rrd_entities
+
+    rows = rrd_entities(out.with_name("calibrated.fidelity.rrd"))  # what 'snowlane review' shows
+    for series in ("recorded", "stock", "calibrated"):
+        assert rows[f"/window_1/yaw_rate/{series}"] > 100 and rows[f"/window_1/speed/{series}"] > 100
 
 
 def test_a_recording_without_t265_says_what_is_missing(tmp_path):
