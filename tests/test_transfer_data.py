@@ -162,3 +162,16 @@ def test_the_gamepad_policy_reads_linux_joystick_events():
     assert list(policy(np.zeros(7))) == [0.0, 0.0]
     os.close(w)
     pad.close()
+
+
+@pytest.mark.slow
+def test_record_over_zenoh_writes_the_same_kind_of_recording(tmp_path):
+    from snowlane.hil.record import record
+
+    out = record(RecordConfig(reality="twin", policy="stanley", excite=True, desnow=False, minutes=0.2,
+                              transport="zenoh", out=str(tmp_path), progress=False))
+    ds = load(tmp_path)
+    d = ds.drives[0]
+    assert out["sessions"][0]["sim_s"] == pytest.approx(12.0, abs=0.1) and not ds.report.to_dict()["skipped"]
+    assert len(d.t265) > 0.9 * 200 * 12  # every T265 sample, over the link too
+    assert int(np.sum(np.abs(np.diff(d.action[:, 0])) > 0.1)) >= 5  # the car stack excited its steering
