@@ -115,3 +115,17 @@ def test_the_dead_time_acts_at_the_physics_step_not_the_control_period():
     out = [emu.apply(1.0 if k >= 0 else 0.0, 0.0, k / 90)[0] for k in range(-3, 12)]
     first = np.flatnonzero(np.array(out) > 0.5)[0] - 3
     assert first / 90 == pytest.approx(0.045, abs=0.5 / 90)
+
+
+def test_a_noise_free_t265_gives_zero_noise_not_a_crash():
+    from types import SimpleNamespace
+
+    from snowlane.transfer.identify import t265_stats
+
+    t = np.arange(4000) / 200.0
+    cols = [t, t + 0.006, 0.5 * t, 0 * t, 0 * t, 0.5 + 0 * t, 0 * t, 0 * t, 3 + 0 * t]  # straight at 0.5 m/s, exact
+    stats, _ = t265_stats([SimpleNamespace(t265=np.stack(cols, axis=1))])
+    for k in ("position_noise_m", "yaw_noise_rad", "velocity_noise_mps", "yaw_rate_noise"):
+        v, lo, hi = stats[k]
+        assert v == pytest.approx(0.0, abs=1e-6) and lo <= v <= hi
+    assert stats["latency_s"][0] == pytest.approx(0.006, abs=1e-6)

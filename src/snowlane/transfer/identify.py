@@ -518,7 +518,7 @@ def t265_stats(drives: list[Drive]) -> tuple[dict[str, tuple[float, float, float
             continue
         s2 = np.mean([f[0] for f in fits]); s2_se = np.mean([f[1] for f in fits]) / math.sqrt(len(fits))
         val = math.sqrt(max(s2, 0.0))
-        out[name] = (val, math.sqrt(max(s2 - Z95 * s2_se, 0.0)), math.sqrt(s2 + Z95 * s2_se))
+        out[name] = (val, math.sqrt(max(s2 - Z95 * s2_se, 0.0)), math.sqrt(max(s2 + Z95 * s2_se, 0.0)))  # a noise-free T265: ~0
         if drift:
             q = np.mean([f[2] for f in fits]); q_se = np.mean([f[3] for f in fits]) / math.sqrt(len(fits))
             ds = np.mean([f[4] for f in fits])
@@ -556,6 +556,7 @@ def _noise(all_t, col: int, period: float):
         var = (1.4826 * mad) ** 2
         pts.append((k, var, var * math.sqrt(2 / (0.37 * len(d2)))))  # MAD's variance is ~37 % efficient
     ks, vs, ses = (np.array(a) for a in zip(*pts))
+    ses = np.maximum(ses, max(float(ses.max()) * 1e-6, 1e-30))  # exact samples: no spread at all
     (slope, icpt), cov = np.polyfit(ks, vs, 1, w=1 / ses, cov="unscaled")
     return icpt / 6.0, math.sqrt(cov[1, 1]) / 6.0, slope / 2.0, math.sqrt(cov[0, 0]) / 2.0, float(np.mean(np.concatenate(dist)))
 
