@@ -205,6 +205,8 @@ def _sample(windows: list[_Window], model: np.ndarray) -> np.ndarray:
 STEER_PARAMS = ("dead_time_s", "servo_tau_s", "servo_rate", "servo_backlash", "steering_offset", "max_steer_rad",
                 "steer_asymmetry")
 STEER_BOUNDS = ([0.0, 0.0, 1.0, 0.0, -0.2, 0.1, -0.4], [0.3, 0.3, 40.0, 0.1, 0.2, 0.9, 0.4])
+NO_LIMIT = 1e3
+"""A servo rate (units/s) that never limits."""
 
 
 def steer_model(windows: list[_Window], p: np.ndarray, post: tuple[float, float, float] | None = None) -> np.ndarray:
@@ -455,10 +457,21 @@ def _steering(drives, spans, cfg, post=None):
     yaw = lambda d, t: np.interp(t, d.t265[:, 0], d.t265[:, 7])  # noqa: E731
     T0 = _xcorr_delay(drives, spans, 0, yaw)
     T0 = 0.05 if T0 is None else max(T0 - (post[0] if post else 0.0), 0.0)
-    fun, scale = _objective(wins, lambda p: steer_model(wins, p, post))
-
-    x0 = np.array([T0, 0.03, 10.0, 0.01, 0.0, 0.44, 0.0])
-    best, se, rms = _fit(fun, x0, STEER_BOUNDS, STEER_PARAMS, _n_eff)
+    # 1. without a rate limit: at the T265's noise a slew limit trades against the dead time (a fit with both
+    #    lands the dead time 5-15 ms short on the emulated cars), so dead time and lag come from this fit
+    lo, hi = STEER_BOUNDS
+    free = [0, 1, 3, 4, 5, 6]  # all but the rate
+    full = lambda q, rate: np.array([q[0], q[1], rate, q[2], q[3], q[4], q[5]])  # noqa: E731
+    fun, scale = _objective(wins, lambda q: steer_model(wins, full(q, NO_LIMIT), post))
+    first, se1, _ = _fit(fun, np.array([T0, 0.03, 0.01, 0.0, 0.44, 0.0]), ([lo[i] for i in free], [hi[i] for i in free]),
+                         tuple(STEER_PARAMS[i] for i in free), _n_eff)
+    # 2. the rate limit and the rest, with the dead time and the lag held
+    T, tau = first["dead_time_s"], first["servo_tau_s"]
+    fun, scale = _objective(wins, lambda q: steer_model(wins, np.array([T, tau, *q]), post))
+    second, se2, rms = _fit(fun, np.array([20.0, first["servo_backlash"], first["steering_offset"], first["max_steer_rad"],
+                                           first["steer_asymmetry"]]), (lo[2:], hi[2:]), STEER_PARAMS[2:], _n_eff)
+    best = {"dead_time_s": T, "servo_tau_s": tau, **second}
+    se = {"dead_time_s": se1["dead_time_s"], "servo_tau_s": se1["servo_tau_s"], **se2}
     return best, se, rms * scale, wins
 
 
@@ -775,10 +788,8 @@ def identify(paths, cfg: IdentifyConfig = IdentifyConfig(), progress=None) -> Id
                 m, "steering gain (curvature against the command), scaled by the stock twin's true over fitted gain")
             put("dynamics.steer_asymmetry", p["steer_asymmetry"], *ci("steer_asymmetry", p["steer_asymmetry"]), m,
                 "left against right gain of the steering fit")
-            if p["servo_rate"] < 0.9 * STEER_BOUNDS[1][2]:
-                put("actuators.servo_rate", p["servo_rate"], *ci("servo_rate", p["servo_rate"]), m, how)
-            else:
-                missing["actuators.servo_rate"] = "no slew limit shows beyond the stock road wheels'"
+            missing["actuators.servo_rate"] = ("at the T265's noise a slew limit cannot be told from the dead time and "
+                                               f"the lag (a fit gives {p['servo_rate']:.1f}/s, not trusted): kept")
         say("drive fit")
         dead = values.get("actuators.dead_time_s", 0.0)
         thr_std = float(np.std(np.concatenate([d.action[:, 1] for d in drives])))
