@@ -175,3 +175,14 @@ def test_record_over_zenoh_writes_the_same_kind_of_recording(tmp_path):
     assert out["sessions"][0]["sim_s"] == pytest.approx(12.0, abs=0.1) and not ds.report.to_dict()["skipped"]
     assert len(d.t265) > 0.9 * 200 * 12  # every T265 sample, over the link too
     assert int(np.sum(np.abs(np.diff(d.action[:, 0])) > 0.1)) >= 5  # the car stack excited its steering
+
+
+def test_first_minutes_cuts_each_recording_after_its_driving_time(tmp_path):
+    from snowlane.transfer.dataset import first_minutes
+
+    synthetic_recording(tmp_path / "a" / "session.mcap", steps=120)  # 4 s
+    synthetic_recording(tmp_path / "b" / "session.mcap", steps=120)
+    ds = load(tmp_path)
+    cut = first_minutes(ds.drives, 1.5 / 60)
+    assert len(cut) == 2 and all(abs(d.duration_s - 1.5) < 0.05 for d in cut)
+    assert all(d.t265[-1, 0] < d.cmd_stamp[-1] + 1 / 30 and not d.terminal for d in cut)

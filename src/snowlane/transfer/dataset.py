@@ -15,6 +15,7 @@ in the :class:`Report`, never fatal.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -324,6 +325,25 @@ def _drives(path: Path, raw, max_gap_s: float, keep_jpeg: bool) -> tuple[list[Dr
     return drives, {"minutes": round(minutes, 3), "steps": steps, "transitions": transitions, "frames": n_frames,
                     "dropped_frames": dropped, "t265_samples": n_t265, "t265_gaps": gaps, "clock_jumps": jumps,
                     "drives": len(drives), "torn": raw.truncated, "skipped": skipped, "errors": raw.errors[:20]}
+
+
+def first_minutes(drives: list[Drive], minutes: float) -> list[Drive]:
+    """Each recording's drives cut after ``minutes`` of driving."""
+    out, used = [], {}
+    for d in drives:
+        left = minutes * 60 - used.get(d.source, 0.0)
+        if left < 1.0:
+            continue
+        if d.duration_s > left:
+            n = int(left / d.period_s)
+            t_end = d.cmd_stamp[min(n, len(d) - 1)]
+            d = dataclasses.replace(d, step=d.step[:n], cmd_stamp=d.cmd_stamp[:n], action=d.action[:n], inputs=d.inputs[:n],
+                                    reward=d.reward[:n], has_frame=d.has_frame[:n], frame_stamp=d.frame_stamp[:n],
+                                    t265=d.t265[d.t265[:, 0] < t_end], jpeg=d.jpeg[:n], terminal=False,
+                                    end_reason="cut")
+        used[d.source] = used.get(d.source, 0.0) + d.duration_s
+        out.append(d)
+    return out
 
 
 def info(paths) -> dict:

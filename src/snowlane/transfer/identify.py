@@ -45,7 +45,7 @@ from snowlane.sim.car import CarParams
 from snowlane.sim.emulated import ActuatorEmulator
 from snowlane.sim.reality import TWIN, RealityProfile, car_params, profile_from_dict
 from snowlane.sim.world import PhysicsConfig, World
-from snowlane.transfer.dataset import Drive, load
+from snowlane.transfer.dataset import Drive, first_minutes, load
 
 GRID_HZ = 180.0
 """Rate of the grey-box models (s^-1): fine against the 30-Hz commands and the 90-Hz twin physics."""
@@ -245,7 +245,7 @@ def steer_model(windows: list[_Window], p: np.ndarray, post: tuple[float, float,
 # ---------------------------------------------------------------------------- drive model
 DRIVE_PARAMS = ("esc_tau_s", "esc_deadband", "accel_mps2", "max_speed_mps", "drag_mps2", "battery_sag_per_min")
 DRIVE_BOUNDS = ([0.0, 0.0, 0.5, 0.5, -0.5, 0.0], [0.6, 0.3, 15.0, 10.0, 2.0, 0.3])
-BRAKE_MPS2 = 14.0 / (2.6 + 0.24)
+BRAKE_MPS2 = CarParams().brake_force_n / (CarParams().mass_kg + 4 * CarParams().wheel_mass_kg)
 """Deceleration per unit of negative throttle (the twin's brake over its mass; braking is rare in the data)."""
 
 
@@ -689,25 +689,6 @@ def _spans(drives: list[Drive], holdout: float) -> tuple[list, list]:
     return fit, held
 
 
-def _first_minutes(drives: list[Drive], minutes: float) -> list[Drive]:
-    """Each recording's drives cut after ``minutes`` of driving."""
-    out, used = [], {}
-    for d in drives:
-        left = minutes * 60 - used.get(d.source, 0.0)
-        if left < 1.0:
-            continue
-        if d.duration_s > left:
-            n = int(left / d.period_s)
-            t_end = d.cmd_stamp[min(n, len(d) - 1)]
-            d = dataclasses.replace(d, step=d.step[:n], cmd_stamp=d.cmd_stamp[:n], action=d.action[:n], inputs=d.inputs[:n],
-                                    reward=d.reward[:n], has_frame=d.has_frame[:n], frame_stamp=d.frame_stamp[:n],
-                                    t265=d.t265[d.t265[:, 0] < t_end], jpeg=d.jpeg[:n], terminal=False,
-                                    end_reason="cut")
-        used[d.source] = used.get(d.source, 0.0) + d.duration_s
-        out.append(d)
-    return out
-
-
 def identify(paths, cfg: IdentifyConfig = IdentifyConfig(), progress=None) -> Identification:
     """Identify what the recordings under ``paths`` show (see the module doc)."""
     cfg.validate()
@@ -715,7 +696,7 @@ def identify(paths, cfg: IdentifyConfig = IdentifyConfig(), progress=None) -> Id
     ds = load(paths, car_id=cfg.car_id or None, frames=cfg.camera_minutes > 0)
     drives = [d for d in ds.drives if len(d) >= 30]
     if cfg.minutes > 0:
-        drives = _first_minutes(drives, cfg.minutes)
+        drives = first_minutes(drives, cfg.minutes)
     if not drives:
         raise ValueError(f"{paths}: no drive of a second or more in these recordings (snowlane data info shows what "
                          f"they hold); record some with 'snowlane record'")

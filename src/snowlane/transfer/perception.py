@@ -24,7 +24,7 @@ import torch
 from snowlane.perception.centerline import SHIPPED_WEIGHTS, _augment, lateral_offsets, load_centerline, loss_fn, predict, to_tensor
 from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW_WEIGHTS
 from snowlane.perception.desnow import load_desnow
-from snowlane.transfer.dataset import load
+from snowlane.transfer.dataset import first_minutes, load
 from snowlane.transfer.selflabel import SelfLabelConfig, frames_of, self_label
 
 
@@ -75,9 +75,7 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     say = progress or (lambda msg: None)
     t0 = time.time()
     ds = load(paths)
-    if cfg.minutes:
-        from snowlane.transfer.identify import _first_minutes
-        ds.drives = _first_minutes(ds.drives, cfg.minutes)
+    ds.drives = first_minutes(ds.drives, cfg.minutes)
     say(f"self-labelling the frames of {len(ds.drives)} drive(s)")
     labels = self_label(ds, SelfLabelConfig(every=cfg.every, camera_latency_s=cfg.camera_latency_s), progress=say)
     c = labels.counts
@@ -129,8 +127,7 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     torch.save(model.state_dict(), out)
     report = {"weights": str(out), "labels": c, "frames_labelled": int(len(labels)), "train_frames": int(len(tx)),
               "held_out_frames": int(len(vx)), "held_out_label_error_m": {"before": start, "after": best},
-              "history": history, "minutes": round(ds.report.minutes if not cfg.minutes else
-                                                   sum(d.duration_s for d in ds.drives) / 60, 2),
+              "history": history, "minutes": round(sum(d.duration_s for d in ds.drives) / 60, 2),
               "wall_s": round(time.time() - t0, 1), "config": asdict(cfg)}
     out.with_name(out.stem + ".report.json").write_text(json.dumps(report, indent=1))
     return report
