@@ -100,7 +100,7 @@ def test_too_little_excitation_gives_partial_results_that_say_so(tmp_path):
 
 def test_recordings_of_another_car_are_not_mixed_in(tmp_path):
     synthetic_recording(tmp_path / "a" / "session.mcap", steps=120, car_id="car-a")
-    with pytest.raises(ValueError, match="no drive"):
+    with pytest.raises(ValueError, match=r"no drive.*another car \('car-a', not 'car-b'\)"):
         identify(tmp_path, IdentifyConfig(camera_minutes=0.0, car_id="car-b"))
 
 

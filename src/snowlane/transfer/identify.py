@@ -698,8 +698,10 @@ def identify(paths, cfg: IdentifyConfig = IdentifyConfig(), progress=None) -> Id
     if cfg.minutes > 0:
         drives = first_minutes(drives, cfg.minutes)
     if not drives:
-        raise ValueError(f"{paths}: no drive of a second or more in these recordings (snowlane data info shows what "
-                         f"they hold); record some with 'snowlane record'")
+        skipped = ds.report.to_dict()["skipped"]
+        raise ValueError(f"{paths}: no drive of a second or more in these recordings"
+                         f"{f' (skipped: {skipped})' if skipped else ''}; 'snowlane data info' shows what they hold, "
+                         f"'snowlane record' records more (give --car-id to pick one car's recordings)")
     if all(len(d.t265) < 20 for d in drives):
         raise ValueError(f"{paths}: the recordings hold no T265 samples: identification needs the odometry "
                          f"(/t265/odom). Record with the T265 running ('snowlane data info' shows what was recorded)")
