@@ -54,8 +54,6 @@ WHEELBASE_M = CarParams().wheelbase_m
 STOCK_MU = 0.5
 """Friction of the stock and calibrated replays (the twin's validation friction; not identifiable here)."""
 Z95 = 1.96
-LOSS, F_SCALE = "linear", 1.0
-"""Loss of the fits (a robust soft_l1 was tried: on four emulated cars it did not help the dead time on average)."""
 
 
 @dataclass(frozen=True)
@@ -283,9 +281,10 @@ DEADBAND_EDGE = 0.004
 
 # ---------------------------------------------------------------------------- fitting
 def _fit(fun, x0, bounds, names, n_eff_of):
-    """least_squares with a 95 % interval from the Jacobian, widened for correlated residuals."""
+    """least_squares with a 95 % interval from the Jacobian, widened for correlated residuals (a plain squared
+    loss: a robust soft_l1 was tried and did not help the dead time on the four emulated cars)."""
     x0 = np.clip(x0, np.array(bounds[0]) + 1e-6, np.array(bounds[1]) - 1e-6)
-    res = optimize.least_squares(fun, x0, bounds=bounds, x_scale="jac", diff_step=1e-3, max_nfev=200, loss=LOSS, f_scale=F_SCALE)
+    res = optimize.least_squares(fun, x0, bounds=bounds, x_scale="jac", diff_step=1e-3, max_nfev=200)
     r = res.fun
     n, k = len(r), len(x0)
     dof = max(n - k, 1)
