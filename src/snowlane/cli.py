@@ -41,6 +41,8 @@ from snowlane.logs.review import review
 from snowlane.perception.centerline import CenterlineTrainConfig, train_centerline
 from snowlane.perception.desnow import DesnowTrainConfig, train_desnow
 from snowlane.perception.evaluate import evaluate_perception, format_perception
+from snowlane.perception.rectify import calibrate_folder, format_calibration
+from snowlane.sim.calibration_views import CaptureConfig, capture
 from snowlane.sim.bench import EnvBenchConfig, PerceptionBenchConfig, bench_env, bench_perception
 from snowlane.sim.dataset import DatasetConfig, generate
 from snowlane.sim.emulated import ActuatorProfile, T265Profile
@@ -260,6 +262,13 @@ COMMANDS: dict[str, Command] = {
                                        None if p.json else (lambda msg: print(msg, file=sys.stderr, flush=True))),
         (PerceptionTuneConfig,), format_tune,
         args=(Arg(("paths",), {"nargs": "+", "help": "session .mcap files or folders of them"}),)),
+    "camera capture": Command("take the camera-calibration photos (hand-held board, floor board) through an emulated "
+                              "reality's camera", lambda p: capture(p[CaptureConfig]), (CaptureConfig,),
+                              lambda r: f"{r['views']} board views + floor.png + board.json -> {r['out']}"),
+    "camera calibrate": Command("lens and mount from checkerboard photos (OpenCV): a calibration that rectifies frames "
+                                "to the twin's camera", lambda p: calibrate_folder(p.folder, p.out), show=format_calibration,
+                                args=(Arg(("folder",), {"help": "view-*.png, floor.png and board.json"}),
+                                      Arg(("--out",), {"default": "", "help": "calibration JSON (default FOLDER/camera.json)"}))),
     "reality show": Command("print a reality profile (--json: the profile file's schema, to save and edit)",
                             lambda p: load_profile(p.name).to_dict(), show=lambda d: format_profile(profile_from_dict(d)),
                             args=(Arg(("name",), {"help": "twin, jetracer-tatami, random:<seed> or a profile file"}),)),
@@ -279,7 +288,8 @@ GROUPS = {"perception": "perception data and models", "perception train": "train
           "logs": "recorded sessions", "hil": "hardware-in-the-loop: the twin and the car stack over Zenoh",
           "bench": "benchmarks that print JSON", "reality": "reality profiles: the car and track the twin plays",
           "data": "recorded drives as data (for transfer and offline RL)",
-          "fine-tune": "adapt what was trained in the twin to recorded drives"}
+          "fine-tune": "adapt what was trained in the twin to recorded drives",
+          "camera": "calibrate the car's camera (lens and mount) so perception sees the twin's view"}
 
 
 def build_parser() -> argparse.ArgumentParser:

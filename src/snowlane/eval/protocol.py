@@ -63,6 +63,9 @@ class EvalConfig:
     """Folder to record every route into (route_NNN.mcap + .truth.mcap + .rrd); empty: no recording."""
     reality: str = ""
     """Reality profile the twin plays: 'twin', 'jetracer-tatami', 'random:<seed>' or a profile file (empty: plain)."""
+    camera_calibration: str = ""
+    """Perceived inputs: the car camera's calibration (``snowlane camera calibrate``), so perception sees frames
+    rectified to the twin's camera, as on the car."""
 
     def validate(self) -> None:
         if self.routes <= 0:
@@ -86,7 +89,8 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
     env = LaneKeepingEnv(observation=obs_mode, town=towns[index % len(towns)], friction=cfg.friction, snow=cfg.snow,
                          hidden_markers=cfg.hidden_markers, width=size, height=size,
                          max_episode_s=cfg.max_route_s, map_in_junctions=cfg.inputs == "perceived+map",
-                         perceived_kinematics=cfg.inputs != "truth" and obs_mode == "image", reality=cfg.reality)
+                         perceived_kinematics=cfg.inputs != "truth" and obs_mode == "image", reality=cfg.reality,
+                         camera_calibration=cfg.camera_calibration)
     wrapped = env
     if cfg.dead_time_s > 0:
         wrapped = ActionDeadTime(wrapped, cfg.dead_time_s)

@@ -181,6 +181,9 @@ class CarNodeConfig:
     """Superimpose the identification signal (snowlane.real.excite) on the policy's commands."""
     centerline_weights: str = ""
     """Centreline DCNN weights (default: the shipped ones; 'snowlane fine-tune perception' writes adapted ones)."""
+    camera_calibration: str = ""
+    """The camera's calibration (``snowlane camera calibrate``): perception and image policies see frames
+    rectified to the twin's camera (empty: frames as they come)."""
     gamepad_device: str = "/dev/input/js0"
     """The pad that policy 'gamepad' reads (Linux joystick API)."""
     excite_seed: int = 0
@@ -201,7 +204,8 @@ def build_stack(cfg: CarNodeConfig, gamepad=None) -> CarStack:
         policy = GamepadPolicy(gamepad) if gamepad is not None else GamepadPolicy.from_joystick(Joystick(cfg.gamepad_device))
     else:
         policy = make_policy(cfg.policy)
-    pipeline = PerceptionPipeline(centerline_weights=cfg.centerline_weights, desnow=cfg.desnow, threads=1) \
+    pipeline = PerceptionPipeline(centerline_weights=cfg.centerline_weights, desnow=cfg.desnow, threads=1,
+                                  camera_calibration=cfg.camera_calibration) \
         if policy is not None else None
     aid = MapAidedInputs() if cfg.inputs == "perception+map" and policy is not None else None
     exciter = Exciter(ExciteConfig(seed=cfg.excite_seed)) if cfg.excite and policy is not None else None

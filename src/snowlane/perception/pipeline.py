@@ -1,7 +1,8 @@
 """The perception pipeline the env's ``perceived`` mode and the car stack share.
 
-camera frame -> (desnowing network) -> centreline DCNN -> c0..c3 -> (d, phi) derived from the
-cubic (:func:`~snowlane.perception.centerline.pose_from_coefficients`). Torch runs on one thread
+camera frame -> (rectified to the twin's camera, when the car's camera is calibrated:
+:mod:`snowlane.perception.rectify`) -> (desnowing network) -> centreline DCNN -> c0..c3 -> (d, phi)
+derived from the cubic (:func:`~snowlane.perception.centerline.pose_from_coefficients`). Torch runs on one thread
 per pipeline: a car has a few cores, and evaluation runs one process per core.
 """
 
@@ -18,6 +19,7 @@ from snowlane.perception.centerline import SHIPPED_WEIGHTS as CENTERLINE_WEIGHTS
 from snowlane.perception.centerline import load_centerline, pose_from_coefficients
 from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW_WEIGHTS
 from snowlane.perception.desnow import load_desnow
+from snowlane.perception.rectify import CameraCalibration, Rectifier, nominal_camera
 
 
 @dataclass(frozen=True)
@@ -30,24 +32,38 @@ class Perceived:
     """phi derived from the cubic (rad, > 0: car turned left of the lane)."""
     desnowed: np.ndarray | None
     """The desnowed frame the DCNN saw (None when desnowing is off)."""
+    rectified: np.ndarray | None = None
+    """The frame re-seen through the twin's camera, at the frame's size (None without a camera calibration)."""
 
 
 class PerceptionPipeline:
     """Callable: RGB uint8 frame (any size; resized to the DCNN's input) -> :class:`Perceived`."""
 
     def __init__(self, desnow_weights: str | Path = "", centerline_weights: str | Path = "", desnow: bool = True,
-                 threads: int = 1):
+                 threads: int = 1, camera_calibration: str | Path = ""):
         if threads > 0:
             torch.set_num_threads(threads)
         self.desnow = load_desnow(desnow_weights or DESNOW_WEIGHTS) if desnow else None
         self.dcnn = load_centerline(centerline_weights or CENTERLINE_WEIGHTS)
         h, w = (int(v) for v in self.dcnn.input_hw)
         self.input_hw = (h, w)
+        self.calibration = CameraCalibration.load(camera_calibration) if camera_calibration else None
+        self._rectifiers: dict[tuple[int, int], Rectifier] = {}
+
+    def rectify(self, image: np.ndarray) -> np.ndarray:
+        """``image`` as the twin's camera would see it from its mount (needs a camera calibration)."""
+        hw = image.shape[:2]
+        if hw not in self._rectifiers:
+            self._rectifiers[hw] = Rectifier(self.calibration.scaled(hw[1], hw[0]), nominal_camera(hw[1], hw[0]))
+        return self._rectifiers[hw](image)
 
     def __call__(self, image: np.ndarray) -> Perceived:
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"perception needs an RGB uint8 image (H, W, 3), got {image.dtype} {image.shape}")
+        rectified = None
+        if self.calibration is not None:
+            image = rectified = self.rectify(image)
         h, w = self.input_hw
         if image.shape[:2] != (h, w):
             image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
@@ -61,4 +77,4 @@ class PerceptionPipeline:
                 x = torch.from_numpy(desnowed).permute(2, 0, 1)[None].float().div_(255.0)  # as in training
             coef = self.dcnn(x)[0].numpy().astype(np.float64)
         d, phi = pose_from_coefficients(coef)
-        return Perceived(coef, d, phi, desnowed)
+        return Perceived(coef, d, phi, desnowed, rectified)

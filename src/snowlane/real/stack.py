@@ -143,8 +143,9 @@ class CarStack:
                 obs = inputs
             else:
                 size = int(self.policy.image_size)
-                img = frame.image if frame.image.shape[:2] == (size, size) else \
-                    cv2.resize(frame.image, (size, size), interpolation=cv2.INTER_AREA)
+                seen = p.rectified if p.rectified is not None else frame.image  # the twin's view, when calibrated
+                img = seen if seen.shape[:2] == (size, size) else \
+                    cv2.resize(seen, (size, size), interpolation=cv2.INTER_AREA)
                 obs = obs_contract.image_observation(img, inputs)
             steering, throttle = (float(a) for a in np.asarray(self.policy(obs)).reshape(-1)[:2])
             if self.exciter is not None:

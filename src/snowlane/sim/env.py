@@ -76,6 +76,9 @@ class LaneKeepingConfig:
     """'perceived' mode: desnowing weights (empty: the shipped ones)."""
     centerline_weights: str = ""
     """'perceived' mode: centreline DCNN weights (empty: the shipped ones)."""
+    camera_calibration: str = ""
+    """'perceived' mode: the car camera's calibration (``snowlane camera calibrate``); perception then sees the
+    frame rectified to the twin's camera (:mod:`snowlane.perception.rectify`), as the car stack does."""
     map_in_junctions: bool = False
     """'perceived' mode: inside junctions (where the camera cannot see which way the route turns) take
     d, phi, c0..c3 from the route map at the true pose, i.e. a known track map with ideal localisation
@@ -177,7 +180,8 @@ class LaneKeepingEnv(gym.Env):
             from snowlane.perception.pipeline import PerceptionPipeline  # lazy: torch, only for perceived inputs
 
             self.pipeline = pipeline or PerceptionPipeline(config.desnow_weights, config.centerline_weights,
-                                                           config.desnow, threads=0)
+                                                           config.desnow, threads=0,
+                                                           camera_calibration=config.camera_calibration)
             h, w = self.pipeline.input_hw
             self.cam = dataclasses.replace(self.cam, width=w, height=h)
         self.reality = load_profile(config.reality) if config.reality else None
@@ -318,6 +322,8 @@ class LaneKeepingEnv(gym.Env):
                 p = self.perceived = self.pipeline(frame)
                 if not (self.config.map_in_junctions and self._in_junction()):
                     d, phi = p.lateral_m, p.heading_rad
+                if p.rectified is not None:
+                    frame = p.rectified
                 if frame.shape[:2] != self.policy_hw:
                     frame = cv2.resize(frame, self.policy_hw[::-1], interpolation=cv2.INTER_AREA)  # as the car stack
             state = obs_contract.state_vector(d, phi, st.vx, np.zeros(4))

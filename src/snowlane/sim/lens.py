@@ -47,25 +47,42 @@ def mount_rotation(yaw_deg: float, roll_deg: float) -> np.ndarray:
     return yaw @ roll
 
 
+def intrinsics(profile: CameraProfile, width: int, height: int) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of the delivered frame: hfov across the width, the capture's aspect down the height."""
+    half_x = math.tan(math.radians(profile.hfov_deg) / 2)
+    half_y = half_x / profile.capture_aspect
+    return (width / 2) / half_x, (height / 2) / half_y, width / 2 - 0.5, height / 2 - 0.5
+
+
+def pixel_rays(profile: CameraProfile, width: int, height: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rays ``[x_u, y_u, 1]`` (the real camera's frame, OpenCV axes) seen by delivered pixels ``(u, v)``."""
+    fx, fy, cx, cy = intrinsics(profile, width, height)
+    factor = distortion_factor(((u - cx) ** 2 + (v - cy) ** 2) / (width / 2) ** 2, profile.k1, profile.k2)
+    return np.stack([(u - cx) / fx / factor, (v - cy) / fy / factor, np.ones_like(u, dtype=float)], axis=-1)
+
+
+def camera_to_car(profile: CameraProfile) -> tuple[np.ndarray, np.ndarray]:
+    """(rotation real camera -> car frame, lens position in the car frame): the pitched nominal mount turned
+    by the profile's yaw and roll."""
+    nominal = CameraConfig(mount_height_m=profile.mount_height_m, mount_forward_m=profile.mount_forward_m,
+                           pitch_deg=profile.pitch_deg)
+    rot, eye = nominal.world_to_camera(0.0, 0.0, 0.0)  # car -> nominal camera
+    return rot.T @ mount_rotation(profile.yaw_deg, profile.roll_deg), eye
+
+
 class Lens:
     """The camera of a reality profile for frames of ``width`` x ``height``."""
 
     def __init__(self, profile: CameraProfile, width: int, height: int, far_m: float = 12.0):
         p = self.p = profile
         self.width, self.height = width, height
-        # the delivered frame's intrinsics: hfov across the width, the capture's aspect down the height
-        half_x = math.tan(math.radians(p.hfov_deg) / 2)
-        half_y = half_x / p.capture_aspect
-        fx, fy = (width / 2) / half_x, (height / 2) / half_y
         cx, cy = width / 2 - 0.5, height / 2 - 0.5
         geometric = p.k1 != 0 or p.k2 != 0 or p.yaw_deg != 0 or p.roll_deg != 0 or p.capture_aspect != 1.0
         render_hfov = p.hfov_deg
         self.maps = None
         if geometric:
             u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-            factor = distortion_factor(((u - cx) ** 2 + (v - cy) ** 2) / (width / 2) ** 2, p.k1, p.k2)
-            xu, yu = (u - cx) / fx / factor, (v - cy) / fy / factor
-            rays = np.stack([xu, yu, np.ones_like(xu)], axis=-1) @ mount_rotation(p.yaw_deg, p.roll_deg).T
+            rays = pixel_rays(p, width, height, u, v) @ mount_rotation(p.yaw_deg, p.roll_deg).T
             ahead = rays[..., 2] > 1e-3
             xr = np.where(ahead, rays[..., 0] / np.maximum(rays[..., 2], 1e-3), 0.0)
             yr = np.where(ahead, rays[..., 1] / np.maximum(rays[..., 2], 1e-3), 0.0)
@@ -116,6 +133,11 @@ class Lens:
         length = int(round(abs(speed_mps) * self.blur_px_per_mps))
         if length >= 2:
             out = cv2.blur(out, (1, length))
+        return self.sensor(out, rng)
+
+    def sensor(self, image: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Vignetting, sensor noise and JPEG of an image already seen through the lens's geometry."""
+        p, out = self.p, image
         if self.vignette is not None:
             out = cv2.multiply(out, self.vignette, scale=1 / 255)
         if self.noise_bank is not None:
