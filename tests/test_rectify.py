@@ -8,8 +8,7 @@ import pytest
 from scipy.optimize import least_squares
 
 from snowlane.cli import main
-from snowlane.perception.rectify import (Board, CameraCalibration, FloorBoard, Rectifier, calibrate, calibrate_folder,
-                                         nominal_camera)
+from snowlane.perception.rectify import Board, CameraCalibration, FloorBoard, Rectifier, calibrate, calibrate_folder, nominal_camera
 from snowlane.sim.calibration_views import CaptureConfig, board_views, capture, floor_view
 from snowlane.sim.lens import camera_to_car, pixel_rays
 from snowlane.sim.reality import CameraProfile, load_profile

@@ -42,8 +42,8 @@ from snowlane.perception.centerline import CenterlineTrainConfig, train_centerli
 from snowlane.perception.desnow import DesnowTrainConfig, train_desnow
 from snowlane.perception.evaluate import evaluate_perception, format_perception
 from snowlane.perception.rectify import calibrate_folder, format_calibration
-from snowlane.sim.calibration_views import CaptureConfig, capture
 from snowlane.sim.bench import EnvBenchConfig, PerceptionBenchConfig, bench_env, bench_perception
+from snowlane.sim.calibration_views import CaptureConfig, capture
 from snowlane.sim.dataset import DatasetConfig, generate
 from snowlane.sim.emulated import ActuatorProfile, T265Profile
 from snowlane.sim.reality import format_profile, load_profile, profile_from_dict

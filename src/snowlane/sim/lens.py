@@ -127,7 +127,7 @@ class Lens:
     def __call__(self, image: np.ndarray, speed_mps: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
         """The delivered frame for a rendered one (``image`` from :attr:`render_camera`); ``rng`` picks the
         sensor noise (needed when the profile has noise)."""
-        p, out = self.p, image
+        out = image
         if self.maps is not None:
             out = cv2.remap(out, self.maps[0], self.maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         length = int(round(abs(speed_mps) * self.blur_px_per_mps))
