@@ -47,10 +47,14 @@ def test_refuses_when_a_marking_is_missing():
     assert not res.ok and res.coefficients is None and "left marking" in res.reason
 
 
-def test_refuses_heavy_snow_rather_than_guessing():
-    results = [ClothoidLabeller(env.cam).label(img) for env, img, _ in _frames("heavy", every=15)]
-    assert sum(r.ok for r in results) <= 0.1 * len(results)
-    assert all(r.reason for r in results)
+def test_in_heavy_snow_it_refuses_most_frames_and_what_it_accepts_is_right():
+    frames = list(_frames("heavy", every=5))
+    results = [(ClothoidLabeller(env.cam).label(img), gt) for env, img, gt in frames]
+    ok = [(r, gt) for r, gt in results if r.ok]
+    assert len(ok) <= 0.25 * len(results)
+    assert all(r.reason for r, _ in results)
+    wrong = [abs(P.polyval(0.5, r.coefficients) - P.polyval(0.5, gt)) > 0.05 for r, gt in ok]
+    assert sum(wrong) <= max(1, len(ok) // 10)  # a snow streak can pass for a marking, rarely
 
 
 def test_one_side_labels_from_the_other_marking_and_the_lane_width():

@@ -1,20 +1,23 @@
 """The classical centreline labeller of the paper: lane boundaries from the image alone, then a cubic.
 
-Steps, for a frame whose markings are fully visible:
+Steps, for a frame whose markings are visible (solid or dashed):
 
 1. bird's-eye warp of the road ahead into a vehicle-frame grid (x forward, y left), using the
    camera's ground-plane homography;
-2. paint mask: bright, unsaturated pixels with a strong horizontal gradient (colour and
-   gradient thresholds);
-3. boundary tracking: the left and right markings are found near y = +-W/2 in the nearest rows
-   and followed row by row outwards;
-4. a cubic fit to each boundary, averaged into the centreline
-   ``y(x) = c0 + c1 x + c2 x^2 + c3 x^3`` (c1 ~ tan heading, c2 = kappa/2, c3 = kappa'/6: the cubic
-   expansion of a clothoid).
+2. marking evidence: a ridge filter across each row (a cell brighter than the road a marking's
+   width to its left and to its right; Nieto et al.'s step-row filter), kept where the cell is
+   bright and unsaturated (white paint or tape, not yellow mats or dark cloth);
+3. a joint search over lanes of the known width: each hypothesis (a centreline parabola) puts
+   both boundaries half a lane width to either side, and scores the evidence along them; dashes,
+   glare and snow streaks cost a hypothesis little, a whole other lane is outside the search;
+4. the boundary cells near the best hypothesis, each side fitted with a cubic and averaged into the
+   centreline ``y(x) = c0 + c1 x + c2 x^2 + c3 x^3`` (c1 ~ tan heading, c2 = kappa/2,
+   c3 = kappa'/6: the cubic expansion of a clothoid).
 
 It is how real recordings, which have no ground truth, get labels, so it refuses (returns no
-coefficients, with a reason) rather than guesses: too little paint on a side, boundaries that do
-not span the look-ahead, or a fitted lane width that disagrees with the known one.
+coefficients, with a reason) rather than guesses: too little marking found along a side,
+boundaries that do not span the look-ahead or are not smooth, or a fitted lane width that
+disagrees with the known one.
 """
 
 from __future__ import annotations
@@ -33,31 +36,41 @@ class LabellerConfig:
     """Known lane width (m)."""
     x_near_m: float = 0.20
     """Nearest ground distance used (m ahead of mid-axles)."""
-    x_far_m: float = 1.30
-    """Farthest ground distance used (m)."""
+    x_far_m: float = 1.0
+    """Farthest ground distance used (m; a 224 px frame blurs markings beyond about 1 m)."""
     half_width_m: float = 0.45
     """Lateral half-extent of the bird's-eye grid (m)."""
     cell_m: float = 0.01
     """Bird's-eye grid resolution (m)."""
-    min_brightness: int = 170
+    min_brightness: int = 130
     """Paint: every channel at least this bright."""
     max_saturation: int = 60
     """Paint: max - min channel at most this."""
-    min_gradient: float = 25.0
-    """Paint: |d intensity / d y| across the marking edge at least this (grey levels per cell)."""
-    search_m: float = 0.06
-    """How far a boundary may move laterally between tracked rows (m)."""
-    min_coverage: float = 0.35
-    """Fraction of grid rows in which each boundary must be found."""
-    min_span: float = 0.7
+    min_contrast: float = 18.0
+    """Paint: brighter than the road on both sides (a marking's width away) by at least this (grey levels)."""
+    ridge_m: float = 0.09
+    """Farthest the road is sampled to each side of a cell by the ridge filter (m; it also tries a third and two
+    thirds of it): markings up to about twice this wide, as blurred in the bird's-eye view, are found."""
+    max_offset_m: float = 0.22
+    """Largest |c0| searched: the car is inside its lane."""
+    max_rival: float = 0.55
+    """Refuse when a lane elsewhere scores this fraction of the best one (snow, glare: evidence everywhere)."""
+    search_m: float = 0.025
+    """Boundary cells are taken this close to the best hypothesis (m)."""
+    min_coverage: float = 0.25
+    """Fraction of the look-ahead's rows in which each boundary must show a marking (dashes: about half)."""
+    min_span: float = 0.5
     """Fraction of the look-ahead [x_near, x_far] that each boundary's found rows must span."""
     width_tolerance_m: float = 0.05
     """Largest allowed |fitted lane width - lane_width_m| along the look-ahead (m)."""
     max_residual_m: float = 0.012
     """Largest allowed RMS distance of a boundary's samples from its cubic (m)."""
+    degree: int = 2
+    """Polynomial degree of each boundary's fit (2: c3 = 0, steadier where the markings are seen over a short
+    stretch; the fit is extrapolated back to x = 0 for c0)."""
     one_side: bool = False
-    """Label from one boundary and the known lane width when only one is followed (a dashed centre line, a
-    missing marking); off by default: the paper's labeller needs both."""
+    """Label from one boundary and the known lane width when only one is found (a missing marking); off by
+    default: the paper's labeller needs both."""
 
 
 @dataclass(frozen=True)
@@ -92,54 +105,104 @@ class ClothoidLabeller:
                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=(0, 0, 0))
 
     def paint_mask(self, bev: np.ndarray) -> np.ndarray:
+        """Ridge evidence in [0, 1] per grid cell (see the module doc); 0 off the warped area."""
         c = self.cfg
         lo, hi = bev.min(axis=2).astype(np.int16), bev.max(axis=2).astype(np.int16)
         grey = bev.mean(axis=2).astype(np.float32)
-        grad = np.abs(cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)) / 4.0
-        edge = cv2.dilate((grad >= c.min_gradient).astype(np.uint8), np.ones((1, 5), np.uint8)) > 0
-        return (lo >= c.min_brightness) & (hi - lo <= c.max_saturation) & edge
+        ridge = np.full(grey.shape, -np.inf, np.float32)
+        kmax = max(int(round(c.ridge_m / c.cell_m)), 1)
+        for k in range(max(kmax // 3, 1), kmax + 1, max(kmax // 3, 1)):  # markings of any width up to 2 ridge_m
+            pad = np.pad(grey, ((0, 0), (k, k)), mode="edge")
+            ridge = np.maximum(ridge, np.minimum(grey - pad[:, :-2 * k], grey - pad[:, 2 * k:]))
+        paint = (lo >= c.min_brightness) & (hi - lo <= c.max_saturation) & (bev.max(axis=2) > 0)
+        return np.where(paint, np.clip((ridge - c.min_contrast) / c.min_contrast + 1.0, 0.0, 2.0) / 2.0, 0.0) \
+            * (ridge >= c.min_contrast)
 
-    def _track(self, mask: np.ndarray, y0: float) -> tuple[np.ndarray, np.ndarray]:
-        """(x, y) samples of the marking that starts near lateral offset ``y0``."""
+    def _boundary_cols(self, coef: np.ndarray, xs: np.ndarray, sign: float) -> np.ndarray:
+        """Grid columns (float) of the boundary half a lane to the ``sign`` side of centreline parabolas.
+
+        ``coef`` (..., 3): hypotheses; returns (..., len(xs))."""
         c = self.cfg
+        y = coef[..., 0:1] + coef[..., 1:2] * xs + coef[..., 2:3] * xs ** 2
+        slope = coef[..., 1:2] + 2 * coef[..., 2:3] * xs
+        yb = y + sign * 0.5 * c.lane_width_m * np.sqrt(1 + slope ** 2)
+        return (c.half_width_m - yb) / c.cell_m
+
+    def _score(self, ev: np.ndarray, hyps: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Evidence along both boundaries of each hypothesis: per side, the mean over rows of the best cell within
+        a cell of the boundary; the hypothesis scores the weaker side plus a tenth of the stronger."""
+        xs = self.xs[rows]
+        sides = []
+        for sign in (1.0, -1.0):
+            col = np.rint(self._boundary_cols(hyps, xs, sign)).astype(int)
+            best = np.zeros(col.shape)
+            for dc in (-1, 0, 1):
+                cc = col + dc
+                inside = (cc >= 0) & (cc < ev.shape[1])
+                best = np.maximum(best, np.where(inside, ev[rows, np.clip(cc, 0, ev.shape[1] - 1)], 0.0))
+            sides.append(best.mean(axis=-1))
+        lo, hi = np.minimum(*sides), np.maximum(*sides)
+        return (hi if self.cfg.one_side else lo) + 0.1 * (lo if self.cfg.one_side else hi)
+
+    def _search(self, ev: np.ndarray) -> tuple[np.ndarray, float]:
+        """The best centreline parabola (c0, c1, c2), from a coarse grid refined around its best, and how well the
+        best lane elsewhere (its centre 8 cm or more away, 0.6 m ahead) scores against it (0..1; 1: ambiguous)."""
+        c = self.cfg
+        rows = np.arange(0, len(self.xs), 2)
+        grid = [np.arange(-c.max_offset_m, c.max_offset_m + 1e-9, 0.02), np.linspace(-0.6, 0.6, 25),
+                np.linspace(-1.5, 1.5, 13)]
+        hyps = np.stack(np.meshgrid(*grid, indexing="ij"), axis=-1).reshape(-1, 3)
+        score = self._score(ev, hyps, rows)
+        k = int(np.argmax(score))
+        at = hyps[:, 0] + 0.6 * hyps[:, 1] + 0.36 * hyps[:, 2]
+        elsewhere = np.abs(at - at[k]) >= 0.08
+        rival = float(score[elsewhere].max(initial=0.0) / max(score[k], 1e-9))
+        best = hyps[k]
+        fine = [best[0] + np.linspace(-0.02, 0.02, 9), best[1] + np.linspace(-0.05, 0.05, 11),
+                best[2] + np.linspace(-0.25, 0.25, 11)]
+        hyps = np.stack(np.meshgrid(*fine, indexing="ij"), axis=-1).reshape(-1, 3)
+        return hyps[np.argmax(self._score(ev, hyps, rows))], rival
+
+    def _side_samples(self, ev: np.ndarray, hyp: np.ndarray, sign: float) -> tuple[np.ndarray, np.ndarray]:
+        """(x, y) of the evidence peak per row within ``search_m`` of the hypothesised boundary."""
+        c = self.cfg
+        col = self._boundary_cols(hyp[None], self.xs, sign)[0]
         win = int(round(c.search_m / c.cell_m))
-        col = int(round((c.half_width_m - y0) / c.cell_m))
         xs, ys = [], []
-        for r in range(mask.shape[0]):
-            lo, hi = max(col - win, 0), min(col + win + 1, mask.shape[1])
-            hits = np.flatnonzero(mask[r, lo:hi])
-            if len(hits):
-                col = int(round(lo + hits.mean()))
-                xs.append(self.xs[r])
-                ys.append(self.ys[col])
+        for r, cf in enumerate(col):
+            lo, hi = max(int(round(cf)) - win, 0), min(int(round(cf)) + win + 1, ev.shape[1])
+            if hi <= lo:
+                continue
+            seg = ev[r, lo:hi]
+            if seg.max(initial=0) <= 0:
+                continue
+            w = seg / seg.sum()
+            xs.append(self.xs[r])
+            ys.append(c.half_width_m - float(np.dot(w, np.arange(lo, hi))) * c.cell_m)
         return np.asarray(xs), np.asarray(ys)
 
     def label(self, image: np.ndarray) -> Label:
         c = self.cfg
-        mask = self.paint_mask(self.birdseye(image))
-        near = mask[: max(5, len(self.xs) // 5)].sum(axis=0)
-        fits, samples, failed = {}, {}, {}
+        ev = self.paint_mask(self.birdseye(image))
+        hyp, rival = self._search(ev)
+        fits, failed = {}, {}
         for side, sign in (("left", 1.0), ("right", -1.0)):
-            # start from the strongest paint column on this side of the car, near the expected offset
-            cols = np.arange(len(self.ys))
-            sel = (np.sign(self.ys) == sign) & (np.abs(np.abs(self.ys) - c.lane_width_m / 2) < c.lane_width_m / 2)
-            if near[sel].max(initial=0) == 0:
-                y0 = sign * c.lane_width_m / 2
-            else:
-                y0 = self.ys[cols[sel][np.argmax(near[sel])]]
-            x, y = self._track(mask, y0)
+            x, y = self._side_samples(ev, hyp, sign)
             if len(x) < c.min_coverage * len(self.xs):
                 failed[side] = f"{side} marking not visible ({len(x)} of {len(self.xs)} rows)"
                 continue
             if x.max() - x.min() < c.min_span * (c.x_far_m - c.x_near_m):
                 failed[side] = f"{side} marking spans only {x.max() - x.min():.2f} m of the look-ahead"
                 continue
-            fit = np.polynomial.polynomial.polyfit(x, y, 3)
+            fit = np.polynomial.polynomial.polyfit(x, y, c.degree)
+            fit = np.pad(fit, (0, 4 - len(fit)))
             resid = float(np.sqrt(np.mean((np.polynomial.polynomial.polyval(x, fit) - y) ** 2)))
             if resid > c.max_residual_m:
                 failed[side] = f"{side} marking is not one smooth curve (residual {resid * 100:.1f} cm)"
                 continue
-            fits[side], samples[side] = fit, (x, y)
+            fits[side] = fit
+        if len(fits) == 2 and rival > c.max_rival:
+            return Label(None, f"ambiguous: a lane 8 cm or more away explains the markings {rival:.0%} as well")
         if len(fits) == 2:
             lx = np.linspace(c.x_near_m, c.x_far_m, 5)
             width = np.polynomial.polynomial.polyval(lx, fits["left"]) - np.polynomial.polynomial.polyval(lx, fits["right"])
