@@ -24,6 +24,7 @@ import torch
 from snowlane.perception.centerline import SHIPPED_WEIGHTS, _augment, lateral_offsets, load_centerline, loss_fn, predict, to_tensor
 from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW_WEIGHTS
 from snowlane.perception.desnow import load_desnow
+from snowlane.perception.rectify import CameraCalibration, Rectifier, nominal_camera
 from snowlane.transfer.dataset import first_minutes, load
 from snowlane.transfer.selflabel import SelfLabelConfig, frames_of, self_label
 
@@ -48,6 +49,9 @@ class PerceptionTuneConfig:
     """Label every this many frames (neighbouring frames are nearly the same picture)."""
     camera_latency_s: float = 0.0
     """The camera's capture latency, for carrying labels by odometry (from 'snowlane identify' where it was identified)."""
+    camera_calibration: str = ""
+    """The car camera's calibration ('snowlane camera calibrate'): frames are labelled and learnt as the twin's
+    camera would see them, and the weights are then for a pipeline given the same calibration."""
 
     def validate(self) -> None:
         if self.steps < 1 or self.batch < 2 or self.every < 1:
@@ -77,7 +81,15 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     ds = load(paths)
     ds.drives = first_minutes(ds.drives, cfg.minutes)
     say(f"self-labelling the frames of {len(ds.drives)} drive(s)")
-    labels = self_label(ds, SelfLabelConfig(every=cfg.every, camera_latency_s=cfg.camera_latency_s), progress=say)
+    rectify, camera = None, None
+    if cfg.camera_calibration:
+        cal = CameraCalibration.load(cfg.camera_calibration)
+        first = next(ds.frames(), None)
+        h, w = first[2].shape[:2] if first is not None else (cal.height, cal.width)
+        camera = nominal_camera(w, h)
+        rectify = Rectifier(cal.scaled(w, h), camera)
+    labels = self_label(ds, SelfLabelConfig(every=cfg.every, camera_latency_s=cfg.camera_latency_s), camera=camera,
+                        progress=say, transform=rectify)
     c = labels.counts
     if len(labels) < 50:
         raise ValueError(f"only {len(labels)} frames could be labelled ({c['frames']} looked at; refused: {c['refused']}; "
@@ -86,7 +98,7 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     size = int(model.input_hw[0])
     desnow = load_desnow(DESNOW_WEIGHTS) if cfg.desnow else None
     say(f"{len(labels)} labels ({c['labelled']} by the labeller, {c['carried']} carried); preparing inputs")
-    x = _inputs(frames_of(ds, labels), size, desnow)
+    x = _inputs(frames_of(ds, labels, rectify), size, desnow)
     y = labels.coefficients.astype(np.float32)
     # hold out a tenth of the drives (whole drives: neighbouring frames are near copies)
     rng = np.random.default_rng(cfg.seed)
@@ -136,12 +148,14 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
 def format_tune(r: dict) -> str:
     c = r["labels"]
     h = r["held_out_label_error_m"]
+    cam = r["config"].get("camera_calibration")
+    cal = f" --camera-calibration {cam}" if cam else ""
     lines = [f"fine-tuned the centreline DCNN on {r['minutes']:.1f} min of frames -> {r['weights']}",
              f"  frames looked at {c['frames']}: labelled {c['labelled']} by the labeller, {c['carried']} carried by "
              f"odometry, rejected {sum(c['rejected'].values())} {c['rejected'] or ''}",
              f"  the labeller refused: {c['refused'] or 'none'}",
              f"  held-out self-label error (lateral offset at 0, 0.5, 1 m): {h['before'] * 100:.2f} -> {h['after'] * 100:.2f} cm "
              f"({r['held_out_frames']} frames), {r['wall_s']:.0f} s",
-             f"  use it: snowlane hil car --centerline-weights {r['weights']} ...   "
+             f"  use it: snowlane hil car --centerline-weights {r['weights']}{cal} ...   "
              f"(score it against an emulated reality: scripts/perception_transfer.py)"]
     return "\n".join(lines)

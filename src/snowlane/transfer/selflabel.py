@@ -9,8 +9,11 @@ the T265 poses of the two frames and a cubic is fitted to the points of all neig
 
 The odometry also checks the labeller: a frame's own label that disagrees with what its
 neighbours' labels say once carried here (by more than ``tolerance_m`` at the look-ahead) is
-rejected, as is a carried label whose neighbours disagree among themselves. Only what the car
-recorded is used: frames, their stamps, T265 samples.
+rejected, as is a carried label whose neighbours disagree among themselves. A label the odometry
+confirms is refitted to its own points and its neighbours' together (``fuse``): earlier frames saw
+the road now under the car, so c0 is measured there rather than extrapolated. Only what the car
+recorded is used: frames, their stamps, T265 samples (and, when the camera is calibrated, its
+calibration: frames are then labelled as the twin's camera would see them).
 """
 
 from __future__ import annotations
@@ -40,8 +43,10 @@ class SelfLabelConfig:
     """A carried label needs this many labelled neighbours."""
     camera_latency_s: float = 0.0
     """The camera's capture latency (from ``snowlane identify``, when it was identified)."""
-    x_range: tuple[float, float] = (0.2, 1.3)
+    x_range: tuple[float, float] = (0.2, 1.0)
     """Look-ahead (m) over which labels are sampled and refitted."""
+    fuse: bool = True
+    """Refit a confirmed label to its own and its neighbours' points (see the module doc)."""
 
 
 @dataclass
@@ -75,8 +80,9 @@ def _move(points: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 
 def self_label(ds: Dataset, cfg: SelfLabelConfig = SelfLabelConfig(), camera: CameraConfig | None = None,
-               progress=None) -> SelfLabels:
-    """Label the dataset's frames (see the module doc)."""
+               progress=None, transform=None) -> SelfLabels:
+    """Label the dataset's frames (see the module doc); ``transform`` maps each frame first (a
+    :class:`~snowlane.perception.rectify.Rectifier`, with ``camera`` the camera it renders for)."""
     out = {"drive": [], "index": [], "coef": [], "carried": []}
     counts = {"frames": 0, "labelled": 0, "carried": 0, "rejected": {}, "refused": {}}
     labeller = None
@@ -90,7 +96,8 @@ def self_label(ds: Dataset, cfg: SelfLabelConfig = SelfLabelConfig(), camera: Ca
             labeller = ClothoidLabeller(camera or CameraConfig(width=w, height=h))
         own = {}
         for i in idx:
-            lab = labeller.label(d.frame(int(i)))
+            frame = d.frame(int(i))
+            lab = labeller.label(transform(frame) if transform is not None else frame)
             if lab.ok:
                 own[int(i)] = np.asarray(lab.coefficients, float)
             else:
@@ -110,9 +117,16 @@ def self_label(ds: Dataset, cfg: SelfLabelConfig = SelfLabelConfig(), camera: Ca
                 if len(carried) >= cfg.min_neighbours:
                     preds = [np.interp(CHECK_X, p[:, 0], p[:, 1], left=np.nan, right=np.nan) for p in carried]
                     mine = np.polynomial.polynomial.polyval(CHECK_X, own[i])
-                    dev = np.nanmedian(np.abs(np.nanmedian(np.array(preds), axis=0) - mine))
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore", RuntimeWarning)  # no neighbour reaches a check distance
+                        dev = np.nanmedian(np.abs(np.nanmedian(np.array(preds), axis=0) - mine))
                     if np.isfinite(dev) and dev > cfg.tolerance_m:
                         _reject(counts, "the odometry contradicts the labeller")
+                        continue
+                    if cfg.fuse:
+                        pts = np.concatenate([_points(own[i], xs), *carried])
+                        pts = pts[(pts[:, 0] >= cfg.x_range[0] - 0.4) & (pts[:, 0] <= cfg.x_range[1] + 0.1)]
+                        _accept(out, counts, n, i, np.polynomial.polynomial.polyfit(pts[:, 0], pts[:, 1], 3), False)
                         continue
                 _accept(out, counts, n, i, own[i], False)
                 continue
@@ -124,7 +138,7 @@ def self_label(ds: Dataset, cfg: SelfLabelConfig = SelfLabelConfig(), camera: Ca
                 warnings.simplefilter("ignore", RuntimeWarning)  # a check distance only one neighbour reaches
                 spread = np.nanmax(np.nanstd(preds, axis=0)) if np.isfinite(preds).any() else np.inf
             pts = np.concatenate(carried)
-            pts = pts[(pts[:, 0] >= 0.0) & (pts[:, 0] <= cfg.x_range[1] + 0.1)]
+            pts = pts[(pts[:, 0] >= cfg.x_range[0] - 0.4) & (pts[:, 0] <= cfg.x_range[1] + 0.1)]
             if not np.isfinite(spread) or spread > cfg.tolerance_m:
                 _reject(counts, "its neighbours' labels disagree once carried here")
                 continue
@@ -150,7 +164,8 @@ def _reject(counts, reason: str) -> None:
     counts["rejected"][reason] = counts["rejected"].get(reason, 0) + 1
 
 
-def frames_of(ds: Dataset, labels: SelfLabels) -> list[np.ndarray]:
-    """The labelled frames, in the labels' order."""
+def frames_of(ds: Dataset, labels: SelfLabels, transform=None) -> list[np.ndarray]:
+    """The labelled frames, in the labels' order (each through ``transform`` when one is given)."""
     drives: list[Drive] = ds.drives
-    return [drives[n].frame(int(i)) for n, i in zip(labels.drive, labels.index)]
+    frames = (drives[n].frame(int(i)) for n, i in zip(labels.drive, labels.index))
+    return [transform(f) if transform is not None else f for f in frames]
