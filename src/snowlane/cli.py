@@ -52,6 +52,7 @@ from snowlane.sim.towns_figure import draw_towns
 from snowlane.transfer.dataset import format_info as format_data_info
 from snowlane.transfer.dataset import info as data_info
 from snowlane.transfer.export import export_minari
+from snowlane.transfer.finetune import FineTuneConfig, fine_tune, format_fine_tune
 from snowlane.transfer.identify import IdentifyConfig, format_identify, run_identify
 from snowlane.transfer.perception import PerceptionTuneConfig, fine_tune_perception, format_tune
 
@@ -269,6 +270,12 @@ COMMANDS: dict[str, Command] = {
                                 "to the twin's camera", lambda p: calibrate_folder(p.folder, p.out), show=format_calibration,
                                 args=(Arg(("folder",), {"help": "view-*.png, floor.png and board.json"}),
                                       Arg(("--out",), {"default": "", "help": "calibration JSON (default FOLDER/camera.json)"}))),
+    "fine-tune policy": Command(
+        "fine-tune a sim-trained policy on recorded drives (also: snowlane fine-tune POLICY --data DIR ...)",
+        lambda p: fine_tune(p.data, p[FineTuneConfig],
+                            None if p.json else (lambda msg: print(msg, file=sys.stderr, flush=True))),
+        (FineTuneConfig,), format_fine_tune, positional=("policy",),
+        args=(Arg(("--data",), {"nargs": "+", "required": True, "help": "session .mcap files or folders of them"}),)),
     "reality show": Command("print a reality profile (--json: the profile file's schema, to save and edit)",
                             lambda p: load_profile(p.name).to_dict(), show=lambda d: format_profile(profile_from_dict(d)),
                             args=(Arg(("name",), {"help": "twin, jetracer-tatami, random:<seed> or a profile file"}),)),
@@ -312,6 +319,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if len(argv) > 1 and argv[0] == "fine-tune" and not argv[1].startswith("-") and argv[1] not in ("perception", "policy"):
+        argv.insert(1, "policy")  # 'snowlane fine-tune POLICY --data DIR': the command the project is named for
     args = build_parser().parse_args(argv)
     cmd = COMMANDS[args._command]
     try:

@@ -3,6 +3,7 @@
 * training: ``run_seed * 1_000_000 + episode`` for run seeds 0-99 (< 1e8);
 * validation during training: ``VALIDATION_SEED_BASE + k``;
 * evaluation (the 50-route Table II protocol, sweeps): ``EVALUATION_SEED_BASE + k``;
+* fine-tuning rollouts in a calibrated twin (``snowlane fine-tune``): ``FINETUNE_SEED_BASE`` + ...;
 * HIL sessions: ``HIL_SEED_BASE`` + k by default (apart from all of the above);
 * recordings for transfer (``snowlane record``): ``RECORD_SEED_BASE`` + k, apart from the HIL
   sessions and the evaluation seeds a transfer experiment scores on;
@@ -13,6 +14,8 @@
 """
 
 VALIDATION_SEED_BASE = 500_000_000
+FINETUNE_SEED_BASE = 600_000_000
+"""Fine-tuning rollouts in the calibrated twin: ``FINETUNE_SEED_BASE + 1_000_000 * run_seed + episode``."""
 HIL_SEED_BASE = 700_000_000
 RECORD_SEED_BASE = 800_000_000
 EVALUATION_SEED_BASE = 900_000_000

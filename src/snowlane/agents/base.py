@@ -35,6 +35,9 @@ class AgentBase:
         self.norm = Normalizer(self.spec.vector_dim)
         self.noise = make_noise(cfg.noise, self.action_dim, cfg.noise_sigma, self.rng)
         self.updates = 0
+        self.freeze_policy = False
+        """Update only the critic (and encoder): a fresh critic is fitted to a trained policy before the policy
+        follows it (fine-tuning a policy-only checkpoint)."""
         self.nets: dict[str, nn.Module] = {}
         self.optims: dict[str, torch.optim.Optimizer] = {}
 

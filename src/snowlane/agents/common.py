@@ -100,6 +100,8 @@ class Batch(NamedTuple):
     next_image: torch.Tensor | None
     next_vector: torch.Tensor
     terminated: torch.Tensor
+    behaviour: torch.Tensor | None = None
+    """(B,) 1 where ``action`` is a recorded command the policy should stay near (TD3+BC's term); None: no term."""
 
 
 class SequenceBatch(NamedTuple):
@@ -117,6 +119,8 @@ class SequenceBatch(NamedTuple):
     """(B, T): 1 where the step ended the episode by termination."""
     mask: torch.Tensor
     """(B, T): 1 for real steps, 0 for padding past the episode's end."""
+    behaviour: torch.Tensor | None = None
+    """(B,) 1 for windows of recorded commands the policy should stay near (TD3+BC's term); None: no term."""
 
 
 class ReplayBuffer:
@@ -209,6 +213,45 @@ class ReplayBuffer:
         img = t(self.image[rows], torch.uint8).permute(0, 1, 4, 2, 3) if self.image is not None else None
         return SequenceBatch(img, t(self.vector[rows]), t(self.action[steps]), t(self.reward[steps] * real),
                              t(self.terminated[steps] & real), t(real))
+
+
+class MixedReplay:
+    """Two replays sampled in fixed shares (RLPD's symmetric sampling, Ball et al. 2023): ``share`` of every
+    batch from ``offline`` (recorded transitions; their rows are marked as behaviour, see
+    :class:`Batch`), the rest from ``online`` (fresh rollouts, where :meth:`add` writes). Without an
+    online replay every row comes from the recordings (offline fine-tuning)."""
+
+    def __init__(self, offline: ReplayBuffer, online: ReplayBuffer | None = None, share: float = 0.5):
+        if not 0.0 < share <= 1.0:
+            raise ValueError(f"the recorded share of a batch must be in (0, 1], got {share}")
+        self.offline, self.online, self.share = offline, online, share if online is not None else 1.0
+
+    def add(self, *args, **kwargs) -> None:
+        if self.online is None:
+            raise ValueError("offline fine-tuning has no online replay to add rollouts to")
+        self.online.add(*args, **kwargs)
+
+    def _split(self, batch_size: int) -> tuple[int, int]:
+        if self.online is None or self.online.size < 2 or len(self.online.valid_indices()) == 0:
+            return batch_size, 0
+        k = max(1, int(round(self.share * batch_size)))
+        return k, batch_size - k
+
+    def sample(self, batch_size: int, device: torch.device) -> Batch:
+        k, rest = self._split(batch_size)
+        parts = [(self.offline.sample(k, device), 1.0)] + ([(self.online.sample(rest, device), 0.0)] if rest else [])
+        return Batch(*[None if getattr(parts[0][0], f) is None else torch.cat([getattr(b, f) for b, _ in parts])
+                       for f in Batch._fields[:-1]],
+                     behaviour=torch.cat([torch.full((len(b.reward),), v, device=device) for b, v in parts]))
+
+    def sample_sequences(self, batch_size: int, length: int, device: torch.device) -> SequenceBatch:
+        k, rest = self._split(batch_size)
+        parts = [(self.offline.sample_sequences(k, length, device), 1.0)]
+        if rest:
+            parts.append((self.online.sample_sequences(rest, length, device), 0.0))
+        return SequenceBatch(*[None if getattr(parts[0][0], f) is None else torch.cat([getattr(b, f) for b, _ in parts])
+                               for f in SequenceBatch._fields[:-1]],
+                             behaviour=torch.cat([torch.full((len(b.reward),), v, device=device) for b, v in parts]))
 
 
 # ---------------------------------------------------------------------------- noise

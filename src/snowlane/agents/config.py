@@ -60,6 +60,9 @@ class AgentConfig:
     """Exploration noise scale (in the [-1, 1] action units)."""
     grad_clip: float = 10.0
     """Gradient-norm clip of every update."""
+    bc_alpha: float = 2.5
+    """Behaviour regularisation (TD3+BC, Fujimoto & Gu 2021), used only on batches that carry recorded commands
+    (fine-tuning): the actor maximises lambda Q - (pi(s) - a)^2 on them, lambda = bc_alpha / mean |Q|."""
 
     def observation_mode(self) -> str:
         """The snowlane observation the encoder reads: 'image' for the CNN, else the state vector."""

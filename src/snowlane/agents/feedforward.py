@@ -8,6 +8,7 @@ losses pull it). Update:
 1. y = r + gamma (1 - terminated) Q'(z', mix(mu'(z'), mu_bar'(z')))     (robust.bootstrap_q)
 2. critic + encoder: minimise (Q(z, a) - y)^2
 3. actor: minimise actor_loss(z)          (on the same s as the adversary)
+   (a batch of recorded commands adds TD3+BC's behaviour term: ``robust.behaviour_regularised``)
 4. adversary, every ``adversary_every`` updates: minimise Q under its action
 5. Polyak-average every target network.
 """
@@ -96,13 +97,21 @@ class FeedForwardAgent(AgentBase):
         q = n["critic"](z, b.action)
         critic_loss = F.mse_loss(q, y)
         self._step("critic", critic_loss, [*n["encoder"].parameters(), *n["critic"].parameters()])
+        out = {"critic_loss": critic_loss.item(), "q": q.mean().item()}
+        if self.freeze_policy:
+            self._update_targets()
+            self.updates += 1
+            return out
         # 3. actor, on the same state features as the adversary
         zd = z.detach()
         a = n["actor"](zd)
         abar = n["adversary"](zd) if adv else None
-        actor_loss = robust.actor_loss(n["critic"], zd, a, abar, cfg.alpha, cfg.mixing).mean()
+        actor_loss = robust.actor_loss(n["critic"], zd, a, abar, cfg.alpha, cfg.mixing)
+        if b.behaviour is not None:  # fine-tuning on recorded commands: stay near them (TD3+BC)
+            actor_loss = robust.behaviour_regularised(actor_loss, a, b.action, b.behaviour, cfg.bc_alpha)
+        actor_loss = actor_loss.mean()
         self._step("actor", actor_loss, n["actor"].parameters())
-        out = {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(), "q": q.mean().item()}
+        out["actor_loss"] = actor_loss.item()
         # 4. adversary
         if adv and self.updates % cfg.adversary_every == 0:
             adv_loss = robust.adversary_loss(n["critic"], zd, n["actor"](zd), n["adversary"](zd),

@@ -53,6 +53,9 @@ class OffPolicyLoop:
     fit_normalizer: bool = True
     """Fix the agent's observation scaling from the random steps when they end."""
     updates_per_step: float = 1.0
+    update_after: int = 0
+    """No update before this env step, though the agent acts from ``random_until`` (fine-tuning a trained
+    policy: it drives at once, and learns once its replay holds a few transitions)."""
     hooks: list = field(default_factory=list)
     seed: int = 0
     """Seeds the random warm-up actions."""
@@ -89,7 +92,7 @@ class OffPolicyLoop:
                 ret, errors, length = 0.0, [], 0
             if self.step == self.random_until and self.fit_normalizer:
                 agent.fit_normalizer(replay)
-            if self.ready:
+            if self.ready and self.step >= self.update_after:
                 debt += self.updates_per_step
                 while debt >= 1.0:
                     agent.update(replay)

@@ -81,12 +81,21 @@ class RecurrentAgent(AgentBase):
         q = n["critic"](z, act)
         critic_loss = masked_mean((q - y) ** 2, mask)
         self._step("critic", critic_loss, [*n["encoder"].parameters(), *n["critic"].parameters()])
+        out = {"critic_loss": critic_loss.item(), "q": masked_mean(q, mask).item()}
+        if self.freeze_policy:
+            self._update_targets()
+            self.updates += 1
+            return out
         # 3. actor and adversary on the same (detached) histories
         zd = z.detach()
         abar = n["adversary"](zd) if adv else None
-        actor_loss = masked_mean(robust.actor_loss(n["critic"], zd, n["actor"](zd), abar, cfg.alpha, cfg.mixing), mask)
+        pi = n["actor"](zd)
+        actor_loss = robust.actor_loss(n["critic"], zd, pi, abar, cfg.alpha, cfg.mixing)
+        if b.behaviour is not None:  # fine-tuning on recorded commands: stay near them (TD3+BC)
+            actor_loss = robust.behaviour_regularised(actor_loss, pi, act, b.behaviour, cfg.bc_alpha, mask)
+        actor_loss = masked_mean(actor_loss, mask)
         self._step("actor", actor_loss, n["actor"].parameters())
-        out = {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(), "q": masked_mean(q, mask).item()}
+        out["actor_loss"] = actor_loss.item()
         if adv and self.updates % cfg.adversary_every == 0:
             adv_loss = masked_mean(robust.adversary_loss(n["critic"], zd, n["actor"](zd), n["adversary"](zd),
                                                          cfg.alpha, cfg.mixing), mask)

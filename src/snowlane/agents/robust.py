@@ -62,3 +62,22 @@ def adversary_loss(critic: Callable, z: torch.Tensor, a: torch.Tensor, abar: tor
     if mixing == "nr":
         return critic(z, (1.0 - alpha) * a.detach() + alpha * abar)
     return alpha * critic(z, abar)
+
+
+
+def behaviour_regularised(loss: torch.Tensor, action: torch.Tensor, recorded: torch.Tensor, behaviour: torch.Tensor,
+                          bc_alpha: float, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """TD3+BC's actor objective per sample: ``lambda * loss + (pi(s) - a)^2``, the second term on the rows with
+    ``behaviour`` 1 only.
+
+    ``loss`` is the per-sample actor loss (-Q), (B,) or (B, T) for windows (``mask`` then marks real
+    steps); ``action`` is pi(s) and ``recorded`` the commands, (..., A). ``lambda = bc_alpha / mean |Q|``
+    keeps the two terms on one scale whatever the reward's. Average the result as the loss is averaged."""
+    lam = bc_alpha / loss.abs().mean().detach().clamp_min(1e-6)
+    w = behaviour.to(loss.dtype).reshape(behaviour.shape + (1,) * (loss.dim() - 1)).expand_as(loss)
+    if mask is not None:
+        w = w * mask
+    sq = ((action - recorded) ** 2).sum(-1)
+    # spread the behaviour term so that its mean over all samples is its mean over the behaviour samples
+    share = w.sum().clamp_min(1.0) / (mask.sum().clamp_min(1.0) if mask is not None else loss.numel())
+    return lam * loss + w * sq / share

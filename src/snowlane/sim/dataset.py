@@ -115,6 +115,33 @@ def generate(cfg: DatasetConfig, progress: bool = True) -> dict:
     return {"out": str(out), "samples": len(rows), "counts": counts}
 
 
+def rehearsal_frames(n: int, size: int, seed: int = 0, progress=None) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` labelled twin frames rendered in memory, drawn as the training split is (its towns, snow levels,
+    hidden markers, a wandering driver): what fine-tuning on another reality's frames rehearses so the
+    network does not forget the twin. Returns (frames (n, size, size, 3) uint8, c0..c3 (n, 4))."""
+    cfg = DatasetConfig(size=size, seed=seed)
+    rng = np.random.default_rng(seed + 4_242)
+    rows: list = []
+    episode = 0
+    while len(rows) < n:
+        towns = SPLITS["train"]
+        town = towns[int(rng.integers(len(towns)))]
+        if town == "random":
+            town = f"random:{int(rng.integers(1000))}"
+        snow = ("none", "light", "heavy")[int(rng.integers(3))]
+        hidden = 0 if snow == "none" else int(rng.integers(3))
+        env = LaneKeepingEnv(observation="state", town=town, snow=snow, hidden_markers=hidden,
+                             friction=float(rng.uniform(0.4, 0.9)), width=size, height=size, max_episode_s=40.0)
+        lighting = float(rng.uniform(0.75, 1.2))
+        _episode(env, DATASET_SEED_BASE["train"] + 90_000 + seed * 1_000 + episode, rng, cfg, "train", "", lighting,
+                 rows, None, min(cfg.per_episode, n - len(rows)))
+        env.close()
+        episode += 1
+        if progress:
+            progress(f"  rehearsal frames {len(rows)}/{n}")
+    return np.stack([r["snowy"] for r in rows]), np.stack([r["coef"] for r in rows])
+
+
 def _hidden_in_view(env, lookahead_m: float) -> int:
     """How many hidden marker stretches overlap the look-ahead [s, s + lookahead_m] now."""
     s = env.proj.progress_m
@@ -154,6 +181,10 @@ def _episode(env, seed, rng, cfg, split, weather, lighting, rows, out, want) -> 
         clean = env.camera_image(snowy=False)
         snowy = env.camera_image(snowy=True)
         clean, snowy = (np.clip(im.astype(np.float32) * lighting, 0, 255).astype(np.uint8) for im in (clean, snowy))
+        if out is None:  # in memory (rehearsal frames)
+            rows.append({"snowy": snowy, "coef": np.asarray(coef, np.float32)})
+            made += 1
+            continue
         sid = f"{split}_{seed}_{t:05d}"
         names = {}
         for kind, im in (("snowy", snowy), ("clean", clean)):

@@ -99,7 +99,8 @@ class LaneKeepingConfig:
     a profile file or a RealityProfile; empty: the plain twin. Its car, camera and track replace ``car``,
     ``camera_mount`` and (when the track sets one) ``friction``."""
     randomize: str = ""
-    """Domain randomisation: 'default' or a ranges file; every episode draws its own reality profile."""
+    """Domain randomisation: 'default' or a ranges file; every episode draws its own reality profile (the ranged
+    fields drawn, the rest from ``reality`` when one is given, else from jetracer-tatami)."""
     reality_devices: bool = True
     """Apply the profile's actuator models to the actions (False where the HIL twin applies them itself)."""
 
@@ -125,8 +126,9 @@ class LaneKeepingConfig:
                 load_town(name)  # raises ValueError naming the town
         self.physics.substeps()
         self.camera().validate()
-        if self.reality and self.randomize:
-            raise ValueError("give either reality (one profile) or randomize (a profile per episode), not both")
+        if self.reality and self.randomize == "default":
+            raise ValueError("randomize 'default' draws around jetracer-tatami: with a reality, give a ranges file "
+                             "(ranges around that reality, e.g. the one 'snowlane fine-tune' writes)")
 
     def town_choices(self) -> list[str]:
         if not isinstance(self.town, str) or not self.town.strip():
@@ -202,7 +204,8 @@ class LaneKeepingEnv(gym.Env):
         rng = self.np_random
         cfg = self.config
         if self.ranges is not None:  # domain randomisation: this episode's reality
-            self.profile = draw_profile(rng, self.ranges, name="randomized")
+            base = {"base": self.reality} if self.reality is not None else {}
+            self.profile = draw_profile(rng, self.ranges, name="randomized", **base)
         profile = self.profile
         choices = cfg.town_choices()
         name = choices[int(rng.integers(len(choices)))]

@@ -1,11 +1,14 @@
 """``snowlane fine-tune perception``: adapt the centreline DCNN to a car's own frames (the paper's "modifying the
 perception layers").
 
-The recorded frames are labelled by :mod:`snowlane.transfer.selflabel` (the classical labeller,
-labels carried by T265 ego-motion, an odometry consistency check); the sim-trained DCNN is then
-fine-tuned on them with its own loss, a small learning rate and the colour augmentation it was
-trained with, and a tenth of the drives held out to pick the best step. It reads only what the
-car recorded. The weights it writes load wherever the shipped ones do
+When the car's camera is calibrated (``--camera-calibration``, :mod:`snowlane.perception.rectify`),
+frames are first rectified to the twin's camera, so the network only has to learn what the
+reality's surface and light look like, not its lens and mount. The frames are labelled by
+:mod:`snowlane.transfer.selflabel` (the classical labeller, labels carried by T265 ego-motion, an
+odometry consistency check); the sim-trained DCNN is then fine-tuned on them with its own loss, a
+small learning rate and the colour augmentation it was trained with, every batch half recorded
+frames and half twin frames rendered for rehearsal (so it does not forget the twin), and a tenth
+of the drives held out to pick the best step. Of the car it reads only what the car recorded. The weights it writes load wherever the shipped ones do
 (``hil car --centerline-weights``, ``PerceptionPipeline(centerline_weights=...)``).
 """
 
@@ -25,6 +28,7 @@ from snowlane.perception.centerline import SHIPPED_WEIGHTS, _augment, lateral_of
 from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW_WEIGHTS
 from snowlane.perception.desnow import load_desnow
 from snowlane.perception.rectify import CameraCalibration, Rectifier, nominal_camera
+from snowlane.sim.dataset import rehearsal_frames
 from snowlane.transfer.dataset import first_minutes, load
 from snowlane.transfer.selflabel import SelfLabelConfig, frames_of, self_label
 
@@ -49,6 +53,9 @@ class PerceptionTuneConfig:
     """Label every this many frames (neighbouring frames are nearly the same picture)."""
     camera_latency_s: float = 0.0
     """The camera's capture latency, for carrying labels by odometry (from 'snowlane identify' where it was identified)."""
+    rehearsal: int = 600
+    """Labelled twin frames rendered for rehearsal (0: none): every batch is half recorded frames, half twin
+    frames, so the network learns the reality without forgetting the twin."""
     camera_calibration: str = ""
     """The car camera's calibration ('snowlane camera calibrate'): frames are labelled and learnt as the twin's
     camera would see them, and the weights are then for a pipeline given the same calibration."""
@@ -106,6 +113,11 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     held = set(rng.choice(drives, size=max(1, len(drives) // 10), replace=False).tolist()) if len(drives) > 1 else set()
     val = np.isin(labels.drive, list(held)) if held else (np.arange(len(y)) % 10 == 0)
     tx, ty, vx, vy = x[~val], y[~val], x[val], y[val]
+    rx = ry = None
+    if cfg.rehearsal > 0:
+        say(f"rendering {cfg.rehearsal} twin frames to rehearse")
+        frames, coef = rehearsal_frames(cfg.rehearsal, size, cfg.seed)
+        rx, ry = (_inputs(list(frames), size, desnow) if desnow is not None else frames), torch.as_tensor(coef)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     model.train()
@@ -121,8 +133,13 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     best_state = {k: v.clone() for k, v in model.state_dict().items()}
     history = [(0, start)]
     for step in range(1, cfg.steps + 1):
-        i = rng.integers(len(tx), size=cfg.batch)
-        loss = loss_fn(model, _augment(to_tensor(tx[i]), gen), yt[i])
+        if rx is None:
+            i = rng.integers(len(tx), size=cfg.batch)
+            xb, yb = tx[i], yt[i]
+        else:
+            i, j = rng.integers(len(tx), size=cfg.batch // 2), rng.integers(len(rx), size=cfg.batch - cfg.batch // 2)
+            xb, yb = np.concatenate([tx[i], rx[j]]), torch.cat([yt[i], ry[j]])
+        loss = loss_fn(model, _augment(to_tensor(xb), gen), yb)
         opt.zero_grad()
         loss.backward()
         opt.step()

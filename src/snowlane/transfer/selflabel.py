@@ -47,6 +47,8 @@ class SelfLabelConfig:
     """Look-ahead (m) over which labels are sampled and refitted."""
     fuse: bool = True
     """Refit a confirmed label to its own and its neighbours' points (see the module doc)."""
+    degree: int = 2
+    """Degree of the refitted and carried centrelines (2: c3 = 0; the cubic term is noise over a 1 m view)."""
 
 
 @dataclass
@@ -126,7 +128,7 @@ def self_label(ds: Dataset, cfg: SelfLabelConfig = SelfLabelConfig(), camera: Ca
                     if cfg.fuse:
                         pts = np.concatenate([_points(own[i], xs), *carried])
                         pts = pts[(pts[:, 0] >= cfg.x_range[0] - 0.4) & (pts[:, 0] <= cfg.x_range[1] + 0.1)]
-                        _accept(out, counts, n, i, np.polynomial.polynomial.polyfit(pts[:, 0], pts[:, 1], 3), False)
+                        _accept(out, counts, n, i, _fit(pts, cfg.degree), False)
                         continue
                 _accept(out, counts, n, i, own[i], False)
                 continue
@@ -145,11 +147,16 @@ def self_label(ds: Dataset, cfg: SelfLabelConfig = SelfLabelConfig(), camera: Ca
             if len(pts) < 12 or pts[:, 0].max() - pts[:, 0].min() < 0.6 * (cfg.x_range[1] - cfg.x_range[0]):
                 _reject(counts, "the carried labels do not span the look-ahead")
                 continue
-            _accept(out, counts, n, i, np.polynomial.polynomial.polyfit(pts[:, 0], pts[:, 1], 3), True)
+            _accept(out, counts, n, i, _fit(pts, cfg.degree), True)
         if progress:
             progress(f"  drive {n + 1}/{len(ds.drives)}: {counts['labelled']} labelled, {counts['carried']} carried")
     coef = np.array(out["coef"], float).reshape(-1, 4)
     return SelfLabels(np.array(out["drive"], int), np.array(out["index"], int), coef, np.array(out["carried"], bool), counts)
+
+
+def _fit(pts: np.ndarray, degree: int) -> np.ndarray:
+    """c0..c3 of a polynomial of ``degree`` through vehicle-frame points."""
+    return np.pad(np.polynomial.polynomial.polyfit(pts[:, 0], pts[:, 1], degree), (0, 3 - degree))
 
 
 def _accept(out, counts, n, i, coef, carried) -> None:

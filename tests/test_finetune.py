@@ -1,0 +1,124 @@
+"""snowlane fine-tune: each method repairs a deliberately mis-trimmed policy from recorded drives."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from snowlane.agents.common import MixedReplay, load_checkpoint
+from snowlane.agents.registry import load_agent, load_policy
+from snowlane.cli import main
+from snowlane.hil.record import RecordConfig, record
+from snowlane.transfer.dataset import load
+from snowlane.transfer.finetune import FineTuneConfig, RecordedObservations, _save, fine_tune, recorded_replay, to_agent_units
+
+BIAS = 0.6  # pre-tanh steering bias: the mis-trimmed policy steers ~0.5 off at rest
+
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory):
+    """One minute of the emulated driver in the twin, recorded as a car would (no excitation, light snow)."""
+    out = tmp_path_factory.mktemp("ft-data")
+    record(RecordConfig(reality="twin", manual=True, minutes=1.0, out=str(out), snow="light", hidden_markers=0,
+                        desnow=False, seed=5, progress=False))
+    return out
+
+
+@pytest.fixture(scope="module")
+def mistrimmed(tmp_path_factory):
+    """The shipped DDPG with its steering output biased: it drives off the centre in every reality."""
+    loaded = load_agent("ddpg")
+    with torch.no_grad():
+        loaded.agent.nets["actor"].net[-1].bias[0] += BIAS
+    path = tmp_path_factory.mktemp("ft-policy") / "mistrimmed.pt"
+    _save(loaded.agent, path, load_checkpoint(loaded.path), 0, with_training=False)
+    return path
+
+
+def _run(drives, mistrimmed, tmp_path, method, **kw):
+    args = dict(policy=str(mistrimmed), out=str(tmp_path / method), method=method, calibrated="twin", inputs="truth",
+                eval_routes=3, eval_max_s=12.0, progress=False, seed=1)
+    cfg = FineTuneConfig(**{**args, **kw})
+    return fine_tune(drives, cfg)
+
+
+@pytest.mark.parametrize("method, kw", [("offline", {"steps": 2500, "eval_every": 2500}),
+                                        ("hybrid", {"steps": 800, "eval_every": 800, "critic_warmup": 600}),
+                                        ("twin", {"steps": 800, "eval_every": 800, "critic_warmup": 600})])
+def test_each_method_repairs_a_mistrimmed_policy(drives, mistrimmed, tmp_path, method, kw):
+    r = _run(drives, mistrimmed, tmp_path, method, **kw)
+    b, a = r["before"], r["after"]
+    # scored closed loop on 3 held-out routes of the twin, as the car scores itself (its perceived inputs):
+    # the mis-trimmed policy leaves the lane on 2 of them (measured: offline, hybrid then 0, twin 1)
+    assert a["car_reward"] > 1.2 * b["car_reward"], (b, a)
+    assert a["failures"] < b["failures"], (b, a)
+    assert a["perceived_lateral_rms_m"] < 0.95 * b["perceived_lateral_rms_m"], (b, a)
+    # the output is a policy in the shipped format, loadable without executing code
+    ck = torch.load(r["out"], weights_only=True)
+    assert {"encoder", "actor", "critic"} <= set(ck["nets"])
+    assert load_policy(r["out"]).observation == "state"
+    assert (tmp_path / method / "curves.png").stat().st_size > 0
+    rep = json.loads((tmp_path / method / "report.json").read_text())
+    assert rep["method"] == method and rep["data"]["held_out_drives"] >= 1
+
+
+def test_the_behaviour_term_keeps_actions_near_the_data(drives, mistrimmed):
+    """The offline update with TD3+BC's term ends nearer the recorded commands than the same update without it."""
+    gaps = {}
+    for bc in (True, False):
+        loaded = load_agent(mistrimmed)
+        agent = loaded.agent
+        ds = load(drives)
+        observe = RecordedObservations(agent, loaded.image_size)
+        replay = recorded_replay(agent, ds.drives, observe, seed=0)
+        mixed = MixedReplay(replay)
+        agent.train_mode(True)
+        for _ in range(800):
+            if bc:
+                agent.update(mixed)
+            else:
+                agent.update(replay)  # plain batches carry no behaviour rows
+        agent.train_mode(False)
+        d = ds.drives[0]
+        idx = np.flatnonzero(d.has_frame)
+        pred = np.stack([agent.act(d.inputs[i], None)[0] for i in idx])
+        gaps[bc] = float(np.abs(pred[:, 0] - to_agent_units(agent, d.action[idx])[:, 0]).mean())
+    assert gaps[True] < 0.7 * gaps[False], gaps
+
+
+def test_fine_tune_never_opens_a_truth_file(drives, mistrimmed, tmp_path, monkeypatch):
+    import builtins
+
+    opened = []
+    real_open = builtins.open
+
+    def spy(file, *a, **k):
+        opened.append(str(file))
+        return real_open(file, *a, **k)
+
+    monkeypatch.setattr(builtins, "open", spy)
+    _run(drives, mistrimmed, tmp_path, "offline", steps=50, eval_every=50, critic_warmup=10, eval_routes=0)
+    assert opened and not [p for p in opened if p.endswith(".truth.mcap")]
+
+
+def test_bad_inputs_say_what_is_wrong(tmp_path, drives, capsys):
+    (tmp_path / "empty").mkdir()
+    assert main(["fine-tune", "ddpg", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
+    assert "no recordings" in capsys.readouterr().err
+    torch.save({"config": "{}", "nets": {}}, tmp_path / "bogus.pt")
+    assert main(["fine-tune", str(tmp_path / "bogus.pt"), "--data", str(drives), "--out", str(tmp_path / "o")]) == 2
+    assert "error" in capsys.readouterr().err
+    assert main(["fine-tune", "ddpg", "--data", str(drives), "--method", "magic"]) == 2
+    assert "unknown fine-tuning method 'magic'" in capsys.readouterr().err
+
+
+def test_a_policy_of_another_observation_space_is_refused():
+    import gymnasium as gym
+
+    from snowlane.agents.config import preset
+    from snowlane.agents.registry import make_agent
+
+    agent = make_agent(preset("ddpg"), gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-1, 1, (1,)))
+    with pytest.raises(ValueError, match="3-dim observation"):
+        RecordedObservations(agent, 64)
