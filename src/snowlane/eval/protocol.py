@@ -63,6 +63,9 @@ class EvalConfig:
     """Folder to record every route into (route_NNN.mcap + .truth.mcap + .rrd); empty: no recording."""
     reality: str = ""
     """Reality profile the twin plays: 'twin', 'jetracer-tatami', 'random:<seed>' or a profile file (empty: plain)."""
+    centerline_weights: str = ""
+    """Perceived inputs: centreline DCNN weights (default: the shipped ones; 'snowlane fine-tune perception' writes
+    adapted ones)."""
     camera_calibration: str = ""
     """Perceived inputs: the car camera's calibration (``snowlane camera calibrate``), so perception sees frames
     rectified to the twin's camera, as on the car."""
@@ -90,7 +93,7 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
                          hidden_markers=cfg.hidden_markers, width=size, height=size,
                          max_episode_s=cfg.max_route_s, map_in_junctions=cfg.inputs == "perceived+map",
                          perceived_kinematics=cfg.inputs != "truth" and obs_mode == "image", reality=cfg.reality,
-                         camera_calibration=cfg.camera_calibration)
+                         camera_calibration=cfg.camera_calibration, centerline_weights=cfg.centerline_weights)
     wrapped = env
     if cfg.dead_time_s > 0:
         wrapped = ActionDeadTime(wrapped, cfg.dead_time_s)

@@ -25,7 +25,8 @@ episode seeds, from the recording's metadata), scored as the car scores itself: 
 perceived inputs, its perceived lateral error, the smoothness of its commands.
 
 Outputs in ``out``: ``policy.pt`` (the shipped format: ``eval``, ``hil session``, ``demo`` load it),
-``checkpoint.pt`` (resume), ``report.json``, ``metrics.csv`` and ``curves.png``.
+``checkpoint.pt`` (resume), ``report.json``, ``metrics.csv``, ``curves.png`` and, with a calibrated twin,
+``before.rrd`` / ``after.rrd``: the first scoring route driven before and after (``snowlane review``).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ from snowlane.agents.common import MixedReplay, ReplayBuffer, load_checkpoint, s
 from snowlane.agents.loop import Hook, OffPolicyLoop
 from snowlane.agents.registry import load_agent
 from snowlane.contract import observation as obs_contract
+from snowlane.logs.recording import RolloutRecorder, session_metadata
 from snowlane.perception.rectify import CameraCalibration, Rectifier, nominal_camera
 from snowlane.plotting import pyplot
 from snowlane.seeds import FINETUNE_SEED_BASE, MAX_RUN_SEED
@@ -264,11 +266,17 @@ class CarSideScore:
     def __init__(self, make_env, routes: list[tuple[str, int]], max_s: float):
         self.make_env, self.routes, self.max_s = make_env, routes, max_s
 
-    def __call__(self, agent) -> dict:
+    def __call__(self, agent, record: Path | None = None) -> dict:
+        """Scores over the routes; ``record``: also write the first route as ``record``.rrd (and .mcap)."""
         rewards, lateral, jerks, metres, failures = [], [], [], 0.0, 0
-        for town, seed in self.routes:
+        for n, (town, seed) in enumerate(self.routes):
             env = self.make_env(town, self.max_s)
-            obs, _ = env.reset(seed=seed)
+            obs, info = env.reset(seed=seed)
+            rec = None
+            if record is not None and n == 0:
+                rec = RolloutRecorder(record.parent, record.name, session_metadata({"town": town}, agent.cfg.algo, seed),
+                                      mcap=False)
+                rec.begin(env, info, seed)
             dt = env.config.physics.control_dt_s
             task = LaneKeepingTask(RewardConfig(), env.town.lane_width_m, env.config.car.width_m,
                                    env.town.lane_width_m / 2, dt)
@@ -277,6 +285,8 @@ class CarSideScore:
                 a, state = agent.act(obs, state, explore=False)
                 u = agent.to_env(a)
                 obs, _, term, trunc, info = env.step(u)
+                if rec is not None:
+                    rec.step(env, obs, u, info)
                 d = info.get("perceived_lateral_m", info.get("lateral_error_m", 0.0))
                 phi = info.get("perceived_heading_rad", info.get("heading_error_rad", 0.0))
                 v = float(env.state.vx)
@@ -290,6 +300,9 @@ class CarSideScore:
                 if term or trunc:
                     failures += info.get("event") in ("departure", "collision", "stall")
                     break
+            if rec is not None:
+                rec.end(env, info, info.get("event") or "time-limit")
+                rec.close()
             metres += float(info.get("progress_m", 0.0))
             rewards.append(ret)
             env.close()
@@ -427,16 +440,16 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
     routes = held_out_routes(ds, held, cfg.eval_routes) if make is not None else []
     closed = CarSideScore(make, routes, cfg.eval_max_s) if routes else None
 
-    def score(a) -> dict:
+    def score(a, record: str = "") -> dict:
         a.train_mode(False)
         s = {f"offline_{k}": v for k, v in offline_scores(a, held, observe).items()} if held else {}
         if closed is not None:
-            s.update(closed(a))
+            s.update(closed(a, out / record if record else None))
         a.train_mode(True)
         return s
 
     say("scoring the policy before fine-tuning")
-    before = score(agent)
+    before = score(agent, "before")
     history = [{"step": start, **before}]
     agent.train_mode(True)
     warm = CriticWarmup(agent.updates + (0 if cfg.resume else cfg.critic_warmup))
@@ -472,7 +485,7 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
         env.close()
         env_steps = cfg.steps - start
     agent.train_mode(False)
-    after = score(agent) if history[-1]["step"] != cfg.steps else {k: v for k, v in history[-1].items() if k != "step"}
+    after = score(agent, "after")
     _save(agent, out / "checkpoint.pt", ck, cfg.steps, with_training=True)
     _save(agent, out / "policy.pt", ck, cfg.steps, with_training=False)
     _write_metrics(out / "metrics.csv", history)

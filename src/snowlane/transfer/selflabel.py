@@ -18,6 +18,7 @@ calibration: frames are then labelled as the twin's camera would see them).
 
 from __future__ import annotations
 
+import re
 import warnings
 from dataclasses import dataclass, field
 
@@ -103,7 +104,7 @@ def self_label(ds: Dataset, cfg: SelfLabelConfig = SelfLabelConfig(), camera: Ca
             if lab.ok:
                 own[int(i)] = np.asarray(lab.coefficients, float)
             else:
-                reason = lab.reason.split(" (")[0].split(" spans")[0]
+                reason = re.sub(r"\d[\d.\-]*", "#", lab.reason.split(" (")[0])  # counted by kind, not by value
                 counts["refused"][reason] = counts["refused"].get(reason, 0) + 1
         counts["frames"] += len(idx)
         poses = d.t265_at(d.frame_stamp[idx] - cfg.camera_latency_s)[:, :3]
