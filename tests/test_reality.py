@@ -202,6 +202,23 @@ def test_randomized_training_env_draws_a_profile_per_episode():
     env.close()
 
 
+def test_ranges_around_a_reality_draw_only_the_ranged_fields(tmp_path):
+    """What 'snowlane fine-tune' does with an identified profile: narrow ranges around it, the rest kept."""
+    from snowlane.transfer.finetune import narrow_ranges
+
+    base = load_profile("jetracer-tatami")
+    ranges = narrow_ranges(base, 1.0)
+    assert ranges["actuators.dead_time_s"][0] < base.actuators.dead_time_s < ranges["actuators.dead_time_s"][1]
+    (tmp_path / "narrow.json").write_text(json.dumps(ranges))
+    env = LaneKeepingEnv(observation="state", town="maple", reality="jetracer-tatami", randomize=str(tmp_path / "narrow.json"))
+    env.reset(seed=1)
+    p = env.profile
+    lo, hi = ranges["actuators.dead_time_s"]
+    assert lo <= p.actuators.dead_time_s <= hi and p.actuators.dead_time_s != base.actuators.dead_time_s
+    assert p.camera == base.camera and p.track == base.track  # not ranged: the reality's own
+    env.close()
+
+
 def test_reality_cli_show_json_round_trips_and_frame_writes_a_png(tmp_path, capsys):
     assert main(["reality", "show", "random:3", "--json"]) == 0
     (tmp_path / "p.json").write_text(capsys.readouterr().out)
