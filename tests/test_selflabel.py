@@ -57,7 +57,8 @@ def test_fine_tune_perception_writes_weights_the_pipeline_loads(clear_drive, tmp
     from snowlane.perception.pipeline import PerceptionPipeline
 
     out = tmp_path / "centerline.pt"
-    assert main(["fine-tune", "perception", str(clear_drive), "--out", str(out), "--steps", "20", "--every", "1"]) == 0
+    assert main(["fine-tune", "perception", str(clear_drive), "--out", str(out), "--steps", "20", "--every", "1",
+                 "--rehearsal", "12"]) == 0
     text = capsys.readouterr().out
     assert "labelled" in text and "carried" in text
     report = (tmp_path / "centerline.report.json").read_text()
@@ -75,3 +76,33 @@ def test_fine_tune_perception_says_when_too_few_frames_can_be_labelled(tmp_path)
     synthetic_recording(tmp_path / "s" / "session.mcap", steps=90)  # black frames: nothing to label
     with pytest.raises(ValueError, match="could be labelled"):
         fine_tune_perception(tmp_path, PerceptionTuneConfig(out=str(tmp_path / "w.pt")))
+
+
+def test_rehearsal_frames_are_labelled_twin_frames_drawn_by_seed():
+    from snowlane.perception.centerline import SHIPPED_WEIGHTS, lateral_offsets, load_centerline, predict
+    from snowlane.sim.dataset import rehearsal_frames
+
+    frames, coef = rehearsal_frames(12, 128, seed=3)
+    assert frames.shape == (12, 128, 128, 3) and frames.dtype == np.uint8 and coef.shape == (12, 4)
+    again, coef2 = rehearsal_frames(12, 128, seed=3)
+    assert np.array_equal(frames, again) and np.array_equal(coef, coef2)
+    # the sim-trained DCNN reads them as it reads its training frames: near the labels 0.5 m ahead
+    err = np.abs(lateral_offsets(predict(load_centerline(SHIPPED_WEIGHTS), frames)) - lateral_offsets(coef))[:, 1]
+    assert np.median(err) < 0.05
+
+
+def test_the_self_label_loss_trusts_the_near_look_ahead_more():
+    import torch
+
+    from snowlane.perception.centerline import SHIPPED_WEIGHTS, load_centerline
+    from snowlane.transfer.perception import self_label_loss
+
+    model = load_centerline(SHIPPED_WEIGHTS)
+    x = torch.rand(4, 3, 128, 128)
+    with torch.no_grad():
+        pred = model.standardized(x) * model.label_std + model.label_mean
+        near = pred.clone()
+        near[:, 0] += 0.05  # 5 cm off at every distance
+        far = pred.clone()
+        far[:, 3] += 0.05  # 5 cm off at 1 m only (the cubic term)
+        assert self_label_loss(model, x, far) < 0.3 * self_label_loss(model, x, near)
