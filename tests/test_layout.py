@@ -17,6 +17,7 @@ ALLOWED = {
     "logs": {"contract", "agents"},
     "eval": {"contract", "sim", "agents", "perception", "logs", "seeds"},
     "transfer": {"contract", "sim", "agents", "perception", "logs", "seeds"},
+    "experiment": {"contract", "sim", "real", "agents", "perception", "logs", "seeds", "hil", "eval", "transfer"},
 }
 """Package -> the snowlane packages it may import (the package root and plotting.py are allowed everywhere)."""
 

@@ -28,6 +28,7 @@ from snowlane.eval.drive import DriveConfig, drive
 from snowlane.eval.protocol import EvalConfig, evaluate_policy, format_table
 from snowlane.eval.sweep import SweepConfig, run_sweeps
 from snowlane.eval.table import TableConfig, make_table
+from snowlane.experiment.transfer import ExperimentConfig, format_experiment, run_experiment
 from snowlane.hil.bench import HilBenchConfig, bench_hil
 from snowlane.hil.car import CarNode, CarNodeConfig
 from snowlane.hil.faults import parse_fault
@@ -276,6 +277,11 @@ COMMANDS: dict[str, Command] = {
                             None if p.json else (lambda msg: print(msg, file=sys.stderr, flush=True))),
         (FineTuneConfig,), format_fine_tune, positional=("policy",),
         args=(Arg(("--data",), {"nargs": "+", "required": True, "help": "session .mcap files or folders of them"}),)),
+    "transfer experiment": Command(
+        "how much of the sim-to-real gap each fine-tuning method closes per minute of data (G, with intervals)",
+        lambda p: run_experiment(p[ExperimentConfig],
+                                 None if p.json else (lambda msg: print(msg, file=sys.stderr, flush=True))),
+        (ExperimentConfig,), format_experiment),
     "reality show": Command("print a reality profile (--json: the profile file's schema, to save and edit)",
                             lambda p: load_profile(p.name).to_dict(), show=lambda d: format_profile(profile_from_dict(d)),
                             args=(Arg(("name",), {"help": "twin, jetracer-tatami, random:<seed> or a profile file"}),)),
@@ -296,6 +302,7 @@ GROUPS = {"perception": "perception data and models", "perception train": "train
           "bench": "benchmarks that print JSON", "reality": "reality profiles: the car and track the twin plays",
           "data": "recorded drives as data (for transfer and offline RL)",
           "fine-tune": "adapt what was trained in the twin to recorded drives",
+          "transfer": "the transfer experiment: recorded minutes -> fine-tuned policies -> gap closed",
           "camera": "calibrate the car's camera (lens and mount) so perception sees the twin's view"}
 
 

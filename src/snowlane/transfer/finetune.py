@@ -41,13 +41,14 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
+import gymnasium as gym
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from snowlane.agents.common import MixedReplay, ReplayBuffer, load_checkpoint, save_checkpoint
 from snowlane.agents.loop import Hook, OffPolicyLoop
-from snowlane.agents.registry import load_agent
+from snowlane.agents.registry import load_agent, make_agent, space_from_json
 from snowlane.contract import observation as obs_contract
 from snowlane.logs.recording import RolloutRecorder, session_metadata
 from snowlane.perception.rectify import CameraCalibration, Rectifier, nominal_camera
@@ -99,8 +100,13 @@ class FineTuneConfig:
     critic_warmup: int = 1000
     """The first this many updates fit the critic alone, on the replay the method learns from, before the policy
     moves (a policy-only checkpoint's critic starts fresh; a sim critic meets the car's rewards)."""
+    from_scratch: bool = False
+    """Start from fresh networks of the policy's architecture, the normaliser fitted to the recordings (the
+    baseline that learns from the real data alone; with --method offline)."""
+    bc_alpha: float = -1.0
+    """TD3+BC's alpha (negative: the agent's, 2.5; 0: behaviour cloning of the recorded commands alone)."""
     actor_lr: float = 2e-5
-    """Actor and adversary learning rate while fine-tuning (the paper's; a trained policy moves slowly)."""
+    """Actor and adversary learning rate while fine-tuning (the paper's; from scratch: the policy's own)."""
     utd: float = 2.0
     """Gradient updates per env step (hybrid, twin)."""
     share: float = 0.5
@@ -406,10 +412,6 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
         raise ValueError(f"{cfg.policy} was trained on {loaded.env}, not the snowlane env: its observations are not "
                          f"the car's")
     agent = loaded.agent
-    for name in ("actor", "adversary"):
-        if name in agent.optims:
-            for g in agent.optims[name].param_groups:
-                g["lr"] = cfg.actor_lr
     ck = load_checkpoint(loaded.path)
     start = int(ck.get("fine_tune_steps", 0)) if cfg.resume else 0
     out = Path(cfg.out)
@@ -424,6 +426,19 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
     observe = RecordedObservations(agent, loaded.image_size, cfg.camera_calibration)
     say(f"{len(train)} training drive(s), {len(held)} held out; building the recorded replay")
     real = recorded_replay(agent, train, observe, cfg.seed)
+    if cfg.from_scratch:
+        agent = make_agent(agent.cfg, space_from_json(ck["observation_space"]), space_from_json(ck["action_space"]),
+                           seed=cfg.seed) if "observation_space" in ck else make_agent(
+            agent.cfg, obs_contract.observation_space(agent.cfg.observation_mode(), loaded.image_size),
+            gym.spaces.Box(agent.low, agent.high, dtype=np.float32), seed=cfg.seed)
+        agent.fit_normalizer(real)
+        loaded.trained = ()
+    else:  # a trained policy moves slowly
+        for name in ("actor", "adversary"):
+            for g in agent.optims[name].param_groups if name in agent.optims else ():
+                g["lr"] = cfg.actor_lr
+    if cfg.bc_alpha >= 0:
+        agent.cfg = dataclasses.replace(agent.cfg, bc_alpha=cfg.bc_alpha)
     # the calibrated twin
     profile_path = cfg.calibrated
     if not profile_path and cfg.method != "offline":

@@ -1,0 +1,282 @@
+"""``snowlane transfer experiment``: how much of the sim-to-real gap each way of fine-tuning closes, per minute of data.
+
+For a reality (an emulated one: its truth scores the cells, and only here), a policy, minutes of data
+``m`` and seeds ``s``, each cell:
+
+1. records ``m`` minutes of the sim policy driving the reality (``snowlane record``, in-process, its own
+   seeds: one recording of the most minutes per seed, cut to ``m`` for smaller cells);
+2. identifies the twin from those minutes (``snowlane identify``), for the methods that need it;
+3. fine-tunes (``snowlane fine-tune``: twin, hybrid, offline; and the baselines that learn from the real
+   data alone: behaviour cloning of the recorded commands and the offline update, both from scratch);
+4. scores the result on the reality's evaluation routes (``snowlane eval``: seeds 900 000 000 + k, never
+   recorded or trained on), on the car's inputs.
+
+Rows beside them: the zero-shot sim policy, its domain-randomised version (``<policy>-dr``, where one
+is shipped), and the sim policy in the ``twin`` profile (the ideal). The gap closed by a cell is
+``G = (E_zero-shot - E) / (E_zero-shot - E_twin)`` on the lateral RMSE, with 95 % Student-t
+intervals over seeds. Cells run in local processes (``workers``), or on a Ray cluster
+(``--ray ADDRESS``; ``pip install snowlane[cluster]``).
+
+Files in ``out``: ``data/s<seed>/`` (recordings), ``cells/<row>-m<m>-s<seed>/`` (identification,
+fine-tuned policy, its report), ``experiment.json`` and ``gap_closed.png``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from snowlane.agents.registry import checkpoint_path
+from snowlane.eval.protocol import EvalConfig, evaluate_policy
+from snowlane.hil.record import RecordConfig, record
+from snowlane.plotting import pyplot
+from snowlane.sim.reality import load_profile
+from snowlane.transfer.finetune import METHODS, FineTuneConfig, fine_tune
+from snowlane.transfer.identify import IdentifyConfig, run_identify
+
+BASELINES = ("bc-scratch", "offline-scratch")
+"""Rows that learn from the recorded data alone, from fresh networks."""
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Arguments of ``snowlane transfer experiment``."""
+
+    reality: str = "jetracer-tatami"
+    """The reality (a name, 'random:<seed>' or a profile file); its truth scores the cells."""
+    policy: str = "ar-rdpg"
+    """Policies, comma-separated (shipped names or checkpoints)."""
+    method: str = "hybrid,offline,twin"
+    """Fine-tuning methods, comma-separated (twin, hybrid, offline)."""
+    baselines: bool = True
+    """Also the from-scratch rows (behaviour cloning, offline update) on the same data."""
+    minutes: str = "1,2,5"
+    """Minutes of recorded driving per cell, comma-separated."""
+    seeds: int = 3
+    """Seeds per cell (recording, identification split and training)."""
+    out: str = "runs/transfer-experiment"
+    routes: int = 10
+    """Evaluation routes per score."""
+    max_route_s: float = 30.0
+    """Longest evaluation route (s)."""
+    steps: int = 3000
+    """Fine-tuning env steps (twin, hybrid) or updates (offline and the baselines)."""
+    inputs: str = "perceived+map"
+    """What the policies read in the scoring: the car's inputs."""
+    centerline_weights: str = ""
+    """Adapted centreline weights for every row (recording, fine-tuning, scoring); empty: the shipped ones."""
+    camera_calibration: str = ""
+    """The reality's camera calibration for every row; empty: frames as they come."""
+    workers: int = 1
+    """Cells run in this many local processes."""
+    ray: str = ""
+    """Run the cells on this Ray cluster ('auto', 'ray://host:10001'; 'local' starts one here)."""
+    progress: bool = True
+
+    def lists(self) -> tuple[list[str], list[str], list[float]]:
+        policies = [p.strip() for p in self.policy.split(",") if p.strip()]
+        methods = [m.strip() for m in self.method.split(",") if m.strip()]
+        try:
+            minutes = [float(m) for m in self.minutes.split(",") if m.strip()]
+        except ValueError:
+            raise ValueError(f"minutes must be comma-separated numbers, got {self.minutes!r}") from None
+        return policies, methods, minutes
+
+    def validate(self) -> None:
+        policies, methods, minutes = self.lists()
+        if not policies or not minutes:
+            raise ValueError("give at least one policy and one number of minutes")
+        bad = [m for m in methods if m not in METHODS]
+        if bad:
+            raise ValueError(f"unknown method(s) {bad}: choose from {', '.join(METHODS)}")
+        if any(not 0 < m <= 60 for m in minutes):
+            raise ValueError(f"minutes must be in (0, 60], got {minutes}")
+        if not 1 <= self.seeds <= 20 or self.routes < 1 or self.workers < 1 or self.steps < 1:
+            raise ValueError("seeds must be in [1, 20]; routes, workers and steps >= 1")
+        load_profile(self.reality)
+        for p in policies:
+            if not checkpoint_path(p).exists():
+                raise ValueError(f"policy {p!r}: no such shipped policy or checkpoint")
+
+
+# ---------------------------------------------------------------------------- cells
+def _score(cfg: ExperimentConfig, policy: str, reality: str) -> dict:
+    r = evaluate_policy(EvalConfig(policy=policy, routes=cfg.routes, reality=reality, inputs=cfg.inputs,
+                                   max_route_s=cfg.max_route_s, workers=1, centerline_weights=cfg.centerline_weights,
+                                   camera_calibration=cfg.camera_calibration))
+    return {k: r[k] for k in ("rmse_m", "departures", "departures_per_km", "completion", "distance_km", "mean_speed_mps")} | \
+        {"rmse_ci95": r["ci95"]["rmse_m"]}
+
+
+def run_cell(cell: dict) -> dict:
+    """One cell (a plain dict in and out: it travels to worker processes and Ray tasks)."""
+    cfg = ExperimentConfig(**cell["config"])
+    t0 = time.time()
+    row, policy = cell["row"], cell["policy"]
+    if row in ("zero-shot", "domain-randomised"):
+        return {**cell, **_score(cfg, cell["checkpoint"], cfg.reality), "wall_s": round(time.time() - t0, 1)}
+    if row == "twin (ideal)":
+        return {**cell, **_score(cfg, cell["checkpoint"], "twin"), "wall_s": round(time.time() - t0, 1)}
+    folder = Path(cfg.out) / "cells" / f"{Path(policy).stem}-{row}-m{cell['minutes']:g}-s{cell['seed']}"
+    folder.mkdir(parents=True, exist_ok=True)
+    data = cell["data"]
+    method = "offline" if row in BASELINES else row
+    calibrated = ""
+    if method != "offline":
+        calibrated = str(folder / "calibrated.json")
+        run_identify(data, IdentifyConfig(out=calibrated, minutes=cell["minutes"]), None)
+    ft = fine_tune(data, FineTuneConfig(
+        policy=policy, out=str(folder), method=method, minutes_cap=cell["minutes"], calibrated=calibrated,
+        centerline_weights=cfg.centerline_weights, camera_calibration=cfg.camera_calibration, steps=cfg.steps,
+        eval_every=max(cfg.steps, 1), eval_routes=0, seed=cell["seed"], progress=False,
+        from_scratch=row in BASELINES, bc_alpha=0.0 if row == "bc-scratch" else -1.0,
+        critic_warmup=0 if row == "bc-scratch" else min(1000, cfg.steps // 3)))
+    return {**cell, **_score(cfg, ft["out"], cfg.reality), "fine_tune_wall_s": ft["wall_s"],
+            "wall_s": round(time.time() - t0, 1)}
+
+
+def _cells(cfg: ExperimentConfig, data: dict) -> list[dict]:
+    policies, methods, minutes = cfg.lists()
+    conf = dataclasses.asdict(cfg)
+    out = []
+    for p in policies:
+        base = {"config": conf, "policy": p, "minutes": 0.0, "seed": -1}
+        out.append({**base, "row": "zero-shot", "checkpoint": p})
+        out.append({**base, "row": "twin (ideal)", "checkpoint": p})
+        dr = f"{p}-dr"
+        if checkpoint_path(dr).exists():
+            out.append({**base, "row": "domain-randomised", "checkpoint": dr})
+        for row in [*methods, *(BASELINES if cfg.baselines else ())]:
+            for m in minutes:
+                for s in range(cfg.seeds):
+                    out.append({**base, "row": row, "minutes": m, "seed": s, "data": data[(p, s)]})
+    return out
+
+
+def _record(cfg: ExperimentConfig, policy: str, seed: int, minutes: float) -> str:
+    folder = Path(cfg.out) / "data" / f"{Path(policy).stem}-s{seed}"
+    if not (folder / "session-000" / "session.mcap").exists():
+        record(RecordConfig(reality=cfg.reality, policy=policy, minutes=minutes, out=str(folder), seed=seed,
+                            desnow=False, camera_calibration=cfg.camera_calibration, progress=False))
+    return str(folder)
+
+
+def _map(cfg: ExperimentConfig, cells: list[dict], say) -> list[dict]:
+    if cfg.ray:
+        try:
+            import ray
+        except ImportError:
+            raise ValueError("--ray needs Ray: pip install 'snowlane[cluster]'") from None
+        ray.init(address=None if cfg.ray == "local" else cfg.ray, ignore_reinit_error=True, log_to_driver=False)
+        task = ray.remote(run_cell)
+        return ray.get([task.remote(c) for c in cells])
+    if cfg.workers == 1:
+        res = []
+        for k, c in enumerate(cells):
+            res.append(run_cell(c))
+            say(f"  cell {k + 1}/{len(cells)}: {c['row']} m={c['minutes']:g} seed {c['seed']}: "
+                f"RMSE {res[-1]['rmse_m']:.4f} m ({res[-1]['wall_s']:.0f} s)")
+        return res
+    with ProcessPoolExecutor(cfg.workers) as pool:
+        return list(pool.map(run_cell, cells))
+
+
+# ---------------------------------------------------------------------------- the table
+def t_interval(values: list[float]) -> list[float]:
+    """Mean and 95 % Student-t interval over seeds ([mean, mean] for one seed)."""
+    from scipy import stats
+
+    v = np.asarray(values, float)
+    m = float(v.mean())
+    if len(v) < 2:
+        return [m, m]
+    h = float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v)))
+    return [m - h, m + h]
+
+
+def summarise(results: list[dict]) -> list[dict]:
+    """One row per (policy, row, minutes): lateral RMSE, departures/km and the gap closed, with intervals."""
+    rows = []
+    for p in dict.fromkeys(r["policy"] for r in results):
+        mine = [r for r in results if r["policy"] == p]
+        zero = next(r for r in mine if r["row"] == "zero-shot")["rmse_m"]
+        ideal = next(r for r in mine if r["row"] == "twin (ideal)")["rmse_m"]
+        gap = zero - ideal
+        keys = dict.fromkeys((r["row"], r["minutes"]) for r in mine)
+        for row, m in keys:
+            cell = [r for r in mine if r["row"] == row and r["minutes"] == m]
+            e = [r["rmse_m"] for r in cell]
+            g = [(zero - x) / gap if gap > 0 else float("nan") for x in e]
+            rows.append({"policy": p, "row": row, "minutes": m, "seeds": len(cell),
+                         "rmse_m": float(np.mean(e)), "rmse_ci95": t_interval(e) if len(cell) > 1 else cell[0]["rmse_ci95"],
+                         "departures_per_km": float(np.mean([r["departures_per_km"] for r in cell])),
+                         "completion": float(np.mean([r["completion"] for r in cell])),
+                         "gap_closed": float(np.mean(g)), "gap_closed_ci95": t_interval(g),
+                         "wall_s_per_cell": float(np.mean([r["wall_s"] for r in cell]))})
+    return rows
+
+
+def run_experiment(cfg: ExperimentConfig, progress=None) -> dict:
+    cfg.validate()
+    say = progress or (lambda msg: None)
+    t0 = time.time()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    policies, _, minutes = cfg.lists()
+    data = {}
+    for p in policies:
+        for s in range(cfg.seeds):
+            say(f"recording {max(minutes):g} min of {p} in {cfg.reality} (seed {s})")
+            data[(p, s)] = _record(cfg, p, s, max(minutes))
+    cells = _cells(cfg, data)
+    say(f"{len(cells)} cells")
+    results = _map(cfg, cells, say)
+    rows = summarise(results)
+    figure = _figure(out / "gap_closed.png", rows)
+    res = {"reality": cfg.reality, "rows": rows, "cells": [{k: v for k, v in r.items() if k != "config"} for r in results],
+           "figure": figure, "wall_s": round(time.time() - t0, 1), "config": dataclasses.asdict(cfg)}
+    (out / "experiment.json").write_text(json.dumps(res, indent=1, default=float))
+    return res
+
+
+def _figure(path: Path, rows: list[dict]) -> str:
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for (p, row) in dict.fromkeys((r["policy"], r["row"]) for r in rows if r["minutes"] > 0):
+        pts = sorted((r["minutes"], r["gap_closed"], *r["gap_closed_ci95"]) for r in rows
+                     if r["policy"] == p and r["row"] == row)
+        m, g, lo, hi = (np.array(v) for v in zip(*pts))
+        ax.errorbar(m, g, yerr=[g - lo, hi - g], marker="o", capsize=3, label=f"{p} {row}")
+    for r in rows:
+        if r["row"] == "domain-randomised":
+            ax.axhline(r["gap_closed"], ls="--", lw=1, color="grey", label=f"{r['policy']} domain-randomised")
+    ax.axhline(0, color="k", lw=0.6)
+    ax.set_xlabel("minutes of recorded driving")
+    ax.set_ylabel("gap closed G")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return str(path)
+
+
+def format_experiment(r: dict) -> str:
+    lines = [f"transfer experiment in {r['reality']} ({r['wall_s']:.0f} s)",
+             "| policy | row | minutes | seeds | lateral RMSE (m) [95 % CI] | departures/km | route completion | "
+             "gap closed G [95 % CI] | wall s/cell |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for x in r["rows"]:
+        lo, hi = x["rmse_ci95"]
+        glo, ghi = x["gap_closed_ci95"]
+        lines.append(f"| {x['policy']} | {x['row']} | {x['minutes']:g} | {x['seeds']} | {x['rmse_m']:.4f} [{lo:.4f}, {hi:.4f}] | "
+                     f"{x['departures_per_km']:.1f} | {x['completion']:.2f} | {x['gap_closed']:.2f} [{glo:.2f}, {ghi:.2f}] | {x['wall_s_per_cell']:.0f} |")
+    lines.append(f"figure: {r['figure']}")
+    return "\n".join(lines)

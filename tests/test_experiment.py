@@ -1,0 +1,45 @@
+"""snowlane transfer experiment: the grid of cells, the gap closed, the table and the figure."""
+
+import json
+
+import pytest
+
+from snowlane.cli import main
+from snowlane.experiment.transfer import ExperimentConfig, run_experiment, summarise, t_interval
+
+
+def test_a_tiny_grid_runs_end_to_end(tmp_path):
+    cfg = ExperimentConfig(reality="random:7", policy="ddpg", method="offline", baselines=False, minutes="0.15",
+                           seeds=1, routes=1, max_route_s=3.0, steps=30, out=str(tmp_path), progress=False)
+    r = run_experiment(cfg)
+    rows = {x["row"]: x for x in r["rows"]}
+    assert set(rows) == {"zero-shot", "twin (ideal)", "offline"}
+    assert rows["zero-shot"]["gap_closed"] == 0.0 and rows["twin (ideal)"]["gap_closed"] == 1.0
+    assert rows["offline"]["minutes"] == 0.15 and rows["offline"]["seeds"] == 1
+    saved = json.loads((tmp_path / "experiment.json").read_text())
+    assert all("gap_closed" in x for x in saved["rows"])
+    assert (tmp_path / "gap_closed.png").stat().st_size > 0
+    assert (tmp_path / "cells" / "ddpg-offline-m0.15-s0" / "policy.pt").exists()
+
+
+def test_the_gap_closed_and_its_interval_over_seeds():
+    cells = [{"policy": "p", "row": "zero-shot", "minutes": 0.0, "rmse_m": 0.10, "rmse_ci95": [0.1, 0.1],
+              "departures_per_km": 5.0, "completion": 0.5, "wall_s": 1.0},
+             {"policy": "p", "row": "twin (ideal)", "minutes": 0.0, "rmse_m": 0.02, "rmse_ci95": [0.02, 0.02],
+              "departures_per_km": 0.0, "completion": 1.0, "wall_s": 1.0}]
+    cells += [{"policy": "p", "row": "hybrid", "minutes": 5.0, "rmse_m": e, "rmse_ci95": [e, e], "departures_per_km": 1.0,
+               "completion": 0.9, "wall_s": 1.0} for e in (0.04, 0.06, 0.05)]
+    row = next(x for x in summarise(cells) if x["row"] == "hybrid")
+    assert row["gap_closed"] == pytest.approx(0.625)  # (0.10 - 0.05) / (0.10 - 0.02)
+    lo, hi = row["gap_closed_ci95"]
+    assert lo < 0.625 < hi and hi - lo == pytest.approx(2 * 4.303 * 0.125 / 3 ** 0.5, rel=1e-3)
+    assert t_interval([1.0]) == [1.0, 1.0]
+
+
+def test_bad_experiment_arguments_are_named(capsys):
+    assert main(["transfer", "experiment", "--method", "magic"]) == 2
+    assert "unknown method" in capsys.readouterr().err
+    assert main(["transfer", "experiment", "--minutes", "1,x"]) == 2
+    assert "minutes must be" in capsys.readouterr().err
+    assert main(["transfer", "experiment", "--policy", "nope"]) == 2
+    assert "no such shipped policy" in capsys.readouterr().err
