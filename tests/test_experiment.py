@@ -43,3 +43,18 @@ def test_bad_experiment_arguments_are_named(capsys):
     assert "minutes must be" in capsys.readouterr().err
     assert main(["transfer", "experiment", "--policy", "nope"]) == 2
     assert "no such shipped policy" in capsys.readouterr().err
+
+
+def test_the_same_cells_run_on_a_local_ray_cluster(tmp_path):
+    ray = pytest.importorskip("ray", reason="Ray is the optional 'cluster' extra: pip install 'snowlane[cluster]'")
+    from snowlane.experiment.transfer import _cells, _map, run_cell
+
+    cfg = ExperimentConfig(reality="random:7", policy="ddpg", method="offline", baselines=False, minutes="0.15",
+                           seeds=1, routes=1, max_route_s=3.0, steps=30, out=str(tmp_path), progress=False, ray="local")
+    cells = [c for c in _cells(cfg, {("ddpg", 0): ""}) if c["row"] in ("zero-shot", "twin (ideal)")]
+    try:
+        remote = _map(cfg, cells, print)
+    finally:
+        ray.shutdown()
+    local = [run_cell(c) for c in cells]
+    assert [r["rmse_m"] for r in remote] == [r["rmse_m"] for r in local]  # the same cells, the same numbers
