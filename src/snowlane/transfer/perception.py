@@ -94,6 +94,15 @@ def self_label_loss(model, x: torch.Tensor, target: torch.Tensor) -> torch.Tenso
     return ((((pred - target) @ basis) / 0.02).pow(2) * LABEL_WEIGHT).mean()
 
 
+def _train_mode(model) -> None:
+    """Training mode with the sim-trained batch normalisation frozen: another reality's batch statistics would
+    shift it for the twin's frames too (the twin's error 1 m ahead doubled when they did)."""
+    model.train()
+    for m in model.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
+
+
 def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig(), progress=None) -> dict:
     cfg.validate()
     say = progress or (lambda msg: None)
@@ -133,14 +142,16 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
         rx, ry = (_inputs(list(frames), size, desnow) if desnow is not None else frames), torch.as_tensor(coef)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
-    model.train()
+    _train_mode(model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
     yt = torch.as_tensor(ty)
 
     def val_error() -> float:
         """RMS lateral offset error (m) at 0, 0.5 and 1 m against the held-out self-labels."""
-        return float(np.sqrt(np.mean((lateral_offsets(predict(model, vx)) - lateral_offsets(vy)) ** 2)))
+        err = float(np.sqrt(np.mean((lateral_offsets(predict(model, vx)) - lateral_offsets(vy)) ** 2)))
+        _train_mode(model)  # predict() put every module back in training mode
+        return err
 
     start = best = val_error()
     best_state = {k: v.clone() for k, v in model.state_dict().items()}
