@@ -90,19 +90,3 @@ def test_rehearsal_frames_are_labelled_twin_frames_drawn_by_seed():
     err = np.abs(lateral_offsets(predict(load_centerline(SHIPPED_WEIGHTS), frames)) - lateral_offsets(coef))[:, 1]
     assert np.median(err) < 0.05
 
-
-def test_the_self_label_loss_trusts_the_near_look_ahead_more():
-    import torch
-
-    from snowlane.perception.centerline import SHIPPED_WEIGHTS, load_centerline
-    from snowlane.transfer.perception import self_label_loss
-
-    model = load_centerline(SHIPPED_WEIGHTS)
-    x = torch.rand(4, 3, 128, 128)
-    with torch.no_grad():
-        pred = model.standardized(x) * model.label_std + model.label_mean
-        near = pred.clone()
-        near[:, 0] += 0.05  # 5 cm off at every distance
-        far = pred.clone()
-        far[:, 3] += 0.05  # 5 cm off at 1 m only (the cubic term)
-        assert self_label_loss(model, x, far) < 0.3 * self_label_loss(model, x, near)

@@ -277,6 +277,7 @@ def format_experiment(r: dict) -> str:
         lo, hi = x["rmse_ci95"]
         glo, ghi = x["gap_closed_ci95"]
         lines.append(f"| {x['policy']} | {x['row']} | {x['minutes']:g} | {x['seeds']} | {x['rmse_m']:.4f} [{lo:.4f}, {hi:.4f}] | "
-                     f"{x['departures_per_km']:.1f} | {x['completion']:.2f} | {x['gap_closed']:.2f} [{glo:.2f}, {ghi:.2f}] | {x['wall_s_per_cell']:.0f} |")
+                     f"{x['departures_per_km']:.1f} | {x['completion']:.2f} | {x['gap_closed']:.2f} [{glo:.2f}, {ghi:.2f}] | "
+                     f"{x['wall_s_per_cell']:.0f} |")
     lines.append(f"figure: {r['figure']}")
     return "\n".join(lines)

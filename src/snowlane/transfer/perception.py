@@ -81,28 +81,6 @@ def _inputs(frames: list[np.ndarray], size: int, desnow) -> np.ndarray:
     return np.concatenate(res)
 
 
-LABEL_X = torch.linspace(0.0, 1.0, 5)
-LABEL_WEIGHT = torch.tensor([1.0, 1.0, 1.0, 0.5, 0.15])
-"""How much a self-label's lateral offset at 0, 0.25, 0.5, 0.75, 1 m counts: the labeller sees 0.2-1.0 m of a
-224 px frame and carried labels are least sure far ahead (5.8 cm at 1 m on tatami, 2.4 cm at 0.5 m)."""
-
-
-def self_label_loss(model, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Squared lateral-offset error (2 cm units) along the look-ahead, weighted by :data:`LABEL_WEIGHT`."""
-    pred = model.standardized(x) * model.label_std + model.label_mean
-    basis = LABEL_X[None, :] ** torch.arange(4, dtype=torch.float32)[:, None]
-    return ((((pred - target) @ basis) / 0.02).pow(2) * LABEL_WEIGHT).mean()
-
-
-def _train_mode(model) -> None:
-    """Training mode with the sim-trained batch normalisation frozen: another reality's batch statistics would
-    shift it for the twin's frames too (the twin's error 1 m ahead doubled when they did)."""
-    model.train()
-    for m in model.modules():
-        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-            m.eval()
-
-
 def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig(), progress=None) -> dict:
     cfg.validate()
     say = progress or (lambda msg: None)
@@ -142,27 +120,26 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
         rx, ry = (_inputs(list(frames), size, desnow) if desnow is not None else frames), torch.as_tensor(coef)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
-    _train_mode(model)
+    model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
     yt = torch.as_tensor(ty)
 
     def val_error() -> float:
         """RMS lateral offset error (m) at 0, 0.5 and 1 m against the held-out self-labels."""
-        err = float(np.sqrt(np.mean((lateral_offsets(predict(model, vx)) - lateral_offsets(vy)) ** 2)))
-        _train_mode(model)  # predict() put every module back in training mode
-        return err
+        return float(np.sqrt(np.mean((lateral_offsets(predict(model, vx)) - lateral_offsets(vy)) ** 2)))
 
     start = best = val_error()
     best_state = {k: v.clone() for k, v in model.state_dict().items()}
     history = [(0, start)]
     for step in range(1, cfg.steps + 1):
-        # recorded frames: the self-label loss; rehearsed twin frames: the DCNN's own loss on their true labels
-        i = rng.integers(len(tx), size=cfg.batch if rx is None else cfg.batch // 2)
-        loss = self_label_loss(model, _augment(to_tensor(tx[i]), gen), yt[i])
-        if rx is not None:
-            j = rng.integers(len(rx), size=cfg.batch - cfg.batch // 2)
-            loss = loss + loss_fn(model, _augment(to_tensor(rx[j]), gen), ry[j])
+        if rx is None:
+            i = rng.integers(len(tx), size=cfg.batch)
+            xb, yb = tx[i], yt[i]
+        else:
+            i, j = rng.integers(len(tx), size=cfg.batch // 2), rng.integers(len(rx), size=cfg.batch - cfg.batch // 2)
+            xb, yb = np.concatenate([tx[i], rx[j]]), torch.cat([yt[i], ry[j]])
+        loss = loss_fn(model, _augment(to_tensor(xb), gen), yb)
         opt.zero_grad()
         loss.backward()
         opt.step()
