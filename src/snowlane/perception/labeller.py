@@ -36,8 +36,9 @@ class LabellerConfig:
     """Known lane width (m)."""
     x_near_m: float = 0.20
     """Nearest ground distance used (m ahead of mid-axles)."""
-    x_far_m: float = 1.0
-    """Farthest ground distance used (m; a 224 px frame blurs markings beyond about 1 m)."""
+    x_far_m: float = 1.2
+    """Farthest ground distance used (m; a 224 px frame blurs markings beyond about 1 m, and 1.0 put c0, the
+    fit extrapolated back to the car, 4.7 cm off on clean tatami frames; 1.2: 1.3 cm)."""
     half_width_m: float = 0.45
     """Lateral half-extent of the bird's-eye grid (m)."""
     cell_m: float = 0.01
