@@ -45,6 +45,7 @@ def test_bad_experiment_arguments_are_named(capsys):
     assert "no such shipped policy" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_the_same_cells_run_on_a_local_ray_cluster(tmp_path):
     ray = pytest.importorskip("ray", reason="Ray is the optional 'cluster' extra: pip install 'snowlane[cluster]'")
     from snowlane.experiment.transfer import _cells, _map, run_cell
