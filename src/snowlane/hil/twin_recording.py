@@ -5,9 +5,7 @@ the twin's truth, ``session.rrd`` both for review. Written through :class:`snowl
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -16,7 +14,7 @@ from snowlane.contract.observation import STATE_DIM
 from snowlane.hil.twin import TwinCore
 from snowlane.logs.recorder import StepRecord
 from snowlane.logs.recording import Recording
-from snowlane.sim.task import LaneKeepingTask
+from snowlane.sim.task import LaneKeepingTask, car_side_outcome
 
 
 @dataclass
@@ -64,10 +62,8 @@ class TwinRecording:
         """Reward terms the car can compute itself: from its perceived d, phi, estimated v and its commands
         (the twin's task formula fed the car's inputs instead of the truth)."""
         action = np.array(self.sent_command())
-        proj = SimpleNamespace(lateral_m=float(inputs[0]), heading_rad=float(inputs[1]))
-        state = SimpleNamespace(vx=float(inputs[2]), up_z=1.0, slip_angle=0.0)
-        out = self.reward_task.outcome(proj, state, float(inputs[2]) * math.cos(float(inputs[1])) * self.core.dt,
-                                       action, self.prev_action, False, self.core.steps)
+        out = car_side_outcome(self.reward_task, inputs[0], inputs[1], inputs[2], action, self.prev_action,
+                               self.core.steps)
         self.prev_action = action
         return out.terms
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -118,3 +119,12 @@ class LaneKeepingTask:
             "failure": -c.w_failure if failed else 0.0,
         }
         return StepOutcome(float(sum(terms.values())), terms, event is not None, event)
+
+
+def car_side_outcome(task: LaneKeepingTask, d: float, phi: float, v: float, action: np.ndarray,
+                     prev_action: np.ndarray, step: int) -> StepOutcome:
+    """The task's reward as the car computes it itself: fed its perceived d and phi and its estimated v (no
+    slip, no goal: it sees neither), its progress taken as v cos(phi) over the control period."""
+    proj = SimpleNamespace(lateral_m=float(d), heading_rad=float(phi))
+    state = SimpleNamespace(vx=float(v), up_z=1.0, slip_angle=0.0)
+    return task.outcome(proj, state, float(v) * math.cos(float(phi)) * task.dt, action, prev_action, False, step)

@@ -38,7 +38,6 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 
 import cv2
 import gymnasium as gym
@@ -49,6 +48,7 @@ from tqdm import tqdm
 from snowlane.agents.common import MixedReplay, ReplayBuffer, load_checkpoint, save_checkpoint
 from snowlane.agents.loop import Hook, OffPolicyLoop
 from snowlane.agents.registry import load_agent, make_agent, space_from_json
+from snowlane.agents.train import ProgressBar
 from snowlane.contract import observation as obs_contract
 from snowlane.logs.recording import RolloutRecorder, session_metadata
 from snowlane.perception.rectify import CameraCalibration, Rectifier, nominal_camera
@@ -56,7 +56,7 @@ from snowlane.plotting import pyplot
 from snowlane.seeds import FINETUNE_SEED_BASE, MAX_RUN_SEED
 from snowlane.sim.env import LaneKeepingEnv
 from snowlane.sim.reality import load_profile
-from snowlane.sim.task import LaneKeepingTask, RewardConfig
+from snowlane.sim.task import LaneKeepingTask, RewardConfig, car_side_outcome
 from snowlane.transfer.dataset import Dataset, Drive, first_minutes, load
 
 METHODS = ("twin", "hybrid", "offline")
@@ -295,10 +295,7 @@ class CarSideScore:
                     rec.step(env, obs, u, info)
                 d = info.get("perceived_lateral_m", info.get("lateral_error_m", 0.0))
                 phi = info.get("perceived_heading_rad", info.get("heading_error_rad", 0.0))
-                v = float(env.state.vx)
-                out = task.outcome(SimpleNamespace(lateral_m=float(d), heading_rad=float(phi)),
-                                   SimpleNamespace(vx=v, up_z=1.0, slip_angle=0.0),
-                                   v * math.cos(float(phi)) * dt, u, prev, False, t)
+                out = car_side_outcome(task, d, phi, float(env.state.vx), u, prev, t)
                 ret += out.reward
                 lateral.append(float(d))
                 jerks.append(abs(float(u[0] - prev[0])))
@@ -373,17 +370,6 @@ class CriticWarmup(Hook):
 
     def on_end(self, loop) -> None:
         loop.agent.freeze_policy = False
-
-
-class Progress(Hook):
-    def __init__(self, total: int, initial: int, desc: str):
-        self.bar = tqdm(total=total, initial=initial, desc=desc, unit="step", dynamic_ncols=True)
-
-    def on_step(self, loop) -> None:
-        self.bar.update(1)
-
-    def on_end(self, loop) -> None:
-        self.bar.close()
 
 
 def _save(agent, path: Path, ck: dict, steps: int, with_training: bool) -> None:
@@ -491,7 +477,7 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
         replay = MixedReplay(real, online, cfg.share) if cfg.method == "hybrid" else online
         hooks = [warm, Scoring(cfg.eval_every, score, history)]
         if cfg.progress:
-            hooks.append(Progress(cfg.steps, start, f"fine-tune {agent.cfg.algo} {cfg.method}"))
+            hooks.append(ProgressBar(cfg.steps, start, f"fine-tune {agent.cfg.algo} {cfg.method}"))
         loop = OffPolicyLoop(agent, env, replay, lambda k: FINETUNE_SEED_BASE + 1_000_000 * cfg.seed + k,
                              random_until=0, fit_normalizer=False, updates_per_step=cfg.utd,
                              update_after=start + max(agent.cfg.batch_size, 64), hooks=hooks, seed=cfg.seed,
