@@ -13,8 +13,10 @@ For a reality (an emulated one: its truth scores the cells, and only here), a po
 
 Rows beside them: the zero-shot sim policy, its domain-randomised version (``<policy>-dr``, where one
 is shipped), and the sim policy in the ``twin`` profile (the ideal). The gap closed by a cell is
-``G = (E_zero-shot - E) / (E_zero-shot - E_twin)`` on the lateral RMSE, with 95 % Student-t
-intervals over seeds. Cells run in local processes (``workers``), or on a Ray cluster
+``G = (E_zero-shot - E) / (E_zero-shot - E_twin)`` on the lateral RMSE and on departures per km (a
+car that leaves the lane early has a small RMSE), with 95 % Student-t intervals over seeds. The ideal
+row drives the twin with the twin's own perception; every other row uses the experiment's (adapted
+perception, camera calibration, when given). Cells run in local processes (``workers``), or on a Ray cluster
 (``--ray ADDRESS``; ``pip install snowlane[cluster]``).
 
 Files in ``out``: ``data/s<seed>/`` (recordings), ``cells/<row>-m<m>-s<seed>/`` (identification,
@@ -107,10 +109,12 @@ class ExperimentConfig:
 
 
 # ---------------------------------------------------------------------------- cells
-def _score(cfg: ExperimentConfig, policy: str, reality: str) -> dict:
+def _score(cfg: ExperimentConfig, policy: str, reality: str, adapted: bool = True) -> dict:
+    """Evaluation routes of ``reality``; ``adapted``: with the experiment's perception (else the twin's own)."""
     r = evaluate_policy(EvalConfig(policy=policy, routes=cfg.routes, reality=reality, inputs=cfg.inputs,
-                                   max_route_s=cfg.max_route_s, workers=1, centerline_weights=cfg.centerline_weights,
-                                   camera_calibration=cfg.camera_calibration))
+                                   max_route_s=cfg.max_route_s, workers=1,
+                                   centerline_weights=cfg.centerline_weights if adapted else "",
+                                   camera_calibration=cfg.camera_calibration if adapted else ""))
     return {k: r[k] for k in ("rmse_m", "departures", "departures_per_km", "completion", "distance_km", "mean_speed_mps")} | \
         {"rmse_ci95": r["ci95"]["rmse_m"]}
 
@@ -123,7 +127,8 @@ def run_cell(cell: dict) -> dict:
     if row in ("zero-shot", "domain-randomised"):
         return {**cell, **_score(cfg, cell["checkpoint"], cfg.reality), "wall_s": round(time.time() - t0, 1)}
     if row == "twin (ideal)":
-        return {**cell, **_score(cfg, cell["checkpoint"], "twin"), "wall_s": round(time.time() - t0, 1)}
+        # the ideal: the sim policy where it was trained, with the perception trained there
+        return {**cell, **_score(cfg, cell["checkpoint"], "twin", adapted=False), "wall_s": round(time.time() - t0, 1)}
     folder = Path(cfg.out) / "cells" / f"{Path(policy).stem}-{row}-m{cell['minutes']:g}-s{cell['seed']}"
     folder.mkdir(parents=True, exist_ok=True)
     data = cell["data"]
@@ -201,24 +206,33 @@ def t_interval(values: list[float]) -> list[float]:
     return [m - h, m + h]
 
 
+def _closed(zero: float, ideal: float, values: list[float]) -> list[float]:
+    """G of each value: the share of the zero-shot policy's gap to the ideal that it closes (NaN without a gap)."""
+    gap = zero - ideal
+    return [(zero - x) / gap if gap > 0 else float("nan") for x in values]
+
+
 def summarise(results: list[dict]) -> list[dict]:
-    """One row per (policy, row, minutes): lateral RMSE, departures/km and the gap closed, with intervals."""
+    """One row per (policy, row, minutes): lateral RMSE, departures/km and the gap closed on each, with intervals
+    (G is NaN where the zero-shot policy is no worse than the ideal)."""
     rows = []
     for p in dict.fromkeys(r["policy"] for r in results):
         mine = [r for r in results if r["policy"] == p]
-        zero = next(r for r in mine if r["row"] == "zero-shot")["rmse_m"]
-        ideal = next(r for r in mine if r["row"] == "twin (ideal)")["rmse_m"]
-        gap = zero - ideal
+        zero = next(r for r in mine if r["row"] == "zero-shot")
+        ideal = next(r for r in mine if r["row"] == "twin (ideal)")
+
         keys = dict.fromkeys((r["row"], r["minutes"]) for r in mine)
         for row, m in keys:
             cell = [r for r in mine if r["row"] == row and r["minutes"] == m]
             e = [r["rmse_m"] for r in cell]
-            g = [(zero - x) / gap if gap > 0 else float("nan") for x in e]
+            g = _closed(zero["rmse_m"], ideal["rmse_m"], e)
+            gd = _closed(zero["departures_per_km"], ideal["departures_per_km"], [r["departures_per_km"] for r in cell])
             rows.append({"policy": p, "row": row, "minutes": m, "seeds": len(cell),
                          "rmse_m": float(np.mean(e)), "rmse_ci95": t_interval(e) if len(cell) > 1 else cell[0]["rmse_ci95"],
                          "departures_per_km": float(np.mean([r["departures_per_km"] for r in cell])),
                          "completion": float(np.mean([r["completion"] for r in cell])),
                          "gap_closed": float(np.mean(g)), "gap_closed_ci95": t_interval(g),
+                         "gap_closed_departures": float(np.mean(gd)), "gap_closed_departures_ci95": t_interval(gd),
                          "wall_s_per_cell": float(np.mean([r["wall_s"] for r in cell]))})
     return rows
 
@@ -271,13 +285,15 @@ def _figure(path: Path, rows: list[dict]) -> str:
 def format_experiment(r: dict) -> str:
     lines = [f"transfer experiment in {r['reality']} ({r['wall_s']:.0f} s)",
              "| policy | row | minutes | seeds | lateral RMSE (m) [95 % CI] | departures/km | route completion | "
-             "gap closed G [95 % CI] | wall s/cell |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "G on RMSE [95 % CI] | G on departures/km [95 % CI] | wall s/cell |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for x in r["rows"]:
         lo, hi = x["rmse_ci95"]
         glo, ghi = x["gap_closed_ci95"]
+        dlo, dhi = x["gap_closed_departures_ci95"]
         lines.append(f"| {x['policy']} | {x['row']} | {x['minutes']:g} | {x['seeds']} | {x['rmse_m']:.4f} [{lo:.4f}, {hi:.4f}] | "
                      f"{x['departures_per_km']:.1f} | {x['completion']:.2f} | {x['gap_closed']:.2f} [{glo:.2f}, {ghi:.2f}] | "
+                     f"{x['gap_closed_departures']:.2f} [{dlo:.2f}, {dhi:.2f}] | "
                      f"{x['wall_s_per_cell']:.0f} |")
     lines.append(f"figure: {r['figure']}")
     return "\n".join(lines)
