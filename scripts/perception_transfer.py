@@ -90,6 +90,7 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=5.0)
     ap.add_argument("--steps", type=int, default=800)
     ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--rehearsal", type=int, default=600)
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -102,7 +103,7 @@ def main() -> None:
     lq = label_quality(a.test, rectify, camera)
     print("self-label quality", json.dumps(lq), flush=True)
     weights = str(out / "centerline.pt")
-    tune = fine_tune_perception(a.train, PerceptionTuneConfig(out=weights, minutes=a.minutes, steps=a.steps, lr=a.lr,
+    tune = fine_tune_perception(a.train, PerceptionTuneConfig(out=weights, minutes=a.minutes, steps=a.steps, lr=a.lr, rehearsal=a.rehearsal,
                                                               camera_calibration=a.camera), progress=print)
     sim = str(SHIPPED_WEIGHTS)
     rows = {"reality, raw frames, sim-trained": score(sim, real, real_coef),
