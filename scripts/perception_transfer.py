@@ -90,7 +90,7 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=5.0)
     ap.add_argument("--steps", type=int, default=800)
     ap.add_argument("--lr", type=float, default=3e-4)
-    ap.add_argument("--rehearsal", type=int, default=2400)
+    ap.add_argument("--rehearsal", type=int, default=6000)
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

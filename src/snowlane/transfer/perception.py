@@ -53,7 +53,7 @@ class PerceptionTuneConfig:
     """Label every this many frames (neighbouring frames are nearly the same picture)."""
     camera_latency_s: float = 0.0
     """The camera's capture latency, for carrying labels by odometry (from 'snowlane identify' where it was identified)."""
-    rehearsal: int = 2400
+    rehearsal: int = 6000
     """Labelled twin frames rendered for rehearsal (0: none): every batch is half recorded frames, half twin
     frames, so the network learns the reality without forgetting the twin."""
     camera_calibration: str = ""
