@@ -23,7 +23,7 @@ import numpy as np
 
 from snowlane.logs.reader import read_truth
 from snowlane.perception.centerline import SHIPPED_WEIGHTS, load_centerline, predict, scores
-from snowlane.perception.rectify import CameraCalibration, Rectifier, nominal_camera
+from snowlane.perception.rectify import CameraCalibration, TwinView
 from snowlane.transfer.dataset import load
 from snowlane.transfer.perception import PerceptionTuneConfig, _inputs, fine_tune_perception
 from snowlane.transfer.selflabel import SelfLabelConfig, self_label
@@ -97,8 +97,8 @@ def main() -> None:
     real, real_coef = truth_frames(a.test)
     twin, twin_coef = truth_frames(a.twin)
     h, w = real[0].shape[:2]
-    camera = nominal_camera(w, h)
-    rectify = Rectifier(CameraCalibration.load(a.camera).scaled(w, h), camera)
+    rectify = TwinView(CameraCalibration.load(a.camera))
+    camera = rectify.rectifier(w, h).target
     real_rect = [rectify(f) for f in real]
     lq = label_quality(a.test, rectify, camera)
     print("self-label quality", json.dumps(lq), flush=True)

@@ -238,20 +238,18 @@ class MixedReplay:
         return k, batch_size - k
 
     def sample(self, batch_size: int, device: torch.device) -> Batch:
-        k, rest = self._split(batch_size)
-        parts = [(self.offline.sample(k, device), 1.0)] + ([(self.online.sample(rest, device), 0.0)] if rest else [])
-        return Batch(*[None if getattr(parts[0][0], f) is None else torch.cat([getattr(b, f) for b, _ in parts])
-                       for f in Batch._fields[:-1]],
-                     behaviour=torch.cat([torch.full((len(b.reward),), v, device=device) for b, v in parts]))
+        return self._mixed(Batch, batch_size, lambda r, n: r.sample(n, device), device)
 
     def sample_sequences(self, batch_size: int, length: int, device: torch.device) -> SequenceBatch:
+        return self._mixed(SequenceBatch, batch_size, lambda r, n: r.sample_sequences(n, length, device), device)
+
+    def _mixed(self, kind, batch_size: int, draw, device):
+        """``draw(replay, n)`` from each replay in its share, concatenated, the recorded rows marked."""
         k, rest = self._split(batch_size)
-        parts = [(self.offline.sample_sequences(k, length, device), 1.0)]
-        if rest:
-            parts.append((self.online.sample_sequences(rest, length, device), 0.0))
-        return SequenceBatch(*[None if getattr(parts[0][0], f) is None else torch.cat([getattr(b, f) for b, _ in parts])
-                               for f in SequenceBatch._fields[:-1]],
-                             behaviour=torch.cat([torch.full((len(b.reward),), v, device=device) for b, v in parts]))
+        parts = [(draw(self.offline, k), 1.0)] + ([(draw(self.online, rest), 0.0)] if rest else [])
+        return kind(*[None if getattr(parts[0][0], f) is None else torch.cat([getattr(b, f) for b, _ in parts])
+                      for f in kind._fields[:-1]],
+                    behaviour=torch.cat([torch.full((len(b.reward),), v, device=device) for b, v in parts]))
 
 
 # ---------------------------------------------------------------------------- noise

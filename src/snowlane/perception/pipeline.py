@@ -19,7 +19,7 @@ from snowlane.perception.centerline import SHIPPED_WEIGHTS as CENTERLINE_WEIGHTS
 from snowlane.perception.centerline import load_centerline, pose_from_coefficients
 from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW_WEIGHTS
 from snowlane.perception.desnow import load_desnow
-from snowlane.perception.rectify import CameraCalibration, Rectifier, nominal_camera
+from snowlane.perception.rectify import CameraCalibration, TwinView
 
 
 @dataclass(frozen=True)
@@ -47,22 +47,15 @@ class PerceptionPipeline:
         self.dcnn = load_centerline(centerline_weights or CENTERLINE_WEIGHTS)
         h, w = (int(v) for v in self.dcnn.input_hw)
         self.input_hw = (h, w)
-        self.calibration = CameraCalibration.load(camera_calibration) if camera_calibration else None
-        self._rectifiers: dict[tuple[int, int], Rectifier] = {}
-
-    def rectify(self, image: np.ndarray) -> np.ndarray:
-        """``image`` as the twin's camera would see it from its mount (needs a camera calibration)."""
-        hw = image.shape[:2]
-        if hw not in self._rectifiers:
-            self._rectifiers[hw] = Rectifier(self.calibration.scaled(hw[1], hw[0]), nominal_camera(hw[1], hw[0]))
-        return self._rectifiers[hw](image)
+        self.rectify = TwinView(CameraCalibration.load(camera_calibration)) if camera_calibration else None
+        """The frame as the twin's camera would see it from its mount (None without a camera calibration)."""
 
     def __call__(self, image: np.ndarray) -> Perceived:
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"perception needs an RGB uint8 image (H, W, 3), got {image.dtype} {image.shape}")
         rectified = None
-        if self.calibration is not None:
+        if self.rectify is not None:
             image = rectified = self.rectify(image)
         h, w = self.input_hw
         if image.shape[:2] != (h, w):

@@ -292,9 +292,21 @@ class Rectifier:
         return cv2.remap(image, self.maps[0], self.maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
-def load_rectifier(path, width: int, height: int) -> Rectifier:
-    """A rectifier from a calibration file to the twin's camera at ``width`` x ``height``."""
-    return Rectifier(CameraCalibration.load(path), nominal_camera(width, height))
+class TwinView:
+    """Callable: a frame of the calibrated camera, of any size -> the twin's camera's view of it at that size
+    (one :class:`Rectifier` per frame size, built on first use)."""
+
+    def __init__(self, cal: CameraCalibration):
+        self.cal = cal
+        self._rectifiers: dict[tuple[int, int], Rectifier] = {}
+
+    def rectifier(self, width: int, height: int) -> Rectifier:
+        if (height, width) not in self._rectifiers:
+            self._rectifiers[(height, width)] = Rectifier(self.cal.scaled(width, height), nominal_camera(width, height))
+        return self._rectifiers[(height, width)]
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        return self.rectifier(image.shape[1], image.shape[0])(image)
 
 
 # ---------------------------------------------------------------------------- folders of photos

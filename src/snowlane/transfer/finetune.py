@@ -51,7 +51,7 @@ from snowlane.agents.registry import load_agent, make_agent, space_from_json
 from snowlane.agents.train import ProgressBar
 from snowlane.contract import observation as obs_contract
 from snowlane.logs.recording import RolloutRecorder, session_metadata
-from snowlane.perception.rectify import CameraCalibration, Rectifier, nominal_camera
+from snowlane.perception.rectify import CameraCalibration, TwinView
 from snowlane.plotting import pyplot
 from snowlane.seeds import FINETUNE_SEED_BASE, MAX_RUN_SEED
 from snowlane.sim.env import LaneKeepingEnv
@@ -148,8 +148,7 @@ class RecordedObservations:
     def __init__(self, agent, image_size: int, camera_calibration: str = ""):
         self.spec = agent.spec
         self.image_size = image_size
-        self.cal = CameraCalibration.load(camera_calibration) if camera_calibration else None
-        self._rect: dict = {}
+        self.rectify = TwinView(CameraCalibration.load(camera_calibration)) if camera_calibration else None
         if self.spec.image_shape is None and self.spec.vector_dim != obs_contract.STATE_DIM:
             raise ValueError(f"this policy reads a {self.spec.vector_dim}-dim observation; recordings hold the car's "
                              f"{obs_contract.STATE_DIM}-dim inputs {obs_contract.STATE_NAMES}: it was not trained on "
@@ -163,11 +162,8 @@ class RecordedObservations:
         if self.spec.image_shape is None:
             return inputs
         img = d.frame(i)
-        if self.cal is not None:
-            hw = img.shape[:2]
-            if hw not in self._rect:
-                self._rect[hw] = Rectifier(self.cal.scaled(hw[1], hw[0]), nominal_camera(hw[1], hw[0]))
-            img = self._rect[hw](img)
+        if self.rectify is not None:
+            img = self.rectify(img)
         s = self.image_size
         if img.shape[:2] != (s, s):
             img = cv2.resize(img, (s, s), interpolation=cv2.INTER_AREA)

@@ -27,7 +27,7 @@ import torch
 from snowlane.perception.centerline import SHIPPED_WEIGHTS, _augment, lateral_offsets, load_centerline, loss_fn, predict, to_tensor
 from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW_WEIGHTS
 from snowlane.perception.desnow import load_desnow
-from snowlane.perception.rectify import CameraCalibration, Rectifier, nominal_camera
+from snowlane.perception.rectify import CameraCalibration, TwinView
 from snowlane.sim.dataset import rehearsal_frames
 from snowlane.transfer.dataset import first_minutes, load
 from snowlane.transfer.selflabel import SelfLabelConfig, frames_of, self_label
@@ -93,8 +93,8 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
         cal = CameraCalibration.load(cfg.camera_calibration)
         first = next(ds.frames(), None)
         h, w = first[2].shape[:2] if first is not None else (cal.height, cal.width)
-        camera = nominal_camera(w, h)
-        rectify = Rectifier(cal.scaled(w, h), camera)
+        rectify = TwinView(cal)
+        camera = rectify.rectifier(w, h).target
     labels = self_label(ds, SelfLabelConfig(every=cfg.every, camera_latency_s=cfg.camera_latency_s), camera=camera,
                         progress=say, transform=rectify)
     c = labels.counts
