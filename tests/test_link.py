@@ -53,7 +53,7 @@ def test_bad_network_input_is_dropped_and_counted_never_raised():
 
 def test_keys_live_under_the_car_id():
     k = Keys("car_7")
-    assert k.camera == "snowlane/car_7/camera/image" and k.alive("twin") == "snowlane/car_7/alive/twin"
+    assert k.camera == "snowlane/car_7/camera/image" and k.alive("twin", 255) == "snowlane/car_7/alive/twin/00000000000000ff"
     assert k.name(k.odom) == "t265/odom"
     with pytest.raises(ValueError, match="car id"):
         Keys("bad/id")

@@ -21,7 +21,7 @@ from snowlane.agents.registry import make_policy, policy_hash
 from snowlane.hil import codec
 from snowlane.hil.faults import FaultyPublisher
 from snowlane.hil.keys import Keys
-from snowlane.hil.link import ChannelReader, Peers, close_node, guarded_subscriber, open_session
+from snowlane.hil.link import ChannelReader, Peers, close_node, declare_node, guarded_subscriber, new_sender, open_session
 from snowlane.hil.sched import check_priority, realtime
 from snowlane.hil.stats import percentiles
 from snowlane.hil.stats import quiet_gc as _quiet_gc
@@ -37,12 +37,20 @@ from snowlane.real.trackmap import MapAidedInputs
 GAMEPAD = "gamepad"
 
 
+FRAME_JUMP = 90
+"""Frames (3 s at 30 Hz) a frame's number may run ahead of the last one before it must be confirmed."""
+POSE_JUMP = 400
+"""T265 samples (2 s at 200 Hz) likewise."""
+EPISODE_JUMP = 8
+"""Episodes a message may claim beyond the car's current one (a forged episode number is refused)."""
+
+
 class ZenohCamera(ChannelReader):
     """The newest frame only (a one-slot ring channel; a late frame never replaces a newer one)."""
 
-    def __init__(self, session, key: str, drops: codec.DropCounter):
-        super().__init__(session, key, drops, "camera/image", codec.decode_image, capacity=1)
-        self.last_seq = -1
+    def __init__(self, session, key: str, drops: codec.DropCounter, accept=None):
+        super().__init__(session, key, drops, "camera/image", codec.decode_image, capacity=1, accept=accept,
+                         guard=codec.SequenceGuard(FRAME_JUMP))
 
     def decode(self, sample) -> tuple[Frame, codec.Meta] | None:
         """The frame and its attachment, or None (dropped and counted)."""
@@ -50,10 +58,6 @@ class ZenohCamera(ChannelReader):
         if got is None:
             return None
         meta, f = got
-        if f.seq <= self.last_seq:
-            self.drops.drop("camera/image", "stale")
-            return None
-        self.last_seq = f.seq
         return f, meta
 
 
@@ -63,8 +67,9 @@ class ZenohOdometry(ChannelReader):
     receive thread competing with perception for the GIL). The car's odometry thread blocks in
     :meth:`recv` and hands each sample to :meth:`take`; whoever updates the filter drains the queue."""
 
-    def __init__(self, session, key: str, drops: codec.DropCounter, capacity: int = 2000):
-        super().__init__(session, key, drops, "t265/odom", codec.decode_pose, capacity)
+    def __init__(self, session, key: str, drops: codec.DropCounter, capacity: int = 2000, accept=None):
+        super().__init__(session, key, drops, "t265/odom", codec.decode_pose, capacity, accept=accept,
+                         guard=codec.SequenceGuard(POSE_JUMP))
         self.lock = threading.Condition()
         self.queue: deque[tuple[int, T265Pose]] = deque(maxlen=capacity)
         self.last_seq = 0
@@ -79,9 +84,6 @@ class ZenohOdometry(ChannelReader):
             return
         meta, p = got
         with self.lock:
-            if meta.seq <= self.last_seq:
-                self.drops.drop("t265/odom", "stale")
-                return
             self.last_seq = meta.seq
             self.queue.append((meta.episode, p))
             self.lock.notify_all()
@@ -106,26 +108,37 @@ class ZenohOdometry(ChannelReader):
         return out
 
 
-class ZenohMap:
-    """The newest track map and the episode it belongs to."""
+class ZenohMap(ChannelReader):
+    """The newest track map and the episode it belongs to. Maps are decoded on a thread of ours, not on
+    Zenoh's receive thread (:meth:`run`; the decode is bounded, see ``codec.map_points``). The twin
+    repeats the map every 2 s: a repeat of the map in hand is counted in ``reminders``; a different map
+    for the same episode, or one for an episode far ahead, is dropped and counted."""
 
-    def __init__(self, session, key: str, drops: codec.DropCounter):
-        self.drops, self.lock = drops, threading.Condition()
-        self.map, self.episode = None, -1
-        self.sub = guarded_subscriber(session, key, drops, "map", self._on)
+    def __init__(self, session, key: str, drops: codec.DropCounter, accept=None, episode_now=lambda: -1):
+        super().__init__(session, key, drops, "map", lambda data, seq, drops: bytes(data), capacity=2, accept=accept)
+        self.lock = threading.Condition()
+        self.map, self.episode, self.payload, self.reminders = None, -1, b"", 0
+        self.episode_now = episode_now
 
-    def _on(self, sample) -> None:
-        meta = codec.parse_attachment(sample.attachment)
-        if meta is None:
-            self.drops.drop("map", "attachment")
+    def take(self, sample) -> None:
+        got = self.decode(sample)
+        if got is None:
             return
+        meta, payload = got
         with self.lock:
             if meta.episode == self.episode:
-                return  # a reminder of the map in hand
-        track = codec.decode_map(bytes(sample.payload), self.drops)
+                if payload == self.payload:
+                    self.reminders += 1
+                else:
+                    self.drops.drop("map", "conflict")
+                return
+            if meta.episode < self.episode or meta.episode > max(self.episode, self.episode_now()) + EPISODE_JUMP:
+                self.drops.drop("map", "episode")
+                return
+        track = codec.decode_map(payload, self.drops)
         if track is not None:
             with self.lock:
-                self.map, self.episode = track, meta.episode
+                self.map, self.episode, self.payload = track, meta.episode, payload
                 self.lock.notify_all()
 
     def wait_for(self, episode: int, timeout: float):
@@ -137,15 +150,15 @@ class ZenohMap:
 class ZenohActuators:
     """Publishes raw servo/ESC channel values (the calibration's mapping) with the frame they answer."""
 
-    def __init__(self, publisher, stack):
-        self.pub, self.stack, self.seq = publisher, stack, 0
+    def __init__(self, publisher, stack, sender: int = 0):
+        self.pub, self.stack, self.seq, self.sender = publisher, stack, 0, sender
 
     def write(self, cmd: Command) -> None:
         servo, esc = self.stack.servo_esc(cmd)
         self.seq += 1
         compute_us = int(cmd.info.get("compute_ms", 0.0) * 1e3)
         self.pub.put(codec.encode_command(servo, esc, cmd.stamp_s),
-                     codec.attachment(self.seq, time.time_ns(), cmd.frame_seq, compute_us), cmd.stamp_s)
+                     codec.attachment(self.seq, time.time_ns(), cmd.frame_seq, compute_us, sender=self.sender), cmd.stamp_s)
 
 
 @dataclass(frozen=True)
@@ -228,8 +241,11 @@ class CarNode:
             raise ValueError(f"the car publishes no key {sorted(unknown)}; faults on the twin's keys go to 'hil twin'")
         self.drops = codec.DropCounter()
         self.session = open_session(link, "car")
-        self.camera = ZenohCamera(self.session, k.camera, self.drops)
-        self.odometry = ZenohOdometry(self.session, k.odom, self.drops)
+        self.sender = new_sender()
+        self.peers = Peers(self.session, k.all_alive)
+        from_twin = self.peers.sends("twin")
+        self.camera = ZenohCamera(self.session, k.camera, self.drops, accept=from_twin)
+        self.odometry = ZenohOdometry(self.session, k.odom, self.drops, accept=from_twin)
         self.last_frame_stamp = 0.0
         self.scheduling: dict = {}
         self.lock = threading.RLock()
@@ -237,22 +253,22 @@ class CarNode:
         self.stopping = threading.Event()
         self.failure: BaseException | None = None  # raised in a worker thread, re-raised by run()
         self.episode = -1
-        self.track = ZenohMap(self.session, k.map, self.drops) if aid is not None else None
+        self.track = ZenohMap(self.session, k.map, self.drops, from_twin, lambda: self.episode) \
+            if aid is not None else None
         block = dict(congestion_control=zenoh.CongestionControl.BLOCK, express=True)
         self.cmd_pub = FaultyPublisher(self.session.declare_publisher(k.cmd, **block), spec.get("cmd"), seed=11)
-        self.actuators = ZenohActuators(self.cmd_pub, self.stack)
+        self.actuators = ZenohActuators(self.cmd_pub, self.stack, self.sender)
         self.inputs_pub = FaultyPublisher(self.session.declare_publisher(k.inputs), spec.get("policy/inputs"), seed=12)
         self.status_pub = FaultyPublisher(self.session.declare_publisher(k.status("car")), spec.get("status/car"), 13)
         self.debug_pubs = (self.session.declare_publisher(k.desnowed), self.session.declare_publisher(k.attention)) \
             if cfg.debug_images else None
         self.twin_state = {}
         self.status_sub = guarded_subscriber(self.session, k.status("twin"), self.drops, "status/twin",
-                                             self._on_twin_status)
-        self.peers = Peers(self.session, k.all_alive)
-        self.token = self.session.liveliness().declare_token(k.alive("car"))
+                                             self._on_twin_status, accept=from_twin)
+        self.token = declare_node(self.session, k, "car", self.sender)
 
     def _debug(self, frame: Frame) -> None:
-        att = codec.attachment(frame.seq, time.time_ns())
+        att = codec.attachment(frame.seq, time.time_ns(), sender=self.sender)
         p = self.stack.last_perceived
         if p is not None and p.desnowed is not None:
             self.debug_pubs[0].put(codec.encode_image(p.desnowed, frame.stamp_s), attachment=att)
@@ -263,7 +279,7 @@ class CarNode:
             self.debug_pubs[1].put(codec.encode_image((np.clip(a, 0, 1) * 255).astype(np.uint8), frame.stamp_s),
                                    attachment=att)
 
-    def _on_twin_status(self, sample) -> None:
+    def _on_twin_status(self, sample, meta) -> None:
         st = codec.decode_status(bytes(sample.payload), self.drops, "status/twin")
         if st is not None:
             self.twin_state = st
@@ -275,7 +291,7 @@ class CarNode:
                "inputs": self.cfg.inputs, "frames": s.frames, "skipped_stale": s.skipped_stale,
                "compute_ms": percentiles(s.compute_ms), "watchdog_trips": len(self.stack.watchdog.trips),
                "watchdog": self.stack.watchdog.tripped, "drops": dict(self.drops)}
-        self.status_pub.put(codec.encode_status(out), codec.attachment(s.frames, time.time_ns()))
+        self.status_pub.put(codec.encode_status(out), codec.attachment(s.frames, time.time_ns(), sender=self.sender))
         return out
 
     # ------------------------------------------------------------ shared by the threads (hold self.lock)
@@ -294,6 +310,9 @@ class CarNode:
     def _consume_odometry(self, now: float) -> None:
         """Fold the queued T265 samples into the filter, in order; a sample of a newer episode resets first."""
         for episode, pose in self.odometry.drain():
+            if episode > self.episode + EPISODE_JUMP and self.episode >= 0:
+                self.drops.drop("t265/odom", "episode")
+                continue
             if episode > self.episode:
                 self._new_episode(episode)
             self.stack.odometry([pose], now)
@@ -310,6 +329,9 @@ class CarNode:
             if got is None:
                 continue
             frame, meta = got
+            if self.episode >= 0 and meta.episode > self.episode + EPISODE_JUMP:
+                self.drops.drop("camera/image", "episode")
+                continue
             if meta.ref > 0:  # the T265 samples sent before the frame (late ones would make a lock-step
                 self.odometry.wait_for(meta.ref, 0.25)  # session differ from the in-process run)
             with self.lock:
@@ -323,10 +345,18 @@ class CarNode:
                     continue
                 self.actuators.write(cmd)
                 inputs = self.stack.last_inputs
-            self.inputs_pub.put(codec.encode_array(inputs, INPUT_LABELS), codec.attachment(frame.seq, time.time_ns()),
+            self.inputs_pub.put(codec.encode_array(inputs, INPUT_LABELS), codec.attachment(frame.seq, time.time_ns(), sender=self.sender),
                                 frame.stamp_s)
             if self.debug_pubs is not None:
                 self._debug(frame)
+
+    # ------------------------------------------------------------ the map thread
+    def _maps(self) -> None:
+        while True:
+            sample = self.track.recv()
+            if self.stopping.is_set():
+                return
+            self.track.take(sample)
 
     # ------------------------------------------------------------ the odometry thread
     def _odometry(self) -> None:
@@ -355,8 +385,10 @@ class CarNode:
             time.sleep(0.02)
         _quiet_gc()
         self.scheduling = realtime(self.cfg.rt_priority)
-        threads = [threading.Thread(target=self._guarded, args=(fn,), name=name, daemon=True)
-                   for fn, name in ((self._frames, "car-frames"), (self._odometry, "car-odometry"))]
+        workers = [(self._frames, "car-frames"), (self._odometry, "car-odometry")]
+        if self.track is not None:
+            workers.append((self._maps, "car-maps"))
+        threads = [threading.Thread(target=self._guarded, args=(fn,), name=name, daemon=True) for fn, name in workers]
         for t in threads:
             t.start()
         last_status = last_stop = 0.0
@@ -383,8 +415,9 @@ class CarNode:
                     break
         finally:
             self.stopping.set()
-            self.camera.wake()
-            self.odometry.wake()
+            for reader in (self.camera, self.odometry, self.track):
+                if reader is not None:
+                    reader.wake()
             for t in threads:
                 t.join(timeout=5.0)
         if self.failure is not None:
@@ -396,6 +429,7 @@ class CarNode:
                     "kf_updates": self.stack.kf.updates, "kf_skipped": self.stack.kf.skipped,
                     "odometry_waits_timed_out": self.odometry.timeouts, "scheduling": self.scheduling,
                     "map_frames": self.stack.map_aid.used_map if self.stack.map_aid else 0,
+                    "map_reminders": self.track.reminders if self.track is not None else 0,
                     "faults": {"cmd": self.cmd_pub.counts} if self.cmd_pub.spec else {}})
         if self.cfg.summary:
             Path(self.cfg.summary).write_text(json.dumps(out))

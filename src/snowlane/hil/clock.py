@@ -31,6 +31,8 @@ class CommandInbox:
         self.is_stop = False
         """The newest command is the car's watchdog stop (it answers no frame)."""
         self.sent_wall: dict[int, int] = {}
+        self.last_sent = -1
+        """The newest frame sent: a command cannot answer a later one."""
         self.latency_ms: list[float] = []
         self.transport_ms: list[float] = []
 
@@ -38,12 +40,15 @@ class CommandInbox:
         """Remember when frame ``seq`` went out (wall ns, for the latency of its answer)."""
         with self.cond:
             wall = self.sent_wall[seq] = time.time_ns()
+            self.last_sent = max(self.last_sent, seq)
             self.sent_wall.pop(seq - 300, None)
         return wall
 
     def offer(self, ref: int, compute_us: float, cmd: tuple[float, float], now_ns: int) -> str | None:
         """Accept a command answering frame ``ref`` (< 0: a stop); the drop reason if it is refused."""
         with self.cond:
+            if ref > self.last_sent:
+                return "unsent"  # answers a frame that never went out: forged, or from another session
             if 0 <= ref <= self.ref:
                 return "stale"  # a duplicate or an old, reordered command
             if ref >= 0:

@@ -4,11 +4,15 @@ The payload of every sample is a standard ROS 2 message, so the bytes can be bri
 (rmw_zenoh) and written to MCAP unchanged. The sequence number and send time travel in the
 Zenoh attachment, as rmw_zenoh does: ``<QqQII`` = sequence, sender wall time (ns), the sequence
 this message answers (commands: the frame), sender compute time (us), episode number. Sim time
-is the header stamp.
+is the header stamp. The attachment's last field (``<QqQIIQ``) is the sender: a random number each
+node draws at start and also puts in its liveliness token (``alive/<node>/<sender>``), so a
+receiver judges order per sender and knows which sender is the peer it talks to.
 
 Decoders return None for a message to drop and count why: ``decode`` (not CDR of the type),
 ``size`` (wrong image size or array length), ``nonfinite`` (NaN/inf), ``range`` (a command out
-of [-1, 1]), ``attachment`` (missing or malformed). They never raise on network input.
+of [-1, 1]), ``attachment`` (missing or malformed), ``field`` (a status document field of the wrong
+type), ``layout`` (a map the fast decoder cannot read). They never raise on network input, and their
+work is bounded by the message size, which each checks first.
 """
 
 from __future__ import annotations
@@ -25,12 +29,16 @@ from snowlane.logs import messages as m
 from snowlane.real.devices import Frame, T265Pose
 from snowlane.real.trackmap import TrackMap
 
-ATTACHMENT = struct.Struct("<QqQII")
+ATTACHMENT = struct.Struct("<QqQIIQ")
 MAX_SIDE = 2048
 IMAGE_T, ODOM_T, CMD_T = "sensor_msgs/msg/Image", "nav_msgs/msg/Odometry", "sensor_msgs/msg/Joy"
 CLOCK_T, ARRAY_T, STRING_T = "rosgraph_msgs/msg/Clock", "std_msgs/msg/Float32MultiArray", "std_msgs/msg/String"
 PATH_T = "nav_msgs/msg/Path"
-MAX_MAP_POINTS = 200_000
+MAX_MAP_POINTS = 50_000
+"""A route of 1 km at the map's 2 cm spacing (the towns' longest route is ~110 m: 5 300 points)."""
+MAX_FRAME_ID = 64
+MAX_MAP_BYTES = 4 + 16 + MAX_FRAME_ID + MAX_MAP_POINTS * (56 + 16 + MAX_FRAME_ID)
+MAX_STATUS_BYTES = 64 * 1024
 NO_REF = 2**64 - 1
 # realsense-ros publishes T265 odometry covariance = base * 10^(3 - tracker_confidence)
 _COV_BASE = 1e-4
@@ -43,11 +51,12 @@ class Meta:
     ref: int = -1
     compute_us: int = 0
     episode: int = 0
+    sender: int = 0
 
 
-def attachment(seq: int, wall_ns: int, ref: int = -1, compute_us: int = 0, episode: int = 0) -> bytes:
+def attachment(seq: int, wall_ns: int, ref: int = -1, compute_us: int = 0, episode: int = 0, sender: int = 0) -> bytes:
     return ATTACHMENT.pack(seq, wall_ns, NO_REF if ref < 0 else ref, max(0, min(int(compute_us), 2**32 - 1)),
-                           max(0, min(int(episode), 2**32 - 1)))
+                           max(0, min(int(episode), 2**32 - 1)), sender)
 
 
 def parse_attachment(raw) -> Meta | None:
@@ -56,8 +65,56 @@ def parse_attachment(raw) -> Meta | None:
     b = bytes(raw)
     if len(b) != ATTACHMENT.size:
         return None
-    seq, wall, ref, comp, episode = ATTACHMENT.unpack(b)
-    return Meta(seq, wall, -1 if ref == NO_REF else ref, comp, episode)
+    seq, wall, ref, comp, episode, sender = ATTACHMENT.unpack(b)
+    return Meta(seq, wall, -1 if ref == NO_REF else ref, comp, episode, sender)
+
+
+class SequenceGuard:
+    """The order of one key's messages, judged per sender. A number at or below the sender's last is
+    ``stale``; one more than ``max_jump`` ahead is a ``jump``: dropped. A sender that really skipped ahead
+    (an outage longer than ``max_jump`` messages) is followed again once a run continuing the jump has
+    lasted ``confirm_s`` with no in-order message in between; while the real stream keeps coming, any
+    in-order message ends such a run. So messages forged far ahead, one or a burst, never make the real
+    stream look stale."""
+
+    def __init__(self, max_jump: int, confirm: int = 3, confirm_s: float = 0.5, max_senders: int = 16, clock=None):
+        import time
+
+        self.max_jump, self.confirm, self.confirm_s, self.max_senders = max_jump, confirm, confirm_s, max_senders
+        self.clock = clock or time.monotonic
+        self.last: dict[int, int] = {}
+        self._run: dict[int, tuple[int, int, float]] = {}  # sender -> (last number of a run far ahead, length, start)
+
+    def check(self, sender: int, seq: int) -> str | None:
+        """None: accepted (and remembered); otherwise the drop reason."""
+        last = self.last.get(sender)
+        if last is None:
+            if len(self.last) >= self.max_senders:
+                return "senders"
+            self.last[sender] = seq
+            return None
+        if seq <= last:
+            return "stale"
+        if seq - last <= self.max_jump:
+            self.last[sender] = seq
+            self._run.pop(sender, None)
+            return None
+        now = self.clock()
+        run_last, n, start = self._run.get(sender, (None, 0, now))
+        if run_last is not None and 0 < seq - run_last <= self.max_jump:
+            n += 1
+        else:
+            n, start = 1, now
+        if n >= self.confirm and now - start >= self.confirm_s:
+            self.last[sender] = seq
+            self._run.pop(sender, None)
+            return None
+        self._run[sender] = (seq, n, start)
+        return "jump"
+
+    def forget(self, sender: int) -> None:
+        self.last.pop(sender, None)
+        self._run.pop(sender, None)
 
 
 class DropCounter(Counter):
@@ -213,17 +270,53 @@ def encode_map(xy: np.ndarray, junction: np.ndarray, sim_time_s: float) -> bytes
     return m.serialize(g[PATH_T](header=head, poses=poses), PATH_T)
 
 
-def decode_map(data: bytes, drops: DropCounter, key: str = "map"):
-    """A :class:`~snowlane.real.trackmap.TrackMap`, or None (dropped and counted)."""
+def _align(n: int, a: int) -> int:
+    return (n + a - 1) // a * a
 
-    msg = _parse(data, PATH_T, drops, key)
-    if msg is None:
+
+def map_points(data: bytes) -> np.ndarray | str:
+    """The (N, 3) positions of a nav_msgs/Path in little-endian CDR whose poses share one frame id (as every
+    Path of this link and of a ROS 2 bridge does), read with strided numpy views: O(N) without a Python
+    object per pose (50 000 poses in about a millisecond). A string says why it cannot (``size``,
+    ``decode``, ``layout``)."""
+    if len(data) > MAX_MAP_BYTES:
+        return "size"
+    body = np.frombuffer(data, np.uint8)
+    if len(body) < 28 or bytes(body[:4]) != b"\x00\x01\x00\x00":
+        return "decode"
+    b = body[4:]
+    u32 = lambda off: int(np.frombuffer(b, "<u4", 1, off)[0])  # noqa: E731
+    top_id = u32(8)
+    if not 1 <= top_id <= MAX_FRAME_ID or 12 + top_id + 4 > len(b):
+        return "decode"
+    count_at = _align(12 + top_id, 4)
+    n = u32(count_at)
+    if not 2 <= n <= MAX_MAP_POINTS:
+        return "size"
+    h0 = count_at + 4
+    if h0 + 12 > len(b):
+        return "decode"
+    frame_id = u32(h0 + 8)
+    if not 1 <= frame_id <= MAX_FRAME_ID:
+        return "layout"
+    head = _align(12 + frame_id, 8)
+    pos0, stride = _align(h0 + 12 + frame_id, 8), head + 56
+    if len(b) != pos0 + (n - 1) * stride + 56:
+        return "layout"
+    ids = np.ndarray((n - 1,), "<u4", buffer=b, offset=pos0 + stride - head + 8, strides=(stride,)) if n > 1 else ()
+    if np.any(np.asarray(ids) != frame_id):
+        return "layout"
+    return np.array(np.ndarray((n, 3), "<f8", buffer=b, offset=pos0, strides=(stride, 8)))
+
+
+def decode_map(data: bytes, drops: DropCounter, key: str = "map"):
+    """A :class:`~snowlane.real.trackmap.TrackMap`, or None (dropped and counted). The size is checked before
+    anything is read, and the read is :func:`map_points`, so the work per message is bounded."""
+    pts = map_points(bytes(data))
+    if isinstance(pts, str):
+        drops.drop(key, pts)
         return None
-    if not 2 <= len(msg.poses) <= MAX_MAP_POINTS:
-        drops.drop(key, "size")
-        return None
-    pts = np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z] for p in msg.poses], float)
-    if not np.all(np.isfinite(pts)):
+    if not np.all(np.isfinite(pts)) or np.abs(pts).max() > 1e6:
         drops.drop(key, "nonfinite")
         return None
     return TrackMap(pts[:, :2], pts[:, 2] > 0.5)
@@ -266,13 +359,54 @@ def encode_status(status: dict) -> bytes:
     return m.serialize(m.text(json.dumps(status)), STRING_T)
 
 
+STATUS_FIELDS: dict[str, type | tuple] = {
+    "node": str, "state": str, "policy": str, "policy_sha256": str, "inputs": str, "watchdog": (str, type(None)),
+    "frames": int, "skipped_stale": int, "watchdog_trips": int, "episode": int, "departure": int, "collision": int,
+    "stall": int, "goal": int, "t": float, "v": float, "d": float, "car_alive": bool, "failsafe": bool,
+    "drops": "counts", "compute_ms": "numbers", "latency_ms": "numbers"}
+"""The fields a node's status document may carry and their types; other fields are ignored."""
+_MAX_STR, _MAX_ENTRIES, _MAX_COUNT = 256, 256, 2**53
+
+
+def _valid_field(kind, v) -> bool:
+    if kind is type(None):
+        return v is None
+    if kind is int:
+        return isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= _MAX_COUNT
+    if kind is float:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    if kind is bool:
+        return isinstance(v, bool)
+    if kind is str:
+        return isinstance(v, str) and len(v) <= _MAX_STR
+    if isinstance(kind, tuple):
+        return any(_valid_field(k, v) for k in kind)
+    if not isinstance(v, dict) or len(v) > _MAX_ENTRIES or not all(isinstance(k, str) and len(k) <= _MAX_STR for k in v):
+        return False
+    if kind == "counts":
+        return all(_valid_field(int, x) for x in v.values())
+    return all(x is None or _valid_field(float, x) for x in v.values())  # "numbers": percentiles, None when empty
+
+
 def decode_status(data: bytes, drops: DropCounter, key: str = "status") -> dict | None:
+    """A node's status document with only the fields of :data:`STATUS_FIELDS`, each of its type (counts are
+    non-negative integers, numbers finite, strings short); None (dropped and counted) otherwise."""
+    if len(data) > MAX_STATUS_BYTES:
+        drops.drop(key, "size")
+        return None
     try:
         out = json.loads(m.deserialize(data, STRING_T).data)
-    except Exception:  # noqa: BLE001
+    except Exception:  # noqa: BLE001  (json rejects NaN only when asked: parse_constant below would too)
         drops.drop(key, "decode")
         return None
     if not isinstance(out, dict):
         drops.drop(key, "decode")
         return None
-    return out
+    clean = {}
+    for name, kind in STATUS_FIELDS.items():
+        if name in out:
+            if not _valid_field(kind, out[name]):
+                drops.drop(key, "field")
+                return None
+            clean[name] = out[name]
+    return clean

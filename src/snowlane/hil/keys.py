@@ -68,9 +68,10 @@ class Keys:
         """std_msgs/msg/String JSON status of a node, 1 Hz and at exit."""
         return self._k(f"status/{node}")
 
-    def alive(self, node: str) -> str:
-        """Liveliness token of a node."""
-        return self._k(f"alive/{node}")
+    def alive(self, node: str, sender: int | None = None) -> str:
+        """Liveliness token of a node run: ``alive/<node>/<sender>``, the sender number (16 hex digits) its
+        messages carry in their attachment; without ``sender``, every run of that node."""
+        return self._k(f"alive/{node}/" + ("*" if sender is None else f"{sender:016x}"))
 
     @property
     def all_status(self) -> str:
@@ -78,7 +79,7 @@ class Keys:
 
     @property
     def all_alive(self) -> str:
-        return self._k("alive/*")
+        return self._k("alive/**")
 
     def name(self, key: str) -> str:
         """Short name of a key for drop counters ('camera/image' for snowlane/<car>/camera/image)."""

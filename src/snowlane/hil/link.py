@@ -12,6 +12,7 @@ Shared memory is left on (Zenoh's default), which large frames use automatically
 from __future__ import annotations
 
 import json
+import secrets
 import threading
 from dataclasses import dataclass
 
@@ -49,11 +50,16 @@ def _endpoints(s: str) -> list[str]:
 def open_session(cfg: LinkConfig, role: str) -> zenoh.Session:
     """Open a session; ``role`` 'twin' listens by default, anything else connects."""
     cfg.validate()
-    conf = zenoh.Config.from_file(cfg.zenoh_config) if cfg.zenoh_config else zenoh.Config()
+    try:
+        conf = zenoh.Config.from_file(cfg.zenoh_config) if cfg.zenoh_config else zenoh.Config()
+    except (zenoh.ZError, OSError, ValueError) as e:
+        raise ValueError(f"zenoh config {cfg.zenoh_config}: {e}") from None
     conf.insert_json5("mode", json.dumps(cfg.mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    listen = _endpoints(cfg.listen) or ([DEFAULT_ENDPOINT] if role == "twin" and cfg.mode == "peer" else [])
-    connect = _endpoints(cfg.connect) or ([] if role == "twin" else [DEFAULT_ENDPOINT])
+    in_file = lambda key: isinstance(json.loads(conf.get_json(key)), list)  # noqa: E731  (the file set it)
+    listen = _endpoints(cfg.listen) or ([DEFAULT_ENDPOINT] if role == "twin" and cfg.mode == "peer"
+                                        and not in_file("listen/endpoints") else [])
+    connect = _endpoints(cfg.connect) or ([] if role == "twin" or in_file("connect/endpoints") else [DEFAULT_ENDPOINT])
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
@@ -65,41 +71,76 @@ def open_session(cfg: LinkConfig, role: str) -> zenoh.Session:
             from None
 
 
+def new_sender() -> int:
+    """A node run's sender number (random, never 0: 0 is what a message without one says)."""
+    return secrets.randbits(63) | 1
+
+
+def declare_node(session: zenoh.Session, keys, node: str, sender: int):
+    """The liveliness token of this node run (``alive/<node>/<sender>``)."""
+    return session.liveliness().declare_token(keys.alive(node, sender))
+
+
 class Peers:
-    """Which nodes are alive, from their liveliness tokens (``snowlane/<car>/alive/<node>``)."""
+    """Which nodes are alive and the sender numbers of their runs, from their liveliness tokens
+    (``snowlane/<car>/alive/<node>/<sender>``). A message is from a peer when its attachment's sender
+    is one of that node's live tokens: :meth:`sends` is the filter the subscribers apply."""
 
     def __init__(self, session: zenoh.Session, key_all: str):
-        self.alive: set[str] = set()
+        self.alive: dict[str, set[int]] = {}
         self.seen: set[str] = set()
         self.lock = threading.Lock()
         self.sub = session.liveliness().declare_subscriber(key_all, self._on, history=True)
 
     def _on(self, sample) -> None:
-        node = str(sample.key_expr).rsplit("/", 1)[-1]
+        parts = str(sample.key_expr).split("/alive/", 1)[-1].split("/")
+        try:
+            node, sender = parts[0], int(parts[1], 16) if len(parts) == 2 else None
+        except ValueError:
+            return  # a token that is not a node run's
+        if sender is None:
+            return
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                self.alive.add(node)
+                self.alive.setdefault(node, set()).add(sender)
                 self.seen.add(node)
             else:
-                self.alive.discard(node)
+                self.alive.get(node, set()).discard(sender)
 
     def is_alive(self, node: str) -> bool:
         with self.lock:
-            return node in self.alive
+            return bool(self.alive.get(node))
+
+    def sends(self, node: str):
+        """``accept(sender) -> bool``: whether a message's sender is a live run of ``node``."""
+
+        def accept(sender: int) -> bool:
+            with self.lock:
+                return sender in self.alive.get(node, ())
+
+        return accept
 
     def lost(self, node: str) -> bool:
         """Seen once and gone now."""
         with self.lock:
-            return node in self.seen and node not in self.alive
+            return node in self.seen and not self.alive.get(node)
 
 
-def guarded_subscriber(session, key: str, drops, name: str, handler):
-    """Subscribe ``handler(sample)`` to ``key``; anything it raises is counted as an ``error`` drop of
-    ``name`` instead of escaping into Zenoh: network input never crashes a node."""
+def guarded_subscriber(session, key: str, drops, name: str, handler, accept=None):
+    """Subscribe ``handler(sample, meta)`` to ``key``: a sample without a valid attachment, or (with
+    ``accept(sender) -> bool``) from a sender that is not the peer, is dropped and counted; anything the
+    handler raises is counted as an ``error`` drop of ``name`` instead of escaping into Zenoh: network
+    input never crashes a node."""
 
     def callback(sample) -> None:
         try:
-            handler(sample)
+            meta = codec.parse_attachment(sample.attachment)
+            if meta is None:
+                drops.drop(name, "attachment")
+            elif accept is not None and not accept(meta.sender):
+                drops.drop(name, "sender")
+            else:
+                handler(sample, meta)
         except Exception:  # noqa: BLE001
             drops.drop(name, "error")
 
@@ -110,12 +151,16 @@ class ChannelReader:
     """A subscriber whose samples Zenoh keeps in a ring channel of ``capacity`` without calling
     Python (no callback, no GIL on Zenoh's receive thread); a thread of ours blocks in :meth:`recv`
     (the wait releases the GIL). :meth:`wake` unblocks it with an empty sample that never leaves
-    this process. ``decode(payload, seq, drops)`` is one of the codec's decoders."""
+    this process. ``decode(payload, seq, drops)`` is one of the codec's decoders. With ``accept(sender)``
+    only the peer's samples pass (others: ``sender``); with a :class:`~snowlane.hil.codec.SequenceGuard`,
+    only samples in order per sender (``stale``, ``jump``)."""
 
-    def __init__(self, session, key: str, drops, name: str, decode, capacity: int):
+    def __init__(self, session, key: str, drops, name: str, decode, capacity: int, accept=None,
+                 guard: codec.SequenceGuard | None = None):
         self.sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
         self._wake = session.declare_publisher(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
         self.drops, self.name, self._decode_payload = drops, name, decode
+        self.accept, self.guard = accept, guard
 
     def recv(self):
         return self.sub.recv()
@@ -131,7 +176,15 @@ class ChannelReader:
             if meta is None:
                 self.drops.drop(self.name, "attachment")
                 return None
+            if self.accept is not None and not self.accept(meta.sender):
+                self.drops.drop(self.name, "sender")
+                return None
             msg = self._decode_payload(bytes(sample.payload), meta.seq, self.drops)
+            if msg is not None and self.guard is not None:
+                refused = self.guard.check(meta.sender, meta.seq)
+                if refused:
+                    self.drops.drop(self.name, refused)
+                    return None
         except Exception:  # noqa: BLE001
             self.drops.drop(self.name, "error")
             return None

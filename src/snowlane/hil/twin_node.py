@@ -22,7 +22,7 @@ from snowlane.hil import codec
 from snowlane.hil.clock import CLOCKS, CommandInbox, make_clock
 from snowlane.hil.faults import FaultyPublisher
 from snowlane.hil.keys import Keys
-from snowlane.hil.link import Peers, close_node, guarded_subscriber, open_session
+from snowlane.hil.link import Peers, close_node, declare_node, guarded_subscriber, new_sender, open_session
 from snowlane.hil.sched import check_priority, realtime
 from snowlane.hil.stats import percentiles, quiet_gc
 from snowlane.hil.twin import TwinConfig, TwinCore
@@ -81,8 +81,10 @@ class TwinNode:
         self.drops = codec.DropCounter()
         self.core = TwinCore(twin)
         self.session = open_session(link, "twin")
-        self.token = self.session.liveliness().declare_token(k.alive("twin"))
+        self.sender = new_sender()
+        self.token = declare_node(self.session, k, "twin", self.sender)
         self.peers = Peers(self.session, k.all_alive)
+        from_car = self.peers.sends("car")
         keys = {"camera": k.camera, "odom": k.odom, "clock": k.clock, "status": k.status("twin"), "map": k.map,
                 "imu": k.imu}
         spec = {f.key: f for f in faults}
@@ -97,12 +99,11 @@ class TwinNode:
                      for name, key in keys.items()}
         self.inbox = CommandInbox()
         self.car = CarView()
-        self.subs = [guarded_subscriber(self.session, k.cmd, self.drops, "cmd", self._on_cmd),
-                     guarded_subscriber(self.session, k.inputs, self.drops, "policy/inputs", self._on_inputs),
-                     guarded_subscriber(self.session, k.status("car"), self.drops, "status/car", self._on_car_status)]
+        subs = [(k.cmd, "cmd", self._on_cmd), (k.inputs, "policy/inputs", self._on_inputs),
+                (k.status("car"), "status/car", self._on_car_status)]
         if node.record:  # what the car saw, for the recording only
-            self.subs += [guarded_subscriber(self.session, k.desnowed, self.drops, "debug/desnowed", self._on_desnowed),
-                          guarded_subscriber(self.session, k.attention, self.drops, "debug/attention", self._on_attention)]
+            subs += [(k.desnowed, "debug/desnowed", self._on_desnowed), (k.attention, "debug/attention", self._on_attention)]
+        self.subs = [guarded_subscriber(self.session, key, self.drops, name, fn, accept=from_car) for key, name, fn in subs]
         self.recording: TwinRecording | None = None
         self.frame_seq = 0
         self.pose_seq = 0
@@ -111,12 +112,8 @@ class TwinNode:
         self.scheduling: dict = {}
 
     # ------------------------------------------------------------ callbacks (guarded: see link.guarded_subscriber)
-    def _on_cmd(self, sample) -> None:
+    def _on_cmd(self, sample, meta) -> None:
         now = time.time_ns()
-        meta = codec.parse_attachment(sample.attachment)
-        if meta is None:
-            self.drops.drop("cmd", "attachment")
-            return
         got = codec.decode_command(bytes(sample.payload), self.drops)
         if got is None:
             return
@@ -124,22 +121,22 @@ class TwinNode:
         if refused:
             self.drops.drop("cmd", refused)
 
-    def _on_inputs(self, sample) -> None:
+    def _on_inputs(self, sample, meta) -> None:
         arr = codec.decode_array(bytes(sample.payload), INPUT_LABELS, self.drops, "policy/inputs")
         if arr is not None:
             self.car.inputs = arr.astype(np.float32)
 
-    def _on_car_status(self, sample) -> None:
+    def _on_car_status(self, sample, meta) -> None:
         st = codec.decode_status(bytes(sample.payload), self.drops, "status/car")
         if st is not None:
             self.car.status = st
 
-    def _on_desnowed(self, sample) -> None:
+    def _on_desnowed(self, sample, meta) -> None:
         f = codec.decode_image(bytes(sample.payload), 0, self.drops, "debug/desnowed")
         if f is not None:
             self.car.desnowed = f.image
 
-    def _on_attention(self, sample) -> None:
+    def _on_attention(self, sample, meta) -> None:
         a = codec.decode_mono(bytes(sample.payload), self.drops, "debug/attention")
         if a is not None:
             self.car.attention = a
@@ -152,10 +149,10 @@ class TwinNode:
         wall = time.time_ns()
         for p in core.poses:
             self.pose_seq += 1
-            att = codec.attachment(self.pose_seq, wall, episode=core.episode)
+            att = codec.attachment(self.pose_seq, wall, episode=core.episode, sender=self.sender)
             self.pubs["odom"].put(codec.encode_pose(p), att, core.t)
             self.pubs["imu"].put(codec.encode_imu(p), att, core.t)
-        self.pubs["clock"].put(codec.encode_clock(core.t), codec.attachment(core.steps, wall), core.t)
+        self.pubs["clock"].put(codec.encode_clock(core.t), codec.attachment(core.steps, wall, sender=self.sender), core.t)
         self.frame_img, stamp = core.frame(), core.frame_stamp()
         self.frame_stamp = stamp
         self.true_coef = core.env.coefficients()
@@ -165,7 +162,8 @@ class TwinNode:
         seq = self.frame_seq
         sent = self.inbox.sent(seq)
         # ref = the last T265 sample sent before this frame, so the car can wait for it
-        self.pubs["camera"].put(payload, codec.attachment(seq, sent, ref=self.pose_seq, episode=core.episode), core.t)
+        self.pubs["camera"].put(payload, codec.attachment(seq, sent, ref=self.pose_seq, episode=core.episode,
+                                                             sender=self.sender), core.t)
         self.frame_seq += 1
         return seq
 
@@ -174,7 +172,8 @@ class TwinNode:
         core = self.core
         if self._map_payload is None or self._map_payload[0] != core.episode:
             self._map_payload = (core.episode, codec.encode_map(*core.track_map(), core.t))
-        self.pubs["map"].put(self._map_payload[1], codec.attachment(core.episode, time.time_ns(), episode=core.episode),
+        self.pubs["map"].put(self._map_payload[1], codec.attachment(core.episode, time.time_ns(), episode=core.episode,
+                                                                              sender=self.sender),
                              core.t)
         self.map_sent = time.monotonic()
 
@@ -184,7 +183,7 @@ class TwinNode:
                "d": core.lateral[-1] if core.lateral else 0.0, "episode": core.episode, **core.events,
                "latency_ms": percentiles(self.inbox.latency_ms[-300:]), "drops": dict(self.drops),
                "car_alive": self.peers.is_alive("car"), "failsafe": core.failsafe}
-        self.pubs["status"].put(codec.encode_status(out), codec.attachment(core.steps, time.time_ns()), core.t)
+        self.pubs["status"].put(codec.encode_status(out), codec.attachment(core.steps, time.time_ns(), sender=self.sender), core.t)
         return out
 
     # ------------------------------------------------------------ the loop

@@ -1,0 +1,183 @@
+"""Hostile input on the link: forged sequence numbers, bad status documents, oversized maps, outsiders."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from snowlane.hil import codec
+from snowlane.hil.clock import CommandInbox
+from snowlane.logs import messages as m
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+def test_one_forged_number_far_ahead_never_makes_the_real_stream_stale():
+    g = codec.SequenceGuard(max_jump=90)
+    assert [g.check(7, s) for s in (1, 2, 3)] == [None] * 3
+    assert g.check(7, 2**40) == "jump"
+    assert [g.check(7, s) for s in (4, 5, 6)] == [None] * 3  # the real frames go on
+    assert g.check(7, 6) == "stale" and g.check(7, 5) == "stale"
+    assert g.check(9, 2**40) is None  # another sender has its own numbering
+
+
+def test_a_burst_of_forged_numbers_is_not_adopted_while_the_real_stream_flows():
+    clock = FakeClock()
+    g = codec.SequenceGuard(max_jump=90, clock=clock)
+    g.check(1, 10)
+    real = 10
+    for i in range(200):  # a forger at 10x the real rate, numbers far ahead and increasing
+        clock.t += 0.0033
+        assert g.check(1, 2**40 + i) == "jump"
+        if i % 10 == 9:
+            real += 1
+            assert g.check(1, real) is None
+
+
+def test_a_sender_that_really_skipped_ahead_is_followed_again_after_confirm_s():
+    clock = FakeClock()
+    g = codec.SequenceGuard(max_jump=90, confirm_s=0.5, clock=clock)
+    g.check(1, 10)
+    out = []
+    for k in range(30):  # 30 Hz after an outage of 1 000 frames
+        clock.t += 1 / 30
+        out.append(g.check(1, 1010 + k))
+    assert out[0] == "jump" and out[-1] is None and out.index(None) == 15  # 0.5 s of the new run
+
+
+def test_status_documents_keep_only_known_fields_of_the_right_type():
+    d = codec.DropCounter()
+    ok = {"state": "running", "policy": "stanley", "watchdog": None, "watchdog_trips": 2, "drops": {"cmd:stale": 3},
+          "compute_ms": {"p50": 1.5, "p99": None, "n": 4}, "unknown": object.__name__}
+    assert codec.decode_status(codec.encode_status(ok), d) == {k: v for k, v in ok.items() if k != "unknown"}
+    raw = lambda text: m.serialize(m.text(text), codec.STRING_T)  # noqa: E731
+    bad = ['{"watchdog_trips": NaN}', '{"drops": ["x"]}', '{"watchdog_trips": -1}', '{"watchdog_trips": true}',
+           '{"frames": 1e400}', '{"drops": {"a": 1.5}}', '{"state": 7}', '{"t": Infinity}', '{"policy": "%s"}' % ("x" * 300)]
+    for text in bad:
+        assert codec.decode_status(raw(text), d) is None, text
+    assert d["status:field"] == len(bad)
+    assert codec.decode_status(raw("[1, 2]"), d) is None and codec.decode_status(raw("{"), d) is None
+    assert codec.decode_status(raw(json.dumps({"state": "x" * 70_000})), d) is None and d["status:size"] == 1
+
+
+def _path_with_frame_id(n: int, frame_id: str) -> bytes:
+    g = m.typestore().types
+    head = m.header(1.0, frame_id)
+    q = g["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
+    poses = [g["geometry_msgs/msg/PoseStamped"](header=head, pose=g["geometry_msgs/msg/Pose"](
+        position=g["geometry_msgs/msg/Point"](x=float(i), y=-0.5 * i, z=float(i % 2)), orientation=q)) for i in range(n)]
+    return m.serialize(g[codec.PATH_T](header=head, poses=poses), codec.PATH_T)
+
+
+@pytest.mark.parametrize("frame_id", ["m", "map", "odom", "a_longer_frame_name"])
+def test_the_fast_map_decoder_reads_what_rosbags_writes(frame_id):
+    data = _path_with_frame_id(7, frame_id)
+    pts = codec.map_points(data)
+    ref = m.deserialize(data, codec.PATH_T)
+    assert np.array_equal(pts, [[p.pose.position.x, p.pose.position.y, p.pose.position.z] for p in ref.poses])
+
+
+def test_maps_are_bounded_before_they_are_read():
+    d = codec.DropCounter()
+    rng = np.random.default_rng(0)
+    xy = np.cumsum(rng.normal(size=(codec.MAX_MAP_POINTS, 2)) * 0.02, axis=0)
+    back = codec.decode_map(codec.encode_map(xy, np.zeros(len(xy)), 0.0), d)
+    assert back is not None and np.allclose(back.xy, xy)  # the largest map a route may have
+    too_many = np.zeros((codec.MAX_MAP_POINTS + 1, 2))
+    assert codec.decode_map(codec.encode_map(too_many, np.zeros(len(too_many)), 0.0), d) is None
+    assert codec.decode_map(bytes(codec.MAX_MAP_BYTES + 1), d) is None
+    assert d["map:size"] == 2
+    data = _path_with_frame_id(3, "map")  # poses whose frame ids differ: not a layout the fast decoder reads
+    two_ids = data[:-(56 + 16)] + _path_with_frame_id(2, "mapx")[-(56 + 16 + 8):]
+    assert isinstance(codec.map_points(two_ids), str)
+    assert codec.map_points(b"\x00\x01\x00\x00" + bytes(40)) in ("decode", "size", "layout")
+    nan = codec.encode_map(np.array([[0.0, 0.0], [math.nan, 1.0]]), np.zeros(2), 0.0)
+    assert codec.decode_map(nan, d) is None and d["map:nonfinite"] == 1
+
+
+def test_the_twin_refuses_commands_for_frames_it_never_sent():
+    inbox = CommandInbox()
+    for seq in range(3):
+        inbox.sent(seq)
+    assert inbox.offer(2**40, 0, (0.0, 0.0), 0) == "unsent"
+    assert inbox.offer(1, 0, (0.1, 0.2), 0) is None and inbox.offer(2, 0, (0.1, 0.2), 0) is None
+    assert inbox.offer(2, 0, (0.1, 0.2), 0) == "stale"
+    inbox.sent(3)
+    assert inbox.offer(3, 0, (0.3, 0.2), 0) is None and inbox.cmd == (0.3, 0.2)
+
+
+def _attacker(port: int):
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    return zenoh.open(conf)
+
+
+@pytest.mark.slow
+def test_forged_and_oversized_messages_leave_the_car_driving():
+    """The messages that used to stop the car, sent by a third peer with the real nodes' sender numbers
+    (sniffed from their liveliness tokens) and with a sender of its own."""
+    import threading
+    import time
+
+    from snowlane.hil.car import CarNodeConfig
+    from snowlane.hil.keys import Keys
+    from snowlane.hil.link import Peers
+    from snowlane.hil.session import SessionConfig, free_port, run_session
+    from snowlane.hil.twin import TwinConfig
+    from snowlane.hil.twin_node import TwinNodeConfig
+    from snowlane.real.devices import T265Pose
+
+    port, result = free_port(), {}
+    twin = TwinConfig(town="alder", seed=700_000_321, duration_s=4.0, camera_size=128)
+    car = CarNodeConfig(policy="stanley", frame_timeout_s=2.0, odom_timeout_s=2.0)  # only a poisoned stream trips them
+    session = threading.Thread(target=lambda: result.update(
+        run_session(twin, TwinNodeConfig(progress=False), car, SessionConfig(port=port), quiet=True)))
+    session.start()
+    k = Keys()
+    z = _attacker(port)
+    try:
+        peers = Peers(z, k.all_alive)
+        running = threading.Event()
+        z.declare_subscriber(k.status("twin"), lambda s: running.set())
+        assert running.wait(120), "the session never started"
+        with peers.lock:
+            twin_id, car_id = next(iter(peers.alive["twin"])), next(iter(peers.alive["car"]))
+        put = lambda key, payload, **att: z.put(key, payload, attachment=codec.attachment(**att))  # noqa: E731
+        status = lambda text: m.serialize(m.text(text), codec.STRING_T)  # noqa: E731
+        put(k.status("car"), status('{"watchdog_trips": NaN}'), seq=1, wall_ns=0, sender=car_id)
+        put(k.status("car"), status('{"drops": ["x"]}'), seq=2, wall_ns=0, sender=car_id)
+        put(k.cmd, codec.encode_command(1.0, 1.0, 0.0), seq=2**40, wall_ns=0, ref=2**40, sender=car_id)
+        put(k.odom, codec.encode_pose(T265Pose(0.0, 5.0, 5.0, 1.0, 0, 0, 0, 3)), seq=2**40, wall_ns=0, episode=0,
+            sender=twin_id)
+        frame = codec.encode_image(np.zeros((128, 128, 3), np.uint8), 0.0)
+        for i in range(10):
+            put(k.camera, frame, seq=2**40 + i, wall_ns=0, ref=2**40, sender=twin_id)
+        big = np.zeros((100_000, 2))
+        put(k.map, codec.encode_map(big, np.zeros(len(big)), 0.0), seq=1, wall_ns=0, episode=1, sender=twin_id)
+        put(k.status("twin"), status('{"state": "done"}'), seq=1, wall_ns=0, sender=12345)  # an outsider's own id
+        put(k.cmd, codec.encode_command(-1.0, 1.0, 0.0), seq=1, wall_ns=0, ref=0, sender=12345)
+        time.sleep(0.5)
+    finally:
+        session.join(300)
+        z.close()
+    res = result
+    assert res["exit_codes"] == {"twin": 0, "car": 0} and res["ended"] == "duration"
+    assert res["failsafe_trips"] == 0 and res["watchdog_trips"] == 0
+    twin_drops, car_drops = res["twin"]["drop_reasons"], res["car"]["drop_reasons"]
+    assert twin_drops.get("cmd:unsent") == 1 and twin_drops.get("status/car:field") == 2
+    assert twin_drops.get("cmd:sender") == 1 and "cmd:stale" not in twin_drops
+    assert car_drops.get("t265/odom:jump") == 1 and car_drops.get("camera/image:jump", 0) >= 1
+    assert car_drops.get("map:size") == 1 and car_drops.get("status/twin:sender") == 1
+    assert "camera/image:stale" not in car_drops and "t265/odom:stale" not in car_drops
+    assert res["twin"]["commands"] >= 115  # every frame of the 4 s (120) but the start was answered
