@@ -14,8 +14,11 @@ import ast
 import dataclasses
 import inspect
 import json
+import os
+import signal
 import sys
 import textwrap
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -306,16 +309,25 @@ GROUPS = {"perception": "perception data and models", "perception train": "train
           "camera": "calibrate the car's camera (lens and mount) so perception sees the twin's view"}
 
 
+class _Parser(argparse.ArgumentParser):
+    """Argument errors in one line, with where to look (argparse's default prints the whole usage first)."""
+
+    def error(self, message: str):
+        print(f"{self.prog}: error: {_one_line(message)} (see '{self.prog} --help')", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="snowlane", description=__doc__.splitlines()[0])
-    subparsers = {(): parser.add_subparsers(dest="command", required=True)}
+    parser = _Parser(prog="snowlane", description=__doc__.splitlines()[0])
+    subparsers = {(): parser.add_subparsers(dest="command", required=True, parser_class=_Parser)}
     for name, cmd in COMMANDS.items():
         words = tuple(name.split())
         for k in range(1, len(words)):  # the groups on the way ('hil', 'perception train')
             group = words[:k]
             if group not in subparsers:
                 gp = subparsers[group[:-1]].add_parser(group[-1], help=GROUPS[" ".join(group)])
-                subparsers[group] = gp.add_subparsers(dest=f"command_{k}", required=True)
+                subparsers[group] = gp.add_subparsers(dest=f"command_{k}", required=True, parser_class=_Parser,
+                                                      metavar="COMMAND")
         p = subparsers[words[:-1]].add_parser(words[-1], help=cmd.help, description=cmd.help)
         p.set_defaults(_command=name)
         _add_config_flags(p, cmd)
@@ -331,20 +343,43 @@ def main(argv: list[str] | None = None) -> int:
         argv.insert(1, "policy")  # 'snowlane fine-tune POLICY --data DIR': the command the project is named for
     args = build_parser().parse_args(argv)
     cmd = COMMANDS[args._command]
+    _sigterm_interrupts()
+    say = lambda msg: print(f"snowlane {args._command}: error: {_one_line(msg)}", file=sys.stderr)  # noqa: E731
     try:
         result = cmd.run(Parsed(args, cmd.configs))
         as_json = cmd.show is None or getattr(args, "json", False)
         print(json.dumps(result) if as_json else cmd.show(result))
-    except ValueError as e:
-        print(f"snowlane {args._command}: error: {e}", file=sys.stderr)
+    except ValueError as e:  # bad input: a config, an argument, a file
+        say(e)
+        return 2
+    except OSError as e:  # a path the command could not read or write
+        say(f"{e.filename or ''}: {e.strerror or e}" if e.filename else e)
         return 2
     except (RuntimeError, TimeoutError) as e:  # a peer that never came, a session that failed
-        print(f"snowlane {args._command}: error: {e}", file=sys.stderr)
+        say(e)
         return 1
     except KeyboardInterrupt:
         print(f"snowlane {args._command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as e:  # noqa: BLE001  a bug of ours: still one line (SNOWLANE_TRACEBACK=1 shows it whole)
+        if os.environ.get("SNOWLANE_TRACEBACK"):
+            raise
+        say(f"internal error {type(e).__name__}: {e} (please report it; SNOWLANE_TRACEBACK=1 shows where)")
+        return 1
     return 0
+
+
+def _one_line(msg) -> str:
+    return " ".join(str(msg).split()) or "failed"
+
+
+def _sigterm_interrupts() -> None:
+    """SIGTERM ends a command as Ctrl-C does, so sessions and recordings close what they hold."""
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, interrupt)
 
 
 if __name__ == "__main__":

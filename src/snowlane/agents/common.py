@@ -19,6 +19,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from snowlane.contract.files import load_torch
+
 
 # ---------------------------------------------------------------------------- observations
 @dataclass(frozen=True)
@@ -309,9 +311,4 @@ def save_checkpoint(path, tensors: dict) -> None:
 
 def load_checkpoint(path, device: str | torch.device = "cpu") -> dict:
     """Load without executing code (``torch.load(weights_only=True)``); clear error on bad files."""
-    try:
-        return torch.load(path, map_location=device, weights_only=True)
-    except FileNotFoundError:
-        raise ValueError(f"checkpoint {path} does not exist") from None
-    except Exception as e:  # noqa: BLE001 - a corrupt or foreign file
-        raise ValueError(f"checkpoint {path} is not a snowlane checkpoint ({type(e).__name__}: {e})") from None
+    return load_torch(path, "checkpoint", device)

@@ -31,6 +31,7 @@ from snowlane.agents.config import ALGORITHMS, AgentConfig
 from snowlane.agents.feedforward import FeedForwardAgent
 from snowlane.agents.recurrent import RecurrentAgent
 from snowlane.contract import observation as obs_contract
+from snowlane.contract.files import state_dict_error
 
 CLASSICAL = tuple(CONTROLLERS)
 """Classical controllers by name (they read the state vector)."""
@@ -133,8 +134,7 @@ def load_agent(name_or_path: str | Path, device: str = "cpu") -> LoadedAgent:
     try:
         agent.load_state_dict(ck)
     except RuntimeError as e:  # shapes that do not match the config
-        raise ValueError(f"{path}: weights do not fit a {cfg.algo} agent on {space} "
-                         f"({str(e).splitlines()[0]})") from None
+        raise ValueError(f"{path}: weights do not fit a {cfg.algo} agent on {space} ({state_dict_error(e)})") from None
     agent.train_mode(False)
     return LoadedAgent(agent, mode, size, env, tuple(sorted(ck["nets"])), Path(path))
 

@@ -8,6 +8,7 @@ of :mod:`snowlane.real.devices`; :class:`ZenohCamera` pushes each newest frame t
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from collections import deque
@@ -26,7 +27,9 @@ from snowlane.hil.sched import check_priority, realtime
 from snowlane.hil.stats import percentiles
 from snowlane.hil.stats import quiet_gc as _quiet_gc
 from snowlane.logs.messages import INPUT_LABELS
+from snowlane.perception.centerline import load_centerline
 from snowlane.perception.pipeline import PerceptionPipeline
+from snowlane.perception.rectify import CameraCalibration
 from snowlane.real.calibration import Calibration
 from snowlane.real.devices import Command, Frame, T265Pose
 from snowlane.real.excite import ExciteConfig, Exciter
@@ -205,7 +208,28 @@ class CarNodeConfig:
     def validate(self) -> None:
         if self.inputs not in ("perception", "perception+map"):
             raise ValueError(f"inputs must be 'perception' or 'perception+map', got {self.inputs!r}")
+        for name in ("frame_timeout_s", "odom_timeout_s", "start_timeout_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {v}")
         check_priority(self.rt_priority)
+        for name in ("calibration", "camera_calibration", "centerline_weights"):
+            path = getattr(self, name)
+            if path and not Path(path).is_file():
+                raise ValueError(f"{name} {path}: " + ("is a folder, not a file" if Path(path).is_dir() else "no such file"))
+        if self.calibration:
+            Calibration.load(self.calibration)
+
+    def preflight(self) -> None:
+        """Everything a car node would load, loaded once here (``hil session`` calls it before any process
+        starts, so a bad policy file or calibration is named at once, not after the twin's start timeout)."""
+        self.validate()
+        if self.policy != GAMEPAD:
+            make_policy(self.policy)
+        if self.camera_calibration:
+            CameraCalibration.load(self.camera_calibration)
+        if self.centerline_weights:
+            load_centerline(self.centerline_weights)
 
 
 def build_stack(cfg: CarNodeConfig, gamepad=None) -> CarStack:
@@ -394,6 +418,7 @@ class CarNode:
         last_status = last_stop = 0.0
         ended = "twin done"
         started = time.monotonic()
+        interrupted = False
         try:
             while self.failure is None:
                 time.sleep(0.02)
@@ -413,6 +438,10 @@ class CarNode:
                 if self.peers.lost("twin") and now - (last_frame or started) > 2.0:
                     ended = "twin lost"
                     break
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop the car, write the summary, then end
+            interrupted, ended = True, "interrupted"
+            with self.lock:
+                self.actuators.write(self.stack.stop(time.monotonic(), self.last_frame_stamp))
         finally:
             self.stopping.set()
             for reader in (self.camera, self.odometry, self.track):
@@ -433,6 +462,8 @@ class CarNode:
                     "faults": {"cmd": self.cmd_pub.counts} if self.cmd_pub.spec else {}})
         if self.cfg.summary:
             Path(self.cfg.summary).write_text(json.dumps(out))
+        if interrupted:
+            raise KeyboardInterrupt
         return out
 
     def __enter__(self) -> CarNode:

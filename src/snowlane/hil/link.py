@@ -67,7 +67,8 @@ def open_session(cfg: LinkConfig, role: str) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except zenoh.ZError as e:
-        raise ValueError(f"could not open the Zenoh session ({role}; listen {listen}, connect {connect}): {e}") \
+        why = str(e).split(" at /", 1)[0].strip()[:300]  # Zenoh appends the Rust source location
+        raise ValueError(f"could not open the Zenoh session ({role}; listen {listen}, connect {connect}): {why}") \
             from None
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import os
 import signal
 import socket
 import subprocess
@@ -30,6 +32,13 @@ class SessionConfig:
     """Kill a process mid-session: 'car@SECONDS' or 'twin@SECONDS' (wall seconds after the twin starts stepping)."""
     port: int = 0
     """Loopback TCP port of the link (0: a free one)."""
+    secure: bool = False
+    """Run the link over mutual TLS with Zenoh access control (certificates made for the session; see
+    snowlane.hil.security): only the car may command, only the twin may send frames, T265 and map."""
+
+    def validate(self) -> None:
+        if not 0 <= self.port < 65536:
+            raise ValueError(f"port must be in 0..65535, got {self.port}")
 
 
 def to_argv(obj, skip: tuple[str, ...] = ()) -> list[str]:
@@ -63,17 +72,77 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: its own process group (a Ctrl-C of the terminal reaches the session only,
+    which ends its children in order) and, on Linux, SIGTERM when the session process dies, even by SIGKILL."""
+    os.setpgid(0, 0)
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() == 1:  # the session died before prctl took effect
+            os._exit(1)
+
+
+class _Child:
+    """A node process whose stderr is kept (its last lines name why it failed) and optionally shown."""
+
+    def __init__(self, name: str, argv: list[str], log: Path, show: bool):
+        self.name, self.log_path = name, log
+        self.log = open(log, "w")
+        self.proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                     preexec_fn=_die_with_parent)
+        self.tail: list[str] = []
+        self.reader = threading.Thread(target=self._read, args=(show,), daemon=True)
+        self.reader.start()
+
+    def _read(self, show: bool) -> None:
+        for line in self.proc.stderr:
+            self.log.write(line)
+            self.log.flush()
+            self.tail = (self.tail + [line.rstrip()])[-50:]
+            if show and ": error: " not in line:  # its error line is the session's to report, once
+                print(line, end="", file=sys.stderr, flush=True)
+
+    def error_line(self) -> str:
+        """The child's own error line ('snowlane hil car: error: ...'), else its last line."""
+        self.reader.join(timeout=2.0)
+        lines = [ln for ln in self.tail if ln.strip()]
+        errors = [ln for ln in lines if "error:" in ln or "Error" in ln]
+        return (errors or lines or [f"exit code {self.proc.returncode}, no output"])[-1]
+
+    def stop(self, timeout: float = 5.0) -> int:
+        """SIGTERM (the node finishes its summary and recording), SIGKILL after ``timeout``."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+        rc = self.proc.wait()
+        self.reader.join(timeout=2.0)
+        self.log.close()
+        return rc
+
+
 def run_session(twin, node, car, session: SessionConfig, faults: list[FaultSpec] = (), quiet: bool = False) -> dict:
-    """Start ``snowlane hil twin`` and ``snowlane hil car``, wait for both, merge their summaries."""
-    for cfg in (twin, node, car):  # bad arguments are named here, not lost in a child's log
+    """Start ``snowlane hil twin`` and ``snowlane hil car``, wait for both, merge their summaries.
+
+    Everything the children would load is checked first (bad arguments are named here, not lost in a
+    child's log); a child that dies before the twin starts stepping ends the session at once with that
+    child's own error line; the children never outlive the session (process group, parent-death signal,
+    and SIGTERM from here on every way out, Ctrl-C included)."""
+    for cfg in (twin, node, session):
         cfg.validate()
+    car.preflight()
     if session.kill:
         who, _, when = session.kill.partition("@")
         try:
             kill_at = float(when)
         except ValueError:
             kill_at = -1.0
-        if who not in ("car", "twin") or kill_at < 0:
+        if who not in ("car", "twin") or not (math.isfinite(kill_at) and kill_at >= 0):
             raise ValueError(f"--kill must be car@SECONDS or twin@SECONDS, got {session.kill!r}")
     port = session.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -84,44 +153,57 @@ def run_session(twin, node, car, session: SessionConfig, faults: list[FaultSpec]
                                started_file=str(started))
     car = dataclasses.replace(car, summary=str(car_json), debug_images=car.debug_images or bool(node.record))
     py = [sys.executable, "-m", "snowlane.cli", "hil"]
-    twin_cmd = py + ["twin", "--listen", endpoint] + to_argv(twin) + to_argv(node)
-    car_cmd = py + ["car", "--connect", endpoint] + to_argv(car)
+    twin_link, car_link = ["--listen", endpoint], ["--connect", endpoint]
+    if session.secure:
+        from snowlane.hil.security import write_secure_setup
+
+        setup = write_secure_setup(tmp / "tls", "127.0.0.1", port, car.car_id)
+        twin_link = ["--zenoh-config", setup["configs"]["twin"]]
+        car_link = ["--zenoh-config", setup["configs"]["car"]]
+    twin_cmd = py + ["twin", *twin_link] + to_argv(twin) + to_argv(node)
+    car_cmd = py + ["car", *car_link] + to_argv(car)
     for f in faults:
         (twin_cmd if f.key in TWIN_KEYS else car_cmd).extend(_fault_argv(f))
-    car_log = open(tmp / "car.log", "w")
     t0 = time.monotonic()
-    twin_p = subprocess.Popen(twin_cmd, stdout=subprocess.DEVNULL, stderr=None if not quiet else subprocess.DEVNULL)
-    car_p = subprocess.Popen(car_cmd, stdout=car_log, stderr=subprocess.STDOUT)
+    children: list[_Child] = []
     killed = None
-    if session.kill:
-        def _kill():
-            nonlocal killed
-            # wall seconds after the twin starts stepping (not after launch: start-up time varies with load)
+    try:
+        twin_p = _Child("twin", twin_cmd, tmp / "twin.log", show=not quiet)
+        children.append(twin_p)
+        car_p = _Child("car", car_cmd, tmp / "car.log", show=False)
+        children.append(car_p)
+        while not started.exists():  # start-up: either child may fail (a port in use, a bad file, ...)
+            for c in children:
+                if c.proc.poll() is not None and not started.exists():
+                    raise RuntimeError(f"hil {c.name} failed to start (exit {c.proc.returncode}): {c.error_line()}")
+            time.sleep(0.05)
+        if session.kill:
             target = car_p if who == "car" else twin_p
-            while not started.exists() and twin_p.poll() is None:
-                time.sleep(0.05)
-            time.sleep(kill_at)
-            if target.poll() is None:
-                target.send_signal(signal.SIGKILL)
-                killed = {"process": who, "after_s": time.monotonic() - t0}
-        threading.Thread(target=_kill, daemon=True).start()
-    limit = 300.0 + twin.duration_s * 20
-    try:
-        twin_rc = twin_p.wait(timeout=limit)
-    except subprocess.TimeoutExpired:
-        twin_p.kill()
-        twin_rc = -9
-    try:
-        car_rc = car_p.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        car_p.kill()
-        car_rc = car_p.wait()
-    car_log.close()
+
+            def _kill():
+                nonlocal killed
+                time.sleep(kill_at)  # wall seconds after the twin starts stepping (start-up time varies with load)
+                if target.proc.poll() is None:
+                    target.proc.send_signal(signal.SIGKILL)
+                    killed = {"process": who, "after_s": time.monotonic() - t0}
+            threading.Thread(target=_kill, daemon=True).start()
+        limit = 300.0 + twin.duration_s * 20
+        try:
+            twin_p.proc.wait(timeout=limit)
+        except subprocess.TimeoutExpired:
+            twin_p.proc.kill()
+        try:
+            car_p.proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            pass  # stop() below ends it
+    finally:
+        codes = {c.name: c.stop() for c in reversed(children)}
+    twin_rc, car_rc = codes["twin"], codes["car"]
     twin_s = json.loads(twin_json.read_text()) if twin_json.exists() else None
     car_s = json.loads(car_json.read_text()) if car_json.exists() else None
     if twin_s is None and car_s is None:
-        raise RuntimeError(f"neither process wrote a summary (twin exit {twin_rc}, car exit {car_rc}); car log: "
-                           f"{(tmp / 'car.log').read_text()[-2000:]}")
+        raise RuntimeError(f"neither process wrote a summary (twin exit {twin_rc}: {twin_p.error_line()}; "
+                           f"car exit {car_rc}: {car_p.error_line()})")
     return merge(twin_s, car_s, twin_rc, car_rc, killed, tmp)
 
 

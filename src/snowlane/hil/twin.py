@@ -20,6 +20,7 @@ from snowlane.seeds import HIL_SEED_BASE
 from snowlane.sim.emulated import ActuatorEmulator, ActuatorProfile, CameraJitter, T265Emulator, T265Profile
 from snowlane.sim.env import LaneKeepingEnv
 from snowlane.sim.reality import load_profile
+from snowlane.sim.town import load_town
 
 
 @dataclass(frozen=True)
@@ -52,8 +53,14 @@ class TwinConfig:
         return load_profile(self.reality) if self.reality else None
 
     def validate(self) -> None:
+        for name in ("duration_s", "failsafe_s", "friction", "camera_jitter_s"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number, got {getattr(self, name)}")
         if self.duration_s <= 0 or self.failsafe_s <= 0:
             raise ValueError("duration_s and failsafe_s must be positive")
+        if self.duration_s > 30 * 24 * 3600:
+            raise ValueError(f"duration_s must be at most 30 days, got {self.duration_s}")
+        load_town(self.town)  # an unknown town is named here, before any process starts
         if not 16 <= self.camera_size <= 1024:
             raise ValueError(f"camera_size must be in [16, 1024], got {self.camera_size}")
         self.actuators.validate()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -58,8 +59,10 @@ class TwinNodeConfig:
     def validate(self) -> None:
         if self.clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
-        if self.lockstep_timeout_s <= 0 or self.start_timeout_s <= 0 or self.car_lost_s <= 0:
-            raise ValueError("lockstep_timeout_s, start_timeout_s and car_lost_s must be positive")
+        for name in ("lockstep_timeout_s", "start_timeout_s", "car_lost_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {v}")
         check_priority(self.rt_priority)
 
 
@@ -200,18 +203,23 @@ class TwinNode:
         if self.node.started_file:
             Path(self.node.started_file).touch()
         start, last_status, lost_since, ended = time.monotonic(), 0.0, None, "duration"
-        while self.core.t < self.cfg.duration_s - 1e-9:
-            seq = self._publish()
-            cmd = None if seq is None else clock.wait(self.inbox, seq, self.core.steps, self.core.dt)
-            self._step(cmd)
-            now = time.monotonic()
-            if now - last_status >= 1.0:
-                last_status = now
-                self._show(self._status("running"))
-            lost_since = (lost_since or now) if self.peers.lost("car") else None
-            if lost_since is not None and now - lost_since > self.node.car_lost_s and abs(self.core.env.state.vx) < 0.05:
-                ended = "car lost"
-                break
+        try:
+            while self.core.t < self.cfg.duration_s - 1e-9:
+                seq = self._publish()
+                cmd = None if seq is None else clock.wait(self.inbox, seq, self.core.steps, self.core.dt)
+                self._step(cmd)
+                now = time.monotonic()
+                if now - last_status >= 1.0:
+                    last_status = now
+                    self._show(self._status("running"))
+                lost_since = (lost_since or now) if self.peers.lost("car") else None
+                if lost_since is not None and now - lost_since > self.node.car_lost_s \
+                        and abs(self.core.env.state.vx) < 0.05:
+                    ended = "car lost"
+                    break
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM (the CLI turns it into this): keep what was recorded
+            self._finish("interrupted", clock.timeouts, time.monotonic() - start)
+            raise
         return self._finish(ended, clock.timeouts, time.monotonic() - start)
 
     def _wait_for_car(self) -> None:

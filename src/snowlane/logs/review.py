@@ -42,7 +42,13 @@ def review(path: str | Path, web: bool = False, open_viewer: bool = True) -> tup
     p = Path(path)
     if not p.exists():
         raise ValueError(f"{p}: no such recording")
+    if p.is_dir():
+        raise ValueError(f"{p} is a folder: give a recording's .rrd or session .mcap")
     if p.suffix == ".rrd":
+        with open(p, "rb") as f:
+            magic = f.read(4)
+        if magic[:3] != b"RRF":  # rerun's file header (RRF2 in 0.2x-0.4x)
+            raise ValueError(f"{p} is not a rerun recording ({'empty' if not magic else 'no RRF header'})")
         rrd = p
     elif p.suffix == ".mcap":
         rrd = mcap_to_rrd(p)

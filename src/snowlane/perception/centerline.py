@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from snowlane.contract.files import load_torch, state_dict_error
 from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW
 from snowlane.perception.desnow import load_desnow
 from snowlane.perception.figures import RunLog
@@ -278,15 +279,12 @@ def _eval_loss(model: CenterlineNet, images: np.ndarray, coef: np.ndarray) -> fl
 
 
 def load_centerline(path: str | Path) -> CenterlineNet:
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise ValueError(f"centreline weights {path} do not exist") from None
+    state = load_torch(path, "centreline weights")
     model = CenterlineNet()
     try:
         model.load_state_dict(state)
-    except RuntimeError as e:
-        raise ValueError(f"{path}: not centreline DCNN weights ({str(e).splitlines()[0]})") from None
+    except (RuntimeError, TypeError, AttributeError) as e:
+        raise ValueError(f"{path}: not centreline DCNN weights ({state_dict_error(e)})") from None
     model.eval()
     return model
 

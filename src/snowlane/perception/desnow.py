@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from snowlane.contract.files import load_torch, state_dict_error
 from snowlane.perception.figures import RunLog, desnow_grid
 
 SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "desnow.pt"
@@ -190,8 +191,8 @@ def evaluate(model: nn.Module, snowy: np.ndarray, clean: np.ndarray) -> dict:
 def load_desnow(path: str | Path) -> DesnowNet:
     model = DesnowNet()
     try:
-        model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
-    except FileNotFoundError:
-        raise ValueError(f"desnowing weights {path} do not exist") from None
+        model.load_state_dict(load_torch(path, "desnowing weights"))
+    except (RuntimeError, TypeError, AttributeError) as e:
+        raise ValueError(f"{path}: not desnowing weights ({state_dict_error(e)})") from None
     model.eval()
     return model

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from snowlane.contract.camera import CameraConfig
+from snowlane.contract.files import read_json
 
 
 @dataclass(frozen=True)
@@ -137,12 +138,7 @@ class CameraCalibration:
 
     @staticmethod
     def load(path) -> CameraCalibration:
-        try:
-            raw = json.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise ValueError(f"camera calibration {path} does not exist") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise ValueError(f"camera calibration {path} is not JSON ({e})") from None
+        raw = read_json(path, "camera calibration")
         if not isinstance(raw, dict) or raw.get("kind") != "snowlane camera calibration":
             raise ValueError(f"{path} is not a snowlane camera calibration (write one with 'snowlane camera calibrate')")
         try:

@@ -8,6 +8,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from snowlane.contract.files import read_json
+
 
 @dataclass(frozen=True)
 class Calibration:
@@ -30,7 +32,7 @@ class Calibration:
     def validate(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v):
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
                 raise ValueError(f"calibration {f.name} must be a finite number, got {v!r}")
         if not 0 < abs(self.steering_gain) <= 1 or not 0 < self.throttle_gain <= 1:
             raise ValueError("calibration steering_gain must be in [-1, 0) or (0, 1], throttle_gain in (0, 1]")
@@ -50,12 +52,7 @@ class Calibration:
 
     @classmethod
     def load(cls, path: str | Path) -> "Calibration":
-        try:
-            data = json.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise ValueError(f"calibration file {path} does not exist") from None
-        except json.JSONDecodeError as e:
-            raise ValueError(f"calibration file {path} is not JSON: {e}") from None
+        data = read_json(path, "calibration file")
         if not isinstance(data, dict):
             raise ValueError(f"calibration file {path} must hold a JSON object")
         names = {f.name for f in dataclasses.fields(cls)}

@@ -18,9 +18,9 @@ from typing import Protocol
 
 import cv2
 import numpy as np
-import pybullet as pb
 
 from snowlane.contract.camera import CameraConfig
+from snowlane.sim.bullet import pb
 from snowlane.sim.texture import TextureFrame
 
 SKY_RGB = (176, 188, 204)

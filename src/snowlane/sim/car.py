@@ -12,7 +12,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as pb
+
+from snowlane.sim.bullet import pb
 
 
 @dataclass(frozen=True)

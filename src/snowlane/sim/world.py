@@ -6,8 +6,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as pb
 
+from snowlane.sim.bullet import pb
 from snowlane.sim.car import CarParams, CarState, JetRacerBody
 
 

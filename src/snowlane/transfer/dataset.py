@@ -124,6 +124,15 @@ class Dataset:
     def minutes(self) -> float:
         return self.report.minutes
 
+    def require_drives(self) -> Dataset:
+        """Itself, or a ValueError saying why not one drive could be read (each file's reasons)."""
+        if self.drives:
+            return self
+        why = "; ".join(f"{f['path']}: " + ", ".join(f"{r} ({n})" for r, n in f["skipped"].items()) +
+                        (f" [{f['errors'][0]}]" if f.get("errors") else "")
+                        for f in self.report.to_dict()["files"]) or "no files"
+        raise ValueError(f"no drive could be read from the recordings: {why}; record drives with 'snowlane record'")
+
     def transitions(self, min_length: int = 2) -> dict[str, np.ndarray]:
         """(s, a, r, s', terminated, truncated) over answered frames: s is the car's observation at a frame, a
         the command it sent for it, r the reward it computed, s' its observation at the next answered frame."""
@@ -347,8 +356,12 @@ def first_minutes(drives: list[Drive], minutes: float) -> list[Drive]:
 
 
 def info(paths) -> dict:
-    """What ``snowlane data info`` prints."""
-    return load(paths, frames=False).report.to_dict()
+    """What ``snowlane data info`` prints (a ValueError when not one file is a readable recording)."""
+    report = load(paths, frames=False).report.to_dict()
+    if all(f["skipped"].get("unreadable file") for f in report["files"]):
+        raise ValueError("not a readable recording: " + "; ".join(f"{f['path']}: {(f.get('errors') or ['?'])[0]}"
+                                                                  for f in report["files"]))
+    return report
 
 
 def format_info(r: dict) -> str:

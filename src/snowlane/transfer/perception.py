@@ -85,7 +85,7 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     cfg.validate()
     say = progress or (lambda msg: None)
     t0 = time.time()
-    ds = load(paths)
+    ds = load(paths).require_drives()
     ds.drives = first_minutes(ds.drives, cfg.minutes)
     say(f"self-labelling the frames of {len(ds.drives)} drive(s)")
     rectify, camera = None, None
