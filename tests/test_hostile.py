@@ -181,3 +181,55 @@ def test_forged_and_oversized_messages_leave_the_car_driving():
     assert car_drops.get("map:size") == 1 and car_drops.get("status/twin:sender") == 1
     assert "camera/image:stale" not in car_drops and "t265/odom:stale" not in car_drops
     assert res["twin"]["commands"] >= 115  # every frame of the 4 s (120) but the start was answered
+
+
+def test_under_access_control_an_unauthorised_peer_can_neither_command_nor_feed_the_car(tmp_path):
+    """Mutual TLS on loopback with certificates made here (the `cryptography` package): the intruder holds a
+    certificate of the same authority, so TLS lets it in; the access-control rules stop what it sends."""
+    import time
+
+    import zenoh
+
+    from snowlane.hil.keys import Keys
+    from snowlane.hil.security import make_certificates, tls_config
+    from snowlane.hil.session import free_port
+
+    certs = make_certificates(tmp_path, ("twin", "car", "intruder"))
+    endpoint = f"tls/localhost:{free_port()}"
+    open_ = lambda role: zenoh.open(zenoh.Config.from_json5(json.dumps(tls_config(certs, role, endpoint))))  # noqa: E731
+    k = Keys()
+    twin = open_("twin")
+    car, intruder = open_("car"), open_("intruder")
+    try:
+        at_twin, at_car = [], []
+        twin.declare_subscriber(k.cmd, lambda s: at_twin.append(bytes(s.payload)))
+        car.declare_subscriber(k.camera, lambda s: at_car.append(bytes(s.payload)))
+        intruder_hears = []
+        intruder.declare_subscriber(k.camera, lambda s: intruder_hears.append(bytes(s.payload)))
+        time.sleep(1.0)
+        for _ in range(3):
+            car.put(k.cmd, b"car")
+            intruder.put(k.cmd, b"intruder")
+            twin.put(k.camera, b"frame")
+            intruder.put(k.camera, b"forged")
+            time.sleep(0.1)
+        time.sleep(0.5)
+        assert at_twin == [b"car"] * 3 and at_car == [b"frame"] * 3
+        assert b"frame" not in intruder_hears  # it may not even listen (it hears only its own puts)
+    finally:
+        for z in (intruder, car, twin):
+            z.close()
+
+
+@pytest.mark.slow
+def test_a_session_runs_over_mutual_tls_with_access_control():
+    from snowlane.hil.car import CarNodeConfig
+    from snowlane.hil.session import SessionConfig, run_session
+    from snowlane.hil.twin import TwinConfig
+    from snowlane.hil.twin_node import TwinNodeConfig
+
+    res = run_session(TwinConfig(town="alder", seed=700_000_222, duration_s=2.0, camera_size=128),
+                      TwinNodeConfig(progress=False), CarNodeConfig(policy="stanley"), SessionConfig(secure=True),
+                      quiet=True)
+    assert res["exit_codes"] == {"twin": 0, "car": 0} and res["ended"] == "duration"
+    assert res["drops"] == {} and res["latency_ms"]["n"] == 60

@@ -37,6 +37,7 @@ from snowlane.hil.car import CarNode, CarNodeConfig
 from snowlane.hil.faults import parse_fault
 from snowlane.hil.link import LinkConfig
 from snowlane.hil.record import TRANSPORTS, RecordConfig, format_record, record
+from snowlane.hil.security import write_secure_setup
 from snowlane.hil.session import DemoConfig, SessionConfig, format_summary, run_demo, run_session
 from snowlane.hil.twin import TwinConfig
 from snowlane.hil.twin_node import TwinNode, TwinNodeConfig
@@ -239,6 +240,20 @@ COMMANDS: dict[str, Command] = {
                         lambda r: json.dumps(r, indent=1), (_FAULT,)),
     "hil car": Command("run the car stack only (for two machines, e.g. on the Jetson)", _hil_car,
                        (CarNodeConfig, LinkConfig), json.dumps, (_FAULT,)),
+    "hil secure": Command(
+        "certificates (a private CA, one per node) and Zenoh configs for a twin and a car on two hosts: mutual TLS "
+        "and access control (only the car commands, only the twin sends frames, T265 and map)",
+        lambda p: write_secure_setup(p.out, p.host, p.port, p.car_id, tuple(p.extra_host)),
+        show=lambda r: "\n".join([f"twin: snowlane hil twin --zenoh-config {r['configs']['twin']} ...",
+                                  f"car:  snowlane hil car --zenoh-config {r['configs']['car']} ...   "
+                                  f"(copy car.json5, car.pem, car.key and ca.pem to the car)",
+                                  f"link: {r['endpoint']}"]),
+        args=(Arg(("--out",), {"required": True, "help": "folder for ca.pem, twin/car .pem/.key, twin.json5, car.json5"}),
+              Arg(("--host",), {"default": "127.0.0.1", "help": "address the twin listens on (in its certificate)"}),
+              Arg(("--extra-host",), {"action": "append", "default": [], "help": "another name or address of the "
+                                      "twin's host for its certificate (repeatable)"}),
+              Arg(("--port",), {"type": int, "default": 7447, "help": "TCP port of the TLS link"}),
+              Arg(("--car-id",), {"default": "jetracer", "help": "the car id the rules are written for"}))),
     "record": Command("record drives against a reality for transfer (recorded HIL sessions, optionally excited)",
                       lambda p: record(p[RecordConfig]), (RecordConfig,), format_record,
                       choices={"transport": TRANSPORTS}),

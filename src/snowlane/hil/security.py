@@ -26,8 +26,8 @@ from pathlib import Path
 
 from snowlane.hil.keys import Keys
 
-CAR_PUTS = ("cmd", "policy/inputs", "status/car", "debug/desnowed", "debug/attention", "alive/car")
-TWIN_PUTS = ("camera/image", "t265/odom", "t265/imu", "map", "clock", "status/twin", "alive/twin")
+CAR_PUTS = ("cmd", "policy/inputs", "status/car", "debug/desnowed", "debug/attention", "alive/car/*")
+TWIN_PUTS = ("camera/image", "t265/odom", "t265/imu", "map", "clock", "status/twin", "alive/twin/*")
 
 
 def _name(cn: str):
