@@ -233,3 +233,136 @@ def test_a_session_runs_over_mutual_tls_with_access_control():
                       quiet=True)
     assert res["exit_codes"] == {"twin": 0, "car": 0} and res["ended"] == "duration"
     assert res["drops"] == {} and res["latency_ms"]["n"] == 60
+
+
+# ---------------------------------------------------------------------------- property-based fuzzing
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from snowlane.real.devices import T265Pose  # noqa: E402
+
+_floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
+_json = st.recursive(st.none() | st.booleans() | _floats | st.integers(-2**70, 2**70) | st.text(max_size=40),
+                     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=16), inner, max_size=6),
+                     max_leaves=12)
+_status_doc = st.dictionaries(st.sampled_from(sorted(codec.STATUS_FIELDS) + ["other"]), _json, max_size=8)
+
+
+def _status_bytes(doc) -> bytes:
+    return m.serialize(m.text(json.dumps(doc, allow_nan=True)), codec.STRING_T)
+
+
+_valid = st.one_of(
+    st.builds(lambda h, w, v: codec.encode_image(np.full((h, w, 3), v, np.uint8), 0.0),
+              st.integers(1, 24), st.integers(1, 24), st.integers(0, 255)),
+    st.builds(lambda x, y, yaw, t: codec.encode_pose(T265Pose(t, x, y, yaw, 0.0, 0.0, 0.0, 3)), _floats, _floats,
+              st.floats(-1e6, 1e6), st.floats(0, 1e6)),
+    st.builds(codec.encode_command, _floats, _floats, st.floats(0, 1e6)),
+    st.builds(lambda n, v: codec.encode_map(np.full((n, 2), v), np.zeros(n), 0.0), st.integers(0, 40), _floats),
+    st.builds(codec.encode_clock, st.floats(0, 1e6)),
+    st.builds(lambda v: codec.encode_array(v, ("d", "phi", "v", "c0", "c1", "c2", "c3")),
+              st.lists(_floats, min_size=7, max_size=7)),
+    _status_doc.map(_status_bytes),
+)
+
+
+def _mutate(data: bytes, cuts, flips) -> bytes:
+    b = bytearray(data)
+    for pos, val in flips:
+        if b:
+            b[pos % len(b)] = val
+    if cuts is not None and b:
+        b = b[: cuts % (len(b) + 1)]
+    return bytes(b)
+
+
+payloads = st.one_of(st.binary(max_size=512), _valid,
+                     st.builds(_mutate, _valid, st.none() | st.integers(0, 10**6),
+                               st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), max_size=4)))
+DECODERS = [lambda b, d: codec.decode_image(b, 0, d), lambda b, d: codec.decode_pose(b, 0, d), codec.decode_command,
+            codec.decode_imu, codec.decode_map, codec.decode_clock, codec.decode_status,
+            lambda b, d: codec.decode_mono(b, d, "debug/attention"),
+            lambda b, d: codec.decode_array(b, ("d", "phi", "v", "c0", "c1", "c2", "c3"), d, "policy/inputs")]
+
+
+@settings(max_examples=400, deadline=None)
+@given(payloads)
+def test_decoders_never_raise_and_return_only_valid_values(data):
+    d = codec.DropCounter()
+    for decode in DECODERS:
+        out = decode(data, d)
+        if out is None:
+            continue
+        if isinstance(out, tuple):  # commands, IMU
+            assert all(math.isfinite(v) for v in out)
+        elif isinstance(out, np.ndarray):
+            assert out.dtype == np.uint8 or np.all(np.isfinite(out))
+        elif isinstance(out, float):
+            assert math.isfinite(out) or out >= 0
+        elif isinstance(out, dict):  # a status document: only known fields, each of its type
+            assert set(out) <= set(codec.STATUS_FIELDS)
+            assert all(codec._valid_field(codec.STATUS_FIELDS[k], v) for k, v in out.items())
+
+
+@settings(max_examples=300, deadline=None)
+@given(_status_doc)
+def test_status_documents_either_pass_whole_and_typed_or_are_dropped(doc):
+    d = codec.DropCounter()
+    out = codec.decode_status(_status_bytes(doc), d)
+    if out is None:
+        assert sum(d.values()) == 1
+    else:
+        assert out == {k: v for k, v in doc.items() if k in codec.STATUS_FIELDS}
+
+
+@pytest.mark.slow
+def test_fuzzed_messages_on_every_key_of_a_live_session_crash_nothing():
+    """Hypothesis drives a third Zenoh peer that puts generated payloads and attachments (the real nodes' sender
+    numbers, so they reach the decoders) on every key of a running lock-step session."""
+    import threading
+
+    from snowlane.hil.car import CarNodeConfig
+    from snowlane.hil.keys import Keys
+    from snowlane.hil.link import Peers
+    from snowlane.hil.session import SessionConfig, free_port, run_session
+    from snowlane.hil.twin import TwinConfig
+    from snowlane.hil.twin_node import TwinNodeConfig
+
+    port, result = free_port(), {}
+    session = threading.Thread(target=lambda: result.update(run_session(
+        TwinConfig(town="alder", seed=700_000_456, duration_s=8.0, camera_size=96), TwinNodeConfig(progress=False),
+        CarNodeConfig(policy="stanley"), SessionConfig(port=port), quiet=True)))
+    session.start()
+    k = Keys()
+    z = _attacker(port)
+    sent = {"n": 0}
+    try:
+        peers = Peers(z, k.all_alive)
+        running = threading.Event()
+        z.declare_subscriber(k.status("twin"), lambda s: running.set())
+        assert running.wait(120), "the session never started"
+        with peers.lock:
+            ids = {"twin": next(iter(peers.alive["twin"])), "car": next(iter(peers.alive["car"]))}
+        keys = [(k.camera, "twin"), (k.odom, "twin"), (k.imu, "twin"), (k.map, "twin"), (k.clock, "twin"),
+                (k.status("twin"), "twin"), (k.cmd, "car"), (k.inputs, "car"), (k.status("car"), "car"),
+                (k.desnowed, "car"), (k.attention, "car")]
+
+        @settings(max_examples=300, deadline=None, suppress_health_check=list(HealthCheck))
+        @given(st.sampled_from(keys), payloads, st.integers(0, 2**64 - 1), st.integers(-1, 2**63), st.integers(0, 2**32 - 1),
+               st.booleans(), st.binary(max_size=64))
+        def send(key_node, payload, seq, ref, episode, good_attachment, junk):
+            key, node = key_node
+            att = codec.attachment(seq, 0, ref, 0, episode, ids[node]) if good_attachment else junk
+            z.put(key, payload, attachment=att)
+            sent["n"] += 1
+
+        send()
+    finally:
+        session.join(300)
+        z.close()
+    res = result
+    assert sent["n"] >= 300
+    assert res["exit_codes"] == {"twin": 0, "car": 0} and res["ended"] == "duration"
+    reasons = set(res["twin"]["drop_reasons"]) | set(res["car"]["drop_reasons"])
+    assert "cmd:error" not in reasons and not any(r.endswith(":error") for r in reasons), reasons  # no handler raised
+    assert sum(res["twin"]["drop_reasons"].values()) + sum(res["car"]["drop_reasons"].values()) > 100

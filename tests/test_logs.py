@@ -68,6 +68,16 @@ def test_logs_info_cli(recorded, capsys):
     assert out["duration_s"] == pytest.approx(149 / 30, abs=1e-3)
 
 
+def test_commands_that_take_a_recording_take_its_folder_too(recorded, capsys):
+    folder, _ = recorded
+    assert main(["logs", "info", str(folder), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["steps"] == 150
+    rrd, _ = review(folder, open_viewer=False)  # the folder's rerun file
+    assert rrd == folder / "ep.rrd"
+    assert main(["data", "info", str(folder), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["recordings"] == 1
+
+
 def test_rrd_has_every_entity_and_a_row_per_step(recorded):
     folder, _ = recorded
     rows = rrd_entities(folder / "ep.rrd")

@@ -67,9 +67,26 @@ def _records(path: Path):
             yield None, f"{type(e).__name__}: {e}"
 
 
+def session_file(path: str | Path, suffix: str = ".mcap") -> Path:
+    """A recording given as its file or as its folder (the folder's ``session<suffix>``, else its one
+    ``*<suffix>`` that is not a truth file)."""
+    p = Path(path)
+    if not p.is_dir():
+        return p
+    if (p / f"session{suffix}").is_file():
+        return p / f"session{suffix}"
+    found = sorted(q for q in p.glob(f"*{suffix}") if not q.name.endswith(".truth.mcap"))
+    if len(found) == 1:
+        return found[0]
+    raise ValueError(f"{p} is a folder with " + (f"{len(found)} {suffix} recordings: name one" if found
+                                                 else f"no {suffix} recording"))
+
+
 def _check(path: Path) -> None:
     if not path.exists():
         raise ValueError(f"{path}: no such recording")
+    if path.stat().st_size == 0:
+        raise ValueError(f"{path}: an empty file, not a recording")
     with open(path, "rb") as f:
         head = f.read(8)
     if head[:5] != b"\x89MCAP":
@@ -90,8 +107,9 @@ class Raw:
 
 
 def read_messages(path: str | Path, topics: set[str] | None = None) -> Raw:
-    """Stream a recording; a torn end and corrupt messages are reported in the result, never raised."""
-    path = Path(path)
+    """Stream a recording (its file or folder); a torn end and corrupt messages are reported in the result,
+    never raised."""
+    path = session_file(path)
     _check(path)
     channels, meta, out, errors = {}, {}, [], []
     truncated = False
@@ -127,7 +145,7 @@ def read_raw(path: str | Path, topics: set[str] | None = None):
 
 def read_session(path: str | Path, frames: bool = True) -> Session:
     """The car-side recording as episodes of arrays (never the ground truth: see :func:`read_truth`)."""
-    path = Path(path)
+    path = session_file(path)
     wanted = {m.ODOM, m.CMD_SENT, m.INPUTS, m.REWARD, m.EVENTS, m.CAMERA}
     msgs, meta, truncated, errors = read_raw(path, wanted)
     events, counts = [], {}
@@ -200,7 +218,8 @@ def read_truth(path: str | Path) -> dict[int, dict]:
 
 
 def info(path: str | Path) -> dict:
-    """What ``snowlane logs info`` prints."""
+    """What ``snowlane logs info`` prints (a recording's file or folder)."""
+    path = session_file(path)
     s = read_session(path, frames=False)
     steps = sum(len(e) for e in s.episodes)
     duration = sum(float(e.time_s[-1] - e.time_s[0]) for e in s.episodes if len(e) > 1)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
-from snowlane.logs.reader import read_session, read_truth, truth_path
+from snowlane.logs.reader import read_session, read_truth, session_file, truth_path
 from snowlane.logs.rerun_log import RerunRecorder
 
 
@@ -42,8 +42,11 @@ def review(path: str | Path, web: bool = False, open_viewer: bool = True) -> tup
     p = Path(path)
     if not p.exists():
         raise ValueError(f"{p}: no such recording")
-    if p.is_dir():
-        raise ValueError(f"{p} is a folder: give a recording's .rrd or session .mcap")
+    if p.is_dir():  # a recording's folder: its rerun file, else its dataset
+        try:
+            p = session_file(p, ".rrd")
+        except ValueError:
+            p = session_file(p, ".mcap")
     if p.suffix == ".rrd":
         with open(p, "rb") as f:
             magic = f.read(4)
