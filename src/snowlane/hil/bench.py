@@ -8,6 +8,9 @@ import resource
 import time
 from dataclasses import dataclass
 
+import numpy as np
+
+from snowlane.hil import codec
 from snowlane.hil.car import CarNodeConfig
 from snowlane.hil.session import SessionConfig, run_session
 from snowlane.hil.twin import TwinConfig
@@ -43,9 +46,23 @@ def _run(cfg: HilBenchConfig, policy: str) -> tuple[dict, float, float]:
     return res, _cpu_s() - c0, time.monotonic() - t0
 
 
+def map_decode_ms(repeats: int = 20) -> dict:
+    """Decode time of the largest map the car accepts (``codec.MAX_MAP_POINTS`` poses), against the frame period."""
+    xy = np.cumsum(np.random.default_rng(0).normal(size=(codec.MAX_MAP_POINTS, 2)) * 0.02, axis=0)
+    payload, drops = codec.encode_map(xy, np.zeros(len(xy)), 0.0), codec.DropCounter()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        codec.decode_map(payload, drops)
+        times.append((time.perf_counter() - t) * 1e3)
+    return {"points": codec.MAX_MAP_POINTS, "bytes": len(payload), "p50": float(np.median(times)), "max": max(times),
+            "frame_period_ms": 1000 / 30}
+
+
 def bench_hil(cfg: HilBenchConfig) -> dict:
-    if cfg.seconds <= 0:
+    if not cfg.seconds > 0:
         raise ValueError(f"seconds must be positive, got {cfg.seconds}")
+    largest_map = map_decode_ms()
     bare, cpu_bare, wall_bare = _run(cfg, "none")
     full, cpu_full, wall_full = _run(cfg, cfg.policy)
     pick = lambda lat: {k: lat[k] for k in ("p50", "p95", "p99", "max", "n")}  # noqa: E731
@@ -56,6 +73,7 @@ def bench_hil(cfg: HilBenchConfig) -> dict:
             "policy_compute_ms": full["compute_ms"], "drops": drops, "drops_with_policy": sum(full["drops"].values()),
             "frames": bare["twin"]["frames"], "unanswered_frames": bare["twin"]["frames"] - bare["twin"]["commands"],
             "unanswered_frames_with_policy": full["twin"]["frames"] - full["twin"]["commands"],
-            "scheduling": bare["scheduling"], "cpu_percent": 100.0 * cpu_bare / wall_bare, "cpu_percent_with_policy": 100.0 * cpu_full / wall_full,
+            "scheduling": bare["scheduling"], "largest_map_decode_ms": largest_map,
+            "cpu_percent": 100.0 * cpu_bare / wall_bare, "cpu_percent_with_policy": 100.0 * cpu_full / wall_full,
             "note": "cpu_percent: both processes (twin incl. physics and rendering, car), % of one core, "
                     "including start-up", "cores": os.cpu_count(), "cpu": platform.processor() or platform.machine()}
