@@ -72,3 +72,31 @@ def test_a_bad_path_is_one_clear_line_and_exit_2(template, suffix, kind, tmp_pat
     assert rc == 2, (argv, err)
     assert len(lines) == 1 and "Traceback" not in err, err
     assert "weights_only=False" not in err and "error:" in lines[0]
+
+
+def test_a_checkpoint_that_would_run_code_is_refused_without_unsafe_advice(tmp_path, capsys):
+    import pathlib
+
+    import torch
+
+    evil = tmp_path / "evil.pt"
+    torch.save({"config": {"algo": "ddpg"}, "nets": {}, "norm": {}, "payload": pathlib.PurePosixPath("/")}, evil)
+    assert main(["eval", str(evil), "--routes", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "refused" in err and "weights_only" not in err
+
+
+def test_weights_of_the_wrong_shape_name_the_tensor(tmp_path, capsys):
+    import torch
+
+    from snowlane.agents.registry import shipped_policy_path
+
+    ck = torch.load(shipped_policy_path("ddpg"), weights_only=True)
+    net = next(n for n, sd in ck["nets"].items() if sd)
+    name = next(iter(ck["nets"][net]))
+    ck["nets"][net][name] = torch.zeros(3, 3)
+    bad = tmp_path / "bad.pt"
+    torch.save(ck, bad)
+    assert main(["eval", str(bad), "--routes", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "do not fit" in err and "size mismatch" in err and name in err
