@@ -216,7 +216,7 @@ def test_checkpoint_round_trip_loads_without_code(tmp_path):
     obs = np.array([0.3], np.float32)
     assert np.array_equal(agent.act(obs)[0], other.act(obs)[0])
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(ValueError, match="not a snowlane checkpoint"):
+    with pytest.raises(ValueError, match="not a PyTorch weights file"):
         load_checkpoint(tmp_path / "bad.pt")
 
 

@@ -32,7 +32,7 @@ def load_torch(path, what: str = "checkpoint", device="cpu"):
     try:
         return torch.load(p, map_location=device, weights_only=True)
     except pickle.UnpicklingError as e:
-        if "Weights only load failed" in str(e):
+        if "Unsupported global" in str(e) or "GLOBAL" in str(e):  # a pickled object the safe unpickler refuses
             raise ValueError(f"{what} {p} holds Python objects beyond tensors and plain values; snowlane loads only "
                              f"plain weights files, so it is refused (it may run code when unpickled)") from None
         raise ValueError(f"{what} {p} is not a PyTorch weights file") from None

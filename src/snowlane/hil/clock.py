@@ -4,8 +4,10 @@ Zenoh's callback thread offers each command to the :class:`CommandInbox`; the tw
 on it through a clock:
 
 * :class:`LockstepClock` steps as soon as the command answering the frame just sent arrived
-  (or the car's watchdog stop), so a session is reproducible whatever the machine's speed; it
-  steps without one after ``timeout_s`` of wall time (the failsafe then acts).
+  (or the car's watchdog stop), so a session is reproducible whatever the machine's speed or load:
+  it waits as long as the car is alive (a slow car is not a dead car: its liveliness token says
+  which) and steps without a command only once the car has been gone ``timeout_s`` of wall time
+  (the failsafe then acts).
 * :class:`RealtimeClock` steps at the end of each control period, wall-clock paced, with the
   newest command however early it came.
 """
@@ -71,20 +73,29 @@ class CommandInbox:
 
 
 class LockstepClock:
-    def __init__(self, timeout_s: float):
+    def __init__(self, timeout_s: float, car_alive=lambda: False):
         self.timeout_s = timeout_s
+        self.car_alive = car_alive
+        """Whether the car's liveliness token is present (while it is, the clock waits for the answer)."""
         self.timeouts = 0
-        """Frames stepped without their answer."""
+        """Frames stepped without their answer (the car was gone)."""
+        self.longest_wait_s = 0.0
 
     def wait(self, inbox: CommandInbox, seq: int, steps: int, dt: float) -> tuple[float, float] | None:
         with inbox.cond:
-            deadline = time.monotonic() + self.timeout_s
+            start = time.monotonic()
+            gone_since = None
             while not (inbox.new and (inbox.ref >= seq or inbox.is_stop)):
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    self.timeouts += 1
-                    break
-                inbox.cond.wait(left)
+                now = time.monotonic()
+                if self.car_alive():
+                    gone_since = None
+                else:
+                    gone_since = gone_since or now
+                    if now - gone_since >= self.timeout_s:
+                        self.timeouts += 1
+                        break
+                inbox.cond.wait(0.05)
+            self.longest_wait_s = max(self.longest_wait_s, time.monotonic() - start)
             return inbox.take()
 
 
@@ -102,9 +113,9 @@ class RealtimeClock:
             return inbox.take()
 
 
-def make_clock(name: str, lockstep_timeout_s: float):
+def make_clock(name: str, lockstep_timeout_s: float, car_alive=lambda: False):
     if name == "lockstep":
-        return LockstepClock(lockstep_timeout_s)
+        return LockstepClock(lockstep_timeout_s, car_alive)
     if name == "realtime":
         return RealtimeClock(time.monotonic())
     raise ValueError(f"clock must be one of {CLOCKS}, got {name!r}")

@@ -39,7 +39,8 @@ class TwinNodeConfig:
     clock: str = "lockstep"
     """'lockstep' (advance only when the command for the frame arrived) or 'realtime' (wall-clock rate)."""
     lockstep_timeout_s: float = 1.0
-    """Lock-step: wall seconds to wait for a command before stepping without one (the failsafe then acts)."""
+    """Lock-step: wall seconds the car may be gone (no liveliness token) before the twin steps without its command
+    (the failsafe then acts); while the car is alive the twin waits for it however slow it is."""
     start_timeout_s: float = 120.0
     """Wall seconds to wait for the car to come alive."""
     car_lost_s: float = 3.0
@@ -199,7 +200,7 @@ class TwinNode:
         self.scheduling = realtime(self.node.rt_priority)
         time.sleep(0.2)  # let the car's subscriptions settle
         self._publish_map()
-        clock = make_clock(self.node.clock, self.node.lockstep_timeout_s)
+        clock = make_clock(self.node.clock, self.node.lockstep_timeout_s, lambda: self.peers.is_alive("car"))
         if self.node.started_file:
             Path(self.node.started_file).touch()
         start, last_status, lost_since, ended = time.monotonic(), 0.0, None, "duration"
