@@ -54,11 +54,12 @@ def test_a_lockstep_session_repeats_exactly_under_load():
     import subprocess
 
     twin = dataclasses.replace(TWIN, duration_s=3.0)
+    node = dataclasses.replace(NODE, lockstep_timeout_s=0.05)  # shorter than a loaded car's frame: waited out
     keys = ("sim_s", "distance_m", "rmse_m", "departures", "episodes", "failsafe_trips")
-    quiet = run_session(twin, NODE, CAR, SessionConfig(), quiet=True)
+    quiet = run_session(twin, node, CAR, SessionConfig(), quiet=True)
     hogs = [subprocess.Popen(["yes"], stdout=subprocess.DEVNULL) for _ in range(2)]
     try:
-        loaded = run_session(twin, NODE, CAR, SessionConfig(), quiet=True)
+        loaded = run_session(twin, node, CAR, SessionConfig(), quiet=True)
     finally:
         for h in hogs:
             h.kill()
