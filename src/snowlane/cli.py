@@ -34,6 +34,7 @@ from snowlane.eval.table import TableConfig, make_table
 from snowlane.experiment.transfer import ExperimentConfig, format_experiment, run_experiment
 from snowlane.hil.bench import HilBenchConfig, bench_hil
 from snowlane.hil.car import CarNode, CarNodeConfig
+from snowlane.hil.export import ExportConfig, export_onnx, format_export
 from snowlane.hil.faults import parse_fault
 from snowlane.hil.link import LinkConfig
 from snowlane.hil.record import TRANSPORTS, RecordConfig, format_record, record
@@ -254,6 +255,9 @@ COMMANDS: dict[str, Command] = {
                                       "twin's host for its certificate (repeatable)"}),
               Arg(("--port",), {"type": int, "default": 7447, "help": "TCP port of the TLS link"}),
               Arg(("--car-id",), {"default": "jetracer", "help": "the car id the rules are written for"}))),
+    "export": Command("ONNX files of the car's nets (a learned policy, or 'perception'), checked against torch, with "
+                      "their FLOPs and what they leave of a Jetson Nano's frame (for TensorRT: trtexec)",
+                      lambda p: export_onnx(p[ExportConfig]), (ExportConfig,), format_export, positional=("target",)),
     "record": Command("record drives against a reality for transfer (recorded HIL sessions, optionally excited)",
                       lambda p: record(p[RecordConfig]), (RecordConfig,), format_record,
                       choices={"transport": TRANSPORTS}),

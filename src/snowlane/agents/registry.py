@@ -168,13 +168,21 @@ def load_policy(name_or_path: str, device: str = "cpu") -> Policy:
     return Policy(loaded.agent, loaded.observation, loaded.image_size, name if shipped else loaded.agent.cfg.algo)
 
 
-def make_policy(name: str):
-    """A callable controller for any policy name (classical ones read the state vector); None for 'none'."""
+def make_policy(name: str, engine: str = "torch"):
+    """A callable controller for any policy name (classical ones read the state vector); None for 'none'.
+    ``engine='onnx'`` runs a learned policy's exported graph with ONNX Runtime (:mod:`snowlane.agents.onnx_policy`)."""
+    if engine not in ("torch", "onnx"):
+        raise ValueError(f"engine must be 'torch' or 'onnx', got {engine!r}")
     if name == "none":
         return None
     if name in CLASSICAL:
         return CONTROLLERS[name]()
-    return load_policy(name)
+    policy = load_policy(name)
+    if engine == "onnx":
+        from snowlane.agents.onnx_policy import OnnxPolicy
+
+        return OnnxPolicy(policy)
+    return policy
 
 
 def policy_hash(name: str) -> str:

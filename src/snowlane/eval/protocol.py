@@ -69,10 +69,15 @@ class EvalConfig:
     camera_calibration: str = ""
     """Perceived inputs: the car camera's calibration (``snowlane camera calibrate``), so perception sees frames
     rectified to the twin's camera, as on the car."""
+    desnow: bool = True
+    """Perceived inputs: desnow each frame before the centreline DCNN (--no-desnow: the cheaper pipeline)."""
 
     def validate(self) -> None:
         if self.routes <= 0:
             raise ValueError(f"routes must be positive, got {self.routes}")
+        for name in ("friction", "max_route_s", "test_alpha", "dead_time_s"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number, got {getattr(self, name)}")
         if not 0.0 <= self.test_alpha <= 1.0:
             raise ValueError(f"test_alpha must be in [0, 1], got {self.test_alpha}")
         if self.dead_time_s < 0:
@@ -93,7 +98,8 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
                          hidden_markers=cfg.hidden_markers, width=size, height=size,
                          max_episode_s=cfg.max_route_s, map_in_junctions=cfg.inputs == "perceived+map",
                          perceived_kinematics=cfg.inputs != "truth" and obs_mode == "image", reality=cfg.reality,
-                         camera_calibration=cfg.camera_calibration, centerline_weights=cfg.centerline_weights)
+                         camera_calibration=cfg.camera_calibration, centerline_weights=cfg.centerline_weights,
+                         desnow=cfg.desnow)
     wrapped = env
     if cfg.dead_time_s > 0:
         wrapped = ActionDeadTime(wrapped, cfg.dead_time_s)

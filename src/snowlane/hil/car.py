@@ -28,7 +28,7 @@ from snowlane.hil.stats import percentiles
 from snowlane.hil.stats import quiet_gc as _quiet_gc
 from snowlane.logs.messages import INPUT_LABELS
 from snowlane.perception.centerline import load_centerline
-from snowlane.perception.pipeline import PerceptionPipeline
+from snowlane.perception.pipeline import ENGINES, PerceptionPipeline
 from snowlane.perception.rectify import CameraCalibration
 from snowlane.real.calibration import Calibration
 from snowlane.real.devices import Command, Frame, T265Pose
@@ -204,10 +204,15 @@ class CarNodeConfig:
     """The pad that policy 'gamepad' reads (Linux joystick API)."""
     excite_seed: int = 0
     """Seed of the identification signal."""
+    engine: str = "onnx"
+    """Inference engine of the perception nets and a learned policy: 'onnx' (ONNX Runtime, the exported graphs,
+    faster on this CPU) or 'torch'."""
 
     def validate(self) -> None:
         if self.inputs not in ("perception", "perception+map"):
             raise ValueError(f"inputs must be 'perception' or 'perception+map', got {self.inputs!r}")
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
         for name in ("frame_timeout_s", "odom_timeout_s", "start_timeout_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -225,7 +230,7 @@ class CarNodeConfig:
         starts, so a bad policy file or calibration is named at once, not after the twin's start timeout)."""
         self.validate()
         if self.policy != GAMEPAD:
-            make_policy(self.policy)
+            make_policy(self.policy)  # torch is enough to check the file; the engine builds its graph at start
         if self.camera_calibration:
             CameraCalibration.load(self.camera_calibration)
         if self.centerline_weights:
@@ -240,9 +245,9 @@ def build_stack(cfg: CarNodeConfig, gamepad=None) -> CarStack:
     if cfg.policy == GAMEPAD:
         policy = GamepadPolicy(gamepad) if gamepad is not None else GamepadPolicy.from_joystick(Joystick(cfg.gamepad_device))
     else:
-        policy = make_policy(cfg.policy)
+        policy = make_policy(cfg.policy, cfg.engine)
     pipeline = PerceptionPipeline(centerline_weights=cfg.centerline_weights, desnow=cfg.desnow, threads=1,
-                                  camera_calibration=cfg.camera_calibration) \
+                                  camera_calibration=cfg.camera_calibration, engine=cfg.engine) \
         if policy is not None else None
     aid = MapAidedInputs() if cfg.inputs == "perception+map" and policy is not None else None
     exciter = Exciter(ExciteConfig(seed=cfg.excite_seed)) if cfg.excite and policy is not None else None
@@ -312,7 +317,7 @@ class CarNode:
 
         s = self.stack.stats
         out = {"node": "car", "state": state, "policy": self.cfg.policy, "policy_sha256": self.policy_hash,
-               "inputs": self.cfg.inputs, "frames": s.frames, "skipped_stale": s.skipped_stale,
+               "inputs": self.cfg.inputs, "engine": self.cfg.engine, "frames": s.frames, "skipped_stale": s.skipped_stale,
                "compute_ms": percentiles(s.compute_ms), "watchdog_trips": len(self.stack.watchdog.trips),
                "watchdog": self.stack.watchdog.tripped, "drops": dict(self.drops)}
         self.status_pub.put(codec.encode_status(out), codec.attachment(s.frames, time.time_ns(), sender=self.sender))

@@ -12,9 +12,8 @@ import numpy as np
 import torch
 
 from snowlane.contract.camera import CameraConfig
-from snowlane.perception.centerline import to_tensor
 from snowlane.perception.desnow import flops
-from snowlane.perception.pipeline import PerceptionPipeline
+from snowlane.perception.pipeline import ENGINES, PerceptionPipeline
 from snowlane.sim.camera import FastRenderer, PyBulletRenderer
 from snowlane.sim.env import LaneKeepingEnv
 from snowlane.sim.texture import town_texture
@@ -154,35 +153,46 @@ def _stats(ms: list[float]) -> dict:
 
 
 def bench_perception(cfg: PerceptionBenchConfig) -> dict:
+    """Per-stage ms of the car's perception pipeline for each engine (torch, ONNX Runtime), with and without
+    desnowing, on the same frames; the top-level figures are the car's default (ONNX Runtime, desnowing on)."""
     if cfg.frames < 1 or cfg.threads < 1:
         raise ValueError("frames and threads must be >= 1")
-    pipe = PerceptionPipeline(threads=cfg.threads)
-    h, w = pipe.input_hw
-    env = LaneKeepingEnv(observation="state", town=cfg.town, snow="heavy", width=w, height=h)
+    ref = PerceptionPipeline(threads=cfg.threads)
+    h, w = ref.input_hw
+    env = LaneKeepingEnv(observation="state", town=cfg.town, snow="heavy", width=224, height=224)
     obs, _ = env.reset(seed=0)
     frames = []
     for _ in range(cfg.frames + 5):
         obs, *_ = env.step(lane_follower(obs))
-        frames.append(env.camera_image(snowy=True))
+        frames.append(env.camera_image(snowy=True))  # the car's 224 x 224 frame, resized by the pipeline
     env.close()
-    desnow_ms, dcnn_ms, total_ms = [], [], []
-    with torch.inference_mode():
-        for k, im in enumerate(frames):
-            t0 = time.perf_counter()
-            x = pipe.desnow(to_tensor(im[None]))
-            t1 = time.perf_counter()
-            pipe.dcnn(x)
-            t2 = time.perf_counter()
-            pipe(im)
-            t3 = time.perf_counter()
-            if k >= 5:  # warm-up frames are not timed
-                desnow_ms.append((t1 - t0) * 1e3)
-                dcnn_ms.append((t2 - t1) * 1e3)
-                total_ms.append((t3 - t2) * 1e3)
+    runs = {}
+    for engine in ENGINES:
+        for desnow in (True, False):
+            pipe = ref if engine == "torch" and desnow else PerceptionPipeline(threads=cfg.threads, engine=engine,
+                                                                                desnow=desnow)
+            stages = {"prepare": [], "desnow": [], "dcnn": [], "total": []}
+            for k, im in enumerate(frames):
+                t = time.perf_counter()
+                pipe(im)
+                total = (time.perf_counter() - t) * 1e3
+                if k >= 5:  # warm-up frames are not timed
+                    for name, ms in pipe.last_ms.items():
+                        stages[name].append(ms)
+                    stages["total"].append(total)
+            runs[f"{engine}{'' if desnow else '_no_desnow'}"] = {k: _stats(v) for k, v in stages.items()}
     params = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
-    return {"benchmark": "perception", "input": [h, w], "threads": cfg.threads, "frames": cfg.frames,
-            "desnow_ms": _stats(desnow_ms), "dcnn_ms": _stats(dcnn_ms), "pipeline_ms": _stats(total_ms),
-            "pipeline_fps": 1e3 / float(np.mean(total_ms)),
-            "desnow_params": params(pipe.desnow), "dcnn_params": params(pipe.dcnn),
-            "desnow_gflops": flops(pipe.desnow, h) / 1e9, "dcnn_gflops": flops(pipe.dcnn, h) / 1e9,
-            "torch": torch.__version__, "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()}
+    best = runs["onnx"]
+    return {"benchmark": "perception", "camera": [224, 224], "input": [h, w], "threads": cfg.threads,
+            "frames": cfg.frames, "engine": "onnx", "desnow_ms": best["desnow"], "dcnn_ms": best["dcnn"],
+            "pipeline_ms": best["total"], "pipeline_fps": 1e3 / best["total"]["mean"], "runs": runs,
+            "desnow_params": params(ref.desnow), "dcnn_params": params(ref.dcnn),
+            "desnow_gflops": flops(ref.desnow, h) / 1e9, "dcnn_gflops": flops(ref.dcnn, h) / 1e9,
+            "torch": torch.__version__, "onnxruntime": _ort_version(),
+            "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()}
+
+
+def _ort_version() -> str:
+    import onnxruntime
+
+    return onnxruntime.__version__
