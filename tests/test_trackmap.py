@@ -49,3 +49,44 @@ def test_map_messages_round_trip_and_bad_ones_are_dropped():
     assert dict(drops) == {"map:decode": 1, "map:size": 1}
     with pytest.raises(ValueError, match="track map"):
         TrackMap(np.zeros((1, 2)), np.zeros(1, bool))
+
+
+def test_along_track_follows_the_t265_velocity_not_its_drifting_position():
+    from snowlane.real.trackmap import AlongTrack
+
+    t = np.linspace(0, np.pi, 800)  # a half circle of radius 3 m, then the car drives it at 1 m/s
+    xy = np.c_[3 * np.sin(t), 3 - 3 * np.cos(t)]
+    track = TrackMap(xy, np.zeros(len(xy), bool))
+    along = AlongTrack(track)
+    rng = np.random.default_rng(0)
+    drift = np.zeros(2)
+    along.start(*xy[0])
+    for k in range(1, 900):  # 200 Hz for 4.5 s
+        s_true = k * 0.005
+        th = s_true / 3
+        pos, vel = np.array([3 * np.sin(th), 3 - 3 * np.cos(th)]), np.array([np.cos(th), np.sin(th)])
+        drift += rng.normal(0, 0.05 * np.sqrt(0.005), 2)  # 5 % of distance: the position would be far off
+        along.advance(k * 0.005, *(vel + rng.normal(0, 0.02, 2)))
+        if k % 100 == 0:
+            assert abs(along.s - s_true) < 0.02
+            k_drift = int(np.argmin(np.hypot(*(xy - (pos + drift)).T)))
+    assert abs(track.s[k_drift] - s_true) > abs(along.s - s_true)  # the drifting position is the worse guide
+
+
+def test_a_new_episode_starts_the_t265_where_the_car_is():
+    """The old episode's last T265 samples are made before the tracker restarts: the jump to the new start is no
+    distance travelled, so it adds no drift."""
+    from snowlane.hil.twin import TwinConfig, TwinCore
+
+    core = TwinCore(TwinConfig(town="alder", seed=700_000_010, duration_s=30.0, camera_size=64))
+    try:
+        for _ in range(600):
+            core.step((1.0 * -0.65, 0.6 * 0.8))  # full lock: the car leaves the lane within seconds
+            if core.episode == 1:
+                break
+        assert core.episode == 1
+        core.step((0.0, 0.0))
+        p, st = core.poses[-1], core.env.state
+        assert np.hypot(p.x - st.x, p.y - st.y) < 0.03
+    finally:
+        core.close()

@@ -27,6 +27,10 @@ class HilBenchConfig:
     """Frame side (px)."""
     policy: str = "ar-cadpg"
     """Policy of the second run (the first runs none: the link alone)."""
+    engine: str = "onnx"
+    """The car's inference engine in the second run ('onnx' or 'torch')."""
+    desnow: bool = True
+    """Desnow frames in the second run."""
     town: str = "alder"
     rt_priority: int = 10
     """SCHED_FIFO priority of the link's threads in both nodes (0: normal scheduling, to compare)."""
@@ -41,7 +45,7 @@ def _run(cfg: HilBenchConfig, policy: str) -> tuple[dict, float, float]:
     twin = TwinConfig(town=cfg.town, duration_s=cfg.seconds, camera_size=cfg.camera_size)
     c0, t0 = _cpu_s(), time.monotonic()
     res = run_session(twin, TwinNodeConfig(clock="realtime", progress=False, rt_priority=cfg.rt_priority),
-                      CarNodeConfig(policy=policy, rt_priority=cfg.rt_priority),
+                      CarNodeConfig(policy=policy, rt_priority=cfg.rt_priority, engine=cfg.engine, desnow=cfg.desnow),
                       SessionConfig(), quiet=True)
     return res, _cpu_s() - c0, time.monotonic() - t0
 
@@ -70,7 +74,10 @@ def bench_hil(cfg: HilBenchConfig) -> dict:
     return {"benchmark": "hil", "seconds": cfg.seconds, "frame": [cfg.camera_size, cfg.camera_size, 3],
             "clock": "realtime", "rt_priority": cfg.rt_priority, "latency_ms": pick(bare["latency_ms"]), "transport_ms": pick(bare["transport_ms"]),
             "latency_with_policy_ms": pick(full["latency_ms"]), "policy": cfg.policy,
-            "policy_compute_ms": full["compute_ms"], "drops": drops, "drops_with_policy": sum(full["drops"].values()),
+            "policy_compute_ms": full["compute_ms"], "engine": (full["car"] or {}).get("engine"),
+            "stage_ms": (full["car"] or {}).get("stage_ms"),
+            "frames_answered_with_policy": full["twin"]["commands"], "frames_sent_with_policy": full["twin"]["frames"],
+            "drops": drops, "drops_with_policy": sum(full["drops"].values()), "desnow": cfg.desnow,
             "frames": bare["twin"]["frames"], "unanswered_frames": bare["twin"]["frames"] - bare["twin"]["commands"],
             "unanswered_frames_with_policy": full["twin"]["frames"] - full["twin"]["commands"],
             "scheduling": bare["scheduling"], "largest_map_decode_ms": largest_map,

@@ -334,7 +334,7 @@ class CarNode:
             if track is not None:
                 self.stack.map_aid.set_map(track)
             else:
-                self.stack.map_aid.map = None  # no map for this route: perception only
+                self.stack.map_aid.set_map(None)  # no map for this route: perception only
 
     def _consume_odometry(self, now: float) -> None:
         """Fold the queued T265 samples into the filter, in order; a sample of a newer episode resets first."""
@@ -462,6 +462,7 @@ class CarNode:
                     "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
                     "kf_updates": self.stack.kf.updates, "kf_skipped": self.stack.kf.skipped,
                     "odometry_waits_timed_out": self.odometry.timeouts, "scheduling": self.scheduling,
+                    "stage_ms": {k: percentiles(v) for k, v in self.stack.stats.stage_ms.items()},
                     "map_frames": self.stack.map_aid.used_map if self.stack.map_aid else 0,
                     "map_reminders": self.track.reminders if self.track is not None else 0,
                     "faults": {"cmd": self.cmd_pub.counts} if self.cmd_pub.spec else {}})

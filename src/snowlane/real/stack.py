@@ -77,6 +77,8 @@ class StackStats:
     frames: int = 0
     skipped_stale: int = 0
     compute_ms: list[float] = field(default_factory=list)
+    stage_ms: dict[str, list[float]] = field(default_factory=dict)
+    """Per frame: the perception stages (prepare, desnow, dcnn) and the policy, ms."""
 
 
 class CarStack:
@@ -119,6 +121,8 @@ class CarStack:
         for p in poses:
             self.kf.update(p)
             self.watchdog.odom(p.stamp_s)
+            if self.map_aid is not None and p.confidence > 0:
+                self.map_aid.odometry(p.stamp_s, p.x, p.y, p.vx, p.vy)
 
     def step(self, frame: Frame, poses: list[T265Pose], now: float) -> Command | None:
         """The command for ``frame`` (None when it is not newer than the last one handled)."""
@@ -147,7 +151,11 @@ class CarStack:
                 img = seen if seen.shape[:2] == (size, size) else \
                     cv2.resize(seen, (size, size), interpolation=cv2.INTER_AREA)
                 obs = obs_contract.image_observation(img, inputs)
+            t_policy = time.perf_counter()
             steering, throttle = (float(a) for a in np.asarray(self.policy(obs)).reshape(-1)[:2])
+            stages = {**getattr(self.pipeline, "last_ms", {}), "policy": (time.perf_counter() - t_policy) * 1e3}
+            for name, ms in stages.items():
+                self.stats.stage_ms.setdefault(name, []).append(ms)
             if self.exciter is not None:
                 steering, throttle = self.exciter(steering, throttle, inputs, from_map, frame.stamp_s)
         reason = self.watchdog.check(now, frame.stamp_s)

@@ -3,9 +3,11 @@
 A camera cannot tell which way a route turns at a junction (the markings run straight on), so
 inside junctions the stack takes d, phi and c0..c3 from the T265 pose against this map. T265 drift
 (~1 % of distance) would ruin that, so outside junctions the map pose is corrected by the
-perception: the difference between the map's and the DCNN's d (and phi) pulls a drift offset
-toward zero, like a lane-marking-aided localiser. The T265 frame starts aligned with the map (the
-car starts at a known spot; the twin emits it so).
+perception across the road (the difference between the map's and the DCNN's d and phi pulls a
+drift offset toward zero, like a lane-marking-aided localiser) and, along the road, by
+:class:`AlongTrack`, which dead-reckons the position from the T265's velocity, not its drifting
+position. The T265 frame starts aligned with the map (the car starts at a known spot; the twin
+emits it so).
 """
 
 from __future__ import annotations
@@ -58,19 +60,86 @@ class TrackMap:
         return bool(self.junction[lo:hi].any())
 
 
-class MapAidedInputs:
-    """Perception outside junctions, the drift-corrected map inside them."""
+class AlongTrack:
+    """Where the car is along the route: the arc length s of its dead-reckoned position on the map.
 
-    def __init__(self, gain: float = 0.15):
+    T265 drift (~1 % of distance) is not observable from lane markings along a straight road, and at a
+    junction 20 cm of it is a turn taken at the wrong place. The T265's velocity is not its position's
+    derivative: its error is white noise, while the position drifts (the T265 emulator's model; on a
+    real T265 measure both before relying on it). So the position is dead-reckoned from the velocity
+    (trapezoidal between samples, so a gap in the T265's output is bridged), starting where the route
+    starts, and projected on the map for s.
+    """
+
+    def __init__(self, track: TrackMap):
+        self.map = track
+        self.xy: np.ndarray | None = None
+        self.s: float | None = None
+        self.index = 0
+        self.last: tuple[float, float, float] | None = None  # stamp, vx, vy
+
+    def start(self, x: float, y: float) -> None:
+        self.xy = np.array([x, y], float)
+        self._project(everywhere=True)
+
+    def _project(self, everywhere: bool = False) -> None:
+        m = self.map
+        w = max(2, int(0.5 / max(m.step, 1e-6)))
+        lo, hi = (0, len(m.xy)) if everywhere else (max(0, self.index - w), min(len(m.xy), self.index + 3 * w))
+        dd = np.hypot(m.xy[lo:hi, 0] - self.xy[0], m.xy[lo:hi, 1] - self.xy[1])
+        if not everywhere and dd.min() > 0.5:  # lost: search the whole route
+            return self._project(everywhere=True)
+        k = lo + int(np.argmin(dd))
+        self.index, self.s = k, float(m.s[k])
+
+    def advance(self, stamp_s: float, vx: float, vy: float) -> None:
+        """Fold in one T265 sample's world-frame velocity."""
+        if self.xy is None:
+            return
+        if self.last is not None:
+            dt = stamp_s - self.last[0]
+            if 0 < dt < 1.0:  # longer silences (or a clock jump) are not bridged
+                self.xy += 0.5 * dt * np.array([self.last[1] + vx, self.last[2] + vy])
+                self._project()
+        self.last = (stamp_s, vx, vy)
+
+
+class MapAidedInputs:
+    """Perception outside junctions, the drift-corrected map inside them; along the road the car's place is
+    :class:`AlongTrack`'s (``along_track=False``: the T265 position's, which drifts)."""
+
+    def __init__(self, gain: float = 0.15, along_track: bool = True):
         self.map: TrackMap | None = None
         self.gain = gain
         self.offset = np.zeros(3)  # dx, dy, dyaw from the T265 frame to the map
         self.used_map = 0
         self.frames = 0
+        self.along_track = along_track
+        self.along: AlongTrack | None = None
 
     def set_map(self, track: TrackMap) -> None:
         self.map = track
         self.offset[:] = 0.0
+        self.along = AlongTrack(track) if self.along_track and track is not None else None
+
+    def odometry(self, stamp_s: float, x: float, y: float, vx: float, vy: float) -> None:
+        """Each T265 sample: the along-track integration (the first sample of a route starts it)."""
+        if self.along is None:
+            return
+        if self.along.s is None:
+            self.along.start(x + self.offset[0], y + self.offset[1])
+        self.along.advance(stamp_s, vx, vy)
+
+    def _along_corrected(self, x: float, y: float) -> tuple[float, float]:
+        """The pose moved along the map's tangent to the along-track estimate (the offset keeps the move)."""
+        if self.along is None or self.along.s is None:
+            return x, y
+        k, _, _ = self.map.project(x, y, 0.0)
+        e_s = self.along.s - float(self.map.s[k])
+        th = self.map.theta[k]
+        self.offset[0] += e_s * math.cos(th)
+        self.offset[1] += e_s * math.sin(th)
+        return x + e_s * math.cos(th), y + e_s * math.sin(th)
 
     def __call__(self, pose: tuple[float, float, float], perceived_d: float, perceived_phi: float,
                  perceived_c: np.ndarray) -> tuple[float, float, np.ndarray, bool]:
@@ -79,6 +148,7 @@ class MapAidedInputs:
         if self.map is None:
             return perceived_d, perceived_phi, perceived_c, False
         x, y, yaw = pose[0] + self.offset[0], pose[1] + self.offset[1], pose[2] + self.offset[2]
+        x, y = self._along_corrected(x, y)
         k, d_m, phi_m = self.map.project(x, y, yaw)
         if self.map.junction_ahead(k):
             self.used_map += 1
