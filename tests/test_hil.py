@@ -32,7 +32,8 @@ def test_lockstep_session_equals_the_in_process_run(tmp_path):
     truth = read_truth(tmp_path / "session.mcap")
     hil_xy = np.array([truth[k]["pose"][:2] for k in sorted(truth)])
     core = TwinCore(TWIN)
-    stack = CarStack(make_policy("stanley"), pipeline=PerceptionPipeline(threads=1, engine="onnx"), map_aid=MapAidedInputs())
+    stack = CarStack(make_policy("stanley"), pipeline=PerceptionPipeline(threads=1, engine="onnx", desnow=False),
+                     map_aid=MapAidedInputs())
     ref = run_inprocess(core, stack, 60)
     core.close()
     ref_xy = np.array([[t["x"], t["y"]] for t in ref])
@@ -40,7 +41,7 @@ def test_lockstep_session_equals_the_in_process_run(tmp_path):
     assert np.array_equal(hil_xy, ref_xy)  # bit for bit
     assert np.ptp(ref_xy[:, 0]) + np.ptp(ref_xy[:, 1]) > 0.5  # the car did drive
     rows = rrd_entities(tmp_path / "session.rrd")  # rerun's own reader
-    for entity in ("/camera/image", "/camera/centerline_true", "/camera/centerline_perceived", "/camera/desnowed",
+    for entity in ("/camera/image", "/camera/centerline_true", "/camera/centerline_perceived",
                    "/series/lane/d_perceived", "/series/system/latency_ms", "/series/system/t265_confidence",
                    "/series/command/steering_applied", "/series/reward/lateral", "/map/car"):
         assert rows.get(entity, 0) >= 55, entity
@@ -164,7 +165,8 @@ def test_a_session_under_a_profile_records_what_the_car_saw_and_keeps_the_profil
     assert sum(len(e) for e in s.episodes) >= 80
     # the same session in one process, through the same codecs, drives the same path
     core = TwinCore(twin)
-    stack = CarStack(make_policy("stanley"), pipeline=PerceptionPipeline(threads=1, engine="onnx"), map_aid=MapAidedInputs())
+    stack = CarStack(make_policy("stanley"), pipeline=PerceptionPipeline(threads=1, engine="onnx", desnow=False),
+                     map_aid=MapAidedInputs())
     ref = run_inprocess(core, stack, 90)
     core.close()
     truth = read_truth(tmp_path / "session.mcap")

@@ -174,8 +174,10 @@ class CarNodeConfig:
     car_id: str = "jetracer"
     calibration: str = ""
     """Calibration JSON (steering_gain, steering_offset, throttle_gain, limits); empty: JetRacer defaults."""
-    desnow: bool = True
-    """Desnow frames before the centreline DCNN."""
+    desnow: bool = False
+    """Desnow frames before the centreline DCNN. Off by default: it costs ~20 ms of the 33 ms frame on one core and
+    does not earn it (docs/hil.md: closed-loop RMSE and departures, and the DCNN's error on twin and tatami frames,
+    are the same or better without it)."""
     inputs: str = "perception+map"
     """d, phi, c0..c3 from 'perception' only, or 'perception+map': the T265 pose against the known
     track map inside junctions (where the camera cannot see which way the route turns), drift

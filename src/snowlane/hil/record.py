@@ -57,7 +57,8 @@ class RecordConfig:
     """'inprocess' (one process, lock-step) or 'zenoh' (the two processes of 'hil session')."""
     car_id: str = "jetracer"
     inputs: str = "perception+map"
-    desnow: bool = True
+    desnow: bool = False
+    """Desnow frames on the car (off, as the car's default)."""
     snow: str = "heavy"
     """Snowfall in the camera: none, light, heavy (the classical labeller that self-labels frames needs light snow)."""
     camera_calibration: str = ""
