@@ -121,7 +121,7 @@ class CarStack:
         for p in poses:
             self.kf.update(p)
             self.watchdog.odom(p.stamp_s)
-            if self.map_aid is not None and p.confidence > 0:
+            if self.map_aid is not None:  # every sample: at confidence 0 the velocity is noisier, not wrong
                 self.map_aid.odometry(p.stamp_s, p.x, p.y, p.vx, p.vy)
 
     def step(self, frame: Frame, poses: list[T265Pose], now: float) -> Command | None:

@@ -105,13 +105,18 @@ class AlongTrack:
 
 
 class MapAidedInputs:
-    """Perception outside junctions, the drift-corrected map inside them; along the road the car's place is
-    :class:`AlongTrack`'s (``along_track=False``: the T265 position's, which drifts)."""
+    """Perception outside junctions, the map inside them. The car's place on the map is :class:`AlongTrack`'s
+    dead-reckoned position, pulled slowly across the road toward the perceived lateral offset outside junctions
+    (``across_gain`` a frame); the heading is the T265's, its drift pulled out by the perceived heading.
+    ``along_track=False``: the T265 position, its drift pulled out across the road only (the earlier design)."""
 
-    def __init__(self, gain: float = 0.15, along_track: bool = True):
+    def __init__(self, gain: float = 0.15, along_track: bool = True, across_gain: float = 0.02):
         self.map: TrackMap | None = None
         self.gain = gain
         self.offset = np.zeros(3)  # dx, dy, dyaw from the T265 frame to the map
+        self.across_gain = across_gain
+        """Per-frame pull of the dead-reckoned position toward the perceived lateral offset (0: none)."""
+        self.across = np.zeros(2)
         self.used_map = 0
         self.frames = 0
         self.along_track = along_track
@@ -120,6 +125,7 @@ class MapAidedInputs:
     def set_map(self, track: TrackMap) -> None:
         self.map = track
         self.offset[:] = 0.0
+        self.across[:] = 0.0
         self.along = AlongTrack(track) if self.along_track and track is not None else None
 
     def odometry(self, stamp_s: float, x: float, y: float, vx: float, vy: float) -> None:
@@ -130,16 +136,12 @@ class MapAidedInputs:
             self.along.start(x + self.offset[0], y + self.offset[1])
         self.along.advance(stamp_s, vx, vy)
 
-    def _along_corrected(self, x: float, y: float) -> tuple[float, float]:
-        """The pose moved along the map's tangent to the along-track estimate (the offset keeps the move)."""
-        if self.along is None or self.along.s is None:
+    def _position(self, x: float, y: float) -> tuple[float, float]:
+        """The car's map position: the dead-reckoned one when there is one (plus the perception's slow pull
+        across the road, ``self.across``), else the drift-corrected T265 position."""
+        if self.along is None or self.along.xy is None:
             return x, y
-        k, _, _ = self.map.project(x, y, 0.0)
-        e_s = self.along.s - float(self.map.s[k])
-        th = self.map.theta[k]
-        self.offset[0] += e_s * math.cos(th)
-        self.offset[1] += e_s * math.sin(th)
-        return x + e_s * math.cos(th), y + e_s * math.sin(th)
+        return self.along.xy[0] + self.across[0], self.along.xy[1] + self.across[1]
 
     def __call__(self, pose: tuple[float, float, float], perceived_d: float, perceived_phi: float,
                  perceived_c: np.ndarray) -> tuple[float, float, np.ndarray, bool]:
@@ -148,14 +150,16 @@ class MapAidedInputs:
         if self.map is None:
             return perceived_d, perceived_phi, perceived_c, False
         x, y, yaw = pose[0] + self.offset[0], pose[1] + self.offset[1], pose[2] + self.offset[2]
-        x, y = self._along_corrected(x, y)
+        x, y = self._position(x, y)
         k, d_m, phi_m = self.map.project(x, y, yaw)
         if self.map.junction_ahead(k):
             self.used_map += 1
             return d_m, phi_m, self.map.coefficients(x, y, yaw, k), True
         th = self.map.theta[k]
         e_d, e_phi = d_m - perceived_d, math.remainder(phi_m - perceived_phi, math.tau)
-        self.offset[0] += self.gain * e_d * math.sin(th)  # move the map pose along the normal toward the lane
-        self.offset[1] -= self.gain * e_d * math.cos(th)
+        pull = self.across if self.along is not None and self.along.xy is not None else self.offset
+        gain = self.across_gain if pull is self.across else self.gain
+        pull[0] += gain * e_d * math.sin(th)  # move the map pose along the normal toward the lane
+        pull[1] -= gain * e_d * math.cos(th)
         self.offset[2] -= self.gain * e_phi
         return perceived_d, perceived_phi, perceived_c, False
