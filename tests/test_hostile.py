@@ -113,14 +113,29 @@ def test_the_twin_refuses_commands_for_frames_it_never_sent():
     assert inbox.offer(3, 0, (0.3, 0.2), 0) is None and inbox.cmd == (0.3, 0.2)
 
 
-def _attacker(port: int):
+def _attacker(port: int, timeout_s: float = 120.0):
+    """A third peer on the session's link, once the twin listens (a peer's connect at open is not retried)."""
+    import time
+
     import zenoh
 
-    conf = zenoh.Config()
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    return zenoh.open(conf)
+    from snowlane.hil.keys import Keys
+    from snowlane.hil.link import Peers
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("listen/endpoints", "[]")
+        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        z = zenoh.open(conf)
+        peers = Peers(z, Keys().all_alive)
+        for _ in range(20):
+            if peers.is_alive("twin"):
+                return z
+            time.sleep(0.1)
+        z.close()
+        assert time.monotonic() < deadline, "the twin never listened"
 
 
 @pytest.mark.slow
@@ -139,7 +154,7 @@ def test_forged_and_oversized_messages_leave_the_car_driving():
     from snowlane.real.devices import T265Pose
 
     port, result = free_port(), {}
-    twin = TwinConfig(town="alder", seed=700_000_321, duration_s=4.0, camera_size=128)
+    twin = TwinConfig(town="alder", seed=700_000_321, duration_s=10.0, camera_size=128)
     car = CarNodeConfig(policy="stanley", frame_timeout_s=2.0, odom_timeout_s=2.0)  # only a poisoned stream trips them
     session = threading.Thread(target=lambda: result.update(
         run_session(twin, TwinNodeConfig(progress=False), car, SessionConfig(port=port), quiet=True)))
@@ -149,7 +164,7 @@ def test_forged_and_oversized_messages_leave_the_car_driving():
     try:
         peers = Peers(z, k.all_alive)
         running = threading.Event()
-        z.declare_subscriber(k.status("twin"), lambda s: running.set())
+        status_sub = z.declare_subscriber(k.status("twin"), lambda s: running.set())  # noqa: F841  (kept alive)
         assert running.wait(120), "the session never started"
         with peers.lock:
             twin_id, car_id = next(iter(peers.alive["twin"])), next(iter(peers.alive["car"]))
@@ -180,7 +195,7 @@ def test_forged_and_oversized_messages_leave_the_car_driving():
     assert car_drops.get("t265/odom:jump") == 1 and car_drops.get("camera/image:jump", 0) >= 1
     assert car_drops.get("map:size") == 1 and car_drops.get("status/twin:sender") == 1
     assert "camera/image:stale" not in car_drops and "t265/odom:stale" not in car_drops
-    assert res["twin"]["commands"] >= 115  # every frame of the 4 s (120) but the start was answered
+    assert res["twin"]["commands"] >= 295  # every frame of the 10 s (300) but the start was answered
 
 
 def test_under_access_control_an_unauthorised_peer_can_neither_command_nor_feed_the_car(tmp_path):
@@ -330,7 +345,7 @@ def test_fuzzed_messages_on_every_key_of_a_live_session_crash_nothing():
 
     port, result = free_port(), {}
     session = threading.Thread(target=lambda: result.update(run_session(
-        TwinConfig(town="alder", seed=700_000_456, duration_s=8.0, camera_size=96), TwinNodeConfig(progress=False),
+        TwinConfig(town="alder", seed=700_000_456, duration_s=30.0, camera_size=96), TwinNodeConfig(progress=False),
         CarNodeConfig(policy="stanley"), SessionConfig(port=port), quiet=True)))
     session.start()
     k = Keys()
@@ -339,7 +354,7 @@ def test_fuzzed_messages_on_every_key_of_a_live_session_crash_nothing():
     try:
         peers = Peers(z, k.all_alive)
         running = threading.Event()
-        z.declare_subscriber(k.status("twin"), lambda s: running.set())
+        status_sub = z.declare_subscriber(k.status("twin"), lambda s: running.set())  # noqa: F841  (kept alive)
         assert running.wait(120), "the session never started"
         with peers.lock:
             ids = {"twin": next(iter(peers.alive["twin"])), "car": next(iter(peers.alive["car"]))}
