@@ -49,6 +49,24 @@ def test_lockstep_session_equals_the_in_process_run(tmp_path):
 
 
 @pytest.mark.slow
+def test_lockstep_equals_in_process_across_a_new_episode(tmp_path):
+    """AR-CADPG for 25 s: the route ends and a new one starts at ~23.5 s. The old route's last T265 samples carry
+    the old episode's number, so the car folds them in before it resets, as the in-process run does."""
+    from snowlane.hil.car import build_stack
+
+    twin = TwinConfig(town="alder", seed=700_000_000, duration_s=25.0)
+    car = CarNodeConfig(policy="ar-cadpg")
+    res = run_session(twin, dataclasses.replace(NODE, record=str(tmp_path)), car, SessionConfig(), quiet=True)
+    assert res["episodes"] >= 2
+    truth = read_truth(tmp_path / "session.mcap")
+    hil_xy = np.array([truth[k]["pose"][:2] for k in sorted(truth)])
+    core = TwinCore(twin)
+    ref = run_inprocess(core, build_stack(car), len(hil_xy))
+    core.close()
+    assert np.array_equal(hil_xy, np.array([[t["x"], t["y"]] for t in ref]))
+
+
+@pytest.mark.slow
 def test_a_lockstep_session_repeats_exactly_under_load():
     """The same seed twice, the second time with two CPU hogs beside it (this machine's two cores busy): a
     lock-step twin waits for a slow car instead of stepping without it, so the summaries are identical."""

@@ -151,9 +151,11 @@ class TwinNode:
         (None when the camera dropped the frame: nothing to answer)."""
         core = self.core
         wall = time.time_ns()
-        for p in core.poses:
+        split = core.episode_split if core.episode_split is not None else 0
+        for i, p in enumerate(core.poses):  # the old episode's last samples keep its number (the car resets after them)
             self.pose_seq += 1
-            att = codec.attachment(self.pose_seq, wall, episode=core.episode, sender=self.sender)
+            att = codec.attachment(self.pose_seq, wall, episode=core.episode - 1 if i < split else core.episode,
+                                   sender=self.sender)
             self.pubs["odom"].put(codec.encode_pose(p), att, core.t)
             self.pubs["imu"].put(codec.encode_imu(p), att, core.t)
         self.pubs["clock"].put(codec.encode_clock(core.t), codec.attachment(core.steps, wall, sender=self.sender), core.t)
