@@ -138,36 +138,60 @@ def _attacker(port: int, timeout_s: float = 120.0):
         assert time.monotonic() < deadline, "the twin never listened"
 
 
+class _LiveSession:
+    """A lock-step ``hil session`` in a thread and a third peer on its link, once the twin steps: ``.z`` (the
+    peer's session), ``.ids`` (the twin's and the car's sender numbers, sniffed from their liveliness tokens),
+    ``.result`` (the session's summary, after the ``with``)."""
+
+    def __init__(self, twin, car):
+        import threading
+
+        from snowlane.hil.session import SessionConfig, free_port, run_session
+        from snowlane.hil.twin_node import TwinNodeConfig
+
+        port, self.result = free_port(), {}
+        self.thread = threading.Thread(target=lambda: self.result.update(
+            run_session(twin, TwinNodeConfig(progress=False), car, SessionConfig(port=port), quiet=True)))
+        self.port = port
+
+    def __enter__(self):
+        import threading
+
+        from snowlane.hil.keys import Keys
+        from snowlane.hil.link import Peers
+
+        self.thread.start()
+        k = Keys()
+        self.z = _attacker(self.port)
+        peers = Peers(self.z, k.all_alive)
+        running = threading.Event()
+        self._sub = self.z.declare_subscriber(k.status("twin"), lambda s: running.set())
+        assert running.wait(120), "the session never started"
+        with peers.lock:
+            self.ids = {"twin": next(iter(peers.alive["twin"])), "car": next(iter(peers.alive["car"]))}
+        return self
+
+    def __exit__(self, *exc):
+        self.thread.join(300)
+        self.z.close()
+
+
 @pytest.mark.slow
 def test_forged_and_oversized_messages_leave_the_car_driving():
     """The messages that used to stop the car, sent by a third peer with the real nodes' sender numbers
     (sniffed from their liveliness tokens) and with a sender of its own."""
-    import threading
     import time
 
     from snowlane.hil.car import CarNodeConfig
     from snowlane.hil.keys import Keys
-    from snowlane.hil.link import Peers
-    from snowlane.hil.session import SessionConfig, free_port, run_session
     from snowlane.hil.twin import TwinConfig
-    from snowlane.hil.twin_node import TwinNodeConfig
     from snowlane.real.devices import T265Pose
 
-    port, result = free_port(), {}
     twin = TwinConfig(town="alder", seed=700_000_321, duration_s=10.0, camera_size=128)
     car = CarNodeConfig(policy="stanley", frame_timeout_s=2.0, odom_timeout_s=2.0)  # only a poisoned stream trips them
-    session = threading.Thread(target=lambda: result.update(
-        run_session(twin, TwinNodeConfig(progress=False), car, SessionConfig(port=port), quiet=True)))
-    session.start()
     k = Keys()
-    z = _attacker(port)
-    try:
-        peers = Peers(z, k.all_alive)
-        running = threading.Event()
-        status_sub = z.declare_subscriber(k.status("twin"), lambda s: running.set())  # noqa: F841  (kept alive)
-        assert running.wait(120), "the session never started"
-        with peers.lock:
-            twin_id, car_id = next(iter(peers.alive["twin"])), next(iter(peers.alive["car"]))
+    with _LiveSession(twin, car) as live:
+        z, twin_id, car_id = live.z, live.ids["twin"], live.ids["car"]
         put = lambda key, payload, **att: z.put(key, payload, attachment=codec.attachment(**att))  # noqa: E731
         status = lambda text: m.serialize(m.text(text), codec.STRING_T)  # noqa: E731
         put(k.status("car"), status('{"watchdog_trips": NaN}'), seq=1, wall_ns=0, sender=car_id)
@@ -183,10 +207,7 @@ def test_forged_and_oversized_messages_leave_the_car_driving():
         put(k.status("twin"), status('{"state": "done"}'), seq=1, wall_ns=0, sender=12345)  # an outsider's own id
         put(k.cmd, codec.encode_command(-1.0, 1.0, 0.0), seq=1, wall_ns=0, ref=0, sender=12345)
         time.sleep(0.5)
-    finally:
-        session.join(300)
-        z.close()
-    res = result
+    res = live.result
     assert res["exit_codes"] == {"twin": 0, "car": 0} and res["ended"] == "duration"
     assert res["failsafe_trips"] == 0 and res["watchdog_trips"] == 0
     twin_drops, car_drops = res["twin"]["drop_reasons"], res["car"]["drop_reasons"]
@@ -334,30 +355,15 @@ def test_status_documents_either_pass_whole_and_typed_or_are_dropped(doc):
 def test_fuzzed_messages_on_every_key_of_a_live_session_crash_nothing():
     """Hypothesis drives a third Zenoh peer that puts generated payloads and attachments (the real nodes' sender
     numbers, so they reach the decoders) on every key of a running lock-step session."""
-    import threading
-
     from snowlane.hil.car import CarNodeConfig
     from snowlane.hil.keys import Keys
-    from snowlane.hil.link import Peers
-    from snowlane.hil.session import SessionConfig, free_port, run_session
     from snowlane.hil.twin import TwinConfig
-    from snowlane.hil.twin_node import TwinNodeConfig
 
-    port, result = free_port(), {}
-    session = threading.Thread(target=lambda: result.update(run_session(
-        TwinConfig(town="alder", seed=700_000_456, duration_s=30.0, camera_size=96), TwinNodeConfig(progress=False),
-        CarNodeConfig(policy="stanley"), SessionConfig(port=port), quiet=True)))
-    session.start()
     k = Keys()
-    z = _attacker(port)
     sent = {"n": 0}
-    try:
-        peers = Peers(z, k.all_alive)
-        running = threading.Event()
-        status_sub = z.declare_subscriber(k.status("twin"), lambda s: running.set())  # noqa: F841  (kept alive)
-        assert running.wait(120), "the session never started"
-        with peers.lock:
-            ids = {"twin": next(iter(peers.alive["twin"])), "car": next(iter(peers.alive["car"]))}
+    with _LiveSession(TwinConfig(town="alder", seed=700_000_456, duration_s=30.0, camera_size=96),
+                      CarNodeConfig(policy="stanley")) as live:
+        z, ids = live.z, live.ids
         keys = [(k.camera, "twin"), (k.odom, "twin"), (k.imu, "twin"), (k.map, "twin"), (k.clock, "twin"),
                 (k.status("twin"), "twin"), (k.cmd, "car"), (k.inputs, "car"), (k.status("car"), "car"),
                 (k.desnowed, "car"), (k.attention, "car")]
@@ -372,10 +378,7 @@ def test_fuzzed_messages_on_every_key_of_a_live_session_crash_nothing():
             sent["n"] += 1
 
         send()
-    finally:
-        session.join(300)
-        z.close()
-    res = result
+    res = live.result
     assert sent["n"] >= 300
     assert res["exit_codes"] == {"twin": 0, "car": 0} and res["ended"] == "duration"
     reasons = set(res["twin"]["drop_reasons"]) | set(res["car"]["drop_reasons"])

@@ -23,6 +23,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from snowlane.contract.engine import ort_session
+
 OPSET = 17
 
 
@@ -90,17 +92,6 @@ def export_policy_onnx(agent) -> bytes:
         torch.onnx.export(graph, policy_example(agent), buf, dynamo=False, opset_version=OPSET, input_names=ins,
                           output_names=outs)
     return buf.getvalue()
-
-
-def ort_session(model: bytes | str, threads: int = 1):
-    """An ONNX Runtime CPU session on ``threads`` threads (the car's budget: one core)."""
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
 
 
 class OnnxPolicy:

@@ -79,8 +79,9 @@ def _budget(gflops: float) -> dict:
 
 
 def _export_perception(cfg: ExportConfig, out: Path) -> dict:
+    from snowlane.contract.engine import ort_session
     from snowlane.perception.desnow import flops
-    from snowlane.perception.onnx_nets import export_centerline_onnx, export_desnow_onnx, ort_session
+    from snowlane.perception.onnx_nets import export_centerline_onnx, export_desnow_onnx
     from snowlane.perception.pipeline import PerceptionPipeline
 
     ref = PerceptionPipeline(centerline_weights=cfg.centerline_weights, threads=1)

@@ -54,14 +54,3 @@ def export_desnow_onnx(net, h: int, w: int) -> bytes:
 def export_centerline_onnx(net) -> bytes:
     h, w = (int(v) for v in net.input_hw)
     return _export(_Centerline(net), h, w, "coefficients")
-
-
-def ort_session(model: bytes | str, threads: int = 1):
-    """An ONNX Runtime CPU session on ``threads`` threads."""
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])

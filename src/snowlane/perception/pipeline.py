@@ -57,7 +57,8 @@ class PerceptionPipeline:
         self.last_ms: dict[str, float] = {}
         """Milliseconds of the last frame's stages: prepare (rectify, resize), desnow, dcnn (with the cubic's d, phi)."""
         if engine == "onnx":  # the same nets, exported and run by ONNX Runtime (checked against torch in the tests)
-            from snowlane.perception.onnx_nets import export_centerline_onnx, export_desnow_onnx, ort_session
+            from snowlane.contract.engine import ort_session
+            from snowlane.perception.onnx_nets import export_centerline_onnx, export_desnow_onnx
 
             self.sessions = {"centerline": ort_session(export_centerline_onnx(self.dcnn), max(threads, 1))}
             if self.desnow is not None:
