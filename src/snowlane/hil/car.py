@@ -296,6 +296,7 @@ class CarNode:
         self.twin_state = {}
         self.status_sub = guarded_subscriber(self.session, k.status("twin"), self.drops, "status/twin",
                                              self._on_twin_status, accept=from_twin)
+        self.stack.warm_up()  # before the twin can see the car: its first frames are answered in time
         self.token = declare_node(self.session, k, "car", self.sender)
 
     def _debug(self, frame: Frame) -> None:

@@ -168,6 +168,26 @@ class CarStack:
         self.stats.compute_ms.append(ms)
         return Command(steering, throttle, frame.stamp_s, frame.seq, {"compute_ms": ms})
 
+    def warm_up(self, size: int = 224, frames: int = 3) -> None:
+        """Run perception and the policy on blank frames before the first real one (the first inferences of a
+        graph are slow: allocation, kernel choice), then forget them: no state of the stack changes."""
+        if self.policy is None:
+            return
+        blank = np.zeros((size, size, 3), np.uint8)
+        inputs = np.zeros(obs_contract.STATE_DIM, np.float32)
+        for _ in range(frames):
+            p = self.pipeline(blank)
+            if self.observation == "state":
+                obs = inputs
+            else:
+                n = int(self.policy.image_size)
+                seen = p.rectified if p.rectified is not None else blank
+                obs = obs_contract.image_observation(cv2.resize(seen, (n, n), interpolation=cv2.INTER_AREA), inputs)
+            self.policy(obs)
+        self.last_perceived = None
+        if hasattr(self.policy, "reset"):
+            self.policy.reset()
+
     def stop(self, now: float, stamp_s: float = 0.0) -> Command:
         """Wheels straight, brake while moving, then neutral (JetRacer: negative throttle at rest reverses)."""
         self.kf.predict_to(stamp_s)
