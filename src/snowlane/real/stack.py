@@ -143,14 +143,7 @@ class CarStack:
             if self.map_aid is not None and self.kf.initialised:  # no pose yet: no place on the map either
                 d, phi, coef, from_map = self.map_aid(self.kf.pose, d, phi, coef)
             inputs = self.last_inputs = obs_contract.state_vector(d, phi, v, coef)
-            if self.observation == "state":
-                obs = inputs
-            else:
-                size = int(self.policy.image_size)
-                seen = p.rectified if p.rectified is not None else frame.image  # the twin's view, when calibrated
-                img = seen if seen.shape[:2] == (size, size) else \
-                    cv2.resize(seen, (size, size), interpolation=cv2.INTER_AREA)
-                obs = obs_contract.image_observation(img, inputs)
+            obs = self._observation(p, frame.image, inputs)
             t_policy = time.perf_counter()
             steering, throttle = (float(a) for a in np.asarray(self.policy(obs)).reshape(-1)[:2])
             stages = {**getattr(self.pipeline, "last_ms", {}), "policy": (time.perf_counter() - t_policy) * 1e3}
@@ -168,6 +161,15 @@ class CarStack:
         self.stats.compute_ms.append(ms)
         return Command(steering, throttle, frame.stamp_s, frame.seq, {"compute_ms": ms})
 
+    def _observation(self, perceived, image: np.ndarray, inputs: np.ndarray):
+        """The policy's observation: the state vector, or (image policies) the frame at the policy's size with it."""
+        if self.observation == "state":
+            return inputs
+        size = int(self.policy.image_size)
+        seen = perceived.rectified if perceived.rectified is not None else image  # the twin's view, when calibrated
+        img = seen if seen.shape[:2] == (size, size) else cv2.resize(seen, (size, size), interpolation=cv2.INTER_AREA)
+        return obs_contract.image_observation(img, inputs)
+
     def warm_up(self, size: int = 224, frames: int = 3) -> None:
         """Run perception and the policy on blank frames before the first real one (the first inferences of a
         graph are slow: allocation, kernel choice), then forget them: no state of the stack changes."""
@@ -176,14 +178,7 @@ class CarStack:
         blank = np.zeros((size, size, 3), np.uint8)
         inputs = np.zeros(obs_contract.STATE_DIM, np.float32)
         for _ in range(frames):
-            p = self.pipeline(blank)
-            if self.observation == "state":
-                obs = inputs
-            else:
-                n = int(self.policy.image_size)
-                seen = p.rectified if p.rectified is not None else blank
-                obs = obs_contract.image_observation(cv2.resize(seen, (n, n), interpolation=cv2.INTER_AREA), inputs)
-            self.policy(obs)
+            self.policy(self._observation(self.pipeline(blank), blank, inputs))
         self.last_perceived = None
         if hasattr(self.policy, "reset"):
             self.policy.reset()
