@@ -125,14 +125,17 @@ def test_car_devices_keep_the_newest_frame_and_every_t265_sample_in_order():
         odo = ZenohOdometry(session, "t/odom", drops)
         pub_c, pub_o = session.declare_publisher("t/camera"), session.declare_publisher("t/odom")
         img = np.zeros((8, 8, 3), np.uint8)
-        for seq in (1, 2, 3):  # nobody reads in between: the one-slot channel keeps the newest
+        for seq in (1, 2, 3):  # nobody reads in between: the reader drains and keeps the newest
             pub_c.put(codec.encode_image(img + seq, seq * 0.1), attachment=codec.attachment(seq, 0, episode=1))
         for seq in (1, 2, 2, 3):  # a duplicate sample is stale
             pub_o.put(codec.encode_pose(T265Pose(seq * 0.005, seq, 0, 0, 0, 0, 0, 3)),
                       attachment=codec.attachment(seq, 0, episode=1))
         pub_o.put(b"garbage", attachment=codec.attachment(4, 0))
         time.sleep(0.2)
-        frame, meta = cam.decode(cam.recv())
+        got = cam.decode(cam.recv())  # the car's frame thread drains what waits and keeps the newest valid frame
+        while (more := cam.sub.try_recv()) is not None:
+            got = cam.decode(more) or got
+        frame, meta = got
         assert frame.seq == 3 and frame.image[0, 0, 0] == 3 and meta.episode == 1
         for _ in range(5):
             odo.take(odo.recv())

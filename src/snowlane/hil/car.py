@@ -49,10 +49,12 @@ EPISODE_JUMP = 8
 
 
 class ZenohCamera(ChannelReader):
-    """The newest frame only (a one-slot ring channel; a late frame never replaces a newer one)."""
+    """The newest valid frame (a small ring channel the frame thread drains, keeping the newest frame that passes
+    the checks: a forged frame arriving after a real one cannot push it out; a late frame never replaces a newer
+    one)."""
 
     def __init__(self, session, key: str, drops: codec.DropCounter, accept=None):
-        super().__init__(session, key, drops, "camera/image", codec.decode_image, capacity=1, accept=accept,
+        super().__init__(session, key, drops, "camera/image", codec.decode_image, capacity=4, accept=accept,
                          guard=codec.SequenceGuard(FRAME_JUMP))
 
     def decode(self, sample) -> tuple[Frame, codec.Meta] | None:
@@ -358,6 +360,9 @@ class CarNode:
             if self.stopping.is_set():
                 return
             got = self.camera.decode(sample)
+            while (more := self.camera.sub.try_recv()) is not None:  # the newest valid frame of those waiting
+                newer = self.camera.decode(more)
+                got = newer if newer is not None else got
             if got is None:
                 continue
             frame, meta = got
