@@ -8,7 +8,6 @@ of :mod:`snowlane.real.devices`; :class:`ZenohCamera` pushes each newest frame t
 from __future__ import annotations
 
 import json
-import math
 import threading
 import time
 from collections import deque
@@ -23,7 +22,7 @@ from snowlane.hil import codec
 from snowlane.hil.faults import FaultyPublisher
 from snowlane.hil.keys import Keys
 from snowlane.hil.link import ChannelReader, Peers, close_node, declare_node, guarded_subscriber, new_sender, open_session
-from snowlane.hil.sched import check_priority, realtime
+from snowlane.hil.sched import check_positive, check_priority, realtime
 from snowlane.hil.stats import percentiles
 from snowlane.hil.stats import quiet_gc as _quiet_gc
 from snowlane.logs.messages import INPUT_LABELS
@@ -217,10 +216,7 @@ class CarNodeConfig:
             raise ValueError(f"inputs must be 'perception' or 'perception+map', got {self.inputs!r}")
         if self.engine not in ENGINES:
             raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
-        for name in ("frame_timeout_s", "odom_timeout_s", "start_timeout_s"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {v}")
+        check_positive(self, ("frame_timeout_s", "odom_timeout_s", "start_timeout_s"))
         check_priority(self.rt_priority)
         for name in ("calibration", "camera_calibration", "centerline_weights"):
             path = getattr(self, name)

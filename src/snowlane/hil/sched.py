@@ -65,3 +65,13 @@ def realtime(priority: int, prefixes: tuple[str, ...] = ZENOH_THREADS) -> dict:
             continue  # the thread ended meanwhile
         done.append(name)
     return {"policy": "SCHED_FIFO", "priority": param.sched_priority, "threads": sorted(set(done))}
+
+
+def check_positive(cfg, names: tuple[str, ...]) -> None:
+    """Each named field of a node's config is a positive finite number (NaN and inf are refused by name)."""
+    import math
+
+    for name in names:
+        v = getattr(cfg, name)
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be a positive finite number, got {v}")

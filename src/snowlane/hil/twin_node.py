@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import sys
 import time
 from dataclasses import dataclass
@@ -24,7 +23,7 @@ from snowlane.hil.clock import CLOCKS, CommandInbox, make_clock
 from snowlane.hil.faults import FaultyPublisher
 from snowlane.hil.keys import Keys
 from snowlane.hil.link import Peers, close_node, declare_node, guarded_subscriber, new_sender, open_session
-from snowlane.hil.sched import check_priority, realtime
+from snowlane.hil.sched import check_positive, check_priority, realtime
 from snowlane.hil.stats import percentiles, quiet_gc
 from snowlane.hil.twin import TwinConfig, TwinCore
 from snowlane.hil.twin_recording import CarView, TwinRecording, session_metadata
@@ -60,10 +59,7 @@ class TwinNodeConfig:
     def validate(self) -> None:
         if self.clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
-        for name in ("lockstep_timeout_s", "start_timeout_s", "car_lost_s"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {v}")
+        check_positive(self, ("lockstep_timeout_s", "start_timeout_s", "car_lost_s"))
         check_priority(self.rt_priority)
 
 
