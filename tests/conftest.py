@@ -1,9 +1,18 @@
+import os
+
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from snowlane.contract.devices import T265Pose
 from snowlane.logs import messages as m
 from snowlane.logs.recorder import SessionRecorder, StepRecord
+
+# property tests draw the same examples on every run (a suite that passes here passes in CI); set
+# HYPOTHESIS_PROFILE=explore to draw new ones
+settings.register_profile("repeatable", derandomize=True, print_blob=True)
+settings.register_profile("explore", derandomize=False, max_examples=2000)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
 
 
 @pytest.fixture

@@ -98,6 +98,11 @@ def test_maps_are_bounded_before_they_are_read():
     two_ids = data[:-(56 + 16)] + _path_with_frame_id(2, "mapx")[-(56 + 16 + 8):]
     assert isinstance(codec.map_points(two_ids), str)
     assert codec.map_points(b"\x00\x01\x00\x00" + bytes(40)) in ("decode", "size", "layout")
+    whole = _path_with_frame_id(3, "map")
+    for cut in range(len(whole)):  # every truncation of a real map is refused, none raises
+        assert isinstance(codec.map_points(whole[:cut]), str), cut
+    short = b"\x00\x01\x00\x00" + bytes(8) + b"\x09" + bytes(16)  # a frame id whose padding runs past the end
+    assert codec.map_points(short) == "decode"
     nan = codec.encode_map(np.array([[0.0, 0.0], [math.nan, 1.0]]), np.zeros(2), 0.0)
     assert codec.decode_map(nan, d) is None and d["map:nonfinite"] == 1
 
@@ -213,7 +218,7 @@ def test_forged_and_oversized_messages_leave_the_car_driving():
     twin_drops, car_drops = res["twin"]["drop_reasons"], res["car"]["drop_reasons"]
     assert twin_drops.get("cmd:unsent") == 1 and twin_drops.get("status/car:field") == 2
     assert twin_drops.get("cmd:sender") == 1 and "cmd:stale" not in twin_drops
-    assert car_drops.get("t265/odom:jump") == 1 and car_drops.get("camera/image:jump", 0) >= 1
+    assert car_drops.get("t265/odom:jump") == 1 and car_drops.get("camera/image:jump") == 10
     assert car_drops.get("map:size") == 1 and car_drops.get("status/twin:sender") == 1
     assert "camera/image:stale" not in car_drops and "t265/odom:stale" not in car_drops
     assert res["twin"]["commands"] >= 295  # every frame of the 10 s (300) but the start was answered

@@ -132,19 +132,24 @@ def test_car_devices_keep_the_newest_frame_and_every_t265_sample_in_order():
                       attachment=codec.attachment(seq, 0, episode=1))
         pub_o.put(b"garbage", attachment=codec.attachment(4, 0))
         time.sleep(0.2)
-        got = cam.decode(cam.recv())  # the car's frame thread drains what waits and keeps the newest valid frame
-        while (more := cam.sub.try_recv()) is not None:
-            got = cam.decode(more) or got
-        frame, meta = got
+        meta, frame = cam.recv(1.0)  # nobody took frames 1 and 2: the newest valid one waits
         assert frame.seq == 3 and frame.image[0, 0, 0] == 3 and meta.episode == 1
         for _ in range(5):
             odo.take(odo.recv())
         assert odo.wait_for(3, 0.1) and not odo.wait_for(5, 0.01)
         assert [(e, p.x) for e, p in odo.drain()] == [(1, 1.0), (1, 2.0), (1, 3.0)]
         pub_c.put(codec.encode_image(img, 0.05), attachment=codec.attachment(2, 0))  # older than frame 3
-        assert cam.decode(cam.recv()) is None
-        cam.wake()  # the local wake-up sample unblocks recv and is no frame
-        assert cam.decode(cam.recv()) is None
+        pub_c.put(codec.encode_image(img, 0.5))  # no attachment
+        time.sleep(0.1)
+        assert cam.recv(0.05) is None  # refused on arrival: nothing waits
+        for seq in range(2**40, 2**40 + 10):  # a burst forged far ahead, then the real next frame
+            pub_c.put(codec.encode_image(img, 9.0), attachment=codec.attachment(seq, 0, episode=1))
+        pub_c.put(codec.encode_image(img + 4, 0.4), attachment=codec.attachment(4, 0, episode=1))
+        time.sleep(0.2)
+        meta, frame = cam.recv(1.0)  # the real frame was not pushed out
+        assert frame.seq == 4 and frame.image[0, 0, 0] == 4 and drops["camera/image:jump"] == 10
+        cam.wake()  # wake unblocks recv and is no frame
+        assert cam.recv() is None
         assert drops["camera/image:stale"] == 1 and drops["t265/odom:stale"] == 1
         assert drops["t265/odom:decode"] == 1 and drops["camera/image:attachment"] == 1
     finally:

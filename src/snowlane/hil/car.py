@@ -1,7 +1,7 @@
 """The car side of a HIL session: the car stack on emulated devices that Zenoh feeds.
 
 :class:`ZenohOdometry` and :class:`ZenohActuators` implement the odometry and actuator interfaces
-of :mod:`snowlane.real.devices`; :class:`ZenohCamera` pushes each newest frame to the frame thread
+of :mod:`snowlane.real.devices`; :class:`ZenohCamera` hands each newest valid frame to the frame thread
 (a blocking ``recv``, not the polled ``Camera.latest``). The twin publishes no ground truth.
 """
 
@@ -21,7 +21,7 @@ from snowlane.agents.registry import make_policy, policy_hash
 from snowlane.hil import codec
 from snowlane.hil.faults import FaultyPublisher
 from snowlane.hil.keys import Keys
-from snowlane.hil.link import ChannelReader, Peers, close_node, declare_node, guarded_subscriber, new_sender, open_session
+from snowlane.hil.link import ChannelReader, NewestReader, Peers, close_node, declare_node, guarded_subscriber, new_sender, open_session
 from snowlane.hil.sched import check_positive, check_priority, realtime
 from snowlane.hil.stats import percentiles
 from snowlane.hil.stats import quiet_gc as _quiet_gc
@@ -47,22 +47,14 @@ EPISODE_JUMP = 8
 """Episodes a message may claim beyond the car's current one (a forged episode number is refused)."""
 
 
-class ZenohCamera(ChannelReader):
-    """The newest valid frame (a small ring channel the frame thread drains, keeping the newest frame that passes
-    the checks: a forged frame arriving after a real one cannot push it out; a late frame never replaces a newer
-    one)."""
+class ZenohCamera(NewestReader):
+    """The newest valid frame: each frame is checked as it arrives and only one that passes (the twin's, in
+    order) replaces the one waiting, so forged frames cannot push a real one out and a late frame never
+    replaces a newer one. :meth:`recv` gives ``(meta, frame)``."""
 
     def __init__(self, session, key: str, drops: codec.DropCounter, accept=None):
-        super().__init__(session, key, drops, "camera/image", codec.decode_image, capacity=4, accept=accept,
+        super().__init__(session, key, drops, "camera/image", codec.decode_image, accept=accept,
                          guard=codec.SequenceGuard(FRAME_JUMP))
-
-    def decode(self, sample) -> tuple[Frame, codec.Meta] | None:
-        """The frame and its attachment, or None (dropped and counted)."""
-        got = super().decode(sample)
-        if got is None:
-            return None
-        meta, f = got
-        return f, meta
 
 
 class ZenohOdometry(ChannelReader):
@@ -352,16 +344,12 @@ class CarNode:
         """Camera -> perception -> policy -> command, for each newest frame as it comes."""
 
         while True:
-            sample = self.camera.recv()
+            got = self.camera.recv()  # the newest valid frame not yet answered
             if self.stopping.is_set():
                 return
-            got = self.camera.decode(sample)
-            while (more := self.camera.sub.try_recv()) is not None:  # the newest valid frame of those waiting
-                newer = self.camera.decode(more)
-                got = newer if newer is not None else got
             if got is None:
                 continue
-            frame, meta = got
+            meta, frame = got
             if self.episode >= 0 and meta.episode > self.episode + EPISODE_JUMP:
                 self.drops.drop("camera/image", "episode")
                 continue

@@ -290,6 +290,8 @@ def map_points(data: bytes) -> np.ndarray | str:
     if not 1 <= top_id <= MAX_FRAME_ID or 12 + top_id + 4 > len(b):
         return "decode"
     count_at = _align(12 + top_id, 4)
+    if count_at + 4 > len(b):
+        return "decode"
     n = u32(count_at)
     if not 2 <= n <= MAX_MAP_POINTS:
         return "size"

@@ -148,30 +148,18 @@ def guarded_subscriber(session, key: str, drops, name: str, handler, accept=None
     return session.declare_subscriber(key, callback)
 
 
-class ChannelReader:
-    """A subscriber whose samples Zenoh keeps in a ring channel of ``capacity`` without calling
-    Python (no callback, no GIL on Zenoh's receive thread); a thread of ours blocks in :meth:`recv`
-    (the wait releases the GIL). :meth:`wake` unblocks it with an empty sample that never leaves
-    this process. ``decode(payload, seq, drops)`` is one of the codec's decoders. With ``accept(sender)``
-    only the peer's samples pass (others: ``sender``); with a :class:`~snowlane.hil.codec.SequenceGuard`,
-    only samples in order per sender (``stale``, ``jump``)."""
+class SampleCheck:
+    """``check(sample) -> (meta, message) | None``: a sample without a valid attachment, from a sender that
+    ``accept(sender)`` refuses (``sender``), that ``decode(payload, seq, drops)`` (one of the codec's decoders)
+    refuses, or (with a :class:`~snowlane.hil.codec.SequenceGuard`) out of order per sender (``stale``,
+    ``jump``) is dropped and counted under ``name``; anything else raised is an ``error`` drop. Never raises on
+    network input."""
 
-    def __init__(self, session, key: str, drops, name: str, decode, capacity: int, accept=None,
-                 guard: codec.SequenceGuard | None = None):
-        self.sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
-        self._wake = session.declare_publisher(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+    def __init__(self, drops, name: str, decode, accept=None, guard: codec.SequenceGuard | None = None):
         self.drops, self.name, self._decode_payload = drops, name, decode
         self.accept, self.guard = accept, guard
 
-    def recv(self):
-        return self.sub.recv()
-
-    def wake(self) -> None:
-        self._wake.put(b"")
-
-    def decode(self, sample):
-        """``(meta, message)``, or None: dropped and counted (``attachment``, the decoder's own
-        reasons, ``error`` for anything it raised); never raises on network input."""
+    def __call__(self, sample):
         try:
             meta = codec.parse_attachment(sample.attachment)
             if meta is None:
@@ -190,6 +178,62 @@ class ChannelReader:
             self.drops.drop(self.name, "error")
             return None
         return None if msg is None else (meta, msg)
+
+
+class ChannelReader:
+    """A subscriber whose samples Zenoh keeps in a ring channel of ``capacity`` without calling
+    Python (no callback, no GIL on Zenoh's receive thread); a thread of ours blocks in :meth:`recv`
+    (the wait releases the GIL) and checks each sample with :meth:`decode` (a :class:`SampleCheck`).
+    :meth:`wake` unblocks it with an empty sample that never leaves this process. For high-rate
+    streams whose every sample counts (T265 odometry, 200 Hz); a flood can push samples out of the ring."""
+
+    def __init__(self, session, key: str, drops, name: str, decode, capacity: int, accept=None,
+                 guard: codec.SequenceGuard | None = None):
+        self.sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._wake = session.declare_publisher(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        self.decode = SampleCheck(drops, name, decode, accept, guard)
+        self.drops = drops
+
+    def recv(self):
+        return self.sub.recv()
+
+    def wake(self) -> None:
+        self._wake.put(b"")
+
+
+class NewestReader:
+    """The newest valid sample of a key, for streams where only the newest counts (camera frames): each
+    sample is checked on arrival, on Zenoh's thread (a :class:`SampleCheck`: an image's checks take ~15 us),
+    and only one that passes replaces the one waiting. So a flood of forged or out-of-order samples never
+    pushes a real one out, as it could from a ring channel. :meth:`recv` blocks until a new one (or
+    :meth:`wake`: None)."""
+
+    def __init__(self, session, key: str, drops, name: str, decode, accept=None,
+                 guard: codec.SequenceGuard | None = None):
+        self.check = SampleCheck(drops, name, decode, accept, guard)
+        self.drops = drops
+        self.cond = threading.Condition()
+        self._newest, self._woken = None, False
+        self.sub = session.declare_subscriber(key, self._arrive)
+
+    def _arrive(self, sample) -> None:
+        got = self.check(sample)
+        if got is not None:
+            with self.cond:
+                self._newest = got
+                self.cond.notify_all()
+
+    def recv(self, timeout: float | None = None):
+        """``(meta, message)`` of the newest valid sample not yet taken; None on :meth:`wake` or timeout."""
+        with self.cond:
+            self.cond.wait_for(lambda: self._newest is not None or self._woken, timeout)
+            got, self._newest, self._woken = self._newest, None, False
+            return got
+
+    def wake(self) -> None:
+        with self.cond:
+            self._woken = True
+            self.cond.notify_all()
 
 
 def close_node(token, session) -> None:
