@@ -6,18 +6,14 @@ import json
 import numpy as np
 import pytest
 
-from snowlane.agents.registry import make_policy
 from snowlane.cli import main
-from snowlane.hil.car import CarNodeConfig
+from snowlane.hil.car import CarNodeConfig, build_stack
 from snowlane.hil.faults import parse_fault
 from snowlane.hil.session import SessionConfig, run_session
 from snowlane.hil.twin import TwinConfig, TwinCore, run_inprocess
 from snowlane.hil.twin_node import TwinNodeConfig
 from snowlane.logs.reader import info, read_session, read_truth
 from snowlane.logs.rerun_log import rrd_entities
-from snowlane.perception.pipeline import PerceptionPipeline
-from snowlane.real.stack import CarStack
-from snowlane.real.trackmap import MapAidedInputs
 
 TWIN = TwinConfig(town="alder", seed=700_000_123, duration_s=2.0, camera_size=128)
 NODE = TwinNodeConfig(progress=False)
@@ -32,8 +28,7 @@ def test_lockstep_session_equals_the_in_process_run(tmp_path):
     truth = read_truth(tmp_path / "session.mcap")
     hil_xy = np.array([truth[k]["pose"][:2] for k in sorted(truth)])
     core = TwinCore(TWIN)
-    stack = CarStack(make_policy("stanley"), pipeline=PerceptionPipeline(threads=1, engine="onnx", desnow=False),
-                     map_aid=MapAidedInputs())
+    stack = build_stack(CAR)  # the car node's own stack
     ref = run_inprocess(core, stack, 60)
     core.close()
     ref_xy = np.array([[t["x"], t["y"]] for t in ref])
@@ -183,8 +178,7 @@ def test_a_session_under_a_profile_records_what_the_car_saw_and_keeps_the_profil
     assert sum(len(e) for e in s.episodes) >= 80
     # the same session in one process, through the same codecs, drives the same path
     core = TwinCore(twin)
-    stack = CarStack(make_policy("stanley"), pipeline=PerceptionPipeline(threads=1, engine="onnx", desnow=False),
-                     map_aid=MapAidedInputs())
+    stack = build_stack(CAR)  # the car node's own stack
     ref = run_inprocess(core, stack, 90)
     core.close()
     truth = read_truth(tmp_path / "session.mcap")

@@ -177,3 +177,32 @@ def test_stack_feeds_its_own_perception_and_stops_on_stale_frames():
     assert [w["reason"] for w in stack.watchdog.trips] == ["odometry", "frames"]
     with pytest.raises(ValueError, match="perception"):
         CarStack(pol, pipeline=None)
+
+
+def test_the_curve_speed_limit_cuts_the_throttle_before_a_sharp_curve_only():
+    """A 1 m-radius curve 0.5 m ahead takes 1 m/s^2 at 1 m/s: at 1.5 m/s the car brakes, at 0.8 m/s the policy's
+    throttle passes; on a straight (or with the limit off) it always passes."""
+    import math
+
+    from snowlane.real.trackmap import MapAidedInputs, TrackMap
+
+    s = np.linspace(0.0, 2.0, 800)
+    arc = np.linspace(0.0, math.pi / 2, 800)[1:]
+    bend = TrackMap(np.r_[np.c_[s, 0 * s], np.c_[2.0 + np.sin(arc), 1 - np.cos(arc)]], np.zeros(1599, bool))
+    line = TrackMap(np.c_[np.linspace(0, 6, 1000), np.zeros(1000)], np.zeros(1000, bool))
+    img = np.zeros((32, 32, 3), np.uint8)
+
+    def throttle(track, speed, limit=1.0):
+        aid = MapAidedInputs()
+        aid.set_map(track)
+        stack = CarStack(Recorder(), pipeline=FakePipeline(), map_aid=aid, curve_lat_accel=limit)
+        poses = [T265Pose(k / 200, 1.5 + speed * k / 200, 0.0, 0.0, speed, 0.0, 0.0, 3) for k in range(40)]
+        stack.odometry(poses, 0.0)
+        cmd = stack.step(Frame(img, 0.2, 0), [], now=0.2)
+        return cmd.throttle, stack.stats.speed_limited
+
+    assert MapAidedInputs().speed_limit(1.0) == math.inf  # no map
+    assert throttle(bend, 1.5) == (-0.3, 1)  # 0.5 m/s too fast: brake
+    assert throttle(bend, 1.1) == (0.0, 1)  # a little too fast: coast
+    assert throttle(bend, 0.8) == (pytest.approx(0.4), 0)  # the policy's own throttle
+    assert throttle(line, 1.5)[1] == 0 and throttle(bend, 1.5, limit=0.0)[1] == 0

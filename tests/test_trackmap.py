@@ -29,7 +29,7 @@ def test_projection_signs_and_cubic():
 def test_perception_pulls_the_t265_drift_out_and_the_map_serves_junctions():
     aid = MapAidedInputs(gain=0.2)
     aid.set_map(straight(junction_from=4.0))
-    drift = 0.10  # the T265 thinks the car is 10 cm further left than it is
+    drift = 0.06  # the T265 thinks the car is 6 cm further left than it is (within the gate)
     for k in range(60):
         x = 1.0 + 0.03 * k
         d, phi, c, from_map = aid((x, 0.05 + drift, 0.0), 0.05, 0.0, np.array([-0.05, 0, 0, 0]))
@@ -90,3 +90,47 @@ def test_a_new_episode_starts_the_t265_where_the_car_is():
         assert np.hypot(p.x - st.x, p.y - st.y) < 0.03
     finally:
         core.close()
+
+
+def _bend(radius=1.0, straight_m=2.0, n=2000):
+    """A straight, then a 90-degree left turn of ``radius``, then a straight (points every ~2.5 mm)."""
+    s = np.linspace(0.0, straight_m, n // 2)
+    arc = np.linspace(0.0, math.pi / 2, n // 2)[1:]
+    xy = np.r_[np.c_[s, np.zeros_like(s)], np.c_[straight_m + radius * np.sin(arc), radius * (1 - np.cos(arc))]]
+    return TrackMap(xy, np.zeros(len(xy), bool))
+
+
+def test_the_map_measures_curvature_and_steers_sharp_curves():
+    m = _bend(radius=1.0)
+    assert np.abs(m.kappa[len(m.xy) // 2 + 50: -50]).mean() == pytest.approx(1.0, rel=0.05)
+    assert np.abs(m.kappa[: len(m.xy) // 2 - 100]).max() < 1e-6
+    aid = MapAidedInputs()
+    aid.set_map(m)
+    straight_ahead = aid((0.5, 0.0, 0.0), 0.0, 0.0, np.zeros(4))
+    assert not straight_ahead[3]
+    # 0.5 m before the bend the camera would still see it, but the map takes over within the window
+    x, y, yaw = 1.5, 0.01, 0.0
+    d, phi, c, from_map = aid((x, y, yaw), 0.01, 0.0, np.zeros(4))  # the perception agrees: the curve decides
+    assert from_map and d == pytest.approx(0.01, abs=1e-3) and phi == pytest.approx(0.0, abs=0.01)
+    assert np.polyval(c[::-1], 1.0) > 0.05  # the map's centreline 1 m ahead is to the left
+    assert aid((x + 0.03, y, yaw), 0.01, 0.1, np.zeros(4))[3]  # a heading error within the gate: not pulled in
+    assert aid.offset[2] == 0.0 and aid.refused == 0
+    gentle = MapAidedInputs(curve_kappa=0.7)
+    wide = _bend(radius=3.0)
+    gentle.set_map(wide)
+    k = len(wide.xy) * 3 // 4  # on the arc, on the line: the perception agrees
+    assert not gentle((*wide.xy[k], wide.theta[k]), 0.0, 0.0, np.zeros(4))[3]  # a 3 m radius is the camera's
+
+
+def test_perception_that_disagrees_with_the_map_is_refused_then_the_map_reanchors():
+    aid = MapAidedInputs(gate_max_frames=10)
+    aid.set_map(straight())
+    for k in range(5):  # the camera saw another road: 25 cm off for five frames
+        d, phi, c, from_map = aid((1.0 + 0.03 * k, 0.0, 0.0), 0.25, 0.0, np.array([-0.25, 0, 0, 0]))
+        assert from_map and d == pytest.approx(0.0, abs=1e-9)
+    assert aid.refused == 5 and np.all(aid.across == 0.0) and aid.offset[2] == 0.0  # nothing pulled
+    assert not aid((1.2, 0.0, 0.0), 0.0, 0.0, np.zeros(4))[3] and aid.gated == 0  # agreement again: perception
+    for k in range(11):  # the map pose is what was wrong: after gate_max_frames, the map is re-anchored
+        d, phi, c, from_map = aid((1.3 + 0.03 * k, 0.0, 0.0), 0.2, 0.0, np.array([-0.2, 0, 0, 0]))
+    assert aid.reanchored == 1 and not from_map and d == 0.2
+    assert aid((1.65, 0.0, 0.0), 0.2, 0.0, np.zeros(4))[3] is False  # the map now agrees with the camera

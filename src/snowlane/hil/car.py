@@ -8,6 +8,7 @@ of :mod:`snowlane.real.devices`; :class:`ZenohCamera` hands each newest valid fr
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from collections import deque
@@ -202,6 +203,10 @@ class CarNodeConfig:
     engine: str = "onnx"
     """Inference engine of the perception nets and a learned policy: 'onnx' (ONNX Runtime, the exported graphs,
     faster on this CPU) or 'torch'."""
+    curve_lat_accel: float = 1.0
+    """Curve speed limit (with the map; not for 'gamepad'): above the speed at which the sharpest curve of the
+    next metre takes this lateral acceleration (m/s^2), the throttle is cut, and braked 0.2 m/s above it; the
+    policies were trained without the servo's and ESC's delays, which a fast sharp turn shows. 0: off."""
 
     def validate(self) -> None:
         if self.inputs not in ("perception", "perception+map"):
@@ -209,6 +214,8 @@ class CarNodeConfig:
         if self.engine not in ENGINES:
             raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
         check_positive(self, ("frame_timeout_s", "odom_timeout_s", "start_timeout_s"))
+        if not (math.isfinite(self.curve_lat_accel) and self.curve_lat_accel >= 0):
+            raise ValueError(f"curve_lat_accel must be a finite number >= 0 (0: off), got {self.curve_lat_accel}")
         check_priority(self.rt_priority)
         for name in ("calibration", "camera_calibration", "centerline_weights"):
             path = getattr(self, name)
@@ -244,7 +251,7 @@ def build_stack(cfg: CarNodeConfig, gamepad=None) -> CarStack:
     aid = MapAidedInputs() if cfg.inputs == "perception+map" and policy is not None else None
     exciter = Exciter(ExciteConfig(seed=cfg.excite_seed)) if cfg.excite and policy is not None else None
     return CarStack(policy, cal, pipeline, WatchdogConfig(cfg.frame_timeout_s, cfg.odom_timeout_s), map_aid=aid,
-                    exciter=exciter)
+                    exciter=exciter, curve_lat_accel=0.0 if cfg.policy == GAMEPAD else cfg.curve_lat_accel)
 
 
 class CarNode:
@@ -456,6 +463,8 @@ class CarNode:
                     "odometry_waits_timed_out": self.odometry.timeouts, "scheduling": self.scheduling,
                     "stage_ms": {k: percentiles(v) for k, v in self.stack.stats.stage_ms.items()},
                     "map_frames": self.stack.map_aid.used_map if self.stack.map_aid else 0,
+                    "perception_refused": self.stack.map_aid.refused if self.stack.map_aid else 0,
+                    "speed_limited": self.stack.stats.speed_limited,
                     "map_reminders": self.track.reminders if self.track is not None else 0,
                     "faults": {"cmd": self.cmd_pub.counts} if self.cmd_pub.spec else {}})
         if self.cfg.summary:

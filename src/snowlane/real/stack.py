@@ -79,6 +79,8 @@ class StackStats:
     compute_ms: list[float] = field(default_factory=list)
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
     """Per frame: the perception stages (prepare, desnow, dcnn) and the policy, ms."""
+    speed_limited: int = 0
+    """Frames whose throttle the curve speed limit cut."""
 
 
 class CarStack:
@@ -86,8 +88,11 @@ class CarStack:
 
     def __init__(self, policy, calibration: Calibration | None = None, pipeline=None,
                  watchdog: WatchdogConfig | None = None, estimator: SpeedPoseEstimator | None = None,
-                 map_aid=None, exciter=None):
+                 map_aid=None, exciter=None, curve_lat_accel: float = 0.0):
         self.policy = policy
+        self.curve_lat_accel = curve_lat_accel
+        """With the map: cut the throttle above the speed at which the next metre's sharpest curve takes this
+        lateral acceleration (m/s^2), brake 0.2 m/s above it (0: off)."""
         self.cal = calibration or Calibration()
         self.cal.validate()
         self.limiter = CommandLimiter(self.cal)
@@ -151,6 +156,11 @@ class CarStack:
                 self.stats.stage_ms.setdefault(name, []).append(ms)
             if self.exciter is not None:
                 steering, throttle = self.exciter(steering, throttle, inputs, from_map, frame.stamp_s)
+            if self.curve_lat_accel > 0 and self.map_aid is not None and self.kf.initialised:
+                v_max = self.map_aid.speed_limit(self.curve_lat_accel)
+                if v > v_max:
+                    throttle = min(throttle, 0.0 if v < v_max + 0.2 else -0.3)
+                    self.stats.speed_limited += 1
         reason = self.watchdog.check(now, frame.stamp_s)
         if reason:
             return self.stop(now, frame.stamp_s)

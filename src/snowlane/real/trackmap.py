@@ -32,6 +32,10 @@ class TrackMap:
         self.theta = np.arctan2(np.r_[d[:, 1], d[-1, 1]], np.r_[d[:, 0], d[-1, 0]])
         self.step = float(self.s[-1] / max(len(xy) - 1, 1))
         self.index = 0
+        turn = np.diff(np.unwrap(self.theta))  # curvature, averaged over ~0.2 m (a polyline's is spiky)
+        k = np.r_[turn, 0.0] / np.maximum(np.r_[seg, seg[-1]], 1e-9)
+        w = max(1, int(round(0.2 / max(self.step, 1e-6))))
+        self.kappa = np.convolve(k, np.ones(w) / w, mode="same")
 
     def project(self, x: float, y: float, yaw: float, window_m: float = 1.0) -> tuple[int, float, float]:
         """(index, d, phi) of the closest map point near the last one: d > 0 left of the line."""
@@ -53,11 +57,17 @@ class TrackMap:
         idx = np.minimum(index + lane.lookahead_offsets(self.step, lookahead_m, samples), len(self.xy) - 1)
         return lane.centerline_cubic(self.xy[idx, 0], self.xy[idx, 1], x, y, yaw)
 
+    def _window(self, index: int) -> slice:
+        lo = max(0, index - int(lane.JUNCTION_BEHIND_M / self.step))
+        return slice(lo, min(len(self.xy), index + int(lane.JUNCTION_AHEAD_M / self.step) + 1))
+
     def junction_ahead(self, index: int) -> bool:
         """Whether the map marks a junction within the contract's window around ``index``."""
-        lo = max(0, index - int(lane.JUNCTION_BEHIND_M / self.step))
-        hi = min(len(self.xy), index + int(lane.JUNCTION_AHEAD_M / self.step) + 1)
-        return bool(self.junction[lo:hi].any())
+        return bool(self.junction[self._window(index)].any())
+
+    def sharp_curve_ahead(self, index: int, kappa: float) -> bool:
+        """Whether the route curves at ``kappa`` (1/m) or tighter within the same window (0: never)."""
+        return kappa > 0 and bool(np.abs(self.kappa[self._window(index)]).max() >= kappa)
 
 
 class AlongTrack:
@@ -110,8 +120,23 @@ class MapAidedInputs:
     (``across_gain`` a frame); the heading is the T265's, its drift pulled out by the perceived heading.
     ``along_track=False``: the T265 position, its drift pulled out across the road only (the earlier design)."""
 
-    def __init__(self, gain: float = 0.15, along_track: bool = True, across_gain: float = 0.02):
+    def __init__(self, gain: float = 0.15, along_track: bool = True, across_gain: float = 0.02,
+                 gate_d_m: float = 0.08, gate_phi_rad: float = 0.15, gate_max_frames: int = 45,
+                 curve_kappa: float = 0.7):
         self.map: TrackMap | None = None
+        self.curve_kappa = curve_kappa
+        """Curves this sharp (1/m; 0.7: radius 1.4 m) are steered on the map like junctions: the DCNN's heading
+        error grows with curvature (p50 0.02 rad on straights, 0.05-0.1 rad at 0.8-1.5 1/m, where the road
+        leaves the camera's view), and pulling the map's heading toward it there would teach the map the error."""
+        self.gate_d_m, self.gate_phi_rad, self.gate_max_frames = gate_d_m, gate_phi_rad, gate_max_frames
+        """Outside junctions, a perceived d or phi this far from the map's is taken for a perception failure (the
+        camera lost the road on a tight curve, or saw another one): the map's inputs are used and nothing is
+        pulled, for at most ``gate_max_frames`` in a row; then the map pose is re-anchored on the perception."""
+        self.gated = 0
+        """Frames in a row the perception was refused."""
+        self.refused = 0
+        """Frames the perception was refused (all routes)."""
+        self.reanchored = 0
         self.gain = gain
         self.offset = np.zeros(3)  # dx, dy, dyaw from the T265 frame to the map
         self.across_gain = across_gain
@@ -126,6 +151,7 @@ class MapAidedInputs:
         self.map = track
         self.offset[:] = 0.0
         self.across[:] = 0.0
+        self.gated = 0
         self.along = AlongTrack(track) if self.along_track and track is not None else None
 
     def odometry(self, stamp_s: float, x: float, y: float, vx: float, vy: float) -> None:
@@ -143,6 +169,10 @@ class MapAidedInputs:
             return x, y
         return self.along.xy[0] + self.across[0], self.along.xy[1] + self.across[1]
 
+    def _from_map(self, x: float, y: float, yaw: float, k: int, d_m: float, phi_m: float) -> tuple:
+        self.used_map += 1
+        return d_m, phi_m, self.map.coefficients(x, y, yaw, k), True
+
     def __call__(self, pose: tuple[float, float, float], perceived_d: float, perceived_phi: float,
                  perceived_c: np.ndarray) -> tuple[float, float, np.ndarray, bool]:
         """(d, phi, c0..c3, from_map)."""
@@ -152,14 +182,37 @@ class MapAidedInputs:
         x, y, yaw = pose[0] + self.offset[0], pose[1] + self.offset[1], pose[2] + self.offset[2]
         x, y = self._position(x, y)
         k, d_m, phi_m = self.map.project(x, y, yaw)
-        if self.map.junction_ahead(k):
-            self.used_map += 1
-            return d_m, phi_m, self.map.coefficients(x, y, yaw, k), True
+        if self.map.junction_ahead(k) or self.map.sharp_curve_ahead(k, self.curve_kappa):
+            return self._from_map(x, y, yaw, k, d_m, phi_m)
         th = self.map.theta[k]
         e_d, e_phi = d_m - perceived_d, math.remainder(phi_m - perceived_phi, math.tau)
+        if abs(e_d) > self.gate_d_m or abs(e_phi) > self.gate_phi_rad:
+            if self.gated < self.gate_max_frames:  # the perception disagrees with the map: steer on the map
+                self.gated += 1
+                self.refused += 1
+                return self._from_map(x, y, yaw, k, d_m, phi_m)
+            self.reanchored += 1  # they disagreed too long for a perception failure: the map pose was wrong
+            self._pull(th, e_d, e_phi, 1.0, 1.0)
+            self.gated = 0
+            return perceived_d, perceived_phi, perceived_c, False
+        self.gated = 0
+        self._pull(th, e_d, e_phi, None, self.gain)
+        return perceived_d, perceived_phi, perceived_c, False
+
+    def speed_limit(self, lat_accel: float, ahead_m: float = 1.0) -> float:
+        """The speed (m/s) at which the sharpest curve within ``ahead_m`` of the car's last place on the map
+        takes ``lat_accel`` (m/s^2); infinite without a map or on a straight."""
+        if self.map is None:
+            return math.inf
+        m = self.map
+        kappa = float(np.abs(m.kappa[m.index: m.index + int(ahead_m / m.step) + 1]).max())
+        return math.sqrt(lat_accel / kappa) if kappa > 1e-6 else math.inf
+
+    def _pull(self, th: float, e_d: float, e_phi: float, across_gain: float | None, heading_gain: float) -> None:
+        """Move the map pose toward the perception: across the road by ``e_d`` times the gain (None: the
+        configured one), the heading by ``e_phi`` times ``heading_gain``."""
         pull = self.across if self.along is not None and self.along.xy is not None else self.offset
-        gain = self.across_gain if pull is self.across else self.gain
+        gain = across_gain if across_gain is not None else self.across_gain if pull is self.across else self.gain
         pull[0] += gain * e_d * math.sin(th)  # move the map pose along the normal toward the lane
         pull[1] -= gain * e_d * math.cos(th)
-        self.offset[2] -= self.gain * e_phi
-        return perceived_d, perceived_phi, perceived_c, False
+        self.offset[2] -= heading_gain * e_phi
