@@ -35,14 +35,21 @@ class EnvBenchConfig:
     """Reality profile of the ``reality_*`` figures."""
 
 
+BENCH_SPEED_MPS = 1.2
+"""The speed the benchmark's driver holds: PyBullet's step costs more on a slow car (about 1.4x at 0.6 m/s
+than at 1.2 m/s here), so the plain twin and a profile (a slower car) are compared at one operating point."""
+
+
 def lane_follower(obs) -> np.ndarray:
-    """A lane-following P controller on the state vector (a few microseconds per call)."""
+    """A lane-following P controller on the state vector that holds :data:`BENCH_SPEED_MPS` (a few
+    microseconds per call)."""
     if isinstance(obs, dict):
-        _, d, phi = obs["kinematics"]
+        v, d, phi = obs["kinematics"]
         c0, c1 = -d, -np.tan(phi)
     else:
-        c0, c1 = obs[3], obs[4]
-    return np.array([-(2.5 * c0 + 1.2 * c1), 0.3], np.float32)
+        v, c0, c1 = obs[2], obs[3], obs[4]
+    throttle = min(max(0.3 + 0.5 * (BENCH_SPEED_MPS - float(v)), 0.0), 1.0)
+    return np.array([-(2.5 * c0 + 1.2 * c1), throttle], np.float32)
 
 
 def _steps_per_s(env: LaneKeepingEnv, seconds: float) -> dict:

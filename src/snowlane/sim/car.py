@@ -99,6 +99,7 @@ class CarState:
 # link indices of the multibody built below
 _STEER_L, _WHEEL_FL, _STEER_R, _WHEEL_FR, _WHEEL_RL, _WHEEL_RR = range(6)
 WHEELS = (_WHEEL_FL, _WHEEL_FR, _WHEEL_RL, _WHEEL_RR)
+_STEERS, _REAR = (_STEER_L, _STEER_R), (_WHEEL_RL, _WHEEL_RR)
 
 
 class JetRacerBody:
@@ -111,6 +112,8 @@ class JetRacerBody:
         self.p = params
         self.body = self._build()
         self._steer_target = 0.0
+        self._steer_sent: float | None = None
+        """The road-wheel angle whose Ackermann targets the knuckles' motors hold."""
         self._torques = None
         self._mu = None
         self._braking = False
@@ -184,10 +187,12 @@ class JetRacerBody:
             angle = left if j == _STEER_L else right if j == _STEER_R else 0.0
             pb.resetJointState(self.body, j, angle, wv, physicsClientId=c)
         self._steer_target = -steer_rad  # the servo's target is kept in JetRacer's sign (+ right)
+        self._steer_sent = None  # resetJointState leaves the knuckles' motor targets where they were: send anew
 
     def reset_commands(self) -> None:
         """Forget servo position, drive torques and tyre friction (after a state restore)."""
         self._steer_target = 0.0
+        self._steer_sent = None
         self._torques = None
         self._mu = None
         self._braking = False
@@ -208,12 +213,13 @@ class JetRacerBody:
         self._steer_target += min(max(target - self._steer_target, -step), step)
         delta = self._steer_target
         # JetRacer: steering +1 is full right, i.e. a negative (clockwise) road-wheel angle
-        left, right = _ackermann(-delta, p.wheelbase_m, p.track_m)
-        pb.setJointMotorControlArray(b, [_STEER_L, _STEER_R], pb.POSITION_CONTROL,
-                                     targetPositions=[left, right], forces=[5.0, 5.0],
-                                     positionGains=[0.5, 0.5], physicsClientId=c)
+        if delta != self._steer_sent:  # PyBullet keeps a motor's target: an unchanged one is not re-sent
+            left, right = _ackermann(-delta, p.wheelbase_m, p.track_m)
+            pb.setJointMotorControlArray(b, _STEERS, pb.POSITION_CONTROL, targetPositions=(left, right),
+                                         forces=(5.0, 5.0), positionGains=(0.5, 0.5), physicsClientId=c)
+            self._steer_sent = delta
         # drive: DC motor (force falls linearly to zero at free speed) through an open differential
-        wheels = pb.getJointStates(b, [_WHEEL_RL, _WHEEL_RR], physicsClientId=c)
+        wheels = pb.getJointStates(b, _REAR, physicsClientId=c)
         # wheel joint axis is body -y after the +90 deg roll, so forward rolling is a negative rate
         rear_speed = -0.5 * (wheels[0][1] + wheels[1][1]) * p.wheel_radius_m
         throttle = min(max(throttle, -1.0), 1.0)
@@ -237,13 +243,12 @@ class JetRacerBody:
         if p.rolling_resistance and abs(rear_speed) > 0.01:  # against the motion, through the drive
             total = p.mass_kg + 4 * p.wheel_mass_kg
             force -= math.copysign(p.rolling_resistance * total * 9.81, rear_speed)
-        driven = [_WHEEL_RL, _WHEEL_RR] if p.drive == "rear" else list(WHEELS)
         self._torques = None
         if p.drive == "rear":  # open differential: equal torque on both rear wheels
-            self._torques = [-force * r / 2] * 2
+            self._torques = (-force * r / 2,) * 2
         else:  # locked: all wheels held at one speed (the understeering case)
             v = p.max_speed_mps * throttle / r
-            pb.setJointMotorControlArray(b, driven, pb.VELOCITY_CONTROL, targetVelocities=[-v] * 4,
+            pb.setJointMotorControlArray(b, list(WHEELS), pb.VELOCITY_CONTROL, targetVelocities=[-v] * 4,
                                          forces=[p.stall_force_n * r / 4] * 4, physicsClientId=c)
         if brake > 0.0:  # brakes on all wheels: velocity motors towards zero with limited torque
             pb.setJointMotorControlArray(b, list(WHEELS), pb.VELOCITY_CONTROL, targetVelocities=[0.0] * 4,
@@ -257,7 +262,7 @@ class JetRacerBody:
     def hold(self) -> None:
         """Re-apply the drive torques before each physics step (PyBullet clears them)."""
         if self._torques is not None:
-            pb.setJointMotorControlArray(self.body, [_WHEEL_RL, _WHEEL_RR], pb.TORQUE_CONTROL,
+            pb.setJointMotorControlArray(self.body, _REAR, pb.TORQUE_CONTROL,
                                          forces=self._torques, physicsClientId=self.client)
 
     def state(self) -> CarState:

@@ -42,11 +42,17 @@ class FirstOrderLag:
         if tau_s < 0:
             raise ValueError(f"lag time constant must be >= 0, got {tau_s}")
         self.tau_s, self.y, self.t = tau_s, initial, None
+        self._dt, self._decay = None, 1.0  # the decay of the last step length (the twin's steps repeat)
 
     def __call__(self, u: float, t: float) -> float:
         dt = 0.0 if self.t is None else t - self.t
         self.t = t
-        self.y = u if self.tau_s == 0 else u + (self.y - u) * math.exp(-dt / self.tau_s)
+        if self.tau_s == 0:
+            self.y = u
+            return u
+        if dt != self._dt:
+            self._dt, self._decay = dt, math.exp(-dt / self.tau_s)
+        self.y = u + (self.y - u) * self._decay
         return self.y
 
 
