@@ -72,7 +72,7 @@ def test_commands_that_take_a_recording_take_its_folder_too(recorded, capsys):
     folder, _ = recorded
     assert main(["logs", "info", str(folder), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["steps"] == 150
-    rrd, _ = review(folder, open_viewer=False)  # the folder's rerun file
+    rrd = review(folder, open_viewer=False).rrd  # the folder's rerun file
     assert rrd == folder / "ep.rrd"
     assert main(["data", "info", str(folder), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["recordings"] == 1
@@ -89,10 +89,25 @@ def test_rrd_has_every_entity_and_a_row_per_step(recorded):
 
 def test_review_converts_a_dataset(recorded):
     folder, _ = recorded
-    rrd, cmd = review(folder / "ep.mcap", open_viewer=False)
-    assert rrd.exists() and rrd_entities(rrd)["/camera/image"] == 150
-    _, cmd = review(folder / "ep.rrd", web=True, open_viewer=False)
-    assert "--web-viewer" in cmd
+    v = review(folder / "ep.mcap", open_viewer=False)
+    assert v.rrd.exists() and rrd_entities(v.rrd)["/camera/image"] == 150 and v.url is None
+
+
+def test_the_web_viewer_listens_on_this_machine_only_unless_asked(recorded, capsys):
+    from snowlane.cli import main
+
+    folder, _ = recorded
+    v = review(folder / "ep.rrd", web=True, open_viewer=False)
+    assert v.command[v.command.index("--bind") + 1] == "127.0.0.1" and not v.shared
+    assert v.url == "http://127.0.0.1:9090?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy"
+    shared = review(folder / "ep.rrd", web=True, open_viewer=False, bind="10.0.0.5", web_port=8080, grpc_port=8081)
+    assert shared.shared and shared.url.startswith("http://10.0.0.5:8080?url=") and "10.0.0.5%3A8081" in shared.url
+    with pytest.raises(ValueError, match="bind"):
+        review(folder / "ep.rrd", web=True, open_viewer=False, bind="not an address")
+    assert main(["review", str(folder / "ep.rrd"), "--web", "--no-open"]) == 0
+    out = capsys.readouterr().out
+    assert "--bind 127.0.0.1" in out and "open http://127.0.0.1:9090?url=" in out  # --no-open prints the URL too
+    assert main(["review", str(folder / "ep.rrd"), "--web", "--no-open", "--web-port", "0"]) == 2
 
 
 def test_bad_and_missing_files_give_clear_errors(tmp_path, capsys):

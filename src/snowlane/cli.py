@@ -15,6 +15,7 @@ import dataclasses
 import inspect
 import json
 import os
+import shlex
 import signal
 import sys
 import textwrap
@@ -168,8 +169,18 @@ def _curves(p: Parsed) -> str:
 
 
 def _review(p: Parsed) -> str:
-    _, cmd = review(p.path, web=p.web, open_viewer=p.open_viewer)
-    return " ".join(cmd)
+    def announce(v) -> None:
+        if v.shared:
+            print(f"warning: the web viewer listens on {p.bind}: anyone who can reach this machine there can read "
+                  f"{v.rrd.name}", file=sys.stderr)
+        if p.open_viewer:
+            print(f"viewer: {shlex.join(v.command)}" + (f"\nopen {v.url}" if v.url else ""), flush=True)
+
+    v = review(p.path, web=p.web, open_viewer=p.open_viewer, bind=p.bind, web_port=p.web_port, grpc_port=p.port,
+               announce=announce)
+    if p.open_viewer:
+        return ""  # announced before the viewer started
+    return f"viewer: {shlex.join(v.command)}" + (f"\nopen {v.url}" if v.url else "")
 
 
 def _faults(p: Parsed) -> list:
@@ -229,7 +240,13 @@ COMMANDS: dict[str, Command] = {
                       args=(Arg(("path",), {"help": ".rrd, .mcap or a recording folder"}),
                             Arg(("--web",), {"action": "store_true", "help": "serve the web viewer, not the native one"}),
                             Arg(("--no-open",), {"dest": "open_viewer", "action": "store_false",
-                                                 "help": "only convert and print the viewer command"}))),
+                                                 "help": "only convert and print the viewer command (and URL)"}),
+                            Arg(("--bind",), {"default": "127.0.0.1", "metavar": "ADDRESS",
+                                              "help": "the web viewer's listening address (default: this machine "
+                                                      "only; 0.0.0.0 shares the recording with the network)"}),
+                            Arg(("--web-port",), {"type": int, "default": 9090, "help": "the web viewer's HTTP port"}),
+                            Arg(("--port",), {"type": int, "default": 9876,
+                                              "help": "the port the recording is streamed from (gRPC)"}))),
     "demo": Command("a recorded HIL session of the shipped AR-CADPG on a snowy town; prints the summary and how to "
                     "review it", lambda p: run_demo(p[DemoConfig], quiet=p.json), (DemoConfig,), format_summary),
     "hil session": Command(
@@ -367,7 +384,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         result = cmd.run(Parsed(args, cmd.configs))
         as_json = cmd.show is None or getattr(args, "json", False)
-        print(json.dumps(result) if as_json else cmd.show(result))
+        text = json.dumps(result) if as_json else cmd.show(result)
+        if text:  # (a command that already said everything returns "")
+            print(text)
     except ValueError as e:  # bad input: a config, an argument, a file
         say(e)
         return 2

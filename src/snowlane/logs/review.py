@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import ipaddress
 import shutil
+import socket
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import quote
 
 import numpy as np
 import rerun as rr
@@ -37,8 +41,36 @@ def _points(xy: np.ndarray):
     return rr.LineStrips2D([xy * np.array([100.0, -100.0])], colors=[(230, 30, 30)], radii=1.0)  # 1 px per cm
 
 
-def review(path: str | Path, web: bool = False, open_viewer: bool = True) -> tuple[Path, list[str]]:
-    """The ``.rrd`` to show and the viewer command; runs the viewer unless ``open_viewer`` is False."""
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+WEB_PORT, GRPC_PORT = 9090, 9876
+"""rerun's default ports: the web viewer's page (HTTP) and the recording it streams (gRPC)."""
+
+
+@dataclass(frozen=True)
+class Viewer:
+    rrd: Path
+    """The recording shown (a converted ``.review.rrd`` for an MCAP dataset)."""
+    command: list[str]
+    url: str | None
+    """The page to open (web viewer only)."""
+    shared: bool
+    """Whether the web viewer listens beyond this machine."""
+
+
+def viewer_url(bind: str, web_port: int = WEB_PORT, grpc_port: int = GRPC_PORT) -> str:
+    """The web viewer's page with its recording stream, as a browser on this machine (loopback) or on the
+    network (any other address: this host's name for the wildcard addresses) opens it."""
+    host = "127.0.0.1" if bind in LOOPBACK else socket.gethostname() if bind in ("0.0.0.0", "::") else bind
+    host = f"[{host}]" if ":" in host else host
+    stream = quote(f"rerun+http://{host}:{grpc_port}/proxy", safe="")
+    return f"http://{host}:{web_port}?url={stream}"
+
+
+def review(path: str | Path, web: bool = False, open_viewer: bool = True, bind: str = "127.0.0.1",
+           web_port: int = WEB_PORT, grpc_port: int = GRPC_PORT, announce=None) -> Viewer:
+    """The recording to show and the viewer command; runs the viewer unless ``open_viewer`` is False. The web viewer
+    listens on ``bind`` only (loopback by default: a recording is private); ``announce(viewer)`` is called
+    before the viewer starts (the CLI prints the URL there)."""
     p = Path(path)
     if not p.exists():
         raise ValueError(f"{p}: no such recording")
@@ -57,8 +89,23 @@ def review(path: str | Path, web: bool = False, open_viewer: bool = True) -> tup
         rrd = mcap_to_rrd(p)
     else:
         raise ValueError(f"{p}: review opens .rrd recordings and .mcap datasets")
+    for name, port in (("web port", web_port), ("port", grpc_port)):
+        if not 1 <= port <= 65535:
+            raise ValueError(f"{name} must be in [1, 65535], got {port}")
     exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
-    cmd = [exe, *(["--web-viewer"] if web else []), str(rrd)]
+    if web:
+        try:
+            ipaddress.ip_address(bind)
+        except ValueError:
+            if bind != "localhost":
+                raise ValueError(f"bind must be an IP address (127.0.0.1, 0.0.0.0, ::, ...), got {bind!r}") from None
+        cmd = [exe, "--web-viewer", "--bind", "127.0.0.1" if bind == "localhost" else bind, "--port", str(grpc_port),
+               "--web-viewer-port", str(web_port), str(rrd)]
+        viewer = Viewer(rrd, cmd, viewer_url(bind, web_port, grpc_port), bind not in LOOPBACK)
+    else:
+        viewer = Viewer(rrd, [exe, str(rrd)], None, False)
+    if announce is not None:
+        announce(viewer)
     if open_viewer:
-        subprocess.run(cmd, check=False)
-    return rrd, cmd
+        subprocess.run(viewer.command, check=False)
+    return viewer
