@@ -66,6 +66,28 @@ def test_logs_info_cli(recorded, capsys):
     assert out["episodes"] == 1 and out["steps"] == 150 and out["drops"] == 0 and not out["truncated"]
     assert out["topics"]["/camera/image/compressed"] == 150
     assert out["duration_s"] == pytest.approx(149 / 30, abs=1e-3)
+    assert out["per_episode"] == [{"episode": 0, "steps": 150, "sim_time_s": pytest.approx(149 / 30, abs=1e-3),
+                                   "ended": out["per_episode"][0]["ended"]}]
+    assert out["per_episode"][0]["ended"] not in ("", None, "not recorded", "torn")
+    assert main(["logs", "info", str(folder / "ep.mcap")]) == 0
+    assert f"episode 0: 150 steps, 5.0 s, ended: {out['per_episode'][0]['ended']}" in capsys.readouterr().out
+    assert main(["logs", "info", str(folder / "ep.truth.mcap"), "--json"]) == 0  # the truth file says what it is
+    truth = json.loads(capsys.readouterr().out)
+    assert truth["kind"] == "truth" and truth["steps"] == 150 and truth["dataset_file"] == str(folder / "ep.mcap")
+    assert main(["logs", "info", str(folder / "ep.truth.mcap")]) == 0
+    text = capsys.readouterr().out
+    assert "the ground truth of" in text and "episode(s)" not in text
+
+
+def test_logs_info_says_why_each_episode_ended(tmp_path):
+    from conftest import synthetic_recording
+
+    from snowlane.logs.reader import format_info, info
+
+    path = synthetic_recording(tmp_path / "s.mcap")
+    res = info(path)
+    assert [e["ended"] for e in res["per_episode"]] == ["duration"]
+    assert "episode 0: 60 steps" in format_info(res) and "ended: duration" in format_info(res)
 
 
 def test_commands_that_take_a_recording_take_its_folder_too(recorded, capsys):

@@ -60,6 +60,6 @@ def run_episode(env, policy: Callable[[object], np.ndarray], seed: int | None = 
             break
     log.progress_m = float(info["progress_m"])
     log.last_info = info
-    if recorder is not None:
-        recorder.end(env, info, log.event)
+    if recorder is not None:  # (a caller's step cap is no event of the episode, but the recording says why it ended)
+        recorder.end(env, info, log.event or ("max-steps" if max_steps is not None and n >= max_steps else None))
     return log

@@ -217,9 +217,25 @@ def read_truth(path: str | Path) -> dict[int, dict]:
     return out
 
 
+def _truth_info(path: Path) -> dict:
+    """A ground-truth file: what it holds, and the dataset it belongs to (whose episodes ``logs info`` reports)."""
+    msgs, meta, truncated, errors = read_raw(path)
+    topics: dict[str, int] = {}
+    for topic, _, _, _ in msgs:
+        topics[topic] = topics.get(topic, 0) + 1
+    main = path.with_name(path.name[: -len(".truth.mcap")] + ".mcap")
+    return {"path": str(path), "kind": "truth", "bytes": path.stat().st_size,
+            "steps": len({q for t, q, _, _ in msgs if t == m.TRUTH_POSE}), "topics": topics, "truncated": truncated,
+            "errors": errors, "metadata": {k: (v if len(v) < 200 else v[:200] + "...") for k, v in meta.items()},
+            "dataset_file": str(main) if main.exists() else None}
+
+
 def info(path: str | Path) -> dict:
-    """What ``snowlane logs info`` prints (a recording's file or folder)."""
+    """What ``snowlane logs info`` prints (a recording's file or folder): per episode its steps, sim time and why
+    it ended; a ground-truth file is described as one."""
     path = session_file(path)
+    if Path(path).name.endswith(".truth.mcap"):
+        return _truth_info(Path(path))
     s = read_session(path, frames=False)
     steps = sum(len(e) for e in s.episodes)
     duration = sum(float(e.time_s[-1] - e.time_s[0]) for e in s.episodes if len(e) > 1)
@@ -227,7 +243,13 @@ def info(path: str | Path) -> dict:
     for ev in s.events:
         kinds[ev.get("kind", "?")] = kinds.get(ev.get("kind", "?"), 0) + 1
     tp = truth_path(path)
-    return {"path": str(path), "bytes": Path(path).stat().st_size, "episodes": len(s.episodes), "steps": steps,
+    ends = {int(ev["episode"]): ev.get("reason") for ev in s.events
+            if ev.get("kind") == "episode_end" and isinstance(ev.get("episode"), int)}
+    per_episode = [{"episode": e.index, "steps": len(e),
+                    "sim_time_s": round(float(e.time_s[-1] - e.time_s[0]), 3) if len(e) > 1 else 0.0,
+                    "ended": ends.get(e.index) or ("torn" if s.truncated else "not recorded")} for e in s.episodes]
+    return {"path": str(path), "kind": "dataset", "bytes": Path(path).stat().st_size, "episodes": len(s.episodes),
+            "per_episode": per_episode, "steps": steps,
             "duration_s": round(duration, 3), "topics": s.counts, "events": kinds,
             "drops": kinds.get("drop", 0), "truncated": s.truncated, "errors": s.errors,
             "metadata": {k: (v if len(v) < 200 else v[:200] + "...") for k, v in s.metadata.items()},
@@ -236,9 +258,17 @@ def info(path: str | Path) -> dict:
 
 def format_info(res: dict) -> str:
     """:func:`info` as ``snowlane logs info`` prints it."""
+    torn = "  [TRUNCATED: its writer died; read up to the last complete chunk]" if res["truncated"] else ""
+    if res.get("kind") == "truth":
+        lines = [f"{res['path']}: the ground truth of {res['dataset_file'] or 'a dataset that is not beside it'} "
+                 f"(the twin's poses, lane and applied commands; never read by the car or transfer/): {res['steps']} "
+                 f"steps, {res['bytes'] / 1e6:.1f} MB" + torn]
+        lines += [f"  {k:<28}{v:>8}" for k, v in res["topics"].items()]
+        return "\n".join(lines + ([f"  episodes: snowlane logs info {res['dataset_file']}"] if res["dataset_file"] else []))
     lines = [f"{res['path']}: {res['episodes']} episode(s), {res['steps']} steps, {res['duration_s']:.1f} s sim time, "
-             f"{res['bytes'] / 1e6:.1f} MB, drops {res['drops']}"
-             + ("  [TRUNCATED: its writer died; read up to the last complete chunk]" if res["truncated"] else "")]
+             f"{res['bytes'] / 1e6:.1f} MB, drops {res['drops']}" + torn]
+    lines += [f"  episode {e['episode']}: {e['steps']} steps, {e['sim_time_s']:.1f} s, ended: {e['ended']}"
+              for e in res["per_episode"]]
     lines += [f"  {k:<28}{v:>8}" for k, v in res["topics"].items()]
     lines += [f"  events: {res['events']}", f"  ground truth: {res['ground_truth_file'] or 'none'}"]
     return "\n".join(lines)
