@@ -195,3 +195,47 @@ def test_sigkill_of_the_recorder_loses_at_most_the_last_second(tmp_path):
     rows = rrd_entities(tmp_path / "kill.rrd")
     for entity in ("/camera/image", "/series/lane/d", "/series/command/steering_cmd"):
         assert rows.get(entity, 0) >= one_second_before + 1, (entity, rows.get(entity))
+
+
+def test_each_episode_keeps_its_own_map_on_the_timeline(tmp_path):
+    """Static map data would keep only the last episode's town and route: each is logged from its episode's first
+    step, so scrubbing to any step shows that step's map."""
+    from snowlane.logs.recording import Recording
+    from snowlane.logs.rerun_log import rrd_steps
+
+    env = LaneKeepingEnv(width=64, height=64)
+    with Recording(tmp_path, "s", {"source": "test"}, mcap=False) as rec:
+        for first, seed in ((0, 1), (40, 2), (95, 3)):
+            env.reset(seed=seed)
+            rec.begin_episode(first / 30, env, step=first)
+            rec.event("failsafe", first / 30 + 1.0, last_command_t=0.5)
+            rec.end_episode(first / 30 + 1.2, "departure")
+    assert rrd_steps(tmp_path / "s.rrd", "/map/route") == [0, 40, 95]
+    assert rrd_steps(tmp_path / "s.rrd", "/map/town") == [0, 40, 95]
+    assert rrd_steps(tmp_path / "s.rrd", "/map/path") == [0, 40, 95]  # each episode's driven path starts empty
+    assert len(rrd_steps(tmp_path / "s.rrd", "/events")) == 9  # start, failsafe, end per episode, on the timeline
+    assert None not in rrd_steps(tmp_path / "s.rrd", "/events")
+    from rerun.chunk import RrdReader
+
+    texts = [t for ch in RrdReader(tmp_path / "s.rrd").stream() if ch.entity_path == "/events"
+             for t in ch.to_record_batch().column("TextLog:text").to_pylist()]
+    assert [t[0] for t in texts].count("episode_end: departure") == 3
+    assert sum(t[0].startswith("failsafe (last_command_t=") for t in texts) == 3
+
+
+def test_overlays_stay_on_the_camera_frame_and_the_attention_is_colour_mapped_over_it(tmp_path):
+    from rerun.chunk import RrdReader
+
+    from snowlane.logs.rerun_log import RerunRecorder
+
+    with RerunRecorder(tmp_path / "r.rrd") as rec:
+        line = np.c_[np.full(20, 30.0), np.linspace(0.0, 120.0, 20)]  # runs 56 px past the bottom of a 64 px frame
+        att = np.zeros((6, 6))
+        att[2, 3] = 1.0
+        rec.log_step(0, 0.0, image=np.zeros((64, 64, 3), np.uint8), centerline_true_px=line, attention=att)
+    strips = [ch.to_record_batch().column("LineStrips2D:strips").to_pylist() for ch in RrdReader(tmp_path / "r.rrd").stream()
+              if ch.entity_path == "/camera/centerline_true"]
+    ys = np.array(strips[0][0][0])[:, 1]
+    assert len(ys) == 10 and ys.max() <= 63  # the points on the frame only
+    rows = rrd_entities(tmp_path / "r.rrd")
+    assert rows["/camera/attention"] == 1 and rows["/camera/attention_overlay"] == 1

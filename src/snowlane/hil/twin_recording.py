@@ -94,7 +94,7 @@ class TwinRecording:
     def new_episode(self, event: str | None) -> None:
         core = self.core
         self.rec.end_episode(core.t, event)
-        self.rec.begin_episode(core.t, core.env, seed=core.cfg.seed + core.episode)
+        self.rec.begin_episode(core.t, core.env, step=core.steps + 1, seed=core.cfg.seed + core.episode)
 
     def events(self, failsafe_before: int, car_status: dict, twin_drops: dict) -> None:
         """Failsafe trips, the car's watchdog trips and message drops, as recording events."""

@@ -30,21 +30,28 @@ class Recording:
         self.mcap = SessionRecorder(folder / f"{name}.mcap", metadata, truth_metadata=truth_metadata) if mcap else None
         self.rrd = RerunRecorder(folder / f"{name}.rrd") if rrd else None
 
-    def begin_episode(self, sim_time_s: float, env, **info) -> None:
-        """A new episode of the twin ``env`` (its town, route and patches go to the ``.rrd`` map)."""
+    def begin_episode(self, sim_time_s: float, env, step: int = 0, **info) -> None:
+        """A new episode of the twin ``env`` whose first recorded step is ``step`` (its town, route and patches go
+        to the ``.rrd`` map from that step on)."""
         if self.mcap:
             self.mcap.start_episode(sim_time_s, **info)
         if self.rrd:
             e = env.unwrapped
-            self.rrd.log_scene(e.road_texture(), e.texture_frame, e.route.path.points()[::10], e.patches)
+            self.rrd.log_scene(e.road_texture(), e.texture_frame, e.route.path.points()[::10], e.patches,
+                               step=step, sim_time_s=sim_time_s)
+            self.rrd.log_event("episode_start", sim_time_s, step=step, **info)
 
     def end_episode(self, sim_time_s: float, reason: str | None) -> None:
         if self.mcap:
             self.mcap.end_episode(sim_time_s, reason)
+        if self.rrd:
+            self.rrd.log_event("episode_end", sim_time_s, reason=reason or "not given")
 
     def event(self, kind: str, sim_time_s: float, **data) -> None:
         if self.mcap:
             self.mcap.event(kind, sim_time_s, **data)
+        if self.rrd:
+            self.rrd.log_event(kind, sim_time_s, **data)
 
     def step(self, rec: StepRecord, *, camera, pose, lane: dict, true_px: np.ndarray,
              perceived_coef=None, desnowed=None, attention=None, latency_ms=None, confidence=None) -> None:

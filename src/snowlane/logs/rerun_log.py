@@ -27,18 +27,29 @@ from rerun.chunk import RrdReader
 MAP_SCALE = 0.25  # map image pixels per texture pixel
 
 
+def _series(origin: str, names: tuple[str, ...], title: str) -> rrb.TimeSeriesView:
+    """One plot of the series under ``origin`` named ``names`` (one unit per plot)."""
+    return rrb.TimeSeriesView(origin=origin, name=title, contents=[f"+ $origin/{n}" for n in names])
+
+
 def blueprint() -> rrb.Blueprint:
+    camera = ("image", "attention_overlay", "centerline_true", "centerline_perceived")
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(rrb.Spatial2DView(origin="camera", name="camera"),
+            rrb.Vertical(rrb.Spatial2DView(origin="camera", name="camera", contents=[f"+ $origin/{n}" for n in camera]),
                          rrb.Horizontal(rrb.Spatial2DView(origin="camera/desnowed", name="desnowed"),
                                         rrb.Spatial2DView(origin="camera/attention", name="attention"))),
             rrb.Spatial2DView(origin="map", name="top-down"),
-            rrb.Vertical(rrb.TimeSeriesView(origin="series/lane", name="d, phi, v"),
-                         rrb.TimeSeriesView(origin="series/command", name="steering, throttle"),
+            rrb.Vertical(_series("series/lane", ("d", "d_perceived"), "d (m)"),
+                         _series("series/lane", ("phi", "phi_perceived"), "phi (rad)"),
+                         _series("series/lane", ("v", "v_estimated"), "v (m/s)"),
+                         rrb.TimeSeriesView(origin="series/command", name="steering, throttle (-1..1)"),
                          rrb.TimeSeriesView(origin="series/reward", name="reward terms"),
-                         rrb.TimeSeriesView(origin="series/system", name="latency, T265 confidence")),
+                         _series("series/system", ("latency_ms",), "camera to command (ms)"),
+                         _series("series/system", ("t265_confidence",), "T265 confidence (0-3)"),
+                         rrb.TextLogView(origin="events", name="events")),
             column_shares=[2, 2, 2]),
+        rrb.TimePanel(timeline="sim_time"),  # the twin's clock, not the writer's wall clock
         collapse_panels=True)
 
 
@@ -55,6 +66,7 @@ class RerunRecorder:
         self._last = time.monotonic()
         self.frame = None
         self.path_px: list = []
+        self.last_step = 0
 
     def __enter__(self) -> RerunRecorder:
         return self
@@ -68,22 +80,48 @@ class RerunRecorder:
             self.rec.disconnect()
             self.rec = None
 
-    # ---------------------------------------------------------------- static scene
-    def log_scene(self, texture: np.ndarray, frame, route_xy: np.ndarray, patches=()) -> None:
-        """The town texture, the route and the ice/oil patches (static)."""
+    # ---------------------------------------------------------------- each episode's scene
+    def _at(self, step: int, sim_time_s: float) -> None:
+        r = self.rec
+        r.set_time("step", sequence=step)
+        r.set_time("sim_time", duration=sim_time_s)
+        r.set_time("wall_time", timestamp=time.time())
+
+    def log_scene(self, texture: np.ndarray, frame, route_xy: np.ndarray, patches=(), step: int = 0,
+                  sim_time_s: float = 0.0) -> None:
+        """An episode's town texture, route and ice/oil patches, on the timeline from its first ``step``: scrubbing
+        to any step shows that step's episode's map (static data would keep only the last episode's)."""
         self.frame = frame
+        self._at(step, sim_time_s)
         small = cv2.resize(texture, None, fx=MAP_SCALE, fy=MAP_SCALE, interpolation=cv2.INTER_AREA)
-        self.rec.log("map/town", rr.Image(small), static=True)
-        self.rec.log("map/route", rr.LineStrips2D([self._px(route_xy)], colors=[(40, 90, 230)], radii=1.5),
-                     static=True)
+        ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(small, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+        self.rec.log("map/town", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))  # each episode's snow
+        self.rec.log("map/route", rr.LineStrips2D([self._px(route_xy)], colors=[(40, 90, 230)], radii=1.5))
         if patches:
             self.rec.log("map/patches", rr.Points2D([self._px(np.array([[p.x, p.y]]))[0] for p in patches],
                                                     radii=[p.radius_m / frame.texel_m * MAP_SCALE for p in patches],
-                                                    colors=[(150, 60, 200)] * len(patches)), static=True)
+                                                    colors=[(150, 60, 200)] * len(patches)))
+        else:
+            self.rec.log("map/patches", rr.Clear(recursive=False))
+        self.rec.log("map/path", rr.Clear(recursive=False))  # the new episode's path starts empty
         self.path_px = []
 
     def _px(self, xy: np.ndarray) -> np.ndarray:
         return self.frame.to_pixels(np.asarray(xy, float)) * MAP_SCALE
+
+    # ---------------------------------------------------------------- events
+    WARN_EVENTS = ("departure", "collision", "stall", "failsafe", "watchdog", "drop", "fault", "twin lost", "car lost")
+
+    def log_event(self, kind: str, sim_time_s: float, step: int | None = None, **data) -> None:
+        """An event (episode start and end with its reason, departure, failsafe or watchdog trip, drops, faults) as a
+        text entry on the timeline at ``step`` (default: the last step logged): ``rerun``'s events panel lists them
+        and a click on one moves every view to it."""
+        self._at(self.last_step if step is None else step, sim_time_s)
+        reason = data.get("reason")
+        detail = ", ".join(f"{k}={v}" for k, v in data.items() if k != "reason" and v is not None)
+        text = kind + (f": {reason}" if reason else "") + (f" ({detail})" if detail else "")
+        warn = kind in self.WARN_EVENTS or (kind == "episode_end" and reason in self.WARN_EVENTS)
+        self.rec.log("events", rr.TextLog(text, level=rr.TextLogLevel.WARN if warn else rr.TextLogLevel.INFO))
 
     # ---------------------------------------------------------------- per step
     def log_step(self, step: int, sim_time_s: float, *, image: np.ndarray | None = None, pose=None,
@@ -92,22 +130,27 @@ class RerunRecorder:
                  desnowed: np.ndarray | None = None, attention: np.ndarray | None = None,
                  latency_ms: float | None = None, confidence: float | None = None) -> None:
         r = self.rec
-        r.set_time("step", sequence=step)
-        r.set_time("sim_time", duration=sim_time_s)
-        r.set_time("wall_time", timestamp=time.time())
+        self._at(step, sim_time_s)
+        self.last_step = step
         if image is not None:  # JPEG keeps a 5-minute session's .rrd in the tens of MB
             ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
             r.log("camera/image", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
-        if centerline_true_px is not None and len(centerline_true_px) > 1:
-            r.log("camera/centerline_true", rr.LineStrips2D([centerline_true_px], colors=[(0, 220, 0)], radii=1.0))
-        if centerline_perceived_px is not None and len(centerline_perceived_px) > 1:
-            r.log("camera/centerline_perceived",
-                  rr.LineStrips2D([centerline_perceived_px], colors=[(255, 140, 0)], radii=1.0))
+        size = image.shape[:2] if image is not None else None
+        for name, px, colour in (("centerline_true", centerline_true_px, (0, 220, 0)),
+                                 ("centerline_perceived", centerline_perceived_px, (255, 140, 0))):
+            px = _inside(px, size)
+            if px is not None and len(px) > 1:
+                r.log(f"camera/{name}", rr.LineStrips2D([px], colors=[colour], radii=1.0))
         if desnowed is not None:
             ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(desnowed, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
             r.log("camera/desnowed", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
-        if attention is not None:  # at its own resolution (a few cells); the viewer scales it
-            r.log("camera/attention", rr.Image((np.clip(attention, 0, 1) * 255).astype(np.uint8)))
+        if attention is not None:  # colour-mapped (blue: ignored, red: attended), alone and over the camera frame
+            heat = cv2.cvtColor(cv2.applyColorMap((np.clip(attention, 0, 1) * 255).astype(np.uint8), cv2.COLORMAP_JET),
+                                cv2.COLOR_BGR2RGB)
+            r.log("camera/attention", rr.Image(heat))
+            if size is not None:
+                over = cv2.resize(heat, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
+                r.log("camera/attention_overlay", rr.Image(over, opacity=0.35, draw_order=1.0))
         if pose is not None and self.frame is not None:
             x, y, yaw = pose
             p = self._px(np.array([[x, y]]))[0]
@@ -143,3 +186,25 @@ def rrd_entities(path: str | Path) -> dict[str, int]:
     for chunk in RrdReader(path).stream():
         rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
     return rows
+
+
+def rrd_steps(path: str | Path, entity: str) -> list[int | None]:
+    """The ``step`` of each row of ``entity`` (None for static rows), read with rerun's own reader."""
+    out: list[int | None] = []
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path != entity:
+            continue
+        if chunk.is_static:
+            out += [None] * chunk.num_rows
+        else:
+            out += chunk.to_record_batch().column("step").to_pylist()
+    return sorted(out, key=lambda v: -1 if v is None else v)
+
+
+def _inside(px: np.ndarray | None, size: tuple[int, int] | None) -> np.ndarray | None:
+    """The overlay's points that fall on the image (an overlay drawn past its edges misleads)."""
+    if px is None or size is None:
+        return px
+    px = np.asarray(px, float)
+    keep = (px[:, 0] >= 0) & (px[:, 0] <= size[1] - 1) & (px[:, 1] >= 0) & (px[:, 1] <= size[0] - 1)
+    return px[keep]

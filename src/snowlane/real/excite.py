@@ -50,7 +50,7 @@ class ExciteConfig:
 
 
 class Exciter:
-    """``exciter(steering, throttle, inputs, from_map, t) -> (steering, throttle)``; ``active`` tells whether
+    """``exciter(steering, throttle, inputs, at_junction, t) -> (steering, throttle)``; ``active`` tells whether
     the last call added anything."""
 
     def __init__(self, cfg: ExciteConfig):
@@ -82,11 +82,11 @@ class Exciter:
             return float(self.rng.uniform(*c.coast_throttle)), True
         return float(self.rng.choice((-1.0, 1.0))) * c.throttle, False
 
-    def __call__(self, steering: float, throttle: float, inputs: np.ndarray, from_map: bool,
+    def __call__(self, steering: float, throttle: float, inputs: np.ndarray, at_junction: bool,
                  t: float) -> tuple[float, float]:
         c = self.cfg
         d, curvature = float(inputs[0]), 2.0 * float(inputs[5])
-        self.active = not from_map and abs(curvature) < c.max_curvature and abs(d) < c.max_offset_m
+        self.active = not at_junction and abs(curvature) < c.max_curvature and abs(d) < c.max_offset_m
         if not self.active:
             self._steer = self._throttle = None  # steps start afresh on the next straight
             return steering, throttle

@@ -155,7 +155,8 @@ class CarStack:
             for name, ms in stages.items():
                 self.stats.stage_ms.setdefault(name, []).append(ms)
             if self.exciter is not None:
-                steering, throttle = self.exciter(steering, throttle, inputs, from_map, frame.stamp_s)
+                at_junction = self.map_aid is not None and self.map_aid.at_junction  # (not every map frame: the
+                steering, throttle = self.exciter(steering, throttle, inputs, at_junction, frame.stamp_s)  # sharp ones too)
             if self.curve_lat_accel > 0 and self.map_aid is not None and self.kf.initialised:
                 v_max = self.map_aid.speed_limit(self.curve_lat_accel)
                 if v > v_max:

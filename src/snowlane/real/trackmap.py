@@ -144,6 +144,9 @@ class MapAidedInputs:
         self.across = np.zeros(2)
         self.used_map = 0
         self.frames = 0
+        self.at_junction = False
+        """Whether the last frame's place is within a junction's window (the map steers there, and the
+        identification signal is off)."""
         self.along_track = along_track
         self.along: AlongTrack | None = None
 
@@ -177,12 +180,14 @@ class MapAidedInputs:
                  perceived_c: np.ndarray) -> tuple[float, float, np.ndarray, bool]:
         """(d, phi, c0..c3, from_map)."""
         self.frames += 1
+        self.at_junction = False
         if self.map is None:
             return perceived_d, perceived_phi, perceived_c, False
         x, y, yaw = pose[0] + self.offset[0], pose[1] + self.offset[1], pose[2] + self.offset[2]
         x, y = self._position(x, y)
         k, d_m, phi_m = self.map.project(x, y, yaw)
-        if self.map.junction_ahead(k) or self.map.sharp_curve_ahead(k, self.curve_kappa):
+        self.at_junction = self.map.junction_ahead(k)
+        if self.at_junction or self.map.sharp_curve_ahead(k, self.curve_kappa):
             return self._from_map(x, y, yaw, k, d_m, phi_m)
         th = self.map.theta[k]
         e_d, e_phi = d_m - perceived_d, math.remainder(phi_m - perceived_phi, math.tau)
