@@ -110,9 +110,15 @@ def test_rrd_has_every_entity_and_a_row_per_step(recorded):
 
 
 def test_review_converts_a_dataset(recorded):
+    from snowlane.logs.rerun_log import rrd_steps
+
     folder, _ = recorded
     v = review(folder / "ep.mcap", open_viewer=False)
-    assert v.rrd.exists() and rrd_entities(v.rrd)["/camera/image"] == 150 and v.url is None
+    rows = rrd_entities(v.rrd)
+    assert v.rrd.exists() and rows["/camera/image"] == 150 and v.url is None
+    assert rows["/map/odometry_car"] == 150 and rows["/map/odometry"] == 16  # the path every 10th step and the last
+    assert rows["/series/lane/d_perceived"] == 150 and rows["/series/command/steering_cmd"] == 150
+    assert rrd_steps(v.rrd, "/events") == [1, 150]  # the episode's start and end, at its first and last steps
 
 
 def test_the_web_viewer_listens_on_this_machine_only_unless_asked(recorded, capsys):
@@ -239,3 +245,25 @@ def test_overlays_stay_on_the_camera_frame_and_the_attention_is_colour_mapped_ov
     assert len(ys) == 10 and ys.max() <= 63  # the points on the frame only
     rows = rrd_entities(tmp_path / "r.rrd")
     assert rows["/camera/attention"] == 1 and rows["/camera/attention_overlay"] == 1
+
+
+def test_a_clean_close_compacts_the_recording_into_few_chunks(tmp_path):
+    from rerun.chunk import RrdReader
+
+    from snowlane.logs.rerun_log import RerunRecorder
+
+    def write(path, compact):
+        with RerunRecorder(path, compact=compact, flush_every_s=0.0) as rec:  # a flush a step: many small chunks
+            for k in range(200):
+                rec.log_step(k, k / 30, lane={"d": 0.01 * k, "phi": 0.0}, command=(0.1, 0.3), latency_ms=2.0)
+        return sum(1 for _ in RrdReader(path).stream()), rrd_entities(path)
+
+    raw_chunks, raw_rows = write(tmp_path / "raw.rrd", compact=False)
+    chunks, rows = write(tmp_path / "compact.rrd", compact=True)
+    assert chunks * 5 < raw_chunks and rows == raw_rows  # the same rows in far fewer chunks
+    assert not list(tmp_path.glob("*.compacting"))
+    from snowlane.logs.rerun_log import compact_rrd
+
+    junk = tmp_path / "junk.rrd"
+    junk.write_bytes(b"not a recording")
+    assert not compact_rrd(junk) and junk.read_bytes() == b"not a recording"  # a failed compaction loses nothing

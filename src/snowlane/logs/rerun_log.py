@@ -15,6 +15,10 @@ a 60 s HIL recording 104 MB for 22 MB of data.
 from __future__ import annotations
 
 import math
+import os
+import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -56,8 +60,11 @@ def blueprint() -> rrb.Blueprint:
 class RerunRecorder:
     """Writes one ``.rrd``; use as a context manager."""
 
-    def __init__(self, path: str | Path, app: str = "snowlane", flush_every_s: float = 1.0):
+    def __init__(self, path: str | Path, app: str = "snowlane", flush_every_s: float = 1.0, compact: bool = True):
         self.path = Path(path)
+        self.compact = compact
+        """Compact the file's chunks on a clean close (:func:`compact_rrd`: a 60 s session's ~2 000 small chunks
+        become ~100, which a viewer opens in seconds); a killed writer leaves the file as written."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         batcher = rr.ChunkBatcherConfig(flush_tick=0.25, flush_num_bytes=8 * 1024 * 1024, flush_num_rows=4096)
         self.rec = rr.RecordingStream(app, batcher_config=batcher)
@@ -79,6 +86,8 @@ class RerunRecorder:
             self.rec.flush()
             self.rec.disconnect()
             self.rec = None
+            if self.compact:
+                compact_rrd(self.path)
 
     # ---------------------------------------------------------------- each episode's scene
     def _at(self, step: int, sim_time_s: float) -> None:
@@ -208,3 +217,29 @@ def _inside(px: np.ndarray | None, size: tuple[int, int] | None) -> np.ndarray |
     px = np.asarray(px, float)
     keep = (px[:, 0] >= 0) & (px[:, 0] <= size[1] - 1) & (px[:, 1] >= 0) & (px[:, 1] <= size[0] - 1)
     return px[keep]
+
+
+def rerun_cli() -> str:
+    """The ``rerun`` executable that rerun-sdk installs beside this Python."""
+    return shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+
+
+def compact_rrd(path: str | Path, timeout_s: float = 300.0) -> bool:
+    """Rewrite ``path`` with its chunks compacted (``rerun rrd optimize``), atomically: the original stays unless
+    the compacted file was written whole. True when it was replaced."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".compacting")
+    try:
+        done = subprocess.run([rerun_cli(), "rrd", "optimize", str(path), "-o", str(tmp)], capture_output=True,
+                              timeout=timeout_s, check=False)
+        if done.returncode != 0 or not tmp.is_file() or tmp.stat().st_size == 0:
+            return False
+        with open(tmp, "rb") as f:
+            if f.read(3) != b"RRF":
+                return False
+        os.replace(tmp, path)
+        return True
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    finally:
+        tmp.unlink(missing_ok=True)

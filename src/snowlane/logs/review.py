@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import ipaddress
-import shutil
 import socket
 import subprocess
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import quote
@@ -15,7 +13,7 @@ import numpy as np
 import rerun as rr
 
 from snowlane.logs.reader import read_session, read_truth, session_file, truth_path
-from snowlane.logs.rerun_log import RerunRecorder
+from snowlane.logs.rerun_log import RerunRecorder, rerun_cli
 
 
 def mcap_to_rrd(path: str | Path, out: str | Path | None = None) -> Path:
@@ -29,11 +27,27 @@ def mcap_to_rrd(path: str | Path, out: str | Path | None = None) -> Path:
                 terms = {k: v[i] for k, v in ep.reward_terms.items()}
                 rec.log_step(int(ep.step[i]), float(ep.time_s[i]),
                              image=ep.frames[i] if ep.frames is not None else None,
-                             lane={"d": ep.inputs[i, 0], "phi": ep.inputs[i, 1], "v": ep.inputs[i, 2]},
+                             lane={"d_perceived": ep.inputs[i, 0], "phi_perceived": ep.inputs[i, 1],
+                                   "v_estimated": ep.inputs[i, 2]},
                              command=ep.cmd_sent[i], applied=truth.get(int(ep.step[i]), {}).get("applied"),
                              rewards=terms)
-                rec.rec.log("map/odometry", _points(ep.odom[: i + 1, :2]))
+                rec.rec.log("map/odometry_car", rr.Points2D([ep.odom[i, :2] * np.array([100.0, -100.0])], radii=3.0,
+                                                            colors=[(230, 30, 30)]))
+                if i % 10 == 0 or i == len(ep) - 1:  # the driven path, not re-logged whole every step
+                    rec.rec.log("map/odometry", _points(ep.odom[: i + 1, :2]))
+        for ev in s.events:  # episode starts and ends with their reasons, failsafe and watchdog trips, drops
+            data = {k: v for k, v in ev.items() if k not in ("kind", "t", "episode")}
+            rec.log_event(str(ev.get("kind", "?")), float(ev.get("t") or 0.0), step=_step_at(s, ev), **data)
     return out
+
+
+def _step_at(s, ev: dict) -> int:
+    """The recorded step nearest an event's sim time (in its episode, where it names one)."""
+    eps = [e for e in s.episodes if e.index == ev.get("episode")] or s.episodes
+    if not eps:
+        return 0
+    times, steps = np.concatenate([e.time_s for e in eps]), np.concatenate([e.step for e in eps])
+    return int(steps[int(np.argmin(np.abs(times - float(ev.get("t") or 0.0))))])
 
 
 def _points(xy: np.ndarray):
@@ -92,7 +106,7 @@ def review(path: str | Path, web: bool = False, open_viewer: bool = True, bind: 
     for name, port in (("web port", web_port), ("port", grpc_port)):
         if not 1 <= port <= 65535:
             raise ValueError(f"{name} must be in [1, 65535], got {port}")
-    exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    exe = rerun_cli()
     if web:
         try:
             ipaddress.ip_address(bind)
