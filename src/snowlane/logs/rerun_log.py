@@ -43,16 +43,17 @@ def blueprint() -> rrb.Blueprint:
             rrb.Vertical(rrb.Spatial2DView(origin="camera", name="camera", contents=[f"+ $origin/{n}" for n in camera]),
                          rrb.Horizontal(rrb.Spatial2DView(origin="camera/desnowed", name="desnowed"),
                                         rrb.Spatial2DView(origin="camera/attention", name="attention"))),
-            rrb.Spatial2DView(origin="map", name="top-down"),
+            rrb.Vertical(rrb.Spatial2DView(origin="map", name="top-down"),
+                         rrb.TextLogView(origin="events", name="events"), row_shares=[3, 1]),
             rrb.Vertical(_series("series/lane", ("d", "d_perceived"), "d (m)"),
                          _series("series/lane", ("phi", "phi_perceived"), "phi (rad)"),
                          _series("series/lane", ("v", "v_estimated"), "v (m/s)"),
-                         rrb.TimeSeriesView(origin="series/command", name="steering, throttle (-1..1)"),
-                         rrb.TimeSeriesView(origin="series/reward", name="reward terms"),
+                         rrb.TimeSeriesView(origin="series/command", name="steering, throttle (-1..1)")),
+            rrb.Vertical(rrb.TimeSeriesView(origin="series/reward", name="reward terms"),
                          _series("series/system", ("latency_ms",), "camera to command (ms)"),
                          _series("series/system", ("t265_confidence",), "T265 confidence (0-3)"),
-                         rrb.TextLogView(origin="events", name="events")),
-            column_shares=[2, 2, 2]),
+                         row_shares=[2, 1, 1]),
+            column_shares=[3, 3, 2, 2]),
         rrb.TimePanel(timeline="sim_time"),  # the twin's clock, not the writer's wall clock
         collapse_panels=True)
 
