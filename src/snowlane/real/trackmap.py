@@ -1,7 +1,8 @@
 """The known track map on the car: the route's centreline, where the junctions are, and map-aided inputs.
 
-A camera cannot tell which way a route turns at a junction (the markings run straight on), so
-inside junctions the stack takes d, phi and c0..c3 from the T265 pose against this map. T265 drift
+A camera cannot tell which way a route turns at a junction (the markings run straight on), and on a
+sharp curve the road leaves its view, so there the stack takes d, phi and c0..c3 from the T265 pose
+against this map. T265 drift
 (~1 % of distance) would ruin that, so outside junctions the map pose is corrected by the
 perception across the road (the difference between the map's and the DCNN's d and phi pulls a
 drift offset toward zero, like a lane-marking-aided localiser) and, along the road, by
@@ -115,10 +116,12 @@ class AlongTrack:
 
 
 class MapAidedInputs:
-    """Perception outside junctions, the map inside them. The car's place on the map is :class:`AlongTrack`'s
-    dead-reckoned position, pulled slowly across the road toward the perceived lateral offset outside junctions
-    (``across_gain`` a frame); the heading is the T265's, its drift pulled out by the perceived heading.
-    ``along_track=False``: the T265 position, its drift pulled out across the road only (the earlier design)."""
+    """Perception on roads, the map inside junctions and on sharp curves, and wherever the perception disagrees
+    with the map for a moment (a refused perception: it lost the road or saw another one). The car's place on
+    the map is :class:`AlongTrack`'s dead-reckoned position, pulled slowly across the road toward the perceived
+    lateral offset where the perception is used (``across_gain`` a frame); the heading is the T265's, its drift
+    pulled out by the perceived heading there. ``along_track=False``: the T265 position, its drift pulled out
+    across the road only (the earlier design). :meth:`speed_limit` serves the car's curve speed limit."""
 
     def __init__(self, gain: float = 0.15, along_track: bool = True, across_gain: float = 0.02,
                  gate_d_m: float = 0.08, gate_phi_rad: float = 0.15, gate_max_frames: int = 45,
