@@ -56,9 +56,17 @@ def fidelity_figure(res, path: str | Path) -> str:
 def fidelity_rrd(res, path: str | Path) -> str:
     """The same traces as a rerun recording (``snowlane review``): one timeline per held-out window."""
     import rerun as rr
+    import rerun.blueprint as rrb
 
+    from snowlane.logs.rerun_log import compact_rrd
+
+    units = {"yaw_rate": "rad/s", "speed": "m/s"}
+    views = [rrb.Vertical(*(rrb.TimeSeriesView(origin=f"window_{j + 1}/{key}", name=f"window {j + 1}: {key} ({unit}), "
+                                               "recorded / stock / calibrated twin") for key, unit in units.items()))
+             for j in sorted(res.traces)]
     rec = rr.RecordingStream("snowlane-identify")
-    rec.save(str(path))
+    rec.save(str(path), default_blueprint=rrb.Blueprint(rrb.Horizontal(*views) if views else rrb.Horizontal(),
+                                                        rrb.TimePanel(timeline="window_s"), collapse_panels=True))
     for j in sorted(res.traces):
         tr = res.traces[j]
         for i, t in enumerate(tr["t"]):
@@ -70,4 +78,5 @@ def fidelity_rrd(res, path: str | Path) -> str:
                 rec.log(f"window_{j + 1}/{key}/calibrated", rr.Scalars(float(tr[f"calibrated_{key}"][i])))
     rec.flush()
     rec.disconnect()
+    compact_rrd(path)
     return str(path)
