@@ -211,7 +211,6 @@ class NewestReader:
     def __init__(self, session, key: str, drops, name: str, decode, accept=None,
                  guard: codec.SequenceGuard | None = None):
         self.check = SampleCheck(drops, name, decode, accept, guard)
-        self.drops = drops
         self.cond = threading.Condition()
         self._newest, self._woken = None, False
         self.sub = session.declare_subscriber(key, self._arrive)

@@ -35,19 +35,21 @@ def mcap_to_rrd(path: str | Path, out: str | Path | None = None) -> Path:
                                                             colors=[(230, 30, 30)]))
                 if i % 10 == 0 or i == len(ep) - 1:  # the driven path, not re-logged whole every step
                     rec.rec.log("map/odometry", _points(ep.odom[: i + 1, :2]))
+        steps_of = {e.index: (e.time_s, e.step) for e in s.episodes if len(e)}
         for ev in s.events:  # episode starts and ends with their reasons, failsafe and watchdog trips, drops
             data = {k: v for k, v in ev.items() if k not in ("kind", "t", "episode")}
-            rec.log_event(str(ev.get("kind", "?")), float(ev.get("t") or 0.0), step=_step_at(s, ev), **data)
+            t = float(ev.get("t") or 0.0)
+            rec.log_event(str(ev.get("kind", "?")), t, step=_step_at(steps_of, ev.get("episode"), t), **data)
     return out
 
 
-def _step_at(s, ev: dict) -> int:
-    """The recorded step nearest an event's sim time (in its episode, where it names one)."""
-    eps = [e for e in s.episodes if e.index == ev.get("episode")] or s.episodes
-    if not eps:
+def _step_at(steps_of: dict, episode, t: float) -> int:
+    """The recorded step nearest sim time ``t`` in ``episode`` (any episode's, where it has none recorded)."""
+    if not steps_of:
         return 0
-    times, steps = np.concatenate([e.time_s for e in eps]), np.concatenate([e.step for e in eps])
-    return int(steps[int(np.argmin(np.abs(times - float(ev.get("t") or 0.0))))])
+    times, steps = steps_of[episode] if episode in steps_of else (
+        np.concatenate([v[0] for v in steps_of.values()]), np.concatenate([v[1] for v in steps_of.values()]))
+    return int(steps[int(np.argmin(np.abs(times - t)))])
 
 
 def _points(xy: np.ndarray):
