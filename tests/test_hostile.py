@@ -187,6 +187,8 @@ def test_forged_and_oversized_messages_leave_the_car_driving():
     (sniffed from their liveliness tokens) and with a sender of its own."""
     import time
 
+    import zenoh
+
     from snowlane.hil.car import CarNodeConfig
     from snowlane.hil.keys import Keys
     from snowlane.hil.twin import TwinConfig
@@ -197,7 +199,10 @@ def test_forged_and_oversized_messages_leave_the_car_driving():
     k = Keys()
     with _LiveSession(twin, car) as live:
         z, twin_id, car_id = live.z, live.ids["twin"], live.ids["car"]
-        put = lambda key, payload, **att: z.put(key, payload, attachment=codec.attachment(**att))  # noqa: E731
+        # BLOCK: under the default (DROP) this peer's own queue, full of the big map's fragments on a busy
+        # machine, drops the messages put after it before they leave (seen in CI: no `cmd:sender` drop)
+        put = lambda key, payload, **att: z.put(key, payload, attachment=codec.attachment(**att),  # noqa: E731
+                                               congestion_control=zenoh.CongestionControl.BLOCK)
         status = lambda text: m.serialize(m.text(text), codec.STRING_T)  # noqa: E731
         put(k.status("car"), status('{"watchdog_trips": NaN}'), seq=1, wall_ns=0, sender=car_id)
         put(k.status("car"), status('{"drops": ["x"]}'), seq=2, wall_ns=0, sender=car_id)
