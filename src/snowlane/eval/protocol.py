@@ -58,7 +58,10 @@ class EvalConfig:
     """What state policies and baselines read: 'truth' (the twin's d, phi, c0..c3), 'perceived'
     (desnowing + centreline DCNN on the snowy camera frame, d and phi derived from the cubic) or
     'perceived+map' (perceived, but the route map inside junctions, where the camera cannot see
-    which way the route turns)."""
+    which way the route turns) or 'modelled' (the truth turned into what a car's perception reports, by the
+    perception error model of ``--perception-error``, fitted on its recorded frames; the map inside junctions)."""
+    perception_error: str = ""
+    """--inputs modelled: the perception error model (JSON, ``snowlane.transfer.perception_error``)."""
     record: str = ""
     """Folder to record every route into (route_NNN.mcap + .truth.mcap + .rrd); empty: no recording."""
     reality: str = ""
@@ -82,8 +85,14 @@ class EvalConfig:
             raise ValueError(f"test_alpha must be in [0, 1], got {self.test_alpha}")
         if self.dead_time_s < 0:
             raise ValueError(f"dead_time_s must be >= 0, got {self.dead_time_s}")
-        if self.inputs not in ("truth", "perceived", "perceived+map"):
-            raise ValueError(f"inputs must be 'truth', 'perceived' or 'perceived+map', got {self.inputs!r}")
+        if self.inputs not in ("truth", "perceived", "perceived+map", "modelled"):
+            raise ValueError(f"inputs must be 'truth', 'perceived', 'perceived+map' or 'modelled', got {self.inputs!r}")
+        if (self.inputs == "modelled") != bool(self.perception_error):
+            raise ValueError("--inputs modelled needs --perception-error FILE, and --perception-error needs --inputs modelled")
+        if self.perception_error:
+            from snowlane.transfer.perception_error import PerceptionErrorModel
+
+            PerceptionErrorModel.load(self.perception_error)
         if self.reality:
             load_profile(self.reality)
 
@@ -96,11 +105,16 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
     size = getattr(policy, "image_size", 64)
     env = LaneKeepingEnv(observation=obs_mode, town=towns[index % len(towns)], friction=cfg.friction, snow=cfg.snow,
                          hidden_markers=cfg.hidden_markers, width=size, height=size,
-                         max_episode_s=cfg.max_route_s, map_in_junctions=cfg.inputs == "perceived+map",
-                         perceived_kinematics=cfg.inputs != "truth" and obs_mode == "image", reality=cfg.reality,
+                         max_episode_s=cfg.max_route_s, map_in_junctions=cfg.inputs in ("perceived+map", "modelled"),
+                         perceived_kinematics=cfg.inputs in ("perceived", "perceived+map") and obs_mode == "image",
+                         reality=cfg.reality,
                          camera_calibration=cfg.camera_calibration, centerline_weights=cfg.centerline_weights,
                          desnow=cfg.desnow)
     wrapped = env
+    if cfg.inputs == "modelled":
+        from snowlane.transfer.perception_error import ModelledPerception, PerceptionErrorModel
+
+        wrapped = ModelledPerception(wrapped, PerceptionErrorModel.load(cfg.perception_error))
     if cfg.dead_time_s > 0:
         wrapped = ActionDeadTime(wrapped, cfg.dead_time_s)
     if cfg.test_alpha > 0:
@@ -136,7 +150,7 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
 def _observation_mode(cfg: EvalConfig, policy) -> str:
     """The env observation for ``policy`` under ``cfg.inputs`` (perceived inputs replace the state; an image
     policy keeps its image and gets perceived kinematics)."""
-    if cfg.inputs == "truth" or policy.observation == "image":
+    if cfg.inputs in ("truth", "modelled") or policy.observation == "image":
         return policy.observation
     if policy.observation != "state":
         raise ValueError(f"--inputs perceived applies to state and image policies; {cfg.policy} reads "

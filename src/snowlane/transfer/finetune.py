@@ -58,8 +58,10 @@ from snowlane.sim.env import LaneKeepingEnv
 from snowlane.sim.reality import load_profile
 from snowlane.sim.task import LaneKeepingTask, RewardConfig, car_side_outcome
 from snowlane.transfer.dataset import Dataset, Drive, first_minutes, load
+from snowlane.transfer.perception_error import ModelledPerception, PerceptionErrorModel, fit_error_model
 
 METHODS = ("twin", "hybrid", "offline")
+INPUTS = ("perceived", "modelled", "truth")
 SCORING_SEED_BASE = FINETUNE_SEED_BASE + 999_000
 """Extra scoring routes (beyond the held-out drives' own): above every fine-tuning episode seed of run seed 0."""
 NARROW_FIELDS = {  # identified fields randomised around their values (relative spread, or absolute where marked)
@@ -94,7 +96,13 @@ class FineTuneConfig:
     """With adapted perception (centerline_weights and/or camera_calibration), recompute the recorded steps'
     d, phi, c0..c3 from their frames with it, so the policy learns on the inputs it will get (v stays as recorded)."""
     inputs: str = "perceived"
-    """What the policy reads in the calibrated twin: 'perceived' (the car's inputs) or 'truth' (faster)."""
+    """What the policy reads in the calibrated twin: 'perceived' (the perception pipeline on the twin's frames),
+    'modelled' (the truth turned into what the car's perception reports on its own track: the error model
+    fitted on the recorded frames, :mod:`snowlane.transfer.perception_error`; fast, no rendering for state
+    policies) or 'truth'."""
+    perception_error: str = ""
+    """A perception error model (JSON) for --inputs modelled; empty: fit one on the data now, with the given
+    centerline weights and camera calibration (best on drives the DCNN was not fine-tuned on)."""
     steps: int = 4000
     """Env steps in the calibrated twin (twin, hybrid), or gradient updates (offline)."""
     critic_warmup: int = 1000
@@ -130,8 +138,10 @@ class FineTuneConfig:
     def validate(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"unknown fine-tuning method {self.method!r}: choose one of {', '.join(METHODS)}")
-        if self.inputs not in ("perceived", "truth"):
-            raise ValueError(f"inputs must be 'perceived' or 'truth', got {self.inputs!r}")
+        if self.inputs not in INPUTS:
+            raise ValueError(f"inputs must be one of {', '.join(INPUTS)}, got {self.inputs!r}")
+        if self.perception_error and self.inputs != "modelled":
+            raise ValueError("a perception error model is used with --inputs modelled only")
         if self.steps < 1 or self.eval_every < 1 or self.eval_routes < 0 or not self.utd > 0:
             raise ValueError("steps and eval_every must be >= 1, eval_routes >= 0 and utd > 0")
         if not 0 < self.share <= 1 or not 0 <= self.holdout < 1 or self.minutes_cap < 0 or self.narrow < 0:
@@ -325,17 +335,20 @@ def narrow_ranges(profile, spread: float) -> dict:
     return out
 
 
-def twin_env_factory(cfg: FineTuneConfig, loaded, profile_path: str, ranges_path: str = ""):
-    """``make(town, max_s, car_inputs) -> env`` of the calibrated twin for the loaded policy."""
+def twin_env_factory(cfg: FineTuneConfig, loaded, profile_path: str, ranges_path: str = "", error_model=None):
+    """``make(town, max_s, car_inputs) -> env`` of the calibrated twin for the loaded policy; ``car_inputs``: the
+    inputs the car has (perceived, or modelled when ``error_model`` is given) whatever ``cfg.inputs`` says."""
     image = loaded.observation == "image"
 
     def make(town: str = "all", max_s: float = 60.0, car_inputs: bool = True, randomize: bool = False):
-        perceived = car_inputs or cfg.inputs == "perceived"
-        return LaneKeepingEnv(observation="image" if image else ("perceived" if perceived else "state"),
-                              town=town, width=loaded.image_size, height=loaded.image_size, reality=profile_path,
-                              randomize=ranges_path if randomize else "", map_in_junctions=perceived,
-                              perceived_kinematics=image and perceived, centerline_weights=cfg.centerline_weights,
-                              desnow=False, max_episode_s=max_s)
+        modelled = error_model is not None and (car_inputs or cfg.inputs == "modelled")
+        perceived = not modelled and (car_inputs or cfg.inputs == "perceived")
+        env = LaneKeepingEnv(observation="image" if image else ("perceived" if perceived else "state"),
+                             town=town, width=loaded.image_size, height=loaded.image_size, reality=profile_path,
+                             randomize=ranges_path if randomize else "", map_in_junctions=perceived or modelled,
+                             perceived_kinematics=image and perceived, centerline_weights=cfg.centerline_weights,
+                             desnow=False, max_episode_s=max_s)
+        return ModelledPerception(env, error_model) if modelled else env
     return make
 
 
@@ -433,7 +446,16 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
     if profile_path and cfg.narrow > 0:
         ranges_path = str(out / "ranges.json")
         Path(ranges_path).write_text(json.dumps(narrow_ranges(load_profile(profile_path), cfg.narrow), indent=1))
-    make = twin_env_factory(cfg, loaded, profile_path, ranges_path) if profile_path else None
+    error_model, error_report = None, None
+    if cfg.inputs == "modelled":
+        if cfg.perception_error:
+            error_model = PerceptionErrorModel.load(cfg.perception_error)
+        else:
+            say("fitting the perception error model on the recorded frames")
+            error_model, error_report = fit_error_model(data, cfg.centerline_weights, cfg.camera_calibration,
+                                                        cfg.minutes_cap, progress=say)
+            error_model.save(out / "perception_error.json")
+    make = twin_env_factory(cfg, loaded, profile_path, ranges_path, error_model) if profile_path else None
     routes = held_out_routes(ds, held, cfg.eval_routes) if make is not None else []
     closed = CarSideScore(make, routes, cfg.eval_max_s) if routes else None
 
@@ -468,7 +490,7 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
         agent.freeze_policy = False
         env_steps = 0
     else:
-        env = make("all", 60.0, car_inputs=cfg.inputs == "perceived", randomize=bool(ranges_path))
+        env = make("all", 60.0, car_inputs=cfg.inputs != "truth", randomize=bool(ranges_path))
         online = ReplayBuffer(max(cfg.steps + 1000, 2000), agent.spec, agent.action_dim, cfg.seed)
         replay = MixedReplay(real, online, cfg.share) if cfg.method == "hybrid" else online
         hooks = [warm, Scoring(cfg.eval_every, score, history)]
@@ -491,7 +513,8 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
               "data": {"recordings": ds.report.to_dict()["recordings"], "minutes": round(ds.minutes, 2),
                        "training_drives": len(train), "held_out_drives": len(held),
                        "recorded_transitions": int(len(real.valid_indices()))},
-              "calibrated": profile_path, "held_out_routes": routes, "before": before, "after": after,
+              "calibrated": profile_path, "perception_error": error_report or (cfg.perception_error or None),
+              "held_out_routes": routes, "before": before, "after": after,
               "history": history, "env_steps": env_steps, "updates": agent.updates, "figure": figure,
               "wall_s": round(time.time() - t0, 1), "config": dataclasses.asdict(cfg)}
     (out / "report.json").write_text(json.dumps(report, indent=1, default=float))

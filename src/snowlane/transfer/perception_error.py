@@ -1,0 +1,280 @@
+"""The car's perception error, identified from its own frames, and a twin that reproduces it.
+
+The gap between a twin and a real track is mostly perception (``docs/reality.md``: the mats and the
+camera's geometry cause nearly all of tatami's departures; dynamics and actuators little). A twin
+calibrated by ``snowlane identify`` has the car's actuators but the twin's camera and floor, so a
+policy fine-tuned in it never meets the errors the car's perception makes on the real track. This
+module measures those errors on recorded frames and plays them into the twin: a *perception error
+model* in the sense of Piazzoni et al. (2020, "Modeling perception errors towards robust decision
+making in autonomous vehicles"), fitted here without any truth.
+
+**Fitting** (:func:`fit_error_model`). The frames of the recordings are self-labelled
+(:mod:`snowlane.transfer.selflabel`: the classical labeller and labels carried by T265 ego-motion)
+and run through the car's perception (the adapted DCNN, the camera calibration). Errors are taken as
+the lateral position of the perceived centreline minus the label's at ``OFFSETS_X`` (0, 1/3, 2/3, 1 m
+ahead; four points fix a cubic), and modelled as
+
+    e_t = mu + G y_t + r_t,        r_t = rho r_{t-1} + sqrt(1 - rho^2) w_t,   w_t ~ N(0, S)
+
+with ``y_t`` the label's positions at the same points: a bias ``mu``, a gain error ``G`` (ridge
+least squares: a perception that reads an off-centre car as more centred than it is has G < 0 on the
+diagonal) and coloured noise of stationary covariance ``S`` and per-frame correlation ``rho`` (one
+for all points, so the stationary covariance is exactly S). Use drives the DCNN was not fine-tuned
+on, or its error is underestimated. The self-labels have errors of their own (a few cm, see
+``docs/transfer.md``), which the noise absorbs: the model is a little pessimistic, not optimistic.
+
+**Playing it** (:class:`ModelledPerception`): a wrapper on a twin env that observes the truth
+(``observation='state'``, or AR-CADPG's image with true kinematics) turns the true centreline into
+what this car's perception would report: positions at ``OFFSETS_X`` plus the modelled error, refitted
+to c0..c3, and d, phi moved by what that does to them (``pose_from_coefficients``). Inside junctions
+the car steers on the map (no error), as the car stack does. Each episode's noise draws from a
+generator seeded by the episode's seed, so runs repeat.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from snowlane.contract import observation as obs_contract
+from snowlane.perception.centerline import load_centerline, pose_from_coefficients, predict
+
+OFFSETS_X = np.array([0.0, 1 / 3, 2 / 3, 1.0])
+"""Distances ahead (m) where errors are measured and modelled (four points: one cubic)."""
+_V = OFFSETS_X[None, :] ** np.arange(4)[:, None]
+"""coefficients (N, 4) @ _V -> positions at OFFSETS_X (N, 4)."""
+_V_INV = np.linalg.inv(_V)
+SCHEMA = 1
+NOISE_SEED = 0x5E7E
+"""Mixed into each episode's seed for the error draws (so they never repeat the twin's own draws)."""
+
+
+@dataclass(frozen=True)
+class PerceptionErrorModel:
+    """Bias, gain error and coloured noise of a car's perceived centreline (see the module doc)."""
+
+    mean_m: tuple[float, ...]
+    """mu: the mean error at OFFSETS_X (m)."""
+    gain: tuple[tuple[float, ...], ...]
+    """G (4x4): error = ... + G @ true positions (row: the error's point, column: the truth's point)."""
+    cov_m2: tuple[tuple[float, ...], ...]
+    """S (4x4): stationary covariance of the remaining error (m^2)."""
+    rho: float
+    """Correlation of the remaining error from one frame to the next."""
+    frames: int = 0
+    """Labelled frames the fit used."""
+    pairs: int = 0
+    """Consecutive labelled pairs behind rho."""
+    frame_dt_s: float = 1 / 30
+    """The frame period rho refers to."""
+    source: str = ""
+    """What it was fitted on (weights, calibration, recordings)."""
+
+    def validate(self) -> None:
+        mu, g, s = np.asarray(self.mean_m, float), np.asarray(self.gain, float), np.asarray(self.cov_m2, float)
+        if mu.shape != (4,) or g.shape != (4, 4) or s.shape != (4, 4):
+            raise ValueError(f"a perception error model needs mean_m (4), gain (4x4) and cov_m2 (4x4); got shapes "
+                             f"{mu.shape}, {g.shape}, {s.shape}")
+        if not (np.isfinite(mu).all() and np.isfinite(g).all() and np.isfinite(s).all()):
+            raise ValueError("a perception error model's mean_m, gain and cov_m2 must be finite")
+        if not np.allclose(s, s.T, atol=1e-9) or np.linalg.eigvalsh(s).min() < -1e-9:
+            raise ValueError("perception error model: cov_m2 must be a symmetric positive semi-definite matrix")
+        if not (math.isfinite(self.rho) and 0.0 <= self.rho < 1.0):
+            raise ValueError(f"perception error model: rho must be in [0, 1), got {self.rho}")
+        if not (math.isfinite(self.frame_dt_s) and self.frame_dt_s > 0):
+            raise ValueError(f"perception error model: frame_dt_s must be positive, got {self.frame_dt_s}")
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps({"schema": SCHEMA, **asdict(self)}, indent=1))
+
+    @staticmethod
+    def load(path: str | Path) -> PerceptionErrorModel:
+        p = Path(path)
+        try:
+            raw = json.loads(p.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ValueError(f"cannot read the perception error model {p}: {e}") from None
+        if not isinstance(raw, dict) or raw.get("schema") != SCHEMA:
+            raise ValueError(f"{p} is not a perception error model (schema {SCHEMA}) from 'snowlane fine-tune perception'")
+        fields = set(PerceptionErrorModel.__dataclass_fields__)
+        unknown = set(raw) - fields - {"schema"}
+        if unknown:
+            raise ValueError(f"{p}: unknown perception error model field(s) {sorted(unknown)}")
+        try:
+            model = PerceptionErrorModel(**{k: v for k, v in raw.items() if k in fields})
+            model.validate()
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{p}: {e}") from None
+        return model
+
+    # ------------------------------------------------------------------ use
+    def stationary_rms_m(self) -> list[float]:
+        """RMS of the noise part at each point (m)."""
+        return np.sqrt(np.diag(np.asarray(self.cov_m2))).tolist()
+
+    def process(self, seed: int) -> ErrorProcess:
+        return ErrorProcess(self, seed)
+
+
+class ErrorProcess:
+    """One episode's error draws: ``perturb(coefficients) -> coefficients`` as perceived, one call per frame."""
+
+    def __init__(self, model: PerceptionErrorModel, seed: int):
+        self.mu, self.g = np.asarray(model.mean_m, float), np.asarray(model.gain, float)
+        s = np.asarray(model.cov_m2, float)
+        w, v = np.linalg.eigh(s)
+        self.root = v * np.sqrt(np.clip(w, 0.0, None))  # root @ root.T == S (also for a singular S)
+        self.rho = float(model.rho)
+        self.rng = np.random.default_rng([NOISE_SEED, int(seed) & 0xFFFFFFFF])
+        self.r = self.root @ self.rng.standard_normal(4)
+
+    def perturb(self, coefficients: np.ndarray) -> np.ndarray:
+        y = np.asarray(coefficients, float) @ _V
+        out = (y + self.mu + self.g @ y + self.r) @ _V_INV
+        self.r = self.rho * self.r + math.sqrt(1.0 - self.rho ** 2) * (self.root @ self.rng.standard_normal(4))
+        return out
+
+
+# ---------------------------------------------------------------------------- fitting
+def fit_errors(errors: np.ndarray, truth: np.ndarray, pair_index: np.ndarray, ridge: float = 1e-3,
+               frame_dt_s: float = 1 / 30, frames: int | None = None, source: str = "") -> PerceptionErrorModel:
+    """The model from errors and labels at OFFSETS_X ((N, 4) each) and ``pair_index`` ((P, 2): rows that are
+    consecutive frames of one drive)."""
+    e, y = np.asarray(errors, float), np.asarray(truth, float)
+    if len(e) < 20:
+        raise ValueError(f"only {len(e)} labelled frames: a perception error model needs at least 20 "
+                         f"(record drives where the lane markings are visible most of the time)")
+    ym = y.mean(0)
+    yc, ec = y - ym, e - e.mean(0)
+    # ridge, scaled to the spread of the labels: a drive that stays centred identifies no gain
+    lam = ridge * len(y) + 1e-12
+    g = np.linalg.solve(yc.T @ yc + lam * np.eye(4), yc.T @ ec).T
+    mu = e.mean(0) - g @ ym
+    r = e - mu - y @ g.T
+    cov = np.cov(r.T) if len(r) > 1 else np.zeros((4, 4))
+    cov = (cov + cov.T) / 2
+    rho = 0.0
+    if len(pair_index):
+        a, b = r[pair_index[:, 0]], r[pair_index[:, 1]]
+        denom = float(np.sqrt((a * a).sum() * (b * b).sum()))
+        rho = float(np.clip((a * b).sum() / denom, 0.0, 0.995)) if denom > 0 else 0.0
+    model = PerceptionErrorModel(tuple(mu.tolist()), tuple(map(tuple, g.tolist())), tuple(map(tuple, cov.tolist())),
+                                 rho, frames=int(frames if frames is not None else len(e)), pairs=int(len(pair_index)),
+                                 frame_dt_s=float(frame_dt_s), source=source)
+    model.validate()
+    return model
+
+
+def fit_error_model(paths, centerline_weights: str = "", camera_calibration: str = "", minutes: float = 0.0,
+                    every: int = 1, progress=None) -> tuple[PerceptionErrorModel, dict]:
+    """Fit the model on the recordings under ``paths`` (frames, T265, stamps only); (model, report)."""
+    from snowlane.perception.centerline import SHIPPED_WEIGHTS
+    from snowlane.perception.rectify import CameraCalibration, TwinView
+    from snowlane.transfer.dataset import first_minutes, load
+    from snowlane.transfer.perception import _inputs
+    from snowlane.transfer.selflabel import SelfLabelConfig, frames_of, self_label
+
+    say = progress or (lambda msg: None)
+    ds = load(paths).require_drives()
+    if minutes > 0:
+        ds.drives = first_minutes(ds.drives, minutes)
+    rectify, camera = None, None
+    if camera_calibration:
+        cal = CameraCalibration.load(camera_calibration)
+        first = next(ds.frames(), None)
+        h, w = first[2].shape[:2] if first is not None else (cal.height, cal.width)
+        rectify = TwinView(cal)
+        camera = rectify.rectifier(w, h).target
+    say(f"self-labelling the frames of {len(ds.drives)} drive(s) for the perception error model")
+    labels = self_label(ds, SelfLabelConfig(every=every), camera=camera, progress=say, transform=rectify)
+    if len(labels) < 20:
+        c = labels.counts
+        raise ValueError(f"only {len(labels)} frames could be labelled ({c['frames']} looked at; refused: {c['refused']}; "
+                         f"rejected: {c['rejected']}): record drives where the lane markings are visible most of the time")
+    model = load_centerline(centerline_weights or SHIPPED_WEIGHTS)
+    say(f"perceiving {len(labels)} labelled frames")
+    pred = predict(model, _inputs(frames_of(ds, labels, rectify), int(model.input_hw[0]), None))
+    y = labels.coefficients @ _V
+    e = np.asarray(pred, float) @ _V - y
+    # consecutive labelled frames of one drive, `every` steps apart
+    pairs = []
+    for k in range(len(labels) - 1):
+        if labels.drive[k] == labels.drive[k + 1] and labels.index[k + 1] - labels.index[k] == every:
+            pairs.append((k, k + 1))
+    dt = _frame_period(ds) * every
+    fitted = fit_errors(e, y, np.array(pairs, int).reshape(-1, 2), frame_dt_s=dt, frames=len(labels),
+                        source=f"weights={centerline_weights or 'shipped'} calibration={camera_calibration or 'none'} "
+                               f"data={', '.join(map(str, paths if isinstance(paths, list | tuple) else [paths]))}")
+    if every > 1:  # rho per frame from rho per `every` frames
+        fitted = PerceptionErrorModel(**{**asdict(fitted), "rho": float(fitted.rho ** (1.0 / every)),
+                                         "frame_dt_s": dt / every})
+    rms = np.sqrt((e ** 2).mean(0))
+    report = {"frames_labelled": int(len(labels)), "labels": labels.counts, "pairs": len(pairs),
+              "error_rms_m": dict(zip(map(_fmt_x, OFFSETS_X), rms.tolist())),
+              "noise_rms_m": dict(zip(map(_fmt_x, OFFSETS_X), fitted.stationary_rms_m())),
+              "mean_m": dict(zip(map(_fmt_x, OFFSETS_X), fitted.mean_m)),
+              "gain_diagonal": np.diag(np.asarray(fitted.gain)).tolist(), "rho": fitted.rho}
+    return fitted, report
+
+
+def _fmt_x(x: float) -> str:
+    return f"{x:.2f}"
+
+
+def _frame_period(ds) -> float:
+    """The recordings' median frame period (s), 1/30 when it cannot be told."""
+    gaps = []
+    for d in ds.drives:
+        idx = np.flatnonzero(d.has_frame)
+        if len(idx) > 1:
+            gaps.append(np.diff(np.asarray(d.frame_stamp, float)[idx]) / np.diff(idx))  # per step
+    g = np.concatenate(gaps) if gaps else np.array([])
+    g = g[(g > 0) & np.isfinite(g)]
+    return float(np.median(g)) if len(g) else 1 / 30
+
+
+# ---------------------------------------------------------------------------- playing it in the twin
+class ModelledPerception(gym.Wrapper):
+    """A twin env observing the truth -> the inputs this car's perception would give (see the module doc)."""
+
+    def __init__(self, env: gym.Env, model: PerceptionErrorModel):
+        super().__init__(env)
+        model.validate()
+        self.model = model
+        self.process: ErrorProcess | None = None
+        base = env.unwrapped
+        if base.config.observation not in ("state", "image") or getattr(base, "pipeline", None) is not None:
+            raise ValueError("ModelledPerception needs a twin that observes the truth (observation 'state', or 'image' "
+                             "without a perception pipeline): it stands in for the perception")
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.process = self.model.process(0 if seed is None else seed)
+        return self._perceive(obs, info), info
+
+    def step(self, action):
+        obs, reward, term, trunc, info = self.env.step(action)
+        return self._perceive(obs, info), reward, term, trunc, info
+
+    def _perceive(self, obs, info: dict):
+        base = self.env.unwrapped
+        c_true = base.coefficients()
+        c = self.process.perturb(c_true)  # drawn every frame, junction or not, so the draws do not depend on the route
+        if base.config.map_in_junctions and base._in_junction():
+            c = c_true
+        d0, p0 = pose_from_coefficients(c_true)
+        d1, p1 = pose_from_coefficients(c)
+        info["perceived_lateral_m"] = float(info["lateral_error_m"] + d1 - d0)
+        info["perceived_heading_rad"] = float(info["heading_error_rad"] + p1 - p0)
+        if isinstance(obs, dict):
+            k = np.asarray(obs[obs_contract.KINEMATICS_KEY], np.float32).copy()
+            k[1], k[2] = info["perceived_lateral_m"], info["perceived_heading_rad"]
+            lo, hi = obs_contract.KINEMATICS_LOW, obs_contract.KINEMATICS_HIGH
+            return {**obs, obs_contract.KINEMATICS_KEY: np.clip(k, lo, hi).astype(np.float32)}
+        return obs_contract.state_vector(info["perceived_lateral_m"], info["perceived_heading_rad"], float(obs[2]), c)
