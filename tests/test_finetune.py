@@ -45,7 +45,10 @@ def _run(drives, mistrimmed, tmp_path, method, **kw):
 
 @pytest.mark.parametrize("method, kw", [("offline", {"steps": 2500, "eval_every": 2500}),
                                         ("hybrid", {"steps": 800, "eval_every": 800, "critic_warmup": 600}),
-                                        ("twin", {"steps": 800, "eval_every": 800, "critic_warmup": 600})])
+                                        ("twin", {"steps": 800, "eval_every": 800, "critic_warmup": 600}),
+                                        # the twin playing the car's perception error, fitted on the recorded frames
+                                        ("twin", {"steps": 800, "eval_every": 800, "critic_warmup": 600,
+                                                  "inputs": "modelled"})])
 def test_each_method_repairs_a_mistrimmed_policy(drives, mistrimmed, tmp_path, method, kw):
     r = _run(drives, mistrimmed, tmp_path, method, **kw)
     b, a = r["before"], r["after"]
@@ -61,6 +64,9 @@ def test_each_method_repairs_a_mistrimmed_policy(drives, mistrimmed, tmp_path, m
     assert (tmp_path / method / "curves.png").stat().st_size > 0
     rep = json.loads((tmp_path / method / "report.json").read_text())
     assert rep["method"] == method and rep["data"]["held_out_drives"] >= 1
+    if kw.get("inputs") == "modelled":
+        assert rep["perception_error"]["frames_labelled"] > 200
+        assert (tmp_path / method / "perception_error.json").exists()
 
 
 def test_the_behaviour_term_keeps_actions_near_the_data(drives, mistrimmed):

@@ -8,8 +8,7 @@ import pytest
 
 from snowlane.perception.centerline import pose_from_coefficients
 from snowlane.sim.env import LaneKeepingEnv
-from snowlane.transfer.perception_error import (_V, _V_INV, ModelledPerception, PerceptionErrorModel, fit_error_model,
-                                                fit_errors)
+from snowlane.transfer.perception_error import _V, _V_INV, ModelledPerception, PerceptionErrorModel, fit_error_model, fit_errors
 
 TRUE = PerceptionErrorModel(
     mean_m=(0.01, 0.0, -0.02, -0.05),
@@ -40,6 +39,20 @@ def test_the_fit_recovers_a_known_model():
     assert abs(fit.rho - TRUE.rho) < 0.03
     # without pairs there is no correlation to measure
     assert fit_errors(e, y, np.zeros((0, 2), int)).rho == 0.0
+
+
+def test_label_noise_is_not_read_as_a_gain():
+    """Labels with 3 cm of white noise: plain least squares finds a strongly negative gain where the truth varies
+    little; told the labels' noise, the fit recovers the model's gain, noise and correlation."""
+    e, y = _simulate(TRUE, 20_000)
+    n = np.random.default_rng(1).normal(0, 0.03, y.shape)
+    pairs = np.stack([np.arange(len(e) - 1), np.arange(1, len(e))], 1)
+    plain = fit_errors(e - n, y + n, pairs, ridge=0.0)
+    fixed = fit_errors(e - n, y + n, pairs, ridge=0.0, label_noise_cov=np.eye(4) * 0.03 ** 2)
+    assert np.diag(plain.gain)[0] < np.diag(TRUE.gain)[0] - 0.15
+    np.testing.assert_allclose(np.diag(fixed.gain), np.diag(TRUE.gain), atol=0.06)
+    np.testing.assert_allclose(fixed.stationary_rms_m(), TRUE.stationary_rms_m(), rtol=0.15)
+    assert abs(fixed.rho - TRUE.rho) < 0.05
 
 
 def test_the_process_has_the_model_statistics_and_repeats_by_seed():

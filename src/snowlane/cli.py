@@ -14,6 +14,7 @@ import ast
 import dataclasses
 import inspect
 import json
+import math
 import os
 import shlex
 import signal
@@ -203,6 +204,29 @@ _FAULT = Arg(("--fault",), {"action": "append", "default": [], "help": "inject f
                             "cmd:drop=0.2,delay=0.05 or camera/image:corrupt=0.1 (repeatable)"})
 _TWIN = (TwinConfig, ActuatorProfile, T265Profile, TwinNodeConfig)
 
+def _perception_error(p) -> dict:
+    from snowlane.transfer.perception_error import fit_error_model
+
+    if not (p.minutes >= 0 and math.isfinite(p.minutes)):
+        raise ValueError(f"--minutes must be a non-negative number, got {p.minutes}")
+    say = None if p.json else (lambda msg: print(msg, file=sys.stderr, flush=True))
+    model, report = fit_error_model(p.paths, p.centerline_weights, p.camera_calibration, p.minutes, progress=say)
+    out = Path(p.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model.save(out)
+    report = {"out": str(out), **report}
+    out.with_name(out.stem + ".report.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def _format_perception_error(r: dict) -> str:
+    f = lambda d: " / ".join(f"{v * 100:.1f}" for v in d.values())  # noqa: E731
+    return (f"perception error model from {r['frames_labelled']} self-labelled frames -> {r['out']}\n"
+            f"  error RMS at {' / '.join(r['error_rms_m'])} m ahead: {f(r['error_rms_m'])} cm; bias {f(r['mean_m'])} cm; "
+            f"noise {f(r['noise_rms_m'])} cm, frame-to-frame correlation {r['rho']:.2f}; gain "
+            f"{' / '.join(f'{g:+.2f}' for g in r['gain_diagonal'])}")
+
+
 COMMANDS: dict[str, Command] = {
     "drive": Command("drive a classical controller through a snowy town; writes a picture and prints the lateral RMSE",
                      lambda p: drive(p[DriveConfig]), (DriveConfig,), _show_drive),
@@ -303,6 +327,17 @@ COMMANDS: dict[str, Command] = {
                                        None if p.json else (lambda msg: print(msg, file=sys.stderr, flush=True))),
         (PerceptionTuneConfig,), format_tune,
         args=(Arg(("paths",), {"nargs": "+", "help": "session .mcap files or folders of them"}),)),
+    "perception error": Command(
+        "the car's perception error (bias, gain, coloured noise) from its recorded frames, self-labelled: the model "
+        "that 'eval/fine-tune --inputs modelled' play in the twin",
+        lambda p: _perception_error(p), show=_format_perception_error,
+        args=(Arg(("paths",), {"nargs": "+", "help": "session .mcap files or folders of them (best: drives the DCNN "
+                                                       "was not fine-tuned on)"}),
+              Arg(("--out",), {"required": True, "help": "the model (JSON); a report goes beside it"}),
+              Arg(("--centerline-weights",), {"default": "", "help": "the car's centreline weights (default: shipped)"}),
+              Arg(("--camera-calibration",), {"default": "", "help": "the car camera's calibration"}),
+              Arg(("--minutes",), {"type": float, "default": 0.0, "help": "at most this many minutes of each "
+                                                                          "recording (0: all)"}))),
     "camera capture": Command("take the camera-calibration photos (hand-held board, floor board) through an emulated "
                               "reality's camera", lambda p: capture(p[CaptureConfig]), (CaptureConfig,),
                               lambda r: f"{r['views']} board views + floor.png + board.json -> {r['out']}"),

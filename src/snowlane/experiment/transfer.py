@@ -72,6 +72,12 @@ class ExperimentConfig:
     """Fine-tuning env steps (twin, hybrid) or updates (offline and the baselines)."""
     inputs: str = "perceived+map"
     """What the policies read in the scoring: the car's inputs."""
+    fine_tune_inputs: str = "truth"
+    """What the policy reads while fine-tuning in the calibrated twin ('snowlane fine-tune --inputs'): 'truth' (fast;
+    the twin's perception is not the car's anyway), 'perceived' or 'modelled'."""
+    excite: bool = True
+    """Superimpose the identification signal on the recorded drives (record --excite: the dead time and lags need
+    its steps)."""
     centerline_weights: str = ""
     """Adapted centreline weights for every row (recording, fine-tuning, scoring); empty: the shipped ones."""
     camera_calibration: str = ""
@@ -102,6 +108,10 @@ class ExperimentConfig:
             raise ValueError(f"minutes must be in (0, 60], got {minutes}")
         if not 1 <= self.seeds <= 20 or self.routes < 1 or self.workers < 1 or self.steps < 1:
             raise ValueError("seeds must be in [1, 20]; routes, workers and steps >= 1")
+        from snowlane.transfer.finetune import INPUTS
+
+        if self.fine_tune_inputs not in INPUTS:
+            raise ValueError(f"fine_tune_inputs must be one of {', '.join(INPUTS)}, got {self.fine_tune_inputs!r}")
         load_profile(self.reality)
         for p in policies:
             if not checkpoint_path(p).exists():
@@ -140,7 +150,7 @@ def run_cell(cell: dict) -> dict:
     ft = fine_tune(data, FineTuneConfig(
         policy=policy, out=str(folder), method=method, minutes_cap=cell["minutes"], calibrated=calibrated,
         centerline_weights=cfg.centerline_weights, camera_calibration=cfg.camera_calibration, steps=cfg.steps,
-        eval_every=max(cfg.steps, 1), eval_routes=0, seed=cell["seed"], progress=False,
+        eval_every=max(cfg.steps, 1), eval_routes=0, seed=cell["seed"], progress=False, inputs=cfg.fine_tune_inputs,
         from_scratch=row in BASELINES, bc_alpha=0.0 if row == "bc-scratch" else -1.0,
         critic_warmup=0 if row == "bc-scratch" else min(1000, cfg.steps // 3)))
     return {**cell, **_score(cfg, ft["out"], cfg.reality), "fine_tune_wall_s": ft["wall_s"],
@@ -169,7 +179,8 @@ def _record(cfg: ExperimentConfig, policy: str, seed: int, minutes: float) -> st
     folder = Path(cfg.out) / "data" / f"{Path(policy).stem}-s{seed}"
     if not (folder / "session-000" / "session.mcap").exists():
         record(RecordConfig(reality=cfg.reality, policy=policy, minutes=minutes, out=str(folder), seed=seed,
-                            desnow=False, camera_calibration=cfg.camera_calibration, progress=False))
+                            desnow=False, camera_calibration=cfg.camera_calibration,
+                            centerline_weights=cfg.centerline_weights, excite=cfg.excite, progress=False))
     return str(folder)
 
 

@@ -63,6 +63,8 @@ class RecordConfig:
     """Snowfall in the camera: none, light, heavy (the classical labeller that self-labels frames needs light snow)."""
     camera_calibration: str = ""
     """The car camera's calibration (``snowlane camera calibrate``): perception sees rectified frames."""
+    centerline_weights: str = ""
+    """The car's centreline weights (adapted ones from 'snowlane fine-tune perception'; empty: the shipped ones)."""
     hidden_markers: int = 2
     """Lane markers removed per route (the labeller needs both markings: 0 for perception data)."""
     progress: bool = True
@@ -88,7 +90,7 @@ class RecordConfig:
     def car(self, k: int) -> CarNodeConfig:
         return CarNodeConfig(policy=GAMEPAD if self.manual else self.policy, car_id=self.car_id, inputs=self.inputs, desnow=self.desnow,
                              excite=self.excite, excite_seed=10_000 * self.seed + k, debug_images=True, rt_priority=0,
-                             camera_calibration=self.camera_calibration)
+                             camera_calibration=self.camera_calibration, centerline_weights=self.centerline_weights)
 
 
 def record(cfg: RecordConfig) -> dict:

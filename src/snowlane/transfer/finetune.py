@@ -283,25 +283,26 @@ class CarSideScore:
         rewards, lateral, jerks, metres, failures = [], [], [], 0.0, 0
         for n, (town, seed) in enumerate(self.routes):
             env = self.make_env(town, self.max_s)
+            base = env.unwrapped  # the twin under any wrapper (modelled perception)
             obs, info = env.reset(seed=seed)
             rec = None
             if record is not None and n == 0:
                 rec = RolloutRecorder(record.parent, record.name, session_metadata({"town": town}, agent.cfg.algo, seed),
                                       mcap=False)
-                rec.begin(env, info, seed)
-            dt = env.config.physics.control_dt_s
-            task = LaneKeepingTask(RewardConfig(), env.town.lane_width_m, env.config.car.width_m,
-                                   env.town.lane_width_m / 2, dt)
+                rec.begin(base, info, seed)
+            dt = base.config.physics.control_dt_s
+            task = LaneKeepingTask(RewardConfig(), base.town.lane_width_m, base.config.car.width_m,
+                                   base.town.lane_width_m / 2, dt)
             state, prev, ret = agent.initial_state(), np.zeros(2, np.float32), 0.0
             for t in range(int(self.max_s / dt)):
                 a, state = agent.act(obs, state, explore=False)
                 u = agent.to_env(a)
                 obs, _, term, trunc, info = env.step(u)
                 if rec is not None:
-                    rec.step(env, obs, u, info)
+                    rec.step(base, obs, u, info)
                 d = info.get("perceived_lateral_m", info.get("lateral_error_m", 0.0))
                 phi = info.get("perceived_heading_rad", info.get("heading_error_rad", 0.0))
-                out = car_side_outcome(task, d, phi, float(env.state.vx), u, prev, t)
+                out = car_side_outcome(task, d, phi, float(base.state.vx), u, prev, t)
                 ret += out.reward
                 lateral.append(float(d))
                 jerks.append(abs(float(u[0] - prev[0])))
@@ -310,7 +311,7 @@ class CarSideScore:
                     failures += info.get("event") in ("departure", "collision", "stall")
                     break
             if rec is not None:
-                rec.end(env, info, info.get("event") or "time-limit")
+                rec.end(base, info, info.get("event") or "time-limit")
                 rec.close()
             metres += float(info.get("progress_m", 0.0))
             rewards.append(ret)

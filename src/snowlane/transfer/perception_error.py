@@ -33,6 +33,7 @@ generator seeded by the episode's seed, so runs repeat.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import asdict, dataclass
@@ -143,27 +144,40 @@ class ErrorProcess:
 
 # ---------------------------------------------------------------------------- fitting
 def fit_errors(errors: np.ndarray, truth: np.ndarray, pair_index: np.ndarray, ridge: float = 1e-3,
-               frame_dt_s: float = 1 / 30, frames: int | None = None, source: str = "") -> PerceptionErrorModel:
+               frame_dt_s: float = 1 / 30, frames: int | None = None, source: str = "",
+               label_noise_cov: np.ndarray | None = None) -> PerceptionErrorModel:
     """The model from errors and labels at OFFSETS_X ((N, 4) each) and ``pair_index`` ((P, 2): rows that are
-    consecutive frames of one drive)."""
+    consecutive frames of one drive). ``label_noise_cov`` (4x4): the labels' own error covariance, corrected for
+    (errors in variables): a label's error n enters both the regressor (y = t + n) and the error (e = p - t - n),
+    so plain least squares reads label noise as a negative gain, strongest where the car's true offsets vary
+    least (near the car). With it, cov(e, y) = G cov(t) - N and cov(y) = cov(t) + N are solved for G."""
     e, y = np.asarray(errors, float), np.asarray(truth, float)
     if len(e) < 20:
         raise ValueError(f"only {len(e)} labelled frames: a perception error model needs at least 20 "
                          f"(record drives where the lane markings are visible most of the time)")
+    noise = np.zeros((4, 4)) if label_noise_cov is None else np.asarray(label_noise_cov, float)
     ym = y.mean(0)
     yc, ec = y - ym, e - e.mean(0)
-    # ridge, scaled to the spread of the labels: a drive that stays centred identifies no gain
-    lam = ridge * len(y) + 1e-12
-    g = np.linalg.solve(yc.T @ yc + lam * np.eye(4), yc.T @ ec).T
+    n = len(y)
+    cyy, cey = yc.T @ yc / n, ec.T @ yc / n
+    # the truth's covariance, kept positive definite; ridge scaled to the labels' spread: a drive that stays
+    # centred identifies no gain
+    w, v = np.linalg.eigh(cyy - noise)
+    ctt = (v * np.clip(w, 0.1 * np.clip(np.linalg.eigvalsh(cyy), 0, None).min() + 1e-12, None)) @ v.T
+    g = np.linalg.solve(ctt + (ridge + 1e-12) * np.eye(4), (cey + noise).T).T
     mu = e.mean(0) - g @ ym
     r = e - mu - y @ g.T
     cov = np.cov(r.T) if len(r) > 1 else np.zeros((4, 4))
+    ig = np.eye(4) + g
+    cov = cov - ig @ noise @ ig.T  # what the labels' own noise adds to the residual
+    w, v = np.linalg.eigh((cov + cov.T) / 2)
+    cov = (v * np.clip(w, 0.0, None)) @ v.T
     cov = (cov + cov.T) / 2
     rho = 0.0
-    if len(pair_index):
-        a, b = r[pair_index[:, 0]], r[pair_index[:, 1]]
-        denom = float(np.sqrt((a * a).sum() * (b * b).sum()))
-        rho = float(np.clip((a * b).sum() / denom, 0.0, 0.995)) if denom > 0 else 0.0
+    if len(pair_index) and np.trace(cov) > 0:  # lag-1 covariance over the noise's own variance (labels' removed:
+        a, b = r[pair_index[:, 0]], r[pair_index[:, 1]]  # white label noise adds to the variance, not the lag)
+        ac = a - a.mean(0)
+        rho = float(np.clip((ac * (b - b.mean(0))).sum() / len(a) / np.trace(cov), 0.0, 0.995))
     model = PerceptionErrorModel(tuple(mu.tolist()), tuple(map(tuple, g.tolist())), tuple(map(tuple, cov.tolist())),
                                  rho, frames=int(frames if frames is not None else len(e)), pairs=int(len(pair_index)),
                                  frame_dt_s=float(frame_dt_s), source=source)
@@ -192,7 +206,12 @@ def fit_error_model(paths, centerline_weights: str = "", camera_calibration: str
         rectify = TwinView(cal)
         camera = rectify.rectifier(w, h).target
     say(f"self-labelling the frames of {len(ds.drives)} drive(s) for the perception error model")
-    labels = self_label(ds, SelfLabelConfig(every=every), camera=camera, progress=say, transform=rectify)
+    # the labeller's own labels, each from its own frame (not fused with or carried from neighbours: their errors
+    # would then be smooth in time and could not be told from the perception's)
+    labels = self_label(ds, SelfLabelConfig(every=every, fuse=False), camera=camera, progress=say, transform=rectify)
+    own = ~labels.carried
+    labels = dataclasses.replace(labels, drive=labels.drive[own], index=labels.index[own],
+                                 coefficients=labels.coefficients[own], carried=labels.carried[own])
     if len(labels) < 20:
         c = labels.counts
         raise ValueError(f"only {len(labels)} frames could be labelled ({c['frames']} looked at; refused: {c['refused']}; "
@@ -207,8 +226,16 @@ def fit_error_model(paths, centerline_weights: str = "", camera_calibration: str
     for k in range(len(labels) - 1):
         if labels.drive[k] == labels.drive[k + 1] and labels.index[k + 1] - labels.index[k] == every:
             pairs.append((k, k + 1))
+    # the labels' own noise from their second differences over consecutive frames (the true centreline moves
+    # smoothly in the car's frame: ~1 mm of curvature per frame at JetRacer speeds; white noise gives 6 N)
+    triples = np.array([(a, b, c) for (a, b), (b2, c) in zip(pairs, pairs[1:]) if b == b2], int).reshape(-1, 3)
+    label_noise = np.zeros((4, 4))
+    if len(triples) >= 20:
+        sd = y[triples[:, 0]] - 2 * y[triples[:, 1]] + y[triples[:, 2]]
+        label_noise = sd.T @ sd / len(sd) / 6.0
     dt = _frame_period(ds) * every
     fitted = fit_errors(e, y, np.array(pairs, int).reshape(-1, 2), frame_dt_s=dt, frames=len(labels),
+                        label_noise_cov=label_noise,
                         source=f"weights={centerline_weights or 'shipped'} calibration={camera_calibration or 'none'} "
                                f"data={', '.join(map(str, paths if isinstance(paths, list | tuple) else [paths]))}")
     if every > 1:  # rho per frame from rho per `every` frames
@@ -219,7 +246,8 @@ def fit_error_model(paths, centerline_weights: str = "", camera_calibration: str
               "error_rms_m": dict(zip(map(_fmt_x, OFFSETS_X), rms.tolist())),
               "noise_rms_m": dict(zip(map(_fmt_x, OFFSETS_X), fitted.stationary_rms_m())),
               "mean_m": dict(zip(map(_fmt_x, OFFSETS_X), fitted.mean_m)),
-              "gain_diagonal": np.diag(np.asarray(fitted.gain)).tolist(), "rho": fitted.rho}
+              "gain_diagonal": np.diag(np.asarray(fitted.gain)).tolist(), "rho": fitted.rho,
+              "label_noise_rms_m": dict(zip(map(_fmt_x, OFFSETS_X), np.sqrt(np.diag(label_noise)).tolist()))}
     return fitted, report
 
 
