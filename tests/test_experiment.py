@@ -43,6 +43,8 @@ def test_bad_experiment_arguments_are_named(capsys):
     assert "minutes must be" in capsys.readouterr().err
     assert main(["transfer", "experiment", "--policy", "nope"]) == 2
     assert "no such shipped policy" in capsys.readouterr().err
+    assert main(["transfer", "experiment", "--fine-tune-inputs", "dreams"]) == 2
+    assert "fine_tune_inputs must be one of" in capsys.readouterr().err
 
 
 @pytest.mark.slow

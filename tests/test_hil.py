@@ -176,6 +176,9 @@ def test_a_session_under_a_profile_records_what_the_car_saw_and_keeps_the_profil
     assert b"jetracer-tatami" in truth_bytes and b"steer_asymmetry" in truth_bytes and b"/cmd/applied" in truth_bytes
     s = read_session(tmp_path / "session.mcap")
     assert sum(len(e) for e in s.episodes) >= 80
+    # frame arrival to command, as the car's file tells it: its compute time, a few ms here
+    lat = np.concatenate([e.latency_ms for e in s.episodes])
+    assert 0.0 < np.nanmedian(lat) < 100.0, np.nanmedian(lat)
     # the same session in one process, through the same codecs, drives the same path
     core = TwinCore(twin)
     stack = build_stack(CAR)  # the car node's own stack

@@ -118,6 +118,11 @@ def test_review_converts_a_dataset(recorded):
     assert v.rrd.exists() and rows["/camera/image"] == 150 and v.url is None
     assert rows["/map/odometry_car"] == 150 and rows["/map/odometry"] == 16  # the path every 10th step and the last
     assert rows["/series/lane/d_perceived"] == 150 and rows["/series/command/steering_cmd"] == 150
+    # what the car's file holds beyond that: its perceived centreline over the frame, latency, T265 confidence
+    assert rows["/camera/centerline_perceived"] >= 140
+    assert rows["/series/system/latency_ms"] == 150 and rows["/series/system/t265_confidence"] == 150
+    s = read_session(folder / "ep.mcap")
+    assert np.isfinite(s.episodes[0].latency_ms).all() and set(s.episodes[0].confidence) == {3}
     assert rrd_steps(v.rrd, "/events") == [1, 150]  # the episode's start and end, at its first and last steps
 
 

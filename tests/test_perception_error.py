@@ -172,3 +172,14 @@ def test_eval_drives_against_the_modelled_perception(tmp_path):
     assert off["rmse_m"] > truth["rmse_m"] + 0.025  # measured: 2.4 -> 5.8 cm (the first metres start centred)
     with pytest.raises(ValueError, match="perception-error"):
         EvalConfig(**common, inputs="modelled").validate()
+
+
+def test_the_command_names_what_is_missing(tmp_path, capsys):
+    from snowlane.cli import main
+
+    assert main(["perception", "error", str(tmp_path), "--out", str(tmp_path / "m.json")]) == 2
+    err = capsys.readouterr().err
+    assert "snowlane perception error: error:" in err and str(tmp_path) in err
+    assert main(["perception", "error", str(tmp_path), "--out", str(tmp_path / "m.json"), "--minutes", "nan"]) == 2
+    assert "--minutes" in capsys.readouterr().err
+    assert not (tmp_path / "m.json").exists()

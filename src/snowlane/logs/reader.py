@@ -36,6 +36,11 @@ class Episode:
     frames: np.ndarray | None
     """(N, H, W, 3) RGB uint8, decoded from JPEG, or None when no frames were recorded."""
     end_reason: str | None = None
+    confidence: np.ndarray | None = None
+    """(N,) the T265's tracker confidence (0-3) of the step's odometry."""
+    latency_ms: np.ndarray | None = None
+    """(N,) the car's latency: from the frame's arrival to the sending of the command that answered it, by the
+    file's log times (ms; NaN: no frame)."""
 
     @property
     def reward(self) -> np.ndarray:
@@ -165,15 +170,16 @@ def read_session(path: str | Path, frames: bool = True) -> Session:
         if episode < 0:
             continue
         row = per_episode[episode]["steps"].setdefault(seq, {"wall": log_ns * 1e-9})
-        if topic == m.CAMERA and not frames:
-            continue
         if topic == m.CAMERA:
+            row["frame_t"] = log_ns * 1e-9
+            if not frames:
+                continue
             row["frame"] = cv2.cvtColor(cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR),
                                         cv2.COLOR_BGR2RGB)
         elif topic == m.ODOM:
-            row["odom"], row["t"] = m.odometry_array(msg), m.stamp_seconds(msg)
+            row["odom"], row["t"], row["conf"] = m.odometry_array(msg), m.stamp_seconds(msg), m.confidence_of(msg)
         elif topic == m.CMD_SENT:
-            row[topic] = np.asarray(msg.axes, np.float32)
+            row[topic], row["cmd_t"] = np.asarray(msg.axes, np.float32), log_ns * 1e-9
         elif topic == m.INPUTS:
             row["inputs"] = np.asarray(msg.data, np.float32)
         elif topic == m.REWARD:
@@ -186,9 +192,9 @@ def _episode(index: int, d: dict) -> Episode:
     last = None  # a period in which no T265 sample arrived (a gap) keeps the car's last odometry
     for _, r in sorted(d["steps"].items()):
         if "odom" in r:
-            last = r["odom"], r["t"]
+            last = r["odom"], r["t"], r["conf"]
         elif last is not None and m.CMD_SENT in r:
-            r["odom"], r["t"] = last
+            r["odom"], r["t"], r["conf"] = last
     # a step counts once its odometry, commands and inputs all arrived (a torn end drops the partial one)
     rows = [r for _, r in sorted(d["steps"].items()) if {"odom", m.CMD_SENT, "inputs"} <= set(r)]
     steps = np.array(sorted(s for s, r in d["steps"].items() if r in rows), np.int64)
@@ -198,7 +204,8 @@ def _episode(index: int, d: dict) -> Episode:
     frames = np.stack([r["frame"] for r in rows]) if rows and all("frame" in r for r in rows) else None
     return Episode(index, steps, np.array([r["t"] for r in rows]), np.array([r["wall"] for r in rows]),
                    col("odom", 6), col(m.CMD_SENT, 2), col("inputs", 7), terms, frames,
-                   d["end"])
+                   d["end"], np.array([r["conf"] for r in rows], np.int64),
+                   np.array([(r["cmd_t"] - r["frame_t"]) * 1e3 if "frame_t" in r else np.nan for r in rows]))
 
 
 def read_truth(path: str | Path) -> dict[int, dict]:

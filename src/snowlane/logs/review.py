@@ -12,6 +12,7 @@ from urllib.parse import quote
 import numpy as np
 import rerun as rr
 
+from snowlane.contract.camera import CameraConfig, cubic_pixels
 from snowlane.logs.reader import read_session, read_truth, session_file, truth_path
 from snowlane.logs.rerun_log import RerunRecorder, rerun_cli
 
@@ -23,14 +24,20 @@ def mcap_to_rrd(path: str | Path, out: str | Path | None = None) -> Path:
     out = Path(out) if out else Path(path).with_suffix(".review.rrd")
     with RerunRecorder(out) as rec:
         for ep in s.episodes:
+            # the perceived centreline as the twin's camera sees it (the frame geometry perception works in)
+            cam = CameraConfig(width=ep.frames.shape[2], height=ep.frames.shape[1]) if ep.frames is not None else None
             for i in range(len(ep)):
                 terms = {k: v[i] for k, v in ep.reward_terms.items()}
+                latency = None if ep.latency_ms is None or not np.isfinite(ep.latency_ms[i]) else float(ep.latency_ms[i])
                 rec.log_step(int(ep.step[i]), float(ep.time_s[i]),
                              image=ep.frames[i] if ep.frames is not None else None,
                              lane={"d_perceived": ep.inputs[i, 0], "phi_perceived": ep.inputs[i, 1],
                                    "v_estimated": ep.inputs[i, 2]},
                              command=ep.cmd_sent[i], applied=truth.get(int(ep.step[i]), {}).get("applied"),
-                             rewards=terms)
+                             rewards=terms,
+                             centerline_perceived_px=None if cam is None else cubic_pixels(cam, ep.inputs[i, 3:7]),
+                             latency_ms=latency,
+                             confidence=None if ep.confidence is None else float(ep.confidence[i]))
                 rec.rec.log("map/odometry_car", rr.Points2D([ep.odom[i, :2] * np.array([100.0, -100.0])], radii=3.0,
                                                             colors=[(230, 30, 30)]))
                 if i % 10 == 0 or i == len(ep) - 1:  # the driven path, not re-logged whole every step
