@@ -128,3 +128,23 @@ def test_a_noise_free_t265_gives_zero_noise_not_a_crash():
         v, lo, hi = stats[k]
         assert v == pytest.approx(0.0, abs=1e-6) and lo <= v <= hi
     assert stats["latency_s"][0] == pytest.approx(0.006, abs=1e-6)
+
+
+def test_a_fit_the_data_cannot_pin_down_keeps_the_twins_values():
+    """The drive fit of a policy's own drives (little throttle variation), as measured: free speed 11.1 m/s in
+    [5.4, 16.9] (true 3.2). The whole drive fit is dropped, with the reason; a precise steering fit stays."""
+    from snowlane.transfer.identify import Estimate, imprecise_fits
+
+    e = lambda f, v, lo, hi: Estimate(f, v, lo, hi, 2.4, "fit")  # noqa: E731
+    est = {f.field: f for f in (
+        e("dynamics.max_speed_mps", 11.13, 5.40, 16.87), e("dynamics.stall_force_n", 13.3, 12.5, 14.1),
+        e("dynamics.rolling_resistance", 0.211, 0.169, 0.253), e("actuators.esc_tau_s", 0.093, 0.085, 0.10),
+        e("actuators.dead_time_s", 0.0756, 0.0742, 0.0769), e("actuators.steering_offset", 0.030, 0.0296, 0.0309),
+        e("dynamics.max_steer_rad", 0.402, 0.4016, 0.4026))}
+    bad = imprecise_fits(est)
+    assert set(bad) == {"dynamics.max_speed_mps", "dynamics.stall_force_n", "dynamics.rolling_resistance",
+                        "actuators.esc_tau_s"}
+    assert "drive fit is not pinned down" in bad["dynamics.rolling_resistance"] and "--excite" in bad["actuators.esc_tau_s"]
+    assert "dynamics.max_speed_mps 11.13 [5.4, 16.87]" in bad["dynamics.stall_force_n"]
+    est["actuators.steering_offset"] = e("actuators.steering_offset", 0.03, -0.01, 0.07)
+    assert "actuators.dead_time_s" in imprecise_fits(est)  # an imprecise offset: the steering fit goes too

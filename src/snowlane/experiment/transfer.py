@@ -272,21 +272,27 @@ def run_experiment(cfg: ExperimentConfig, progress=None) -> dict:
 
 
 def _figure(path: Path, rows: list[dict]) -> str:
+    """G against minutes of data, one line per method: on the lateral RMSE and on departures per km (a car that
+    leaves the lane early has a small RMSE, so both are shown)."""
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    for (p, row) in dict.fromkeys((r["policy"], r["row"]) for r in rows if r["minutes"] > 0):
-        pts = sorted((r["minutes"], r["gap_closed"], *r["gap_closed_ci95"]) for r in rows
-                     if r["policy"] == p and r["row"] == row)
-        m, g, lo, hi = (np.array(v) for v in zip(*pts))
-        ax.errorbar(m, g, yerr=[g - lo, hi - g], marker="o", capsize=3, label=f"{p} {row}")
-    for r in rows:
-        if r["row"] == "domain-randomised":
-            ax.axhline(r["gap_closed"], ls="--", lw=1, color="grey", label=f"{r['policy']} domain-randomised")
-    ax.axhline(0, color="k", lw=0.6)
-    ax.set_xlabel("minutes of recorded driving")
-    ax.set_ylabel("gap closed G")
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for ax, key, title in ((axes[0], "gap_closed", "on lateral RMSE"),
+                           (axes[1], "gap_closed_departures", "on departures per km")):
+        for (p, row) in dict.fromkeys((r["policy"], r["row"]) for r in rows if r["minutes"] > 0):
+            pts = sorted((r["minutes"], r[key], *r[f"{key}_ci95"]) for r in rows if r["policy"] == p and r["row"] == row)
+            m, g, lo, hi = (np.array(v, float) for v in zip(*pts))
+            ax.errorbar(m, g, yerr=[np.nan_to_num(g - lo), np.nan_to_num(hi - g)], marker="o", capsize=3,
+                        label=f"{p} {row}")
+        for r in rows:
+            if r["row"] == "domain-randomised" and np.isfinite(r[key]):
+                ax.axhline(r[key], ls="--", lw=1, color="grey", label=f"{r['policy']} domain-randomised")
+        ax.axhline(0, color="k", lw=0.6)
+        ax.axhline(1, color="k", lw=0.6, ls=":")
+        ax.set_xlabel("minutes of recorded driving")
+        ax.set_ylabel("gap closed G")
+        ax.set_title(f"G {title} (95 % CI over seeds)", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -814,6 +814,10 @@ def identify(paths, cfg: IdentifyConfig = IdentifyConfig(), progress=None) -> Id
             put("dynamics.battery_sag_per_min", v, *ci("battery_sag_per_min", v), m, "speed fit over the session clock")
     finally:
         world.close()
+    for fld, why in imprecise_fits(est).items():  # a fit the data could not pin down keeps the twin's values
+        est.pop(fld, None)
+        values.pop(fld, None)
+        missing[fld] = why
     profile = build_profile(values, name=f"calibrated:{Path(str(paths if isinstance(paths, (str, Path)) else paths[0])).name}")
     for part in ("dynamics", "actuators", "camera", "track", "t265"):
         for f in dataclasses.fields(getattr(TWIN, part)):
@@ -824,6 +828,46 @@ def identify(paths, cfg: IdentifyConfig = IdentifyConfig(), progress=None) -> Id
     say("fidelity check on held-out drives")
     result.fidelity, result.traces = fidelity(drives, held, profile)
     return result
+
+
+PRECISION = {
+    "actuators.dead_time_s": 0.25, "actuators.servo_tau_s": 0.3, "dynamics.max_steer_rad": 0.1,
+    "actuators.steering_offset": ("abs", 0.02), "dynamics.steer_asymmetry": ("abs", 0.05),
+    "actuators.esc_tau_s": 0.4, "dynamics.max_speed_mps": 0.2, "dynamics.stall_force_n": 0.2,
+}
+"""The widest 95 % interval (half-width) an estimate may have and still be used: relative to its value, or
+absolute where marked. Good excited drives give a few per cent (docs/transfer.md); a policy's own drives
+with little throttle variation gave +-51 % on the free speed (and a 3.5x error)."""
+FIT_GROUPS = {
+    "steering": ("actuators.dead_time_s", "actuators.servo_tau_s", "actuators.steering_offset",
+                 "actuators.servo_backlash", "dynamics.max_steer_rad", "dynamics.steer_asymmetry"),
+    "drive": ("actuators.esc_tau_s", "dynamics.esc_deadband", "dynamics.max_speed_mps", "dynamics.stall_force_n",
+              "dynamics.rolling_resistance", "dynamics.battery_sag_per_min"),
+}
+"""Fields estimated together by one fit: when one of its gated fields is imprecise, the fit as a whole is not
+trusted (its parameters trade against each other)."""
+
+
+def imprecise_fits(est: dict) -> dict[str, str]:
+    """``{field: why}`` for every field of a fit (``FIT_GROUPS``) whose gated estimates (``PRECISION``) have an
+    interval wider than allowed: the data did not pin the fit down."""
+    out = {}
+    for group, fields in FIT_GROUPS.items():
+        bad = []
+        for f in fields:
+            if f not in est or f not in PRECISION:
+                continue
+            e, tol = est[f], PRECISION[f]
+            half = (e.high - e.low) / 2
+            allowed = tol[1] if isinstance(tol, tuple) else tol * abs(e.value)
+            if not (math.isfinite(half) and half <= allowed):
+                bad.append(f"{f} {e.value:.4g} [{e.low:.4g}, {e.high:.4g}]")
+        if bad:
+            why = (f"the {group} fit is not pinned down by these data ({'; '.join(bad)}: wider than "
+                   f"{'steering' if group == 'steering' else 'throttle'} excitation would give): kept the twin's value; "
+                   f"record longer with --excite{' (its throttle steps and coast pulses)' if group == 'drive' else ''}")
+            out.update({f: why for f in fields if f in est})
+    return out
 
 
 _WHY = {
