@@ -95,11 +95,12 @@ class FineTuneConfig:
     reperceive: bool = True
     """With adapted perception (centerline_weights and/or camera_calibration), recompute the recorded steps'
     d, phi, c0..c3 from their frames with it, so the policy learns on the inputs it will get (v stays as recorded)."""
-    inputs: str = "perceived"
-    """What the policy reads in the calibrated twin: 'perceived' (the perception pipeline on the twin's frames),
+    inputs: str = "truth"
+    """What the policy reads in the calibrated twin: 'truth' (the default: fast, and on jetracer-tatami the one that
+    helped, docs/transfer.md), 'perceived' (the perception pipeline on the twin's frames: ~10x the cost per step),
     'modelled' (the truth turned into what the car's perception reports on its own track: the error model
     fitted on the recorded frames, :mod:`snowlane.transfer.perception_error`; fast, no rendering for state
-    policies) or 'truth'."""
+    policies)."""
     perception_error: str = ""
     """A perception error model (JSON) for --inputs modelled; empty: fit one on the data now, with the given
     centerline weights and camera calibration (best on drives the DCNN was not fine-tuned on)."""
