@@ -8,9 +8,11 @@ from snowlane.cli import main
 from snowlane.experiment.transfer import ExperimentConfig, run_experiment, summarise, t_interval
 
 
-def test_a_tiny_grid_runs_end_to_end(tmp_path):
+@pytest.mark.parametrize("driver", ["policy", "manual"])
+def test_a_tiny_grid_runs_end_to_end(tmp_path, driver):
     cfg = ExperimentConfig(reality="random:7", policy="ddpg", method="offline", baselines=False, minutes="0.15",
-                           seeds=1, routes=1, max_route_s=3.0, steps=30, out=str(tmp_path), progress=False)
+                           seeds=1, routes=1, max_route_s=3.0, steps=30, out=str(tmp_path), progress=False,
+                           driver=driver)
     r = run_experiment(cfg)
     rows = {x["row"]: x for x in r["rows"]}
     assert set(rows) == {"zero-shot", "twin (ideal)", "offline"}
@@ -20,6 +22,8 @@ def test_a_tiny_grid_runs_end_to_end(tmp_path):
     assert all("gap_closed" in x for x in saved["rows"])
     assert (tmp_path / "gap_closed.png").stat().st_size > 0
     assert (tmp_path / "cells" / "ddpg-offline-m0.15-s0" / "policy.pt").exists()
+    recorded = tmp_path / "data" / ("manual-s0" if driver == "manual" else "ddpg-s0") / "session-000" / "session.mcap"
+    assert recorded.exists()  # who drove: the policy, or the (emulated) person
 
 
 def test_the_gap_closed_and_its_interval_over_seeds():
@@ -43,6 +47,8 @@ def test_bad_experiment_arguments_are_named(capsys):
     assert "minutes must be" in capsys.readouterr().err
     assert main(["transfer", "experiment", "--policy", "nope"]) == 2
     assert "no such shipped policy" in capsys.readouterr().err
+    assert main(["transfer", "experiment", "--driver", "ghost"]) == 2
+    assert "driver must be" in capsys.readouterr().err
     assert main(["transfer", "experiment", "--fine-tune-inputs", "dreams"]) == 2
     assert "fine_tune_inputs must be one of" in capsys.readouterr().err
 

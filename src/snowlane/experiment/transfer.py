@@ -75,6 +75,12 @@ class ExperimentConfig:
     fine_tune_inputs: str = "truth"
     """What the policy reads while fine-tuning in the calibrated twin ('snowlane fine-tune --inputs'): 'truth' (fast;
     the twin's perception is not the car's anyway), 'perceived' or 'modelled'."""
+    driver: str = "policy"
+    """Who drives the recorded minutes: 'policy' (the sim policy itself) or 'manual' (a person with a gamepad; here the
+    emulated driver). On jetracer-tatami the sim policy leaves the lane every few metres, so its drives barely
+    excite the car: identified from them, the calibrated twin was wrong (dead time +20 ms, no drive fit) and
+    fine-tuning in it made the policy worse, where the same fine-tuning on 5 manual minutes helped
+    (docs/transfer.md)."""
     excite: bool = True
     """Superimpose the identification signal on the recorded drives (record --excite: the dead time and lags need
     its steps)."""
@@ -109,6 +115,9 @@ class ExperimentConfig:
         if not 1 <= self.seeds <= 20 or self.routes < 1 or self.workers < 1 or self.steps < 1:
             raise ValueError("seeds must be in [1, 20]; routes, workers and steps >= 1")
         from snowlane.transfer.finetune import INPUTS
+
+        if self.driver not in ("policy", "manual"):
+            raise ValueError(f"driver must be 'policy' or 'manual', got {self.driver!r}")
 
         if self.fine_tune_inputs not in INPUTS:
             raise ValueError(f"fine_tune_inputs must be one of {', '.join(INPUTS)}, got {self.fine_tune_inputs!r}")
@@ -176,9 +185,10 @@ def _cells(cfg: ExperimentConfig, data: dict) -> list[dict]:
 
 
 def _record(cfg: ExperimentConfig, policy: str, seed: int, minutes: float) -> str:
-    folder = Path(cfg.out) / "data" / f"{Path(policy).stem}-s{seed}"
+    manual = cfg.driver == "manual"
+    folder = Path(cfg.out) / "data" / (f"manual-s{seed}" if manual else f"{Path(policy).stem}-s{seed}")
     if not (folder / "session-000" / "session.mcap").exists():
-        record(RecordConfig(reality=cfg.reality, policy=policy, minutes=minutes, out=str(folder), seed=seed,
+        record(RecordConfig(reality=cfg.reality, policy=policy, manual=manual, minutes=minutes, out=str(folder), seed=seed,
                             desnow=False, camera_calibration=cfg.camera_calibration,
                             centerline_weights=cfg.centerline_weights, excite=cfg.excite, progress=False))
     return str(folder)
