@@ -286,8 +286,12 @@ def _figure(path: Path, rows: list[dict]) -> str:
     leaves the lane early has a small RMSE, so both are shown)."""
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    minutes = sorted({r["minutes"] for r in rows if r["minutes"] > 0}) or [1.0]
     for ax, key, title in ((axes[0], "gap_closed", "on lateral RMSE"),
                            (axes[1], "gap_closed_departures", "on departures per km")):
+        if not any(np.isfinite(r[key]) for r in rows if r["minutes"] > 0):
+            ax.text(0.5, 0.5, "undefined: the zero-shot policy is\nno worse than the ideal here", ha="center",
+                    va="center", transform=ax.transAxes, fontsize=9)
         for (p, row) in dict.fromkeys((r["policy"], r["row"]) for r in rows if r["minutes"] > 0):
             pts = sorted((r["minutes"], r[key], *r[f"{key}_ci95"]) for r in rows if r["policy"] == p and r["row"] == row)
             m, g, lo, hi = (np.array(v, float) for v in zip(*pts))
@@ -298,6 +302,7 @@ def _figure(path: Path, rows: list[dict]) -> str:
                 ax.axhline(r[key], ls="--", lw=1, color="grey", label=f"{r['policy']} domain-randomised")
         ax.axhline(0, color="k", lw=0.6)
         ax.axhline(1, color="k", lw=0.6, ls=":")
+        ax.set_xlim(0, max(minutes) * 1.1 + 0.2)
         ax.set_xlabel("minutes of recorded driving")
         ax.set_ylabel("gap closed G")
         ax.set_title(f"G {title} (95 % CI over seeds)", fontsize=9)
