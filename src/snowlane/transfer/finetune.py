@@ -449,7 +449,7 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
         ranges_path = str(out / "ranges.json")
         Path(ranges_path).write_text(json.dumps(narrow_ranges(load_profile(profile_path), cfg.narrow), indent=1))
     error_model, error_report = None, None
-    if cfg.inputs == "modelled":
+    if cfg.inputs == "modelled" and profile_path:  # (offline without a twin drives none)
         if cfg.perception_error:
             error_model = PerceptionErrorModel.load(cfg.perception_error)
         else:
