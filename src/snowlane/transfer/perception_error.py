@@ -8,9 +8,10 @@ module measures those errors on recorded frames and plays them into the twin: a 
 model* in the sense of Piazzoni et al. (2020, "Modeling perception errors towards robust decision
 making in autonomous vehicles"), fitted here without any truth.
 
-**Fitting** (:func:`fit_error_model`). The frames of the recordings are self-labelled
-(:mod:`snowlane.transfer.selflabel`: the classical labeller and labels carried by T265 ego-motion)
-and run through the car's perception (the adapted DCNN, the camera calibration). Errors are taken as
+**Fitting** (:func:`fit_error_model`). The frames of the recordings that the classical labeller accepts
+are labelled (:mod:`snowlane.transfer.selflabel`, each frame's own label: not fused with or carried
+from neighbours, whose errors would be smooth in time like the perception's) and run through the
+car's perception (the adapted DCNN, the camera calibration). Errors are taken as
 the lateral position of the perceived centreline minus the label's at ``OFFSETS_X`` (0, 1/3, 2/3, 1 m
 ahead; four points fix a cubic), and modelled as
 
@@ -20,8 +21,10 @@ with ``y_t`` the label's positions at the same points: a bias ``mu``, a gain err
 least squares: a perception that reads an off-centre car as more centred than it is has G < 0 on the
 diagonal) and coloured noise of stationary covariance ``S`` and per-frame correlation ``rho`` (one
 for all points, so the stationary covariance is exactly S). Use drives the DCNN was not fine-tuned
-on, or its error is underestimated. The self-labels have errors of their own (a few cm, see
-``docs/transfer.md``), which the noise absorbs: the model is a little pessimistic, not optimistic.
+on, or its error is underestimated. The labels' own noise is estimated from their second differences
+over consecutive frames and corrected for (errors in variables, :func:`fit_errors`). The labeller
+accepts mostly straight stretches with both markings in view, so the model describes those: on
+curves the car's far-field error is far larger than it says (measured in ``docs/transfer.md``).
 
 **Playing it** (:class:`ModelledPerception`): a wrapper on a twin env that observes the truth
 (``observation='state'``, or AR-CADPG's image with true kinematics) turns the true centreline into
