@@ -54,9 +54,15 @@ def test_each_method_repairs_a_mistrimmed_policy(drives, mistrimmed, tmp_path, m
     b, a = r["before"], r["after"]
     # scored closed loop on 3 held-out routes of the twin, as the car scores itself (its perceived inputs):
     # the mis-trimmed policy leaves the lane on 2 of them (measured: offline, hybrid then 0, twin 1)
-    assert a["car_reward"] > 1.2 * b["car_reward"], (b, a)
-    assert a["failures"] < b["failures"], (b, a)
-    assert a["perceived_lateral_rms_m"] < 0.95 * b["perceived_lateral_rms_m"], (b, a)
+    if kw.get("inputs") == "modelled":
+        # scored in the twin playing the fitted perception error (it reads the offset smaller: no route failed
+        # before); measured: perceived lateral RMS 8.9 -> 3.3 cm, car-side reward 248 -> 296, metres 33 -> 40
+        assert a["perceived_lateral_rms_m"] < 0.6 * b["perceived_lateral_rms_m"], (b, a)
+        assert a["car_reward"] > 1.1 * b["car_reward"] and a["failures"] <= b["failures"], (b, a)
+    else:
+        assert a["car_reward"] > 1.2 * b["car_reward"], (b, a)
+        assert a["failures"] < b["failures"], (b, a)
+        assert a["perceived_lateral_rms_m"] < 0.95 * b["perceived_lateral_rms_m"], (b, a)
     # the output is a policy in the shipped format, loadable without executing code
     ck = torch.load(r["out"], weights_only=True)
     assert {"encoder", "actor", "critic"} <= set(ck["nets"])
