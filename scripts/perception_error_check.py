@@ -15,9 +15,10 @@ import numpy as np
 from snowlane.logs.reader import read_truth
 from snowlane.perception.centerline import SHIPPED_WEIGHTS, load_centerline, predict
 from snowlane.perception.rectify import CameraCalibration, TwinView
+from snowlane.sim.perception_error import _V
 from snowlane.transfer.dataset import first_minutes, load
 from snowlane.transfer.perception import _inputs
-from snowlane.transfer.perception_error import _V, fit_error_model, fit_errors
+from snowlane.transfer.perception_error import fit_error_model, fit_errors
 
 
 def summary(model, error_rms) -> dict:

@@ -8,7 +8,8 @@ import pytest
 
 from snowlane.perception.centerline import pose_from_coefficients
 from snowlane.sim.env import LaneKeepingEnv
-from snowlane.transfer.perception_error import _V, _V_INV, ModelledPerception, PerceptionErrorModel, fit_error_model, fit_errors
+from snowlane.sim.perception_error import _V, _V_INV, ModelledPerception, PerceptionErrorModel
+from snowlane.transfer.perception_error import fit_error_model, fit_errors
 
 TRUE = PerceptionErrorModel(
     mean_m=(0.01, 0.0, -0.02, -0.05),

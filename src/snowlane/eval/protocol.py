@@ -90,7 +90,7 @@ class EvalConfig:
         if (self.inputs == "modelled") != bool(self.perception_error):
             raise ValueError("--inputs modelled needs --perception-error FILE, and --perception-error needs --inputs modelled")
         if self.perception_error:
-            from snowlane.transfer.perception_error import PerceptionErrorModel
+            from snowlane.sim.perception_error import PerceptionErrorModel
 
             PerceptionErrorModel.load(self.perception_error)
         if self.reality:
@@ -112,7 +112,7 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
                          desnow=cfg.desnow)
     wrapped = env
     if cfg.inputs == "modelled":
-        from snowlane.transfer.perception_error import ModelledPerception, PerceptionErrorModel
+        from snowlane.sim.perception_error import ModelledPerception, PerceptionErrorModel
 
         wrapped = ModelledPerception(wrapped, PerceptionErrorModel.load(cfg.perception_error))
     if cfg.dead_time_s > 0:

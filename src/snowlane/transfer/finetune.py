@@ -55,10 +55,11 @@ from snowlane.perception.rectify import CameraCalibration, TwinView
 from snowlane.plotting import pyplot
 from snowlane.seeds import FINETUNE_SEED_BASE, MAX_RUN_SEED
 from snowlane.sim.env import LaneKeepingEnv
+from snowlane.sim.perception_error import ModelledPerception, PerceptionErrorModel
 from snowlane.sim.reality import load_profile
 from snowlane.sim.task import LaneKeepingTask, RewardConfig, car_side_outcome
 from snowlane.transfer.dataset import Dataset, Drive, first_minutes, load
-from snowlane.transfer.perception_error import ModelledPerception, PerceptionErrorModel, fit_error_model
+from snowlane.transfer.perception_error import fit_error_model
 
 METHODS = ("twin", "hybrid", "offline")
 INPUTS = ("perceived", "modelled", "truth")
