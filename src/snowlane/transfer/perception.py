@@ -81,6 +81,18 @@ def _inputs(frames: list[np.ndarray], size: int, desnow) -> np.ndarray:
     return np.concatenate(res)
 
 
+def rectification(ds, camera_calibration: str):
+    """(rectify, camera) for a dataset's frames: the calibration's view through the twin's camera at the frames'
+    size and that camera (for labelling), or (None, None) without a calibration."""
+    if not camera_calibration:
+        return None, None
+    cal = CameraCalibration.load(camera_calibration)
+    first = next(ds.frames(), None)
+    h, w = first[2].shape[:2] if first is not None else (cal.height, cal.width)
+    rectify = TwinView(cal)
+    return rectify, rectify.rectifier(w, h).target
+
+
 def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig(), progress=None) -> dict:
     cfg.validate()
     say = progress or (lambda msg: None)
@@ -88,13 +100,7 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     ds = load(paths).require_drives()
     ds.drives = first_minutes(ds.drives, cfg.minutes)
     say(f"self-labelling the frames of {len(ds.drives)} drive(s)")
-    rectify, camera = None, None
-    if cfg.camera_calibration:
-        cal = CameraCalibration.load(cfg.camera_calibration)
-        first = next(ds.frames(), None)
-        h, w = first[2].shape[:2] if first is not None else (cal.height, cal.width)
-        rectify = TwinView(cal)
-        camera = rectify.rectifier(w, h).target
+    rectify, camera = rectification(ds, cfg.camera_calibration)
     labels = self_label(ds, SelfLabelConfig(every=cfg.every, camera_latency_s=cfg.camera_latency_s), camera=camera,
                         progress=say, transform=rectify)
     c = labels.counts

@@ -88,22 +88,15 @@ def fit_error_model(paths, centerline_weights: str = "", camera_calibration: str
                     every: int = 1, progress=None) -> tuple[PerceptionErrorModel, dict]:
     """Fit the model on the recordings under ``paths`` (frames, T265, stamps only); (model, report)."""
     from snowlane.perception.centerline import SHIPPED_WEIGHTS
-    from snowlane.perception.rectify import CameraCalibration, TwinView
     from snowlane.transfer.dataset import first_minutes, load
-    from snowlane.transfer.perception import _inputs
+    from snowlane.transfer.perception import _inputs, rectification
     from snowlane.transfer.selflabel import SelfLabelConfig, frames_of, self_label
 
     say = progress or (lambda msg: None)
     ds = load(paths).require_drives()
     if minutes > 0:
         ds.drives = first_minutes(ds.drives, minutes)
-    rectify, camera = None, None
-    if camera_calibration:
-        cal = CameraCalibration.load(camera_calibration)
-        first = next(ds.frames(), None)
-        h, w = first[2].shape[:2] if first is not None else (cal.height, cal.width)
-        rectify = TwinView(cal)
-        camera = rectify.rectifier(w, h).target
+    rectify, camera = rectification(ds, camera_calibration)
     say(f"self-labelling the frames of {len(ds.drives)} drive(s) for the perception error model")
     # the labeller's own labels, each from its own frame (not fused with or carried from neighbours: their errors
     # would then be smooth in time and could not be told from the perception's)
