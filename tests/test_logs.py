@@ -232,6 +232,9 @@ def test_each_episode_keeps_its_own_map_on_the_timeline(tmp_path):
              for t in ch.to_record_batch().column("TextLog:text").to_pylist()]
     assert [t[0] for t in texts].count("episode_end: departure") == 3
     assert sum(t[0].startswith("failsafe (last_command_t=") for t in texts) == 3
+    # the same events as markers in the plots: starts grey, failsafe trips and departures red (one static style row)
+    assert rrd_steps(tmp_path / "s.rrd", "/series/events/episode") == [None, 0, 40, 95]
+    assert rrd_steps(tmp_path / "s.rrd", "/series/events/warning") == [None] + [0, 0, 40, 40, 95, 95]
 
 
 def test_overlays_stay_on_the_camera_frame_and_the_attention_is_colour_mapped_over_it(tmp_path):

@@ -44,6 +44,7 @@ from snowlane.hil.security import write_secure_setup
 from snowlane.hil.session import DemoConfig, SessionConfig, format_summary, run_demo, run_session
 from snowlane.hil.twin import TwinConfig
 from snowlane.hil.twin_node import TwinNode, TwinNodeConfig
+from snowlane.logs.browser import ViewerBenchConfig, bench_viewer
 from snowlane.logs.reader import format_info, info
 from snowlane.logs.review import review
 from snowlane.perception.centerline import CenterlineTrainConfig, train_centerline
@@ -368,6 +369,8 @@ COMMANDS: dict[str, Command] = {
                          lambda p: bench_hil(p[HilBenchConfig]), (HilBenchConfig,)),
     "bench perception": Command("ms per frame of desnowing + centreline DCNN, one core",
                                 lambda p: bench_perception(p[PerceptionBenchConfig]), (PerceptionBenchConfig,)),
+    "bench viewer": Command("seconds until rerun's web viewer, in a headless Chromium, shows a recording to its last step",
+                            lambda p: bench_viewer(p[ViewerBenchConfig]), (ViewerBenchConfig,), positional=("recording",)),
     "bench train": Command("updates/s and policy forward ms per algorithm, one core",
                            lambda p: bench_train(p[TrainBenchConfig]), (TrainBenchConfig,)),
 }

@@ -60,9 +60,6 @@ class Recording:
         if self.mcap:
             self.mcap.step(rec)
         if self.rrd:
-            if attention is not None and attention.shape != (camera.height, camera.width):
-                attention = np.kron(attention, np.ones((camera.height // attention.shape[0],
-                                                        camera.width // attention.shape[1])))
             self.rrd.log_step(rec.step, rec.sim_time_s, image=rec.frame, pose=pose, lane=lane, command=rec.cmd_sent,
                               applied=rec.cmd_applied, rewards=rec.reward_terms, centerline_true_px=true_px,
                               centerline_perceived_px=None if perceived_coef is None else cubic_pixels(camera, perceived_coef),

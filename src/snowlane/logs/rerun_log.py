@@ -4,7 +4,7 @@ Entities: ``camera/image`` with ``camera/centerline_true`` and ``camera/centerli
 drawn over it, ``camera/desnowed`` and ``camera/attention`` when the pipeline has them;
 ``map/town`` (the road texture), ``map/route``, ``map/path`` and ``map/car``; time series
 under ``series/`` (d, phi, v, steering and throttle commanded vs applied, reward terms,
-latency, T265 confidence). Timelines: ``step``, ``sim_time``, ``wall_time``.
+latency, T265 confidence) with each event as a marker point in the plots (``series/events``). Timelines: ``step``, ``sim_time``, ``wall_time``.
 
 The stream batches for at most 0.25 s (``ChunkBatcherConfig(flush_tick=0.25 s)``) and is flushed
 every second: with rerun's default batcher (flushed by size) a killed writer can leave only the
@@ -31,13 +31,23 @@ from rerun.chunk import RrdReader
 MAP_SCALE = 0.25  # map image pixels per texture pixel
 
 
-def _series(origin: str, names: tuple[str, ...], title: str) -> rrb.TimeSeriesView:
-    """One plot of the series under ``origin`` named ``names`` (one unit per plot)."""
-    return rrb.TimeSeriesView(origin=origin, name=title, contents=[f"+ $origin/{n}" for n in names])
+EVENT_MARKERS = "series/events"
+"""Events as points in the plots (value 0, on the plot's time axis): ``episode`` for starts and ends, ``warning``
+for departures, failsafe and watchdog trips, drops and faults."""
+LANE_REWARDS = ("progress", "lateral", "heading", "edge")
+"""The reward terms of keeping the lane; the others (smoothness, throttle, slip, standstill, failure and any a
+task adds) share the second reward plot, so neither legend is cut off in a small window."""
+
+
+def _series(origin: str, names: tuple[str, ...], title: str, events: bool = True) -> rrb.TimeSeriesView:
+    """One plot of the series under ``origin`` named ``names`` (one unit per plot), with the event markers."""
+    contents = [f"+ $origin/{n}" for n in names] + ([f"+ /{EVENT_MARKERS}/**"] if events else [])
+    return rrb.TimeSeriesView(origin=origin, name=title, contents=contents)
 
 
 def blueprint() -> rrb.Blueprint:
     camera = ("image", "attention_overlay", "centerline_true", "centerline_perceived")
+    other_rewards = ["+ $origin/**", *(f"- $origin/{n}" for n in LANE_REWARDS), f"+ /{EVENT_MARKERS}/**"]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(rrb.Spatial2DView(origin="camera", name="camera", contents=[f"+ $origin/{n}" for n in camera]),
@@ -48,13 +58,14 @@ def blueprint() -> rrb.Blueprint:
             rrb.Vertical(_series("series/lane", ("d", "d_perceived"), "d (m)"),
                          _series("series/lane", ("phi", "phi_perceived"), "phi (rad)"),
                          _series("series/lane", ("v", "v_estimated"), "v (m/s)"),
-                         rrb.TimeSeriesView(origin="series/command", name="steering, throttle (-1..1)")),
-            rrb.Vertical(rrb.TimeSeriesView(origin="series/reward", name="reward terms"),
-                         _series("series/system", ("latency_ms",), "camera to command (ms)"),
-                         _series("series/system", ("t265_confidence",), "T265 confidence (0-3)"),
-                         row_shares=[2, 1, 1]),
+                         _series("series/command", ("**",), "steering, throttle (-1..1)"), row_shares=[2, 2, 2, 3]),
+            rrb.Vertical(_series("series/reward", LANE_REWARDS, "reward: lane"),
+                         rrb.TimeSeriesView(origin="series/reward", name="reward: driving", contents=other_rewards),
+                         _series("series/system", ("latency_ms",), "camera to command (ms)", events=False),
+                         _series("series/system", ("t265_confidence",), "T265 confidence (0-3)", events=False),
+                         row_shares=[3, 3, 2, 2]),  # legends of 4-6 entries need the height
             column_shares=[3, 3, 2, 2]),
-        rrb.TimePanel(timeline="sim_time"),  # the twin's clock, not the writer's wall clock
+        rrb.TimePanel(timeline="sim_time", state="collapsed"),  # the twin's clock; collapsed: the scrub bar, the views get the height
         collapse_panels=True)
 
 
@@ -75,6 +86,7 @@ class RerunRecorder:
         self.frame = None
         self.path_px: list = []
         self.last_step = 0
+        self._markers: set[str] = set()
 
     def __enter__(self) -> RerunRecorder:
         return self
@@ -103,6 +115,7 @@ class RerunRecorder:
         to any step shows that step's episode's map (static data would keep only the last episode's)."""
         self.frame = frame
         self._at(step, sim_time_s)
+        self.last_step = step  # the episode's events before its first step land here
         small = cv2.resize(texture, None, fx=MAP_SCALE, fy=MAP_SCALE, interpolation=cv2.INTER_AREA)
         ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(small, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
         self.rec.log("map/town", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))  # each episode's snow
@@ -132,6 +145,14 @@ class RerunRecorder:
         text = kind + (f": {reason}" if reason else "") + (f" ({detail})" if detail else "")
         warn = kind in self.WARN_EVENTS or (kind == "episode_end" and reason in self.WARN_EVENTS)
         self.rec.log("events", rr.TextLog(text, level=rr.TextLogLevel.WARN if warn else rr.TextLogLevel.INFO))
+        marker = "warning" if warn else "episode" if kind.startswith("episode") else "other"
+        if marker not in self._markers:  # each marker series' look, once
+            colour, shape = {"warning": ((230, 30, 30), "cross"), "episode": ((90, 90, 90), "diamond"),
+                             "other": ((40, 90, 230), "circle")}[marker]
+            self.rec.log(f"{EVENT_MARKERS}/{marker}", rr.SeriesPoints(colors=[colour], markers=[shape], marker_sizes=[5.0],
+                                                                      names=[f"event: {marker}"]), static=True)
+            self._markers.add(marker)
+        self.rec.log(f"{EVENT_MARKERS}/{marker}", rr.Scalars(0.0))
 
     # ---------------------------------------------------------------- per step
     def log_step(self, step: int, sim_time_s: float, *, image: np.ndarray | None = None, pose=None,
@@ -157,10 +178,13 @@ class RerunRecorder:
         if attention is not None:  # colour-mapped (blue: ignored, red: attended), alone and over the camera frame
             heat = cv2.cvtColor(cv2.applyColorMap((np.clip(attention, 0, 1) * 255).astype(np.uint8), cv2.COLORMAP_JET),
                                 cv2.COLOR_BGR2RGB)
-            r.log("camera/attention", rr.Image(heat))
+            # at the map's own resolution (a few cells): a frame-sized copy per step was 1.3 GB in a 5-minute session's
+            # viewer, more than a browser tab holds; the overlay is scaled onto the frame by its transform instead
+            r.log("camera/attention", rr.Image(heat, magnification_filter="Nearest"))
             if size is not None:
-                over = cv2.resize(heat, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
-                r.log("camera/attention_overlay", rr.Image(over, opacity=0.35, draw_order=1.0))
+                h, w = heat.shape[:2]
+                r.log("camera/attention_overlay", rr.Image(heat, opacity=0.35, draw_order=1.0, magnification_filter="Linear"),
+                      rr.Transform3D(scale=[size[1] / w, size[0] / h, 1.0]))
         if pose is not None and self.frame is not None:
             x, y, yaw = pose
             p = self._px(np.array([[x, y]]))[0]
