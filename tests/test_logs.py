@@ -116,7 +116,8 @@ def test_review_converts_a_dataset(recorded):
     v = review(folder / "ep.mcap", open_viewer=False)
     rows = rrd_entities(v.rrd)
     assert v.rrd.exists() and rows["/camera/image"] == 150 and v.url is None
-    assert rows["/map/odometry_car"] == 150 and rows["/map/odometry"] == 16  # the path every 10th step and the last
+    assert rows["/map/odometry_car"] == 150 and rows["/map/odometry"] == 1  # the car each step, its path once
+    assert rrd_steps(v.rrd, "/map/odometry") == [1]  # from the episode's first step
     assert rows["/series/lane/d_perceived"] == 150 and rows["/series/command/steering_cmd"] == 150
     # what the car's file holds beyond that: its perceived centreline over the frame, latency, T265 confidence
     assert rows["/camera/centerline_perceived"] >= 140

@@ -38,10 +38,10 @@ def mcap_to_rrd(path: str | Path, out: str | Path | None = None) -> Path:
                              centerline_perceived_px=None if cam is None else cubic_pixels(cam, ep.inputs[i, 3:7]),
                              latency_ms=latency,
                              confidence=None if ep.confidence is None else float(ep.confidence[i]))
+                if i == 0:  # the episode's whole odometry path once, from its first step (it is known: a file)
+                    rec.rec.log("map/odometry", _points(ep.odom[:, :2]))
                 rec.rec.log("map/odometry_car", rr.Points2D([ep.odom[i, :2] * np.array([100.0, -100.0])], radii=3.0,
                                                             colors=[(230, 30, 30)]))
-                if i % 10 == 0 or i == len(ep) - 1:  # the driven path, not re-logged whole every step
-                    rec.rec.log("map/odometry", _points(ep.odom[: i + 1, :2]))
         steps_of = {e.index: (e.time_s, e.step) for e in s.episodes if len(e)}
         for ev in s.events:  # episode starts and ends with their reasons, failsafe and watchdog trips, drops
             data = {k: v for k, v in ev.items() if k not in ("kind", "t", "episode")}
