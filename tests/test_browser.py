@@ -2,6 +2,8 @@
 URL it prints, and the viewer itself reports the recording open, its last step loaded and the project's layout.
 Skipped, with the reason, where Playwright or a Chromium is not installed."""
 
+import re
+
 import pytest
 
 from snowlane.agents.classical import Stanley
@@ -40,6 +42,9 @@ def test_the_web_viewer_opens_the_recording_with_the_default_layout(tmp_path):
     kinds = {name: kind for kind, name, _ in state.views}
     assert kinds["events"] == "TextLog" and kinds["d (m)"] == "TimeSeries" and kinds["top-down"] == "2D"
     assert (tmp_path / "page.png").stat().st_size > 10_000
+    # no error of ours in the console: offline, the viewer's own font and examples-list fetches fail, nothing else
+    ours = [e for e in run.console_errors if not re.search(r"net::ERR_|Failed to fetch", e)]
+    assert not ours, ours
     assert run.open_s <= run.last_step_s
 
 
