@@ -70,6 +70,9 @@ def test_each_method_repairs_a_mistrimmed_policy(drives, mistrimmed, tmp_path, m
     assert (tmp_path / method / "curves.png").stat().st_size > 0
     rep = json.loads((tmp_path / method / "report.json").read_text())
     assert rep["method"] == method and rep["data"]["held_out_drives"] >= 1
+    # the policy returned is the one that scored best on the held-out routes, the input included
+    assert rep["kept"]["keep"] == "best" and rep["kept"]["step"] in [h["step"] for h in rep["history"]]
+    assert (a["failures"], -a["car_reward"]) <= (b["failures"], -b["car_reward"])
     if kw.get("inputs") == "modelled":
         assert rep["perception_error"]["frames_labelled"] > 200
         assert (tmp_path / method / "perception_error.json").exists()
@@ -134,3 +137,29 @@ def test_a_policy_of_another_observation_space_is_refused():
     agent = make_agent(preset("ddpg"), gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-1, 1, (1,)))
     with pytest.raises(ValueError, match="3-dim observation"):
         RecordedObservations(agent, 64)
+
+
+def test_the_best_scored_policy_is_kept_and_restored():
+    from snowlane.transfer.finetune import BestPolicy
+
+    agent = load_agent("ddpg").agent
+    actor = agent.nets["actor"].net[-1].bias
+
+    def nudge(v):
+        with torch.no_grad():
+            actor[0] = v
+
+    best = BestPolicy()
+    nudge(0.1)
+    assert best.offer(agent, 0, {"car_reward": 100.0, "failures": 2})
+    nudge(0.2)
+    assert not best.offer(agent, 100, {"car_reward": 500.0, "failures": 3})  # more failures lose, whatever the reward
+    assert not best.offer(agent, 150, {"car_reward": 100.0, "failures": 2})  # a tie keeps the earlier policy
+    assert not best.offer(agent, 175, {"offline_command_gap_steering": 0.1})  # no closed-loop score: not ranked
+    nudge(0.3)
+    assert best.offer(agent, 200, {"car_reward": 50.0, "failures": 1})
+    nudge(0.4)
+    assert best.offer(agent, 300, {"car_reward": 80.0, "failures": 1})
+    nudge(0.9)
+    best.restore(agent)
+    assert best.step == 300 and float(actor[0]) == pytest.approx(0.4)

@@ -31,6 +31,7 @@ Outputs in ``out``: ``policy.pt`` (the shipped format: ``eval``, ``hil session``
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import json
@@ -127,6 +128,10 @@ class FineTuneConfig:
     """Share of the drives held out for scoring (whole drives; at least one when there are two)."""
     eval_every: int = 1000
     """Score on the held-out drives every this many steps (or updates, offline)."""
+    keep: str = "best"
+    """Which policy the run returns: 'best', the one that scored best on the held-out routes (fewest closed-loop
+    failures, then the highest car-side reward; the policy before fine-tuning competes, so a run never returns one
+    that scored worse than its input), or 'last'. Without closed-loop scoring (offline, no twin) it is the last."""
     eval_routes: int = 3
     """Held-out routes driven closed loop in the calibrated twin at each scoring (0: offline scores only)."""
     eval_max_s: float = 20.0
@@ -142,6 +147,8 @@ class FineTuneConfig:
             raise ValueError(f"unknown fine-tuning method {self.method!r}: choose one of {', '.join(METHODS)}")
         if self.inputs not in INPUTS:
             raise ValueError(f"inputs must be one of {', '.join(INPUTS)}, got {self.inputs!r}")
+        if self.keep not in KEEP:
+            raise ValueError(f"keep must be one of {', '.join(KEEP)}, got {self.keep!r}")
         if self.perception_error and self.inputs != "modelled":
             raise ValueError("a perception error model is used with --inputs modelled only")
         if self.steps < 1 or self.eval_every < 1 or self.eval_routes < 0 or not self.utd > 0:
@@ -356,16 +363,46 @@ def twin_env_factory(cfg: FineTuneConfig, loaded, profile_path: str, ranges_path
 
 
 # ---------------------------------------------------------------------------- the run
-class Scoring(Hook):
-    """Score on the held-out drives every ``every`` steps; keep the history for the report and curves."""
+KEEP = ("best", "last")
 
-    def __init__(self, every: int, score, log: list):
-        self.every, self.score, self.log = every, score, log
+
+class BestPolicy:
+    """The networks as they were when they scored best on the held-out routes: fewest closed-loop failures, then
+    the highest car-side reward (scores without closed-loop figures are not ranked)."""
+
+    def __init__(self):
+        self.rank: tuple | None = None
+        self.step: int | None = None
+        self.nets: dict | None = None
+
+    def offer(self, agent, step: int, score: dict) -> bool:
+        if score.get("car_reward") is None:
+            return False
+        rank = (int(score.get("failures", 0)), -float(score["car_reward"]))
+        if self.rank is not None and rank >= self.rank:  # ties keep the earlier (less moved) policy
+            return False
+        self.rank, self.step = rank, step
+        self.nets = {k: copy.deepcopy(m.state_dict()) for k, m in agent.nets.items()}
+        return True
+
+    def restore(self, agent) -> None:
+        for k, state in (self.nets or {}).items():
+            agent.nets[k].load_state_dict(state)
+
+
+class Scoring(Hook):
+    """Score on the held-out drives every ``every`` steps; keep the history for the report and curves, and offer
+    each scored policy to ``best``."""
+
+    def __init__(self, every: int, score, log: list, best: BestPolicy | None = None):
+        self.every, self.score, self.log, self.best = every, score, log, best
 
     def on_step(self, loop) -> None:
         if loop.step % self.every == 0:
             self.log.append({"step": loop.step, **self.score(loop.agent)})
             loop.last.update(score=self.log[-1].get("car_reward", self.log[-1].get("command_gap_steering")))
+            if self.best is not None:
+                self.best.offer(loop.agent, loop.step, self.log[-1])
 
 
 class CriticWarmup(Hook):
@@ -473,6 +510,9 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
     say("scoring the policy before fine-tuning")
     before = score(agent, "before")
     history = [{"step": start, **before}]
+    best = BestPolicy() if cfg.keep == "best" else None
+    if best is not None:
+        best.offer(agent, start, before)
     agent.train_mode(True)
     warm = CriticWarmup(agent.updates + (0 if cfg.resume else cfg.critic_warmup))
     say(f"the first {cfg.critic_warmup} updates fit the critic alone "
@@ -489,6 +529,8 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
             if step % cfg.eval_every == 0 or step == cfg.steps:
                 history.append({"step": step, **score(agent),
                                 **{k: float(np.mean([x[k] for x in losses[-cfg.eval_every:] if k in x])) for k in losses[-1]}})
+                if best is not None:
+                    best.offer(agent, step, history[-1])
         bar.close()
         agent.freeze_policy = False
         env_steps = 0
@@ -496,7 +538,7 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
         env = make("all", 60.0, car_inputs=cfg.inputs != "truth", randomize=bool(ranges_path))
         online = ReplayBuffer(max(cfg.steps + 1000, 2000), agent.spec, agent.action_dim, cfg.seed)
         replay = MixedReplay(real, online, cfg.share) if cfg.method == "hybrid" else online
-        hooks = [warm, Scoring(cfg.eval_every, score, history)]
+        hooks = [warm, Scoring(cfg.eval_every, score, history, best)]
         if cfg.progress:
             hooks.append(ProgressBar(cfg.steps, start, f"fine-tune {agent.cfg.algo} {cfg.method}"))
         loop = OffPolicyLoop(agent, env, replay, lambda k: FINETUNE_SEED_BASE + 1_000_000 * cfg.seed + k,
@@ -507,8 +549,18 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
         env.close()
         env_steps = cfg.steps - start
     agent.train_mode(False)
+    if history[-1]["step"] != cfg.steps:  # the last policy is scored too, so that 'best' can weigh it
+        history.append({"step": cfg.steps, **score(agent)})
+        if best is not None:
+            best.offer(agent, cfg.steps, history[-1])
+    _save(agent, out / "checkpoint.pt", ck, cfg.steps, with_training=True)  # --resume continues the run as it was
+    kept = {"keep": cfg.keep, "step": cfg.steps}
+    if best is not None and best.step is not None:
+        kept["step"] = best.step
+        if best.step != cfg.steps:
+            say(f"keeping the policy of step {best.step}: it scored best on the held-out routes")
+            best.restore(agent)
     after = score(agent, "after")
-    _save(agent, out / "checkpoint.pt", ck, cfg.steps, with_training=True)
     _save(agent, out / "policy.pt", ck, cfg.steps, with_training=False)
     _write_metrics(out / "metrics.csv", history)
     figure = _curves(out / "curves.png", history, cfg)
@@ -517,7 +569,7 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
                        "training_drives": len(train), "held_out_drives": len(held),
                        "recorded_transitions": int(len(real.valid_indices()))},
               "calibrated": profile_path, "perception_error": error_report or (cfg.perception_error or None),
-              "held_out_routes": routes, "before": before, "after": after,
+              "held_out_routes": routes, "before": before, "after": after, "kept": kept,
               "history": history, "env_steps": env_steps, "updates": agent.updates, "figure": figure,
               "wall_s": round(time.time() - t0, 1), "config": dataclasses.asdict(cfg)}
     (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
@@ -564,5 +616,9 @@ def format_fine_tune(r: dict) -> str:
               "offline_steering_change"):
         if k in b or k in a:
             lines.append(f"  {k:32s} before {_fmt(b.get(k))}   after {_fmt(a.get(k))}")
+    kept = r.get("kept") or {}
+    if kept.get("keep") == "best":
+        lines.append(f"  kept the policy of step {kept['step']} (best on the held-out routes"
+                     + (": none scored better than the input)" if kept["step"] == r["history"][0]["step"] else ")"))
     lines.append(f"  report: {Path(r['out']).parent / 'report.json'}   curves: {r['figure']}")
     return "\n".join(lines)
