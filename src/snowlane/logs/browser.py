@@ -131,10 +131,6 @@ class ViewerState:
     def recording_open(self) -> bool:
         return self.location.startswith("about:recording")
 
-    @property
-    def view_names(self) -> set[str]:
-        return {name for _, name, _ in self.views}
-
 
 def parse_viewer_state(buf: bytes) -> ViewerState:
     """Decode the web handle's ``viewer_state()`` bytes (rerun 0.46's ``GetViewerStateResponse``: 1 location,
@@ -205,6 +201,8 @@ class BrowserRun:
     """Until the recording was open in it."""
     last_step_s: float | None = None
     """Until the recording's last step was loaded (scrubbable to the end); None: not within the timeout."""
+    browser: str = ""
+    """The Chromium driven."""
     renderer: str = ""
     screenshot_error: str = ""
     error: str = ""
@@ -227,22 +225,22 @@ def open_in_browser(rrd: str | Path, timeout_s: float = 300.0, viewport: tuple[i
 
     from snowlane.logs.review import review
 
-    reason = browser_missing()
-    if reason:
-        raise RuntimeError(reason)
+    chromium = find_chromium()
+    if chromium is None:
+        raise RuntimeError(browser_missing())
     rrd = Path(rrd)
     if last_step is None:
         last_step = rrd_summary(rrd)["last_step"]
     web_port, grpc_port, debug_port = _free_port(), _free_port(), _free_port()
     viewer = review(rrd, web=True, open_viewer=False, web_port=web_port, grpc_port=grpc_port)
-    run = BrowserRun()
+    run = BrowserRun(browser=chromium)
     procs: list[subprocess.Popen] = []
     with tempfile.TemporaryDirectory(prefix="snowlane-chromium-") as profile:
         try:
             # own process groups: ``rerun`` is a Python launcher whose child binary serves the page
             procs.append(subprocess.Popen(viewer.command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                           start_new_session=True))
-            procs.append(subprocess.Popen([find_chromium(), "--headless", "--no-sandbox", "--no-first-run",
+            procs.append(subprocess.Popen([chromium, "--headless", "--no-sandbox", "--no-first-run",
                                            f"--remote-debugging-port={debug_port}", f"--user-data-dir={profile}",
                                            f"--window-size={viewport[0]},{viewport[1]}", *CHROMIUM_ARGS, "about:blank"],
                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
@@ -343,7 +341,7 @@ def bench_viewer(cfg: ViewerBenchConfig) -> dict:
     summary = rrd_summary(path)
     run = open_in_browser(path, cfg.timeout_s, (cfg.width, cfg.height), cfg.screenshot or None, summary["last_step"])
     state = run.state
-    return {"recording": str(path), **summary, "browser": Path(find_chromium() or "").name, "renderer": run.renderer,
+    return {"recording": str(path), **summary, "browser": Path(run.browser).name, "renderer": run.renderer,
             "viewport": [cfg.width, cfg.height], "page_s": _round(run.page_s), "recording_open_s": _round(run.open_s),
             "last_step_s": _round(run.last_step_s), "timed_out": run.last_step_s is None,
             "loaded_steps": list(state.timelines.get("step", (0, 0))) if state else None,
