@@ -34,6 +34,8 @@ MAP_SCALE = 0.25  # map image pixels per texture pixel
 EVENT_MARKERS = "series/events"
 """Events as points in the plots (value 0, on the plot's time axis): ``episode`` for starts and ends, ``warning``
 for departures, failsafe and watchdog trips, drops and faults."""
+MARKER_STYLE = {"warning": ((230, 30, 30), "cross"), "episode": ((90, 90, 90), "diamond"),
+                "other": ((40, 90, 230), "circle")}
 LANE_REWARDS = ("progress", "lateral", "heading", "edge")
 """The reward terms of keeping the lane; the others (smoothness, throttle, slip, standstill, failure and any a
 task adds) share the second reward plot, so neither legend is cut off in a small window."""
@@ -147,8 +149,7 @@ class RerunRecorder:
         self.rec.log("events", rr.TextLog(text, level=rr.TextLogLevel.WARN if warn else rr.TextLogLevel.INFO))
         marker = "warning" if warn else "episode" if kind.startswith("episode") else "other"
         if marker not in self._markers:  # each marker series' look, once
-            colour, shape = {"warning": ((230, 30, 30), "cross"), "episode": ((90, 90, 90), "diamond"),
-                             "other": ((40, 90, 230), "circle")}[marker]
+            colour, shape = MARKER_STYLE[marker]
             self.rec.log(f"{EVENT_MARKERS}/{marker}", rr.SeriesPoints(colors=[colour], markers=[shape], marker_sizes=[5.0],
                                                                       names=[f"event: {marker}"]), static=True)
             self._markers.add(marker)

@@ -391,18 +391,16 @@ class BestPolicy:
 
 
 class Scoring(Hook):
-    """Score on the held-out drives every ``every`` steps; keep the history for the report and curves, and offer
-    each scored policy to ``best``."""
+    """Score on the held-out drives every ``every`` steps: ``scored(agent, step)`` scores, keeps the entry for the
+    report and curves, offers the policy to the best-so-far, and returns the entry."""
 
-    def __init__(self, every: int, score, log: list, best: BestPolicy | None = None):
-        self.every, self.score, self.log, self.best = every, score, log, best
+    def __init__(self, every: int, scored):
+        self.every, self.scored = every, scored
 
     def on_step(self, loop) -> None:
         if loop.step % self.every == 0:
-            self.log.append({"step": loop.step, **self.score(loop.agent)})
-            loop.last.update(score=self.log[-1].get("car_reward", self.log[-1].get("command_gap_steering")))
-            if self.best is not None:
-                self.best.offer(loop.agent, loop.step, self.log[-1])
+            entry = self.scored(loop.agent, loop.step)
+            loop.last.update(score=entry.get("car_reward", entry.get("command_gap_steering")))
 
 
 class CriticWarmup(Hook):
@@ -510,9 +508,13 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
     say("scoring the policy before fine-tuning")
     before = score(agent, "before")
     history = [{"step": start, **before}]
-    best = BestPolicy() if cfg.keep == "best" else None
-    if best is not None:
-        best.offer(agent, start, before)
+    best = BestPolicy()  # ranked whatever --keep says: the report names the best step either way
+    best.offer(agent, start, before)
+
+    def scored(a, step: int, **extra) -> dict:
+        history.append({"step": step, **score(a), **extra})
+        best.offer(a, step, history[-1])
+        return history[-1]
     agent.train_mode(True)
     warm = CriticWarmup(agent.updates + (0 if cfg.resume else cfg.critic_warmup))
     say(f"the first {cfg.critic_warmup} updates fit the critic alone "
@@ -527,10 +529,8 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
             losses.append(agent.update(replay))
             bar.update(1)
             if step % cfg.eval_every == 0 or step == cfg.steps:
-                history.append({"step": step, **score(agent),
-                                **{k: float(np.mean([x[k] for x in losses[-cfg.eval_every:] if k in x])) for k in losses[-1]}})
-                if best is not None:
-                    best.offer(agent, step, history[-1])
+                scored(agent, step, **{k: float(np.mean([x[k] for x in losses[-cfg.eval_every:] if k in x]))
+                                       for k in losses[-1]})
         bar.close()
         agent.freeze_policy = False
         env_steps = 0
@@ -538,7 +538,7 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
         env = make("all", 60.0, car_inputs=cfg.inputs != "truth", randomize=bool(ranges_path))
         online = ReplayBuffer(max(cfg.steps + 1000, 2000), agent.spec, agent.action_dim, cfg.seed)
         replay = MixedReplay(real, online, cfg.share) if cfg.method == "hybrid" else online
-        hooks = [warm, Scoring(cfg.eval_every, score, history, best)]
+        hooks = [warm, Scoring(cfg.eval_every, scored)]
         if cfg.progress:
             hooks.append(ProgressBar(cfg.steps, start, f"fine-tune {agent.cfg.algo} {cfg.method}"))
         loop = OffPolicyLoop(agent, env, replay, lambda k: FINETUNE_SEED_BASE + 1_000_000 * cfg.seed + k,
@@ -550,12 +550,10 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
         env_steps = cfg.steps - start
     agent.train_mode(False)
     if history[-1]["step"] != cfg.steps:  # the last policy is scored too, so that 'best' can weigh it
-        history.append({"step": cfg.steps, **score(agent)})
-        if best is not None:
-            best.offer(agent, cfg.steps, history[-1])
+        scored(agent, cfg.steps)
     _save(agent, out / "checkpoint.pt", ck, cfg.steps, with_training=True)  # --resume continues the run as it was
     kept = {"keep": cfg.keep, "step": cfg.steps}
-    if best is not None and best.step is not None:
+    if cfg.keep == "best" and best.step is not None:
         kept["step"] = best.step
         if best.step != cfg.steps:
             say(f"keeping the policy of step {best.step}: it scored best on the held-out routes")
