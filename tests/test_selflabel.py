@@ -1,5 +1,7 @@
 """Self-labelling recorded frames: the classical labeller, labels carried by odometry, the consistency check."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -58,14 +60,31 @@ def test_fine_tune_perception_writes_weights_the_pipeline_loads(clear_drive, tmp
 
     out = tmp_path / "centerline.pt"
     assert main(["fine-tune", "perception", str(clear_drive), "--out", str(out), "--steps", "20", "--every", "1",
-                 "--rehearsal", "12"]) == 0
+                 "--rehearsal", "12", "--twin-check", "24", "--twin-tolerance", "0"]) == 0
     text = capsys.readouterr().out
-    assert "labelled" in text and "carried" in text
-    report = (tmp_path / "centerline.report.json").read_text()
-    assert '"frames_labelled"' in report
+    assert "labelled" in text and "carried" in text and "twin check frames" in text
+    report = json.loads((tmp_path / "centerline.report.json").read_text())
+    assert report["frames_labelled"] > 0
+    # what is kept is the best on the held-out recorded frames among those no worse on the twin check frames
+    twin = report["twin_check_error_m"]
+    assert twin["after"] <= twin["before"] + 1e-9
+    ok = [h for h in report["history"] if h[3] <= twin["before"] + 1e-9]
+    assert report["held_out_label_error_m"]["after"] == min(h[2] for h in ok)
     pipe = PerceptionPipeline(centerline_weights=out, desnow=False)
     frame = load(clear_drive).drives[0].frame(0)
     assert np.isfinite(pipe(frame).coefficients).all()
+
+
+def test_weights_are_interpolated_toward_the_start_and_counters_kept():
+    import torch
+
+    from snowlane.transfer.perception import interpolate
+
+    start = {"w": torch.zeros(3), "n": torch.tensor(0)}
+    end = {"w": torch.tensor([2.0, 4.0, -2.0]), "n": torch.tensor(7)}
+    mid = interpolate(start, end, 0.25)
+    assert torch.allclose(mid["w"], torch.tensor([0.5, 1.0, -0.5])) and int(mid["n"]) == 7
+    assert torch.equal(interpolate(start, end, 1.0)["w"], end["w"])
 
 
 def test_fine_tune_perception_says_when_too_few_frames_can_be_labelled(tmp_path):

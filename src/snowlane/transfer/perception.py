@@ -7,8 +7,11 @@ reality's surface and light look like, not its lens and mount. The frames are la
 :mod:`snowlane.transfer.selflabel` (the classical labeller, labels carried by T265 ego-motion, an
 odometry consistency check); the sim-trained DCNN is then fine-tuned on them with its own loss, a
 small learning rate and the colour augmentation it was trained with, every batch half recorded
-frames and half twin frames rendered for rehearsal (so it does not forget the twin), and a tenth
-of the drives held out to pick the best step. Of the car it reads only what the car recorded. The weights it writes load wherever the shipped ones do
+frames and half twin frames rendered for rehearsal (so it does not forget the twin). A tenth of the
+drives is held out, and other twin frames are rendered to measure the forgetting: what is kept is the
+checkpoint, or its interpolation toward the start weights (WiSE-FT), best on the held-out drives
+among those at most ``twin_tolerance`` worse on the twin. Of the car it reads only what the car
+recorded. The weights it writes load wherever the shipped ones do
 (``hil car --centerline-weights``, ``PerceptionPipeline(centerline_weights=...)``).
 """
 
@@ -56,6 +59,12 @@ class PerceptionTuneConfig:
     rehearsal: int = 6000
     """Labelled twin frames rendered for rehearsal (0: none): every batch is half recorded frames, half twin
     frames, so the network learns the reality without forgetting the twin."""
+    twin_check: int = 600
+    """Other twin frames (drawn apart from the rehearsal's) on which the forgetting is measured (0: not measured)."""
+    twin_tolerance: float = 0.10
+    """The weights kept may be at most this much (relative) worse than the starting ones on the twin check frames:
+    among the checkpoints and their interpolations toward the start (WiSE-FT), the best on the held-out
+    recorded frames within it."""
     camera_calibration: str = ""
     """The car camera's calibration ('snowlane camera calibrate'): frames are labelled and learnt as the twin's
     camera would see them, and the weights are then for a pipeline given the same calibration."""
@@ -65,6 +74,30 @@ class PerceptionTuneConfig:
             raise ValueError("steps >= 1, batch >= 2 and every >= 1 are needed")
         if not (self.lr > 0 and math.isfinite(self.lr)) or self.minutes <= 0:
             raise ValueError("lr and minutes must be positive")
+        if self.rehearsal < 0 or self.twin_check < 0 or not (0 <= self.twin_tolerance < 10):
+            raise ValueError("rehearsal and twin_check must be >= 0, twin_tolerance in [0, 10)")
+
+
+CHECK_SEED = 10_000
+"""The twin check frames are drawn with seed CHECK_SEED + seed, apart from the rehearsal's (seed)."""
+INTERPOLATION = (0.25, 0.5, 0.75)
+"""Weights tried between the start (0) and the best checkpoint (1)."""
+
+
+@dataclass
+class Candidate:
+    """A set of weights fine-tuning could keep: its step, interpolation toward the start, and errors (m)."""
+
+    step: int
+    alpha: float
+    recorded: float
+    twin: float
+    state: dict
+
+
+def interpolate(start: dict, end: dict, alpha: float) -> dict:
+    """(1 - alpha) * start + alpha * end for every floating tensor (counters are the end's)."""
+    return {k: torch.lerp(start[k], v, alpha) if v.is_floating_point() else v for k, v in end.items()}
 
 
 def _inputs(frames: list[np.ndarray], size: int, desnow) -> np.ndarray:
@@ -124,6 +157,11 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
         say(f"rendering {cfg.rehearsal} twin frames to rehearse")
         frames, coef = rehearsal_frames(cfg.rehearsal, size, cfg.seed)
         rx, ry = (_inputs(list(frames), size, desnow) if desnow is not None else frames), torch.as_tensor(coef)
+    cx = cy = None
+    if cfg.twin_check > 0:
+        say(f"rendering {cfg.twin_check} other twin frames to measure the forgetting on")
+        frames, cy = rehearsal_frames(cfg.twin_check, size, CHECK_SEED + cfg.seed)
+        cx = _inputs(list(frames), size, desnow) if desnow is not None else frames
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     model.train()
@@ -131,13 +169,17 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
     yt = torch.as_tensor(ty)
 
-    def val_error() -> float:
-        """RMS lateral offset error (m) at 0, 0.5 and 1 m against the held-out self-labels."""
-        return float(np.sqrt(np.mean((lateral_offsets(predict(model, vx)) - lateral_offsets(vy)) ** 2)))
+    def rms(xs, ys) -> float:
+        """RMS lateral offset error (m) at 0, 0.5 and 1 m."""
+        return float(np.sqrt(np.mean((lateral_offsets(predict(model, xs)) - lateral_offsets(ys)) ** 2)))
 
-    start = best = val_error()
-    best_state = {k: v.clone() for k, v in model.state_dict().items()}
-    history = [(0, start)]
+    def scored(step: int, alpha: float = 1.0) -> Candidate:
+        """The model as it is now, scored on the held-out self-labels and (where measured) the twin check frames."""
+        twin = rms(cx, cy) if cx is not None else float("nan")
+        return Candidate(step, alpha, rms(vx, vy), twin, {k: v.clone() for k, v in model.state_dict().items()})
+
+    first = scored(0)
+    candidates = [first]
     for step in range(1, cfg.steps + 1):
         if rx is None:
             i = rng.integers(len(tx), size=cfg.batch)
@@ -151,18 +193,28 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
         opt.step()
         sched.step()
         if step % 100 == 0 or step == cfg.steps:
-            err = val_error()
-            history.append((step, err))
-            say(f"  step {step}/{cfg.steps}: loss {loss.item():.3f}, held-out label error {err * 100:.2f} cm")
-            if err < best:
-                best, best_state = err, {k: v.clone() for k, v in model.state_dict().items()}
-    model.load_state_dict(best_state)
+            candidates.append(now := scored(step))
+            twin = f", twin check {now.twin * 100:.2f} cm" if cx is not None else ""
+            say(f"  step {step}/{cfg.steps}: loss {loss.item():.3f}, held-out label error {now.recorded * 100:.2f} cm{twin}")
+    # WiSE-FT (Wortsman et al. 2022): the best checkpoint's weights interpolated toward the start, which
+    # gives back what the twin lost for a part of what the reality gained
+    best = min(candidates, key=lambda c: c.recorded)
+    if cx is not None and best.step > 0:
+        for alpha in INTERPOLATION:
+            model.load_state_dict(interpolate(first.state, best.state, alpha))
+            candidates.append(scored(best.step, alpha))
+    limit = first.twin * (1 + cfg.twin_tolerance)
+    kept = min((c for c in candidates if not c.twin > limit), key=lambda c: c.recorded)  # nan (not measured): any
+    model.load_state_dict(kept.state)
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(model.state_dict(), out)
     report = {"weights": str(out), "labels": c, "frames_labelled": int(len(labels)), "train_frames": int(len(tx)),
-              "held_out_frames": int(len(vx)), "held_out_label_error_m": {"before": start, "after": best},
-              "history": history, "minutes": round(sum(d.duration_s for d in ds.drives) / 60, 2),
+              "held_out_frames": int(len(vx)), "held_out_label_error_m": {"before": first.recorded, "after": kept.recorded},
+              "twin_check_error_m": {"before": first.twin, "after": kept.twin} if cx is not None else None,
+              "kept": {"step": kept.step, "alpha": kept.alpha},
+              "history": [(k.step, k.alpha, k.recorded, k.twin if cx is not None else None) for k in candidates],
+              "minutes": round(sum(d.duration_s for d in ds.drives) / 60, 2),
               "wall_s": round(time.time() - t0, 1), "config": asdict(cfg)}
     out.with_name(out.stem + ".report.json").write_text(json.dumps(report, indent=1))
     return report
@@ -179,6 +231,8 @@ def format_tune(r: dict) -> str:
              f"  the labeller refused: {c['refused'] or 'none'}",
              f"  held-out self-label error (lateral offset at 0, 0.5, 1 m): {h['before'] * 100:.2f} -> {h['after'] * 100:.2f} cm "
              f"({r['held_out_frames']} frames), {r['wall_s']:.0f} s",
+             *([f"  twin check frames: {t['before'] * 100:.2f} -> {t['after'] * 100:.2f} cm (kept: step {r['kept']['step']}, "
+                f"{r['kept']['alpha']:.2f} of the way from the start weights)"] if (t := r.get("twin_check_error_m")) else []),
              f"  use it: snowlane hil car --centerline-weights {r['weights']}{cal} ...   "
              f"(score it against an emulated reality: scripts/perception_transfer.py)"]
     return "\n".join(lines)
