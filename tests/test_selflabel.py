@@ -87,6 +87,28 @@ def test_weights_are_interpolated_toward_the_start_and_counters_kept():
     assert torch.equal(interpolate(start, end, 1.0)["w"], end["w"])
 
 
+@pytest.mark.parametrize("layers", ["encoder", "early"])
+def test_frozen_layers_keep_their_weights_and_statistics(layers):
+    import torch
+
+    from snowlane.perception.centerline import SHIPPED_WEIGHTS, load_centerline, loss_fn
+    from snowlane.transfer.perception import trainable
+
+    model = load_centerline(SHIPPED_WEIGHTS)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    model.train()
+    opt = torch.optim.AdamW(trainable(model, layers), lr=1e-2)
+    x, y = torch.rand(4, 3, 128, 128), torch.randn(4, 4) * 0.1
+    loss_fn(model, x, y).backward()
+    opt.step()
+    after = model.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k]) and before[k].is_floating_point()}
+    assert any(k.startswith("stages.0.") for k in changed)  # what learns, learnt
+    assert not any(k.startswith("head.") for k in changed)  # the geometry head is frozen in both
+    frozen = ("fuse.", "stages.2.", "stages.3.") if layers == "early" else ()
+    assert not any(k.startswith(frozen) for k in changed) if frozen else any(k.startswith("fuse.") for k in changed)
+
+
 def test_fine_tune_perception_says_when_too_few_frames_can_be_labelled(tmp_path):
     from conftest import synthetic_recording
 

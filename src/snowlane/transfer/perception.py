@@ -59,6 +59,9 @@ class PerceptionTuneConfig:
     rehearsal: int = 6000
     """Labelled twin frames rendered for rehearsal (0: none): every batch is half recorded frames, half twin
     frames, so the network learns the reality without forgetting the twin."""
+    layers: str = "all"
+    """Which layers learn: 'all', 'encoder' (the convolutions and their fusion; the head that maps features to
+    coefficients keeps the twin's geometry) or 'early' (the first two convolution stages: appearance only)."""
     twin_check: int = 600
     """Other twin frames (drawn apart from the rehearsal's) on which the forgetting is measured (0: not measured)."""
     twin_tolerance: float = 0.10
@@ -74,10 +77,13 @@ class PerceptionTuneConfig:
             raise ValueError("steps >= 1, batch >= 2 and every >= 1 are needed")
         if not (self.lr > 0 and math.isfinite(self.lr)) or self.minutes <= 0:
             raise ValueError("lr and minutes must be positive")
+        if self.layers not in LAYERS:
+            raise ValueError(f"layers must be one of {', '.join(LAYERS)}, not {self.layers!r}")
         if self.rehearsal < 0 or self.twin_check < 0 or not (0 <= self.twin_tolerance < 10):
             raise ValueError("rehearsal and twin_check must be >= 0, twin_tolerance in [0, 10)")
 
 
+LAYERS = ("all", "encoder", "early")
 CHECK_SEED = 10_000
 """The twin check frames are drawn with seed CHECK_SEED + seed, apart from the rehearsal's (seed)."""
 INTERPOLATION = (0.25, 0.5, 0.75)
@@ -98,6 +104,20 @@ class Candidate:
 def interpolate(start: dict, end: dict, alpha: float) -> dict:
     """(1 - alpha) * start + alpha * end for every floating tensor (counters are the end's)."""
     return {k: torch.lerp(start[k], v, alpha) if v.is_floating_point() else v for k, v in end.items()}
+
+
+def trainable(model, layers: str) -> list:
+    """The parameters fine-tuning updates; the others are frozen (their batch-norm statistics too)."""
+    parts = {"all": [model], "encoder": [model.stages, model.fuse], "early": list(model.stages[:2])}[layers]
+    keep = {id(p) for part in parts for p in part.parameters()}
+    for mod in model.modules():
+        own = list(mod.parameters(recurse=False))
+        if own and not any(id(p) in keep for p in own):
+            for p in own:
+                p.requires_grad_(False)
+            if isinstance(mod, torch.nn.modules.batchnorm._BatchNorm):
+                mod.momentum = 0.0  # running statistics stay the twin's
+    return [p for p in model.parameters() if id(p) in keep]
 
 
 def _inputs(frames: list[np.ndarray], size: int, desnow) -> np.ndarray:
@@ -165,7 +185,7 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     model.train()
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    opt = torch.optim.AdamW(trainable(model, cfg.layers), lr=cfg.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
     yt = torch.as_tensor(ty)
 
