@@ -93,6 +93,7 @@ def main() -> None:
     ap.add_argument("--rehearsal", type=int, default=6000)
     ap.add_argument("--twin-check", type=int, default=600)
     ap.add_argument("--layers", default="all")
+    ap.add_argument("--rehearsal-share", type=float, default=0.5)
     ap.add_argument("--twin-tolerance", type=float, default=0.10)
     a = ap.parse_args()
     out = Path(a.out)
@@ -106,9 +107,10 @@ def main() -> None:
     lq = label_quality(a.test, rectify, camera)
     print("self-label quality", json.dumps(lq), flush=True)
     weights = str(out / "centerline.pt")
-    tune = fine_tune_perception(a.train, PerceptionTuneConfig(out=weights, minutes=a.minutes, steps=a.steps, lr=a.lr, rehearsal=a.rehearsal,
-                                                              twin_check=a.twin_check, twin_tolerance=a.twin_tolerance, layers=a.layers,
-                                                              camera_calibration=a.camera), progress=print)
+    cfg = PerceptionTuneConfig(out=weights, minutes=a.minutes, steps=a.steps, lr=a.lr, rehearsal=a.rehearsal,
+                               rehearsal_share=a.rehearsal_share, layers=a.layers, twin_check=a.twin_check,
+                               twin_tolerance=a.twin_tolerance, camera_calibration=a.camera)
+    tune = fine_tune_perception(a.train, cfg, progress=print)
     sim = str(SHIPPED_WEIGHTS)
     rows = {"reality, raw frames, sim-trained": score(sim, real, real_coef),
             "reality, rectified, sim-trained": score(sim, real_rect, real_coef),

@@ -6,8 +6,9 @@ frames are first rectified to the twin's camera, so the network only has to lear
 reality's surface and light look like, not its lens and mount. The frames are labelled by
 :mod:`snowlane.transfer.selflabel` (the classical labeller, labels carried by T265 ego-motion, an
 odometry consistency check); the sim-trained DCNN is then fine-tuned on them with its own loss, a
-small learning rate and the colour augmentation it was trained with, every batch half recorded
-frames and half twin frames rendered for rehearsal (so it does not forget the twin). A tenth of the
+small learning rate and the colour augmentation it was trained with (only the ``layers`` chosen),
+every batch part recorded frames and part twin frames rendered for rehearsal (so it does not forget
+the twin). A tenth of the
 drives is held out, and other twin frames are rendered to measure the forgetting: what is kept is the
 checkpoint, or its interpolation toward the start weights (WiSE-FT), best on the held-out drives
 among those at most ``twin_tolerance`` worse on the twin. Of the car it reads only what the car
@@ -57,11 +58,13 @@ class PerceptionTuneConfig:
     camera_latency_s: float = 0.0
     """The camera's capture latency, for carrying labels by odometry (from 'snowlane identify' where it was identified)."""
     rehearsal: int = 6000
-    """Labelled twin frames rendered for rehearsal (0: none): every batch is half recorded frames, half twin
-    frames, so the network learns the reality without forgetting the twin."""
+    """Labelled twin frames rendered for rehearsal (0: none): every batch is part recorded frames, part twin
+    frames (``rehearsal_share``), so the network learns the reality without forgetting the twin."""
     layers: str = "all"
     """Which layers learn: 'all', 'encoder' (the convolutions and their fusion; the head that maps features to
     coefficients keeps the twin's geometry) or 'early' (the first two convolution stages: appearance only)."""
+    rehearsal_share: float = 0.5
+    """The share of each batch that is rehearsed twin frames."""
     twin_check: int = 600
     """Other twin frames (drawn apart from the rehearsal's) on which the forgetting is measured (0: not measured)."""
     twin_tolerance: float = 0.10
@@ -79,11 +82,13 @@ class PerceptionTuneConfig:
             raise ValueError("lr and minutes must be positive")
         if self.layers not in LAYERS:
             raise ValueError(f"layers must be one of {', '.join(LAYERS)}, not {self.layers!r}")
+        if not 0 < self.rehearsal_share < 1:
+            raise ValueError(f"rehearsal_share must be in (0, 1), not {self.rehearsal_share}")
         if self.rehearsal < 0 or self.twin_check < 0 or not (0 <= self.twin_tolerance < 10):
             raise ValueError("rehearsal and twin_check must be >= 0, twin_tolerance in [0, 10)")
 
 
-LAYERS = ("all", "encoder", "early")
+LAYERS = ("all", "encoder", "early", "stem")
 CHECK_SEED = 10_000
 """The twin check frames are drawn with seed CHECK_SEED + seed, apart from the rehearsal's (seed)."""
 INTERPOLATION = (0.25, 0.5, 0.75)
@@ -108,7 +113,8 @@ def interpolate(start: dict, end: dict, alpha: float) -> dict:
 
 def trainable(model, layers: str) -> list:
     """The parameters fine-tuning updates; the others are frozen (their batch-norm statistics too)."""
-    parts = {"all": [model], "encoder": [model.stages, model.fuse], "early": list(model.stages[:2])}[layers]
+    parts = {"all": [model], "encoder": [model.stages, model.fuse], "early": list(model.stages[:2]),
+             "stem": [model.stages[0]]}[layers]
     keep = {id(p) for part in parts for p in part.parameters()}
     for mod in model.modules():
         own = list(mod.parameters(recurse=False))
@@ -205,7 +211,8 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
             i = rng.integers(len(tx), size=cfg.batch)
             xb, yb = tx[i], yt[i]
         else:
-            i, j = rng.integers(len(tx), size=cfg.batch // 2), rng.integers(len(rx), size=cfg.batch - cfg.batch // 2)
+            n_twin = min(cfg.batch - 1, max(1, round(cfg.batch * cfg.rehearsal_share)))
+            i, j = rng.integers(len(tx), size=cfg.batch - n_twin), rng.integers(len(rx), size=n_twin)
             xb, yb = np.concatenate([tx[i], rx[j]]), torch.cat([yt[i], ry[j]])
         loss = loss_fn(model, _augment(to_tensor(xb), gen), yb)
         opt.zero_grad()
