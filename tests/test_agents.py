@@ -178,6 +178,27 @@ def test_recurrent_state_resets_at_episode_start_and_burn_in_gets_no_gradient():
     assert (4, False) in calls and (7, True) in calls  # burn-in: 4 steps, no grad; window: 6 + next obs
 
 
+@pytest.mark.parametrize("algo", ["ar-ddpg", "ar-rdpg", "ar-cadpg"])
+def test_a_frozen_policy_keeps_its_encoder_while_the_critic_learns(algo):
+    """The critic warm-up of fine-tuning: the actions must not move, though the critic shares the encoder."""
+    env = Target1D(image=algo == "ar-cadpg")
+    kw = {"burn_in": 2, "sequence_length": 4} if algo == "ar-rdpg" else {}
+    agent = make_agent(preset(algo, batch_size=8, **kw), env.observation_space, env.action_space, seed=0)
+    rb = ReplayBuffer(500, agent.spec, 1, seed=0)
+    _fill(rb, env, 200, np.random.default_rng(0))
+    policy = {k: copy.deepcopy(agent.nets[k].state_dict()) for k in ("encoder", "actor")}
+    critic = copy.deepcopy(agent.nets["critic"].state_dict())
+    agent.freeze_policy = True
+    for _ in range(5):
+        agent.update(rb)
+    for k, before in policy.items():
+        assert all(torch.equal(v, agent.nets[k].state_dict()[n]) for n, v in before.items()), k
+    assert not all(torch.equal(v, agent.nets["critic"].state_dict()[n]) for n, v in critic.items())
+    agent.freeze_policy = False
+    agent.update(rb)  # and once it follows, a learnt encoder (AR-DDPG's is the identity) learns again
+    assert algo == "ar-ddpg" or not all(torch.equal(v, agent.nets["encoder"].state_dict()[n]) for n, v in policy["encoder"].items())
+
+
 # ------------------------------------------------------------------ networks
 def test_attention_map_shape_and_range_and_nano_budget():
     enc = CNNAttentionEncoder((64, 64, 3), 3)

@@ -36,8 +36,8 @@ class AgentBase:
         self.noise = make_noise(cfg.noise, self.action_dim, cfg.noise_sigma, self.rng)
         self.updates = 0
         self.freeze_policy = False
-        """Update only the critic (and encoder): a fresh critic is fitted to a trained policy before the policy
-        follows it (fine-tuning a policy-only checkpoint)."""
+        """Update only the critic (the encoder, which the actor reads too, stays as it is): a fresh critic is fitted
+        to a trained policy before the policy follows it (fine-tuning a policy-only checkpoint)."""
         self.nets: dict[str, nn.Module] = {}
         self.optims: dict[str, torch.optim.Optimizer] = {}
 

@@ -92,9 +92,9 @@ class FeedForwardAgent(AgentBase):
             abar2 = n["target_adversary"](z2) if adv else None
             q2 = robust.bootstrap_q(n["target_critic"], z2, a2, abar2, cfg.alpha, cfg.mixing)
             y = robust.td_target(b.reward, b.terminated, cfg.gamma, q2)
-        # 2. critic (and encoder)
+        # 2. critic (and encoder, unless the policy is frozen: the encoder is the actor's too)
         z = self._features(n["encoder"], b.image, b.vector, augment=True)
-        q = n["critic"](z, b.action)
+        q = n["critic"](z.detach() if self.freeze_policy else z, b.action)
         critic_loss = F.mse_loss(q, y)
         self._step("critic", critic_loss, [*n["encoder"].parameters(), *n["critic"].parameters()])
         out = {"critic_loss": critic_loss.item(), "q": q.mean().item()}

@@ -78,7 +78,7 @@ class RecurrentAgent(AgentBase):
             q2 = robust.bootstrap_q(n["target_critic"], z2, a2, abar2, cfg.alpha, cfg.mixing)
             y = robust.td_target(rew, term, cfg.gamma, q2)
         z = h[:, :-1]
-        q = n["critic"](z, act)
+        q = n["critic"](z.detach() if self.freeze_policy else z, act)  # a frozen policy keeps its encoder too
         critic_loss = masked_mean((q - y) ** 2, mask)
         self._step("critic", critic_loss, [*n["encoder"].parameters(), *n["critic"].parameters()])
         out = {"critic_loss": critic_loss.item(), "q": masked_mean(q, mask).item()}
