@@ -199,6 +199,30 @@ def test_a_frozen_policy_keeps_its_encoder_while_the_critic_learns(algo):
     assert algo == "ar-ddpg" or not all(torch.equal(v, agent.nets["encoder"].state_dict()[n]) for n, v in policy["encoder"].items())
 
 
+def test_a_checkpoint_with_one_critic_group_resumes_with_the_encoder_group_of_its_own():
+    """Checkpoints from before the encoder had an optimiser group of its own (one group: encoder + critic)."""
+    env = Target1D()
+    agent = make_agent(preset("ar-rdpg", burn_in=2, sequence_length=4, batch_size=8), env.observation_space,
+                       env.action_space, seed=0)
+    rb = ReplayBuffer(500, agent.spec, 1, seed=0)
+    _fill(rb, env, 200, np.random.default_rng(0))
+    agent.update(rb)
+    d = agent.state_dict(with_training=True)
+    assert [g["name"] for g in agent.optims["critic"].param_groups] == ["encoder", "critic"]
+    old = copy.deepcopy(d)
+    groups = old["optims"]["critic"]["param_groups"]
+    merged = {k: v for k, v in groups[0].items() if k != "name"}
+    old["optims"]["critic"]["param_groups"] = [{**merged, "params": [i for g in groups for i in g["params"]]}]
+    other = make_agent(preset("ar-rdpg", burn_in=2, sequence_length=4, batch_size=8), env.observation_space,
+                       env.action_space, seed=1)
+    other.load_state_dict(old)
+    mine, theirs = agent.optims["critic"].state_dict(), other.optims["critic"].state_dict()
+    assert [len(g["params"]) for g in theirs["param_groups"]] == [len(g["params"]) for g in mine["param_groups"]]
+    assert [g["name"] for g in other.optims["critic"].param_groups] == ["encoder", "critic"]
+    assert all(torch.equal(mine["state"][i]["exp_avg"], theirs["state"][i]["exp_avg"]) for i in mine["state"])
+    other.update(rb)  # and it trains on
+
+
 # ------------------------------------------------------------------ networks
 def test_attention_map_shape_and_range_and_nano_budget():
     enc = CNNAttentionEncoder((64, 64, 3), 3)

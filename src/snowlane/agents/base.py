@@ -54,8 +54,10 @@ class AgentBase:
             self.nets[k].to(self.device)
             self.nets[f"target_{k}"] = copy.deepcopy(self.nets[k]).requires_grad_(False)
         n = self.nets
+        encoder = list(n["encoder"].parameters())  # a group of its own, so fine-tuning can move it slowly
         self.optims = {
-            "critic": torch.optim.Adam([*n["encoder"].parameters(), *n["critic"].parameters()], lr=cfg.critic_lr),
+            "critic": torch.optim.Adam(([{"params": encoder, "name": "encoder"}] if encoder else [])
+                                       + [{"params": list(n["critic"].parameters()), "name": "critic"}], lr=cfg.critic_lr),
             "actor": torch.optim.Adam(n["actor"].parameters(), lr=cfg.actor_lr)}
         if cfg.adversary:
             self.optims["adversary"] = torch.optim.Adam(n["adversary"].parameters(), lr=cfg.actor_lr)
@@ -120,7 +122,10 @@ class AgentBase:
         self.norm.load_state_dict(d["norm"])
         self.updates = int(d.get("updates", 0))
         for k, sd in d.get("optims", {}).items():
-            self.optims[k].load_state_dict(sd)
+            opt = self.optims[k]
+            if len(sd["param_groups"]) != len(opt.param_groups):  # saved before the encoder had a group of its own
+                sd = regroup(sd, opt.param_groups)
+            opt.load_state_dict(sd)
 
     policy_nets: tuple[str, ...] = ("encoder", "actor")
     """Networks needed to act; the rest (critic, adversary, targets) only train."""
@@ -134,3 +139,18 @@ def config_from_checkpoint(d: dict) -> AgentConfig:
     raw = json.loads(d["config"])
     raw["hidden"] = tuple(raw["hidden"])
     return AgentConfig(**raw)
+
+
+def regroup(sd: dict, groups: list[dict]) -> dict:
+    """An optimiser state saved as one parameter group, split as ``groups`` (an optimiser's param_groups) are:
+    consecutive parameters, the saved group's settings, the groups' names."""
+    ids = [i for g in sd["param_groups"] for i in g["params"]]
+    sizes = [len(g["params"]) for g in groups]
+    if len(sd["param_groups"]) != 1 or sum(sizes) != len(ids):
+        raise ValueError(f"the checkpoint's optimiser has {len(sd['param_groups'])} group(s) of {len(ids)} parameters, "
+                         f"this agent's {len(sizes)} of {sum(sizes)}")
+    bounds = np.cumsum([0, *sizes])
+    saved = sd["param_groups"][0]
+    out = [{**saved, **({"name": g["name"]} if "name" in g else {}), "params": ids[a:b]}
+           for g, a, b in zip(groups, bounds[:-1], bounds[1:])]
+    return {"state": sd["state"], "param_groups": out}

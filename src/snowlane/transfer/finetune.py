@@ -118,6 +118,9 @@ class FineTuneConfig:
     """TD3+BC's alpha (negative: the agent's, 2.5; 0: behaviour cloning of the recorded commands alone)."""
     actor_lr: float = 2e-5
     """Actor and adversary learning rate while fine-tuning (the paper's; from scratch: the policy's own)."""
+    encoder_lr: float = 2e-5
+    """Learning rate of the encoder the actor reads and the critic trains (AR-RDPG's recurrent one, AR-CADPG's
+    CNN) while fine-tuning; at the critic's rate it reshapes a trained policy's features under it."""
     utd: float = 2.0
     """Gradient updates per env step (hybrid, twin)."""
     share: float = 0.5
@@ -153,6 +156,8 @@ class FineTuneConfig:
             raise ValueError("a perception error model is used with --inputs modelled only")
         if self.steps < 1 or self.eval_every < 1 or self.eval_routes < 0 or not self.utd > 0:
             raise ValueError("steps and eval_every must be >= 1, eval_routes >= 0 and utd > 0")
+        if not (self.encoder_lr >= 0 and math.isfinite(self.encoder_lr)):
+            raise ValueError(f"encoder_lr must be >= 0, not {self.encoder_lr}")
         if not 0 < self.share <= 1 or not 0 <= self.holdout < 1 or self.minutes_cap < 0 or self.narrow < 0:
             raise ValueError("share must be in (0, 1], holdout in [0, 1), minutes_cap and narrow >= 0")
         if not 0 <= self.seed <= MAX_RUN_SEED:
@@ -470,6 +475,9 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
         for name in ("actor", "adversary"):
             for g in agent.optims[name].param_groups if name in agent.optims else ():
                 g["lr"] = cfg.actor_lr
+        for g in agent.optims["critic"].param_groups:
+            if g.get("name") == "encoder":
+                g["lr"] = cfg.encoder_lr
     if cfg.bc_alpha >= 0:
         agent.cfg = dataclasses.replace(agent.cfg, bc_alpha=cfg.bc_alpha)
     # the calibrated twin
