@@ -1,7 +1,7 @@
 """Score the perception adaptation against an emulated reality: docs/transfer/perception.{json,md}.
 
 Usage: python scripts/perception_transfer.py --train REC --test REC --twin REC --camera CAL --out DIR
-       [--minutes 5] [--steps 800] [--twin-check 600] [--twin-tolerance 0.1] [--layers all]
+       [--minutes 5] [--steps 800] [--twin-check 600] [--twin-tolerance 0.1] [--layers early] [--rehearsal-share 0.75] [--seed 0]
 
 REC folders come from 'snowlane record'; CAL from 'snowlane camera capture' + 'snowlane camera calibrate'
 of the same reality. --train is what the fine-tuning reads (never its truth), --test held-out drives of
@@ -92,8 +92,9 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--rehearsal", type=int, default=6000)
     ap.add_argument("--twin-check", type=int, default=600)
-    ap.add_argument("--layers", default="all")
-    ap.add_argument("--rehearsal-share", type=float, default=0.5)
+    ap.add_argument("--layers", default="early")
+    ap.add_argument("--rehearsal-share", type=float, default=0.75)
+    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--twin-tolerance", type=float, default=0.10)
     a = ap.parse_args()
     out = Path(a.out)
@@ -109,7 +110,7 @@ def main() -> None:
     weights = str(out / "centerline.pt")
     cfg = PerceptionTuneConfig(out=weights, minutes=a.minutes, steps=a.steps, lr=a.lr, rehearsal=a.rehearsal,
                                rehearsal_share=a.rehearsal_share, layers=a.layers, twin_check=a.twin_check,
-                               twin_tolerance=a.twin_tolerance, camera_calibration=a.camera)
+                               twin_tolerance=a.twin_tolerance, camera_calibration=a.camera, seed=a.seed)
     tune = fine_tune_perception(a.train, cfg, progress=print)
     sim = str(SHIPPED_WEIGHTS)
     rows = {"reality, raw frames, sim-trained": score(sim, real, real_coef),

@@ -60,10 +60,10 @@ class PerceptionTuneConfig:
     rehearsal: int = 6000
     """Labelled twin frames rendered for rehearsal (0: none): every batch is part recorded frames, part twin
     frames (``rehearsal_share``), so the network learns the reality without forgetting the twin."""
-    layers: str = "all"
+    layers: str = "early"
     """Which layers learn: 'all', 'encoder' (the convolutions and their fusion; the head that maps features to
     coefficients keeps the twin's geometry) or 'early' (the first two convolution stages: appearance only)."""
-    rehearsal_share: float = 0.5
+    rehearsal_share: float = 0.75
     """The share of each batch that is rehearsed twin frames."""
     twin_check: int = 600
     """Other twin frames (drawn apart from the rehearsal's) on which the forgetting is measured (0: not measured)."""
