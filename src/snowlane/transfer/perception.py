@@ -8,10 +8,9 @@ reality's surface and light look like, not its lens and mount. The frames are la
 odometry consistency check); the sim-trained DCNN is then fine-tuned on them with its own loss, a
 small learning rate and the colour augmentation it was trained with (only the ``layers`` chosen),
 every batch part recorded frames and part twin frames rendered for rehearsal (so it does not forget
-the twin). A tenth of the
-drives is held out, and other twin frames are rendered to measure the forgetting: what is kept is the
-checkpoint, or its interpolation toward the start weights (WiSE-FT), best on the held-out drives
-among those at most ``twin_tolerance`` worse on the twin. Of the car it reads only what the car
+the twin). A tenth of the drives is held out, and other twin frames are rendered to measure the
+forgetting: what is kept is the checkpoint, or its interpolation toward the start weights (WiSE-FT),
+best on the held-out drives among those at most ``twin_tolerance`` worse on the twin. Of the car it reads only what the car
 recorded. The weights it writes load wherever the shipped ones do
 (``hil car --centerline-weights``, ``PerceptionPipeline(centerline_weights=...)``).
 """
@@ -62,7 +61,8 @@ class PerceptionTuneConfig:
     frames (``rehearsal_share``), so the network learns the reality without forgetting the twin."""
     layers: str = "early"
     """Which layers learn: 'all', 'encoder' (the convolutions and their fusion; the head that maps features to
-    coefficients keeps the twin's geometry) or 'early' (the first two convolution stages: appearance only)."""
+    coefficients keeps the twin's geometry), 'early' (the first two convolution stages: appearance only; measured
+    best on tatami, docs/transfer.md) or 'stem' (the first stage alone)."""
     rehearsal_share: float = 0.75
     """The share of each batch that is rehearsed twin frames."""
     twin_check: int = 600
