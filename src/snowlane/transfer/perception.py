@@ -10,8 +10,8 @@ small learning rate and the colour augmentation it was trained with (only the ``
 every batch part recorded frames and part twin frames rendered for rehearsal (so it does not forget
 the twin). A tenth of the drives is held out, and other twin frames are rendered to measure the
 forgetting: what is kept is the checkpoint, or its interpolation toward the start weights (WiSE-FT),
-best on the held-out drives among those at most ``twin_tolerance`` worse on the twin. Of the car it reads only what the car
-recorded. The weights it writes load wherever the shipped ones do
+best on the held-out drives among those at most ``twin_tolerance`` worse on the twin. Of the car it
+reads only what the car recorded. The weights it writes load wherever the shipped ones do
 (``hil car --centerline-weights``, ``PerceptionPipeline(centerline_weights=...)``).
 """
 
