@@ -162,4 +162,4 @@ def test_the_best_scored_policy_is_kept_and_restored():
     assert best.offer(agent, 300, {"car_reward": 80.0, "failures": 1})
     nudge(0.9)
     best.restore(agent)
-    assert best.step == 300 and float(actor[0]) == pytest.approx(0.4)
+    assert best.step == 300 and float(actor[0].detach()) == pytest.approx(0.4)
