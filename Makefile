@@ -2,7 +2,7 @@
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test test-fast lint bench towns policies dr-policies gap transfer perception table clean
+.PHONY: demo test test-parallel test-fast lint bench towns policies dr-policies gap transfer perception table clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -13,12 +13,16 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 demo: $(VENV)/.installed
 	$(VENV)/bin/snowlane demo
 
-# two workers (pytest-xdist), each test file on one worker so its module fixtures are built once
 test: $(VENV)/.installed
+	$(PY) -m pytest -q
+
+# two workers (pytest-xdist), each test file on one worker so its module fixtures are built once: ~10 min
+# instead of ~16 here; in one of four full runs here (a fresh clone) test_no_child_outlives_a_session[SIGINT] timed out
+test-parallel: $(VENV)/.installed
 	$(PY) -m pytest -q -n 2 --dist loadfile
 
 test-fast: $(VENV)/.installed
-	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
+	$(PY) -m pytest -q -m "not slow"
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check src tests
