@@ -75,7 +75,9 @@ def test_a_child_that_fails_to_start_ends_the_session_with_its_own_error(capsys)
 def test_no_child_outlives_a_session(sig, tmp_path):
     session = subprocess.Popen([sys.executable, "-m", "snowlane.cli", "hil", "session", "--policy", "stanley",
                                 "--duration-s", "120", "--camera-size", "64", "--clock", "realtime", "--no-progress"],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                               # a suite started in the background inherits SIGINT ignored (POSIX); a terminal's is not
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 120
         kids: list[int] = []
