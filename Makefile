@@ -17,7 +17,7 @@ test: $(VENV)/.installed
 	$(PY) -m pytest -q
 
 # two workers (pytest-xdist), each test file on one worker so its module fixtures are built once: ~10 min
-# instead of ~16 here; in one of four full runs here (a fresh clone) test_no_child_outlives_a_session[SIGINT] timed out
+# instead of ~16 here (not yet what CI runs: adopted once a fresh-clone run of it passes)
 test-parallel: $(VENV)/.installed
 	$(PY) -m pytest -q -n 2 --dist loadfile
 
