@@ -87,15 +87,11 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     for k in ("--train", "--test", "--twin", "--camera", "--out"):
         ap.add_argument(k, required=True)
-    ap.add_argument("--minutes", type=float, default=5.0)
-    ap.add_argument("--steps", type=int, default=800)
-    ap.add_argument("--lr", type=float, default=3e-4)
-    ap.add_argument("--rehearsal", type=int, default=6000)
-    ap.add_argument("--twin-check", type=int, default=600)
-    ap.add_argument("--layers", default="early")
-    ap.add_argument("--rehearsal-share", type=float, default=0.75)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--twin-tolerance", type=float, default=0.10)
+    d = PerceptionTuneConfig()  # the command's own defaults, so the script scores what users get
+    for name in ("minutes", "steps", "lr", "rehearsal", "twin_check", "layers", "rehearsal_share", "seed",
+                 "twin_tolerance"):
+        value = getattr(d, name)
+        ap.add_argument("--" + name.replace("_", "-"), type=type(value), default=value)
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
