@@ -2,7 +2,7 @@
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test test-parallel test-fast lint bench towns policies dr-policies gap transfer perception table clean
+.PHONY: demo test test-serial test-fast lint bench towns policies dr-policies gap transfer perception table clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -13,13 +13,14 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 demo: $(VENV)/.installed
 	$(VENV)/bin/snowlane demo
 
+# two workers (pytest-xdist), each test file on one worker so its module fixtures are built once:
+# ~11 min on 2 cores (a fresh clone: 449 passed in 671 s, plus ~2 min of install)
 test: $(VENV)/.installed
-	$(PY) -m pytest -q
-
-# two workers (pytest-xdist), each test file on one worker so its module fixtures are built once: ~10 min
-# instead of ~16 here (not yet what CI runs: adopted once a fresh-clone run of it passes)
-test-parallel: $(VENV)/.installed
 	$(PY) -m pytest -q -n 2 --dist loadfile
+
+# one process (~16 min here): for a debugger, or a machine where two workers do not fit
+test-serial: $(VENV)/.installed
+	$(PY) -m pytest -q
 
 test-fast: $(VENV)/.installed
 	$(PY) -m pytest -q -m "not slow"
