@@ -46,6 +46,36 @@ class GroundHomography:
         mr = self.m @ rz
         return np.concatenate([mr, (self.b - mr @ np.array([x, y]))[:, None]], axis=1)
 
+def texture_pyramid(texture: np.ndarray, levels: int = 6) -> list[np.ndarray]:
+    """The texture and up to ``levels - 1`` Gaussian ``pyrDown`` levels of it (none under 16 texels)."""
+    pyr = [np.ascontiguousarray(texture)]
+    for _ in range(levels - 1):
+        if min(pyr[-1].shape[:2]) < 16:
+            break
+        pyr.append(cv2.pyrDown(pyr[-1]))
+    return pyr
+
+
+def level_bands(texels_per_px: np.ndarray, levels: int) -> list[tuple[int, int, int]]:
+    """Bands ``(row0, row1, level)`` of image rows sharing a pyramid level, from each row's ground footprint
+    in texels per pixel (rows ordered away from the horizon): the level whose texels match the footprint,
+    slivers under 4 rows joined to the blurrier band above them, and levels that never rise towards the car."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lvl = np.round(np.log2(np.maximum(texels_per_px, 1.0))).astype(int)
+    lvl = np.clip(lvl, 0, levels - 1)
+    for i in range(len(lvl) - 1, 0, -1):
+        run = int(np.count_nonzero(lvl == lvl[i]))
+        if run < 4 and lvl[i] < lvl.max():
+            lvl[lvl == lvl[i]] = lvl[i] + 1
+    lvl = np.maximum.accumulate(lvl[::-1])[::-1]
+    bands, start = [], 0
+    for i in range(1, len(lvl) + 1):
+        if i == len(lvl) or lvl[i] != lvl[i - 1]:
+            bands.append((start, i, int(lvl[i - 1])))
+            start = i
+    return bands
+
+
 class Renderer(Protocol):
     camera: CameraConfig
 
@@ -67,35 +97,18 @@ class FastRenderer:
         if np.any(~(rng[self.sky_rows:] < camera.far_m)):
             raise ValueError("camera has ground rows beyond far_m below the horizon (roll?)")
         footprint = camera.row_ground_depth()[self.sky_rows:] / camera.fx  # m per pixel, lateral
-        with np.errstate(divide="ignore"):
-            lvl = np.round(np.log2(np.maximum(footprint / frame.texel_m, 1.0))).astype(int)
-        lvl = np.clip(lvl, 0, len(self.pyramid) - 1)
-        # bands of rows sharing a level; slivers under 4 rows join the blurrier band above them
-        for i in range(len(lvl) - 1, 0, -1):
-            run = int(np.count_nonzero(lvl == lvl[i]))
-            if run < 4 and lvl[i] < lvl.max():
-                lvl[lvl == lvl[i]] = lvl[i] + 1
-        lvl = np.maximum.accumulate(lvl[::-1])[::-1]  # levels never rise towards the car
         self.homography = GroundHomography(camera)
         tex_from_world = frame.world_from_pixel()
         self.bands = []  # (row0, row1, level, matrix right of H, matrix left of H)
-        start = self.sky_rows
-        for i in range(1, len(lvl) + 1):
-            if i == len(lvl) or lvl[i] != lvl[i - 1]:
-                k, r0 = int(lvl[i - 1]), start
-                scale = np.diag([2.0 ** k, 2.0 ** k, 1.0])  # pyrDown pixel i sits on level-0 pixel 2i
-                shift = np.array([[1, 0, 0], [0, 1, -r0], [0, 0, 1.0]])
-                self.bands.append((r0, self.sky_rows + i, k, tex_from_world @ scale, shift))
-                start = self.sky_rows + i
+        for i0, i1, k in level_bands(footprint / frame.texel_m, len(self.pyramid)):
+            r0 = self.sky_rows + i0
+            scale = np.diag([2.0 ** k, 2.0 ** k, 1.0])  # pyrDown pixel i sits on level-0 pixel 2i
+            shift = np.array([[1, 0, 0], [0, 1, -r0], [0, 0, 1.0]])
+            self.bands.append((r0, self.sky_rows + i1, k, tex_from_world @ scale, shift))
 
     def set_texture(self, texture: np.ndarray, levels: int = 6) -> None:
         """Replace the ground texture (e.g. per-episode snow cover); rebuilds the pyramid."""
-        pyr = [np.ascontiguousarray(texture)]
-        for _ in range(levels - 1):
-            if min(pyr[-1].shape[:2]) < 16:
-                break
-            pyr.append(cv2.pyrDown(pyr[-1]))
-        self.pyramid = pyr
+        self.pyramid = texture_pyramid(texture, levels)
         self.ground_rgb = tuple(int(v) for v in texture[0, 0])
 
     def render(self, x: float, y: float, yaw: float) -> np.ndarray:
