@@ -19,9 +19,11 @@ def test_drive_writes_a_picture_and_reports_rmse(tmp_path, capsys):
 
 
 def test_bench_env_prints_the_documented_json(capsys):
-    assert main(["bench", "env", "--seconds", "0.2", "--renders", "3", "--json"]) == 0
+    assert main(["bench", "env", "--seconds", "0.2", "--renders", "3", "--frames", "10", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["state_steps_per_s"] > 0 and out["image_steps_per_s"] > 0
+    assert out["reality"] == "jetracer-tatami" and out["reality_frame_ms"] > 0 and out["plain_frame_ms"] > 0
+    assert out["reality_frame_ratio"] == pytest.approx(out["reality_frame_ms"] / out["plain_frame_ms"], rel=1e-2)
     for key in ("fast_renderer_ms", "pybullet_renderer_ms"):
         assert set(out[key]) == {"84x84", "224x224"} and all(v > 0 for v in out[key].values())
 

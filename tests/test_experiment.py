@@ -10,8 +10,10 @@ from snowlane.experiment.transfer import ExperimentConfig, run_experiment, summa
 
 @pytest.mark.parametrize("driver", ["policy", "manual"])
 def test_a_tiny_grid_runs_end_to_end(tmp_path, driver):
+    # a route long enough that the sim policy drives clearly worse in the reality than in the twin (over 3 s
+    # the two RMSEs are within a few mm, either way round, and the gap closed is then undefined: nan)
     cfg = ExperimentConfig(reality="random:7", policy="ddpg", method="offline", baselines=False, minutes="0.15",
-                           seeds=1, routes=1, max_route_s=3.0, steps=30, out=str(tmp_path), progress=False,
+                           seeds=1, routes=1, max_route_s=8.0, steps=30, out=str(tmp_path), progress=False,
                            driver=driver)
     r = run_experiment(cfg)
     rows = {x["row"]: x for x in r["rows"]}
@@ -58,8 +60,10 @@ def test_the_same_cells_run_on_a_local_ray_cluster(tmp_path):
     ray = pytest.importorskip("ray", reason="Ray is the optional 'cluster' extra: pip install 'snowlane[cluster]'")
     from snowlane.experiment.transfer import _cells, _map, run_cell
 
+    # a route long enough that the sim policy drives clearly worse in the reality than in the twin (over 3 s
+    # the two RMSEs are within a few mm, either way round, and the gap closed is then undefined: nan)
     cfg = ExperimentConfig(reality="random:7", policy="ddpg", method="offline", baselines=False, minutes="0.15",
-                           seeds=1, routes=1, max_route_s=3.0, steps=30, out=str(tmp_path), progress=False, ray="local")
+                           seeds=1, routes=1, max_route_s=8.0, steps=30, out=str(tmp_path), progress=False, ray="local")
     cells = [c for c in _cells(cfg, {("ddpg", 0): ""}) if c["row"] in ("zero-shot", "twin (ideal)")]
     try:
         remote = _map(cfg, cells, print)

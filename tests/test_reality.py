@@ -13,7 +13,7 @@ from snowlane.perception.labeller import ClothoidLabeller
 from snowlane.sim.camera import SKY_RGB, FastRenderer
 from snowlane.sim.emulated import ActuatorEmulator
 from snowlane.sim.env import LaneKeepingEnv
-from snowlane.sim.lens import Lens
+from snowlane.sim.lens import Lens, LensRenderer
 from snowlane.sim.reality import (
     DEFAULT_RANGES,
     NEUTRAL_ACTUATORS,
@@ -57,6 +57,32 @@ def test_radial_distortion_bends_a_straight_line():
     # the lens pushes the rendered (wider) view toward the centre, most at the image's top and bottom
     bent = col(barrel(img))
     assert np.ptp(bent) >= 3 and bent[len(bent) // 2] > max(bent[0], bent[-1])
+
+
+@pytest.mark.parametrize("name", ["jetracer-tatami", "random:3", "random:8"])
+def test_the_lens_renderer_draws_the_pinhole_render_seen_through_the_lens(name):
+    """The one-pass renderer the env uses under a profile with a lens agrees with rendering a pinhole frame
+    and remapping it through :meth:`Lens.geometry`: the same road in the same place, the same horizon."""
+    tex, frame = town_texture("maple")
+    lens = Lens(load_profile(name).camera, 96, 96)
+    sky = np.array(SKY_RGB, np.uint8)
+    two_step = lens.geometry(FastRenderer(lens.render_camera, tex, frame).render(4.0, 0.0, 0.1))
+    fused = LensRenderer(lens, tex, frame).render(4.0, 0.0, 0.1)
+    diff = np.abs(two_step.astype(int) - fused.astype(int))
+    assert np.median(diff) == 0 and diff.mean() < 5  # one interpolation instead of two: only edges differ
+    horizon = lambda im: np.argmin(np.all(im == sky, axis=2), axis=0)  # noqa: E731  first road row per column
+    assert np.abs(horizon(two_step) - horizon(fused)).max() <= 2
+    shifted = LensRenderer(lens, tex, frame).render(4.0, 0.05, 0.1)  # 5 cm to the left: the road moves
+    assert np.abs(shifted.astype(int) - fused.astype(int)).mean() > 2 * diff.mean()
+
+
+def test_an_env_under_a_lens_profile_renders_in_one_pass_and_the_twin_does_not():
+    for reality, one_pass in (("jetracer-tatami", True), ("twin", False)):
+        env = LaneKeepingEnv(observation="state", town="maple", width=64, height=64, reality=reality)
+        env.reset(seed=0)
+        img = env.camera_image()
+        assert isinstance(env.renderer(), LensRenderer) == one_pass and img.shape == (64, 64, 3)
+        env.close()
 
 
 def test_a_dead_time_delays_a_command_by_that_time():

@@ -28,7 +28,9 @@ class EnvBenchConfig:
     seconds: float = 4.0
     """Wall time spent stepping each env mode (s)."""
     renders: int = 60
-    """Frames rendered per renderer and resolution."""
+    """Frames rendered per renderer and resolution (the renderer comparison)."""
+    frames: int = 400
+    """Camera frames timed for the plain twin and for the profile (the ``*_frame_ms`` figures)."""
     town: str = "maple"
     """Town used for stepping and rendering."""
     reality: str = "jetracer-tatami"
@@ -40,32 +42,61 @@ BENCH_SPEED_MPS = 1.2
 than at 1.2 m/s here), so the plain twin and a profile (a slower car) are compared at one operating point."""
 
 
-def lane_follower(obs) -> np.ndarray:
-    """A lane-following P controller on the state vector that holds :data:`BENCH_SPEED_MPS` (a few
-    microseconds per call)."""
+def lane_follower(obs, trim: float = 0.0) -> np.ndarray:
+    """A lane-following P controller on the state vector that holds about :data:`BENCH_SPEED_MPS` (a few
+    microseconds per call); ``trim`` is added to its throttle (see :class:`_Stepper`)."""
     if isinstance(obs, dict):
         v, d, phi = obs["kinematics"]
         c0, c1 = -d, -np.tan(phi)
     else:
         v, c0, c1 = obs[2], obs[3], obs[4]
-    throttle = min(max(0.3 + 0.5 * (BENCH_SPEED_MPS - float(v)), 0.0), 1.0)
+    throttle = min(max(0.3 + trim + 0.5 * (BENCH_SPEED_MPS - float(v)), 0.0), 1.0)
     return np.array([-(2.5 * c0 + 1.2 * c1), throttle], np.float32)
 
 
-def _steps_per_s(env: LaneKeepingEnv, seconds: float) -> dict:
-    obs, _ = env.reset(seed=0)
-    steps = resets = 0
-    t0 = time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        for _ in range(100):
-            obs, _, term, trunc, _ = env.step(lane_follower(obs))
-            steps += 1
-            if term or trunc:
-                resets += 1
-                obs, _ = env.reset(seed=steps)
-    dt = time.perf_counter() - t0
-    return {"steps_per_s": steps / dt, "steps": steps, "resets": resets}
+def _speed(obs) -> float:
+    return float(obs["kinematics"][0] if isinstance(obs, dict) else obs[2])
 
+
+class _Stepper:
+    """Steps one env with :func:`lane_follower`, resetting it (on seeds of its step count) when an episode ends."""
+
+    def __init__(self, env: LaneKeepingEnv):
+        self.env, self.steps, self.resets, self.seconds = env, 0, 0, 0.0
+        self.obs, _ = env.reset(seed=0)
+        self.trim = 0.0
+        """Integral of the speed error: a slower car (a profile's weaker motor, dead band, battery sag) gets
+        the throttle that holds the same speed, since PyBullet's step cost depends on the speed."""
+
+    def step(self) -> bool:
+        """One step; whether it ended an episode (and reset the env)."""
+        self.trim = min(max(self.trim + 0.01 * (BENCH_SPEED_MPS - _speed(self.obs)), -0.3), 0.5)
+        self.obs, _, term, trunc, _ = self.env.step(lane_follower(self.obs, self.trim))
+        self.steps += 1
+        if term or trunc:
+            self.resets += 1
+            self.obs, _ = self.env.reset(seed=self.steps)
+        return bool(term or trunc)
+
+    def run(self, n: int) -> None:
+        """``n`` steps, their wall time added to :attr:`seconds`."""
+        t0 = time.perf_counter()
+        for _ in range(n):
+            self.step()
+        self.seconds += time.perf_counter() - t0
+
+    def result(self) -> dict:
+        return {"steps_per_s": self.steps / self.seconds, "steps": self.steps, "resets": self.resets}
+
+
+def _steps_per_s(envs: list[LaneKeepingEnv], seconds: float) -> list[dict]:
+    """Step rates of several envs measured in interleaved slices of 100 steps (each gets ``seconds`` of wall
+    time in all), so a machine that slows down or speeds up during the run weighs on every env alike."""
+    steppers = [_Stepper(e) for e in envs]
+    while min(s.seconds for s in steppers) < seconds:
+        for s in steppers:
+            s.run(100)
+    return [s.result() for s in steppers]
 
 def _render_ms(renderer, poses) -> float:
     renderer.render(*poses[0])
@@ -75,40 +106,44 @@ def _render_ms(renderer, poses) -> float:
     return (time.perf_counter() - t0) / len(poses) * 1e3
 
 
-def _frame_ms(env: LaneKeepingEnv, frames: int) -> float:
-    """ms per delivered camera frame (render, snow and, under a profile, the lens), the car driving."""
-    obs, _ = env.reset(seed=0)
-    total = 0.0
-    for k in range(frames + 3):
-        obs, _, term, trunc, _ = env.step(lane_follower(obs))
-        if term or trunc:
-            obs, _ = env.reset(seed=k + 1)
-        env._frames = {}  # time the frame itself, not the cache
-        t0 = time.perf_counter()
-        env.camera_image(snowy=True)
-        if k >= 3:
-            total += time.perf_counter() - t0
-    return total / frames * 1e3
+def _frame_ms(envs: list[LaneKeepingEnv], frames: int) -> list[float]:
+    """ms per delivered camera frame (render, snow and, under a profile, the lens) of each env, the car
+    driving; the envs take turns frame by frame, and the first frame of an episode (which builds its snowy
+    texture) is not timed."""
+    steppers = [_Stepper(e) for e in envs]
+    totals, timed = [0.0] * len(envs), [0] * len(envs)
+    while min(timed) < frames:
+        for i, s in enumerate(steppers):
+            if s.step():
+                s.env.camera_image(snowy=True)  # the new episode's texture, untimed
+            s.env._frames = {}  # time the frame itself, not the cache
+            t0 = time.perf_counter()
+            s.env.camera_image(snowy=True)
+            totals[i] += time.perf_counter() - t0
+            timed[i] += 1
+    return [t / n * 1e3 for t, n in zip(totals, timed)]
 
 
-def _measure(observation: str, cfg: EnvBenchConfig, size: int = 84, reality: str = "") -> dict:
-    env = LaneKeepingEnv(observation=observation, town=cfg.town, snow="heavy", width=size, height=size, reality=reality)
-    res = _steps_per_s(env, cfg.seconds)
-    env.close()
-    return res
+def _env(observation: str, cfg: EnvBenchConfig, size: int, reality: str = "") -> LaneKeepingEnv:
+    return LaneKeepingEnv(observation=observation, town=cfg.town, snow="heavy", width=size, height=size,
+                          reality=reality)
 
 
 def bench_env(cfg: EnvBenchConfig) -> dict:
     """Run the benchmark and return the JSON-ready result."""
-    state = _measure("state", cfg)
-    image = _measure("image", cfg)
-    reality_state = _measure("state", cfg, reality=cfg.reality)
-    reality_image = _measure("image", cfg, reality=cfg.reality)
-    frame_ms = {}
-    for name, reality in (("plain", ""), ("reality", cfg.reality)):
-        env = LaneKeepingEnv(observation="state", town=cfg.town, snow="heavy", width=224, height=224, reality=reality)
-        frame_ms[name] = _frame_ms(env, cfg.renders)
-        env.close()
+    if cfg.seconds <= 0 or cfg.renders < 1 or cfg.frames < 1:
+        raise ValueError("seconds must be positive, renders and frames >= 1")
+    results = []
+    for observation in ("state", "image"):  # the plain twin and the profile, interleaved
+        envs = [_env(observation, cfg, 84), _env(observation, cfg, 84, cfg.reality)]
+        results += _steps_per_s(envs, cfg.seconds)
+        for e in envs:
+            e.close()
+    state, reality_state, image, reality_image = results
+    envs = [_env("state", cfg, 224), _env("state", cfg, 224, cfg.reality)]
+    frame_ms = dict(zip(("plain", "reality"), _frame_ms(envs, cfg.frames)))
+    for e in envs:
+        e.close()
     town = load_town(cfg.town)
     tex, frame = town_texture(cfg.town)
     lane = max(town.lanes, key=lambda l: l.path.length)
@@ -135,7 +170,7 @@ def bench_env(cfg: EnvBenchConfig) -> dict:
         "details": {
             "state": state, "image": image, "image_size": "84x84", "snow": "heavy", "town": cfg.town,
             "physics_dt_s": PhysicsConfig().physics_dt_s, "control_dt_s": PhysicsConfig().control_dt_s,
-            "renders_per_size": cfg.renders, "cpu": platform.processor() or platform.machine(),
+            "renders_per_size": cfg.renders, "frames": cfg.frames, "cpu": platform.processor() or platform.machine(),
             "cores": os.cpu_count(), "threads": "one process, one thread",
         },
     }

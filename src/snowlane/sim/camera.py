@@ -91,6 +91,7 @@ class FastRenderer:
         self.camera = camera
         self.frame = frame
         self.sky_rgb = SKY_RGB
+        self._sky = None
         self.set_texture(texture, levels)
         rng = camera.row_ground_range()
         self.sky_rows = int(np.count_nonzero(~(rng < camera.far_m)))  # leading rows beyond far_m
@@ -114,7 +115,10 @@ class FastRenderer:
     def render(self, x: float, y: float, yaw: float) -> np.ndarray:
         cam = self.camera
         out = np.empty((cam.height, cam.width, 3), np.uint8)
-        out[:self.sky_rows] = self.sky_rgb
+        if self._sky is None or tuple(self._sky[0, 0]) != tuple(self.sky_rgb):
+            self._sky = np.empty((self.sky_rows, cam.width, 3), np.uint8)
+            self._sky[:] = self.sky_rgb
+        out[:self.sky_rows] = self._sky  # a copy of sky rows: cheaper than filling them with a colour
         h = self.homography(x, y, yaw)
         for r0, r1, k, right, left in self.bands:
             m = left @ h @ right

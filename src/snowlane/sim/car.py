@@ -202,8 +202,15 @@ class JetRacerBody:
         c, s = math.cos(state.yaw), math.sin(state.yaw)
         return np.array([state.x, state.y]) + self._wheel_local @ np.array([[c, s], [-s, c]])
 
-    def apply(self, steering: float, throttle: float, dt: float) -> None:
-        """Set joint targets and motor torques held for the next ``dt`` seconds."""
+    def rear_speed(self) -> float:
+        """Forward speed of the driven rear wheels' rims (m/s)."""
+        wheels = pb.getJointStates(self.body, _REAR, physicsClientId=self.client)
+        # wheel joint axis is body -y after the +90 deg roll, so forward rolling is a negative rate
+        return -0.5 * (wheels[0][1] + wheels[1][1]) * self.p.wheel_radius_m
+
+    def apply(self, steering: float, throttle: float, dt: float, rear_speed: float | None = None) -> None:
+        """Set joint targets and motor torques held for the next ``dt`` seconds; the motor's back-EMF from
+        ``rear_speed`` (m/s; read from the wheels when not given)."""
         p, c, b = self.p, self.client, self.body
         # servo: slew-rate-limited road-wheel angle, Ackermann split between the knuckles
         target = min(max(steering, -1.0), 1.0) * p.max_steer_rad
@@ -219,9 +226,8 @@ class JetRacerBody:
                                          forces=(5.0, 5.0), positionGains=(0.5, 0.5), physicsClientId=c)
             self._steer_sent = delta
         # drive: DC motor (force falls linearly to zero at free speed) through an open differential
-        wheels = pb.getJointStates(b, _REAR, physicsClientId=c)
-        # wheel joint axis is body -y after the +90 deg roll, so forward rolling is a negative rate
-        rear_speed = -0.5 * (wheels[0][1] + wheels[1][1]) * p.wheel_radius_m
+        if rear_speed is None:
+            rear_speed = self.rear_speed()
         throttle = min(max(throttle, -1.0), 1.0)
         if p.esc_deadband and abs(throttle) < p.esc_deadband:
             throttle = 0.0

@@ -17,10 +17,11 @@ from snowlane.contract.devices import T265Pose
 
 
 class DeadTime:
-    """Output = input ``delay_s`` ago (holds the initial value until then). Called every ``step_s``, an input
+    """Output = input ``delay_s`` ago (holds the initial value until then; any value: a float, or a tuple of
+    the channels that share the delay). Called every ``step_s``, an input
     comes out at the call nearest its due time (not the first one after it: no half-step bias)."""
 
-    def __init__(self, delay_s: float, initial: float = 0.0, step_s: float = 0.0):
+    def __init__(self, delay_s: float, initial=0.0, step_s: float = 0.0):
         if delay_s < 0:
             raise ValueError(f"dead time must be >= 0, got {delay_s}")
         self.delay_s = delay_s
@@ -28,10 +29,13 @@ class DeadTime:
         self.out = initial
         self.early = step_s / 2 if delay_s >= step_s / 2 else 0.0
 
-    def __call__(self, u: float, t: float) -> float:
-        self.queue.append((t, u))
-        while self.queue and self.queue[0][0] <= t - self.delay_s + self.early + 1e-9:
-            self.out = self.queue.popleft()[1]
+    def __call__(self, u, t: float):
+        q = self.queue
+        if u != (q[-1][1] if q else self.out):  # an input equal to the last one changes nothing: not queued
+            q.append((t, u))
+        due = t - self.delay_s + self.early + 1e-9
+        while q and q[0][0] <= due:
+            self.out = q.popleft()[1]
         return self.out
 
 
@@ -103,10 +107,11 @@ class Chain:
 
     def __init__(self, *models, lo: float = -1.0, hi: float = 1.0):
         self.models, self.lo, self.hi = models, lo, hi
+        self._calls = tuple(m.__call__ for m in models)  # bound once: the twin calls a chain at the physics rate
 
     def __call__(self, u: float, t: float) -> float:
-        for m in self.models:
-            u = m(u, t)
+        for call in self._calls:
+            u = call(u, t)
         return min(max(u, self.lo), self.hi)
 
 
@@ -153,9 +158,10 @@ class ActuatorEmulator:
         profile.validate()
         p = self.profile = profile
         rate = (RateLimit(p.servo_rate),) if p.servo_rate > 0 else ()
-        self.servo = Chain(DeadTime(p.dead_time_s, step_s=step_s), *rate, FirstOrderLag(p.servo_tau_s),
-                           Backlash(p.servo_backlash), Offset(p.steering_offset))
-        self.esc = Chain(DeadTime(p.dead_time_s, step_s=step_s), FirstOrderLag(p.esc_tau_s))
+        # both channels share one dead time (one queue of (steering, throttle) pairs), then each its own chain
+        self.dead_time = DeadTime(p.dead_time_s, initial=(0.0, 0.0), step_s=step_s)
+        self.servo = Chain(*rate, FirstOrderLag(p.servo_tau_s), Backlash(p.servo_backlash), Offset(p.steering_offset))
+        self.esc = Chain(FirstOrderLag(p.esc_tau_s))
 
     def __call__(self, servo: float, esc: float, t: float) -> tuple[float, float]:
         """Raw channel values (the car's calibration applied) -> executed steering and throttle."""
@@ -163,6 +169,7 @@ class ActuatorEmulator:
 
     def apply(self, steering: float, throttle: float, t: float) -> tuple[float, float]:
         """JetRacer steering and throttle in [-1, 1] -> what the servo and the ESC execute."""
+        steering, throttle = self.dead_time((steering, throttle), t)
         return self.servo(steering, t), self.esc(throttle, t)
 
 

@@ -18,7 +18,7 @@ from snowlane.contract.camera import CameraConfig
 from snowlane.sim.camera import SKY_RGB, FastRenderer, PyBulletRenderer
 from snowlane.sim.car import CarParams
 from snowlane.sim.emulated import ActuatorEmulator
-from snowlane.sim.lens import Lens
+from snowlane.sim.lens import Lens, LensRenderer
 from snowlane.sim.reality import RealityProfile, car_params, draw_profile, draws_per_episode, load_profile, load_ranges
 from snowlane.sim.route import Route, random_route
 from snowlane.sim.snow import SNOW_LEVELS, SnowConfig, Snowfall, cover_road, hide_markers, snow_preset
@@ -397,7 +397,10 @@ class LaneKeepingEnv(gym.Env):
             tex = self.road_texture()
             cam = self.lens.render_camera if self.lens is not None else self.cam
             if self.config.renderer == "fast":
-                self._renderer = FastRenderer(cam, tex, self._frame)
+                if self.lens is not None and self.lens.maps is not None:  # drawn in the lens's geometry at once
+                    self._renderer = LensRenderer(self.lens, tex, self._frame)
+                else:
+                    self._renderer = FastRenderer(cam, tex, self._frame)
                 if self.lens is not None:
                     self._renderer.sky_rgb = tuple(int(v) for v in self.lens.tone(np.array([[SKY_RGB]], np.uint8))[0, 0])
             else:
@@ -426,9 +429,12 @@ class LaneKeepingEnv(gym.Env):
             return self._delivered, True  # the camera delivered nothing new
         late = c.latency_s + (abs(float(prng.normal(0.0, c.jitter_s))) if prng is not None and c.jitter_s else 0.0)
         x, y, yaw = self._pose_at(self.world.time_s - late)
-        img = self.renderer().render(x, y, yaw)
-        img = self.snowfall.apply(img, self.steps) if snowy else img
-        img = self.lens(img, self.state.vx, prng)
+        renderer = self.renderer()
+        img = renderer.render(x, y, yaw)
+        if not isinstance(renderer, LensRenderer):
+            img = self.lens.geometry(img)
+        img = self.snowfall.apply(img, self.steps) if snowy else img  # the flakes fall in the delivered frame
+        img = self.lens.finish(img, self.state.vx, prng)
         if snowy:
             self._delivered = img
         return img, False

@@ -29,7 +29,9 @@ import cv2
 import numpy as np
 
 from snowlane.contract.camera import CameraConfig
+from snowlane.sim.camera import SKY_RGB, level_bands, texture_pyramid
 from snowlane.sim.reality import CameraProfile
+from snowlane.sim.texture import TextureFrame
 
 _MAX_RENDER_HFOV = 160.0
 
@@ -68,6 +70,19 @@ def camera_to_car(profile: CameraProfile) -> tuple[np.ndarray, np.ndarray]:
                            pitch_deg=profile.pitch_deg)
     rot, eye = nominal.world_to_camera(0.0, 0.0, 0.0)  # car -> nominal camera
     return rot.T @ mount_rotation(profile.yaw_deg, profile.roll_deg), eye
+
+
+def ground_points(profile: CameraProfile, width: int, height: int, far_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where each delivered pixel's centre ray meets the road, in the car frame: ((H, W, 2) x, y in m,
+    (H, W) whether it meets it within ``far_m`` of the lens; elsewhere the camera sees sky)."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    rot, eye = camera_to_car(profile)
+    rays = pixel_rays(profile, width, height, u, v) @ rot.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(rays[..., 2] < -1e-9, -eye[2] / rays[..., 2], np.inf)
+    xy = eye[:2] + t[..., None] * rays[..., :2]
+    ground = np.isfinite(t) & (np.hypot(*(xy - eye[:2]).transpose(2, 0, 1)) < far_m)
+    return np.where(ground[..., None], xy, 0.0), ground
 
 
 class Lens:
@@ -127,12 +142,18 @@ class Lens:
     def __call__(self, image: np.ndarray, speed_mps: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
         """The delivered frame for a rendered one (``image`` from :attr:`render_camera`); ``rng`` picks the
         sensor noise (needed when the profile has noise)."""
-        out = image
-        if self.maps is not None:
-            out = cv2.remap(out, self.maps[0], self.maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return self.finish(self.geometry(image), speed_mps, rng)
+
+    def geometry(self, image: np.ndarray) -> np.ndarray:
+        """Distortion, mount yaw and roll, and capture aspect of a frame from :attr:`render_camera`."""
+        if self.maps is None:
+            return image
+        return cv2.remap(image, self.maps[0], self.maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+    def finish(self, image: np.ndarray, speed_mps: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Motion blur and the sensor of a frame already in the delivered geometry."""
         length = int(round(abs(speed_mps) * self.blur_px_per_mps))
-        if length >= 2:
-            out = cv2.blur(out, (1, length))
+        out = cv2.blur(image, (1, length)) if length >= 2 else image
         return self.sensor(out, rng)
 
     def sensor(self, image: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
@@ -148,4 +169,66 @@ class Lens:
         if p.jpeg_quality > 0:  # RGB through a BGR codec: the round trip is consistent, chroma weights swap
             ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(p.jpeg_quality)])
             out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        return out
+
+
+class LensRenderer:
+    """The fast renderer drawn straight in a lens's delivered geometry (distortion, yaw, roll and aspect
+    included): one ``cv2.remap`` of the texture pyramid per band of rows instead of a pinhole render and a
+    second resampling through :meth:`Lens.geometry` (half the cost, one interpolation instead of two).
+
+    Every delivered pixel sees a fixed point of the road in the car frame (:func:`ground_points`), so a
+    pose only moves those points rigidly: each frame is one affine ``cv2.transform`` of them into texture
+    coordinates and a remap. Rows share a pyramid level by their median lateral footprint, as in
+    :class:`~snowlane.sim.camera.FastRenderer`; pixels that miss the road within ``far_m`` are sky.
+    """
+
+    def __init__(self, lens: Lens, texture: np.ndarray, frame: TextureFrame, levels: int = 6):
+        self.lens, self.frame = lens, frame
+        self.camera = CameraConfig(width=lens.width, height=lens.height, hfov_deg=lens.p.hfov_deg,
+                                   mount_height_m=lens.p.mount_height_m, mount_forward_m=lens.p.mount_forward_m,
+                                   pitch_deg=lens.p.pitch_deg, far_m=lens.render_camera.far_m)
+        self.sky_rgb = SKY_RGB
+        self._sky = None
+        self.set_texture(texture, levels)
+        xy, ground = ground_points(lens.p, lens.width, lens.height, self.camera.far_m)
+        rows = np.flatnonzero(ground.any(axis=1))
+        if len(rows) == 0:
+            raise ValueError("the camera sees no road within far_m")
+        self.first = int(rows[0])  # rows above it are all sky; below it every row sees some road
+        if not ground[self.first:].any(axis=1).all():
+            raise ValueError("the camera's road rows are not contiguous")
+        step = np.hypot(*np.diff(xy, axis=1).transpose(2, 0, 1))  # lateral metres per pixel
+        near = ground[:, 1:] & ground[:, :-1]
+        footprint = np.array([np.median(step[r][near[r]]) if near[r].any() else np.inf
+                              for r in range(self.first, lens.height)])
+        self.bands = []  # (row0, row1, level, road points (rows, W, 2) float32, sky mask (uint8) or None)
+        for i0, i1, k in level_bands(footprint / frame.texel_m, len(self.pyramid)):
+            r0, r1 = self.first + i0, self.first + i1
+            sky = ~ground[r0:r1]
+            self.bands.append((r0, r1, k, np.ascontiguousarray(xy[r0:r1].astype(np.float32)),
+                               sky.astype(np.uint8) if sky.any() else None))
+
+    def set_texture(self, texture: np.ndarray, levels: int = 6) -> None:
+        """Replace the ground texture; rebuilds the pyramid."""
+        self.pyramid = texture_pyramid(texture, levels)
+        self.ground_rgb = tuple(int(v) for v in texture[0, 0])
+
+    def render(self, x: float, y: float, yaw: float) -> np.ndarray:
+        """The delivered frame's geometry seen from pose ``(x, y, yaw)`` (RGB uint8, before snow and sensor)."""
+        f = self.frame
+        if self._sky is None or tuple(self._sky[0, 0]) != tuple(self.sky_rgb):
+            self._sky = np.empty((self.lens.height, self.lens.width, 3), np.uint8)
+            self._sky[:] = self.sky_rgb
+        out = self._sky.copy()  # one copy of a sky frame: cheaper than filling the sky rows with a colour
+        c, s = math.cos(yaw), math.sin(yaw)
+        # car (x, y) -> world: R(yaw) p + (x, y); world -> texture: col = (X - xmin)/t - 1/2, row = (ymax - Y)/t - 1/2
+        car_to_tex = np.array([[c, -s, x - f.xmin - 0.5 * f.texel_m], [-s, -c, f.ymax - y - 0.5 * f.texel_m]])
+        for r0, r1, k, pts, sky in self.bands:
+            m = cv2.transform(pts, car_to_tex / (f.texel_m * 2.0 ** k))  # level k: texel 2^k i sits on level-0 i
+            band = out[r0:r1]
+            cv2.remap(self.pyramid[k], m, None, cv2.INTER_LINEAR, dst=band, borderMode=cv2.BORDER_CONSTANT,
+                      borderValue=self.ground_rgb)
+            if sky is not None:
+                cv2.copyTo(self._sky[r0:r1], sky, band)
         return out
