@@ -208,9 +208,8 @@ class JetRacerBody:
         # wheel joint axis is body -y after the +90 deg roll, so forward rolling is a negative rate
         return -0.5 * (wheels[0][1] + wheels[1][1]) * self.p.wheel_radius_m
 
-    def apply(self, steering: float, throttle: float, dt: float, rear_speed: float | None = None) -> None:
-        """Set joint targets and motor torques held for the next ``dt`` seconds; the motor's back-EMF from
-        ``rear_speed`` (m/s; read from the wheels when not given)."""
+    def apply(self, steering: float, throttle: float, dt: float) -> None:
+        """Set joint targets and motor torques held for the next ``dt`` seconds."""
         p, c, b = self.p, self.client, self.body
         # servo: slew-rate-limited road-wheel angle, Ackermann split between the knuckles
         target = min(max(steering, -1.0), 1.0) * p.max_steer_rad
@@ -226,8 +225,7 @@ class JetRacerBody:
                                          forces=(5.0, 5.0), positionGains=(0.5, 0.5), physicsClientId=c)
             self._steer_sent = delta
         # drive: DC motor (force falls linearly to zero at free speed) through an open differential
-        if rear_speed is None:
-            rear_speed = self.rear_speed()
+        rear_speed = self.rear_speed()
         throttle = min(max(throttle, -1.0), 1.0)
         if p.esc_deadband and abs(throttle) < p.esc_deadband:
             throttle = 0.0

@@ -169,10 +169,9 @@ class World:
         dt = self.physics.physics_dt_s
         if self.trace is not None:
             self.trace.clear()
-        rear_speed = self.car.rear_speed() if actuate is not None else None  # back-EMF: once a period, as above
         for i in range(self.substeps):
             if actuate is not None:
-                self.car.apply(*actuate(i * dt), dt, rear_speed)
+                self.car.apply(*actuate(i * dt), dt)
             self.car.hold()
             pb.stepSimulation(physicsClientId=self.client)
             if self.trace is not None and i < self.substeps - 1:  # the last one is the state returned below
