@@ -65,14 +65,34 @@ def test_fine_tune_perception_writes_weights_the_pipeline_loads(clear_drive, tmp
     assert "labelled" in text and "carried" in text and "twin check frames" in text
     report = json.loads((tmp_path / "centerline.report.json").read_text())
     assert report["frames_labelled"] > 0
-    # what is kept is the best on the held-out recorded frames among those no worse on the twin check frames
-    twin = report["twin_check_error_m"]
+    # what is kept is the best on the held-out recorded frames among those no worse on the twin check frames,
+    # over all of them and in each band of road curvature
+    twin, bands = report["twin_check_error_m"], report["twin_check_bands_m"]
     assert twin["after"] <= twin["before"] + 1e-9
-    ok = [h for h in report["history"] if h[3] <= twin["before"] + 1e-9]
+    assert len(bands["before"]) == 3 and all(a <= b + 1e-12 for a, b in zip(bands["after"], bands["before"]))
+    ok = [h for h in report["history"]
+          if h[3] <= twin["before"] and all(a <= b for a, b in zip(h[4], bands["before"]))]
     assert report["held_out_label_error_m"]["after"] == min(h[2] for h in ok)
+    assert "by road curvature" in text
     pipe = PerceptionPipeline(centerline_weights=out, desnow=False)
     frame = load(clear_drive).drives[0].frame(0)
     assert np.isfinite(pipe(frame).coefficients).all()
+
+
+def test_the_forgetting_check_holds_in_every_curvature_band():
+    from snowlane.transfer.perception import Candidate, curvature_bands
+
+    coef = np.zeros((9, 4))
+    coef[:, 2] = [0.0, -0.01, 0.02, 0.2, -0.25, 0.3, 0.8, -0.9, 1.0]
+    bands = curvature_bands(coef)
+    assert [list(np.flatnonzero(b)) for b in bands] == [[0, 1, 2], [3, 4, 5], [6, 7, 8]]
+    start = Candidate(0, 1.0, 0.10, 0.050, {}, (0.02, 0.04, 0.08))
+    # better on average, but 20 % worse on the sharpest curves: refused at a 10 % tolerance
+    assert not Candidate(100, 1.0, 0.05, 0.045, {}, (0.01, 0.02, 0.096)).within(start, 0.10)
+    assert Candidate(100, 1.0, 0.05, 0.045, {}, (0.01, 0.02, 0.086)).within(start, 0.10)
+    assert not Candidate(100, 1.0, 0.05, 0.056, {}, (0.02, 0.04, 0.08)).within(start, 0.10)
+    nan = float("nan")
+    assert Candidate(100, 1.0, 0.05, nan, {}).within(Candidate(0, 1.0, 0.1, nan, {}), 0.0)  # twin not measured
 
 
 def test_weights_are_interpolated_toward_the_start_and_counters_kept():

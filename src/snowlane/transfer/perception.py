@@ -68,9 +68,9 @@ class PerceptionTuneConfig:
     twin_check: int = 600
     """Other twin frames (drawn apart from the rehearsal's) on which the forgetting is measured (0: not measured)."""
     twin_tolerance: float = 0.10
-    """The weights kept may be at most this much (relative) worse than the starting ones on the twin check frames:
-    among the checkpoints and their interpolations toward the start (WiSE-FT), the best on the held-out
-    recorded frames within it."""
+    """The weights kept may be at most this much (relative) worse than the starting ones on the twin check frames,
+    in every band of road curvature (``CURVE_BANDS``) as well as over all of them: among the checkpoints and their
+    interpolations toward the start (WiSE-FT), the best on the held-out recorded frames within it."""
     camera_calibration: str = ""
     """The car camera's calibration ('snowlane camera calibrate'): frames are labelled and learnt as the twin's
     camera would see them, and the weights are then for a pipeline given the same calibration."""
@@ -93,6 +93,10 @@ CHECK_SEED = 10_000
 """The twin check frames are drawn with seed CHECK_SEED + seed, apart from the rehearsal's (seed)."""
 INTERPOLATION = (0.25, 0.5, 0.75)
 """Weights tried between the start (0) and the best checkpoint (1)."""
+CURVE_BANDS = 3
+"""The twin check frames are split into this many equal bands by the curvature of their road (|c2|), and the
+tolerance holds in each: a reality's labels come mostly from straight road, and a loss on curves that an
+average over mostly straight frames hides would show on a town that bends more (measured: docs/transfer.md)."""
 
 
 @dataclass
@@ -104,6 +108,26 @@ class Candidate:
     recorded: float
     twin: float
     state: dict
+    bands: tuple = ()
+    """The twin check error (m) in each curvature band, straightest first (empty: not measured)."""
+
+    def within(self, start: "Candidate", tolerance: float) -> bool:
+        """At most ``tolerance`` (relative) worse than ``start`` on the twin, over all check frames and in every band
+        (true where the twin was not measured)."""
+        pairs = [(self.twin, start.twin), *zip(self.bands, start.bands)]
+        return not any(now > before * (1 + tolerance) for now, before in pairs)
+
+
+def curvature_edges(coef) -> list[float]:
+    """The |c2| values that split frames into ``CURVE_BANDS`` bands of equal count."""
+    return [float(q) for q in np.quantile(np.abs(np.asarray(coef)[:, 2]), np.arange(1, CURVE_BANDS) / CURVE_BANDS)]
+
+
+def curvature_bands(coef) -> list[np.ndarray]:
+    """Boolean masks of the frames in each curvature band, straightest first."""
+    c2 = np.abs(np.asarray(coef)[:, 2])
+    edges = [-np.inf, *curvature_edges(coef), np.inf]
+    return [(c2 > lo) & (c2 <= hi) for lo, hi in zip(edges[:-1], edges[1:])]
 
 
 def interpolate(start: dict, end: dict, alpha: float) -> dict:
@@ -195,14 +219,20 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
     yt = torch.as_tensor(ty)
 
-    def rms(xs, ys) -> float:
-        """RMS lateral offset error (m) at 0, 0.5 and 1 m."""
-        return float(np.sqrt(np.mean((lateral_offsets(predict(model, xs)) - lateral_offsets(ys)) ** 2)))
+    def sq_err(xs, ys) -> np.ndarray:
+        """Squared lateral offset error (m²) at 0, 0.5 and 1 m, per frame (n, 3)."""
+        return (lateral_offsets(predict(model, xs)) - lateral_offsets(ys)) ** 2
+
+    bands = curvature_bands(cy) if cx is not None else []
 
     def scored(step: int, alpha: float = 1.0) -> Candidate:
         """The model as it is now, scored on the held-out self-labels and (where measured) the twin check frames."""
-        twin = rms(cx, cy) if cx is not None else float("nan")
-        return Candidate(step, alpha, rms(vx, vy), twin, {k: v.clone() for k, v in model.state_dict().items()})
+        recorded = float(np.sqrt(np.mean(sq_err(vx, vy))))
+        twin, per_band = float("nan"), ()
+        if cx is not None:
+            e = sq_err(cx, cy)
+            twin, per_band = float(np.sqrt(np.mean(e))), tuple(float(np.sqrt(np.mean(e[b]))) for b in bands)
+        return Candidate(step, alpha, recorded, twin, {k: v.clone() for k, v in model.state_dict().items()}, per_band)
 
     first = scored(0)
     candidates = [first]
@@ -230,8 +260,7 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
         for alpha in INTERPOLATION:
             model.load_state_dict(interpolate(first.state, best.state, alpha))
             candidates.append(scored(best.step, alpha))
-    limit = first.twin * (1 + cfg.twin_tolerance)
-    kept = min((c for c in candidates if not c.twin > limit), key=lambda c: c.recorded)  # nan (not measured): any
+    kept = min((c for c in candidates if c.within(first, cfg.twin_tolerance)), key=lambda c: c.recorded)  # step 0 always is
     model.load_state_dict(kept.state)
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -239,8 +268,10 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     report = {"weights": str(out), "labels": c, "frames_labelled": int(len(labels)), "train_frames": int(len(tx)),
               "held_out_frames": int(len(vx)), "held_out_label_error_m": {"before": first.recorded, "after": kept.recorded},
               "twin_check_error_m": {"before": first.twin, "after": kept.twin} if cx is not None else None,
+              "twin_check_bands_m": {"before": list(first.bands), "after": list(kept.bands),
+                                     "abs_c2_edges": curvature_edges(cy)} if cx is not None else None,
               "kept": {"step": kept.step, "alpha": kept.alpha},
-              "history": [(k.step, k.alpha, k.recorded, k.twin if cx is not None else None) for k in candidates],
+              "history": [(k.step, k.alpha, k.recorded, k.twin if cx is not None else None, list(k.bands)) for k in candidates],
               "minutes": round(sum(d.duration_s for d in ds.drives) / 60, 2),
               "wall_s": round(time.time() - t0, 1), "config": asdict(cfg)}
     out.with_name(out.stem + ".report.json").write_text(json.dumps(report, indent=1))
@@ -260,6 +291,9 @@ def format_tune(r: dict) -> str:
              f"({r['held_out_frames']} frames), {r['wall_s']:.0f} s",
              *([f"  twin check frames: {t['before'] * 100:.2f} -> {t['after'] * 100:.2f} cm (kept: step {r['kept']['step']}, "
                 f"{r['kept']['alpha']:.2f} of the way from the start weights)"] if (t := r.get("twin_check_error_m")) else []),
+             *(["  by road curvature (|c2| bands, straightest first): "
+                + ", ".join(f"{a * 100:.2f} -> {b * 100:.2f}" for a, b in zip(t["before"], t["after"])) + " cm"]
+               if (t := r.get("twin_check_bands_m")) else []),
              f"  use it: snowlane hil car --centerline-weights {r['weights']}{cal} ...   "
              f"(score it against an emulated reality: scripts/perception_transfer.py)"]
     return "\n".join(lines)
