@@ -102,6 +102,39 @@ def test_the_behaviour_term_keeps_actions_near_the_data(drives, mistrimmed):
     assert gaps[True] < 0.7 * gaps[False], gaps
 
 
+@pytest.mark.parametrize("algo", ["ddpg", "ar-rdpg"])
+def test_the_anchor_keeps_the_actor_near_the_policy_it_started_as(drives, algo):
+    """Updates that follow a fresh critic move the actor far from the trained policy; anchored, much less."""
+    ds = load(drives)
+    d = ds.drives[0]
+    idx = np.flatnonzero(d.has_frame)[:300]
+
+    def actions(agent):
+        state = agent.initial_state() if hasattr(agent, "initial_state") else None
+        out = []
+        for i in idx:
+            a, state = agent.act(d.inputs[i], state)
+            out.append(a)
+        return np.stack(out)
+
+    drift = {}
+    for anchored in (False, True):
+        loaded = load_agent(algo)
+        agent = loaded.agent
+        start = actions(agent)
+        replay = recorded_replay(agent, ds.drives, RecordedObservations(agent, loaded.image_size), seed=0)
+        if anchored:
+            agent.set_anchor()
+        for g in agent.optims["actor"].param_groups:
+            g["lr"] = 1e-3  # a large step, so that following the critic shows within a test
+        agent.train_mode(True)
+        for _ in range(150):
+            agent.update(replay)  # no recorded-command rows: the anchor's actions are the whole behaviour term
+        agent.train_mode(False)
+        drift[anchored] = float(np.abs(actions(agent) - start).mean())
+    assert drift[True] < 0.5 * drift[False], drift
+
+
 def test_fine_tune_never_opens_a_truth_file(drives, mistrimmed, tmp_path, monkeypatch):
     import builtins
 

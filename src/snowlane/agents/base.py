@@ -40,6 +40,15 @@ class AgentBase:
         to a trained policy before the policy follows it (fine-tuning a policy-only checkpoint)."""
         self.nets: dict[str, nn.Module] = {}
         self.optims: dict[str, torch.optim.Optimizer] = {}
+        self.anchor: dict[str, nn.Module] | None = None
+        """A frozen copy of the encoder and actor (:meth:`set_anchor`): while set, the actor also stays near what
+        that policy does on every sampled state (TD3+BC's term, with its actions where no command was recorded)."""
+
+    def set_anchor(self, source: "AgentBase | None" = None) -> None:
+        """Anchor the actor to ``source``'s policy (default: this one as it is now; fine-tuning a trained policy,
+        so it does not run away from it where a freshly fitted critic is wrong)."""
+        nets = (source or self).nets
+        self.anchor = {k: copy.deepcopy(nets[k]).requires_grad_(False).eval() for k in ("encoder", "actor")}
 
     def _build(self, encoder: nn.Module) -> None:
         """Critic, actor (and adversary) heads on ``encoder``'s features, their targets and optimisers.

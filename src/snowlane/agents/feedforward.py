@@ -107,7 +107,12 @@ class FeedForwardAgent(AgentBase):
         a = n["actor"](zd)
         abar = n["adversary"](zd) if adv else None
         actor_loss = robust.actor_loss(n["critic"], zd, a, abar, cfg.alpha, cfg.mixing)
-        if b.behaviour is not None:  # fine-tuning on recorded commands: stay near them (TD3+BC)
+        if self.anchor is not None:  # fine-tuning: stay near the recorded commands and the start policy
+            with torch.no_grad():
+                a0 = self.anchor["actor"](self._features(self.anchor["encoder"], b.image, b.vector, augment=False))
+            actor_loss = robust.behaviour_regularised(actor_loss, a, robust.anchored_targets(b.action, a0, b.behaviour),
+                                                      torch.ones_like(actor_loss), cfg.bc_alpha)
+        elif b.behaviour is not None:  # fine-tuning on recorded commands: stay near them (TD3+BC)
             actor_loss = robust.behaviour_regularised(actor_loss, a, b.action, b.behaviour, cfg.bc_alpha)
         actor_loss = actor_loss.mean()
         self._step("actor", actor_loss, n["actor"].parameters())

@@ -91,7 +91,14 @@ class RecurrentAgent(AgentBase):
         abar = n["adversary"](zd) if adv else None
         pi = n["actor"](zd)
         actor_loss = robust.actor_loss(n["critic"], zd, pi, abar, cfg.alpha, cfg.mixing)
-        if b.behaviour is not None:  # fine-tuning on recorded commands: stay near them (TD3+BC)
+        if self.anchor is not None:  # fine-tuning: stay near the recorded commands and the start policy
+            with torch.no_grad():
+                enc0 = self.anchor["encoder"]
+                _, state0 = enc0(obs[:, :burn]) if burn else (None, None)
+                pi0 = self.anchor["actor"](enc0(obs[:, burn:], state0)[0][:, :-1])
+            actor_loss = robust.behaviour_regularised(actor_loss, pi, robust.anchored_targets(act, pi0, b.behaviour),
+                                                      torch.ones(act.shape[0], device=act.device), cfg.bc_alpha, mask)
+        elif b.behaviour is not None:  # fine-tuning on recorded commands: stay near them (TD3+BC)
             actor_loss = robust.behaviour_regularised(actor_loss, pi, act, b.behaviour, cfg.bc_alpha, mask)
         actor_loss = masked_mean(actor_loss, mask)
         self._step("actor", actor_loss, n["actor"].parameters())

@@ -81,3 +81,12 @@ def behaviour_regularised(loss: torch.Tensor, action: torch.Tensor, recorded: to
     # spread the behaviour term so that its mean over all samples is its mean over the behaviour samples
     share = w.sum().clamp_min(1.0) / (mask.sum().clamp_min(1.0) if mask is not None else loss.numel())
     return lam * loss + w * sq / share
+
+
+def anchored_targets(recorded: torch.Tensor, anchor: torch.Tensor, behaviour: torch.Tensor | None) -> torch.Tensor:
+    """The actions the actor is held near: the recorded command on rows of recorded data (``behaviour`` 1),
+    the anchor policy's action elsewhere; (..., A)."""
+    if behaviour is None:
+        return anchor
+    rows = behaviour.to(torch.bool).reshape(behaviour.shape + (1,) * (anchor.dim() - behaviour.dim()))
+    return torch.where(rows, recorded, anchor)

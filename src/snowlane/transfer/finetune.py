@@ -116,6 +116,10 @@ class FineTuneConfig:
     baseline that learns from the real data alone; with --method offline)."""
     bc_alpha: float = -1.0
     """TD3+BC's alpha (negative: the agent's, 2.5; 0: behaviour cloning of the recorded commands alone)."""
+    anchor: bool = False
+    """Hold the actor near the policy it started as, on every sampled state (TD3+BC's term with the start policy's
+    actions where no command was recorded; ``bc_alpha`` weighs it): the policy moves only where the critic's
+    gradient outweighs the anchor, and does not follow a freshly fitted critic away from what it could do."""
     actor_lr: float = 2e-5
     """Actor and adversary learning rate while fine-tuning (the paper's; from scratch: the policy's own)."""
     encoder_lr: float = 2e-5
@@ -480,6 +484,10 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
                 g["lr"] = cfg.encoder_lr
     if cfg.bc_alpha >= 0:
         agent.cfg = dataclasses.replace(agent.cfg, bc_alpha=cfg.bc_alpha)
+    if cfg.anchor:
+        if cfg.from_scratch:
+            raise ValueError("--anchor holds a trained policy near itself: it has no meaning with --from-scratch")
+        agent.set_anchor(load_agent(cfg.policy).agent if cfg.resume else None)  # the policy the run started from
     # the calibrated twin
     profile_path = cfg.calibrated
     if not profile_path and cfg.method != "offline":
