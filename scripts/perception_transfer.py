@@ -88,7 +88,7 @@ def main() -> None:
     for k in ("--train", "--test", "--twin", "--camera", "--out"):
         ap.add_argument(k, required=True)
     d = PerceptionTuneConfig()  # the command's own defaults, so the script scores what users get
-    for name in ("minutes", "steps", "lr", "rehearsal", "twin_check", "layers", "rehearsal_share", "seed",
+    for name in ("minutes", "steps", "lr", "l2sp", "rehearsal", "twin_check", "layers", "rehearsal_share", "seed",
                  "twin_tolerance"):
         value = getattr(d, name)
         ap.add_argument("--" + name.replace("_", "-"), type=type(value), default=value)

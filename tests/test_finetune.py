@@ -135,6 +135,27 @@ def test_the_anchor_keeps_the_actor_near_the_policy_it_started_as(drives, algo):
     assert drift[True] < 0.5 * drift[False], drift
 
 
+def test_the_identifications_best_guesses_set_and_randomise_the_twin(drives, mistrimmed, tmp_path):
+    """A field identify could only guess is driven at its guess and drawn over its range in the twin's episodes."""
+    from snowlane.sim.reality import load_profile
+    from snowlane.transfer.finetune import best_guesses
+
+    profile = tmp_path / "calibrated.json"
+    profile.write_text(load_profile("twin").to_json())
+    report = tmp_path / "calibrated.report.json"
+    assert best_guesses(str(profile)) == {} and best_guesses("twin") == {}  # no report beside: none
+    report.write_text(json.dumps({"best_guesses": {"actuators.servo_rate": {"value": 11.0, "range": [5.5, 2.0]}}}))
+    with pytest.raises(ValueError, match="servo_rate must have a value inside"):
+        best_guesses(str(profile))
+    report.write_text(json.dumps({"best_guesses": {"actuators.servo_rate": {"value": 11.0, "range": [5.5, 22.0]}}}))
+    r = _run(drives, mistrimmed, tmp_path, "twin", calibrated=str(profile), steps=60, eval_every=60, eval_routes=1,
+             eval_max_s=3.0, critic_warmup=0)
+    assert load_profile(r["calibrated"]).actuators.servo_rate == 11.0
+    assert r["best_guesses"]["actuators.servo_rate"]["range"] == [5.5, 22.0]
+    ranges = json.loads((tmp_path / "twin" / "ranges.json").read_text())
+    assert ranges["actuators.servo_rate"] == [5.5, 22.0] and "actuators.dead_time_s" in ranges
+
+
 def test_fine_tune_never_opens_a_truth_file(drives, mistrimmed, tmp_path, monkeypatch):
     import builtins
 

@@ -51,6 +51,12 @@ def test_identification_recovers_the_tatami_car(identified):
     assert e["camera.drop_rate"].value == pytest.approx(truth.camera.drop_rate, abs=0.015)
     for est in e.values():  # every value comes with an interval around it and the minutes it used
         assert est.low <= est.value <= est.high and 0 < est.minutes <= MINUTES + 0.1
+    # the servo's slew is too loose a fit to calibrate (the profile keeps the twin's: none), but it is reported as a
+    # best guess whose range holds the truth, for fine-tuning to randomise over
+    assert "actuators.servo_rate" in identified.not_identified and "actuators.servo_rate" not in e
+    assert identified.profile.actuators.servo_rate == load_profile("twin").actuators.servo_rate
+    lo, hi = identified.best_guesses["actuators.servo_rate"]["range"]
+    assert lo <= truth.actuators.servo_rate <= hi, identified.best_guesses
 
 
 @pytest.mark.slow
@@ -67,12 +73,13 @@ def test_identify_writes_a_profile_the_twin_loads_with_its_report(tatami, tmp_pa
     out = tmp_path / "calibrated.json"
     assert main(["identify", str(tatami), "--out", str(out), "--camera-minutes", "0"]) == 0
     text = capsys.readouterr().out
-    assert "fidelity 1s" in text and "actuators.dead_time_s" in text
+    assert "fidelity 1s" in text and "actuators.dead_time_s" in text and "best guess actuators.servo_rate" in text
     prof = load_profile(str(out))  # the schema of 'reality show --json'
     report = json.loads(out.with_name("calibrated.report.json").read_text())
     assert prof.actuators.dead_time_s == pytest.approx(report["estimates"]["actuators.dead_time_s"]["value"])
     assert prof.camera.hfov_deg == load_profile("twin").camera.hfov_deg  # not identifiable: the twin's value
     assert "camera.hfov_deg" in report["not_identified"] and "track.surface" in report["not_identified"]
+    assert set(report["best_guesses"]) == {"actuators.servo_rate"}
     assert out.with_name("calibrated.fidelity.png").stat().st_size > 20_000
     from snowlane.logs.rerun_log import rrd_entities
 

@@ -354,6 +354,35 @@ def narrow_ranges(profile, spread: float) -> dict:
     return out
 
 
+def best_guesses(profile_path: str) -> dict:
+    """The best guesses ``snowlane identify`` reported beside a calibrated profile (``<name>.report.json``:
+    fields it estimated too loosely to calibrate), or none (a shipped name, a hand-written profile)."""
+    report = Path(profile_path).with_name(Path(profile_path).stem + ".report.json")
+    if not (Path(profile_path).is_file() and report.is_file()):
+        return {}
+    try:
+        guesses = json.loads(report.read_text()).get("best_guesses", {})
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError) as e:
+        raise ValueError(f"{report}: not an identification report ({type(e).__name__}: {e})") from None
+    for k, g in guesses.items():
+        ok = isinstance(g, dict) and isinstance(g.get("value"), (int, float)) and isinstance(g.get("range"), list) \
+            and len(g["range"]) == 2 and g["range"][0] <= g["value"] <= g["range"][1]
+        if not ok:
+            raise ValueError(f"{report}: best guess {k} must have a value inside its [low, high] range, got {g!r}")
+    return guesses
+
+
+def guessed_profile(profile, guesses: dict):
+    """``profile`` with each best-guessed field at its guessed value."""
+    parts: dict[str, dict] = {}
+    for key, g in guesses.items():
+        part, _, name = key.partition(".")
+        parts.setdefault(part, {})[name] = float(g["value"])
+    out = dataclasses.replace(profile, **{p: dataclasses.replace(getattr(profile, p), **kw) for p, kw in parts.items()})
+    out.validate()
+    return out
+
+
 def twin_env_factory(cfg: FineTuneConfig, loaded, profile_path: str, ranges_path: str = "", error_model=None):
     """``make(town, max_s, car_inputs) -> env`` of the calibrated twin for the loaded policy; ``car_inputs``: the
     inputs the car has (perceived, or modelled when ``error_model`` is given) whatever ``cfg.inputs`` says."""
@@ -496,10 +525,18 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
         profile_path = str(out / "calibrated.json")
         say("no --calibrated profile: identifying the twin from the recordings")
         run_identify(data, IdentifyConfig(out=profile_path), None)
+    guesses = best_guesses(profile_path) if profile_path else {}
+    if guesses:  # identify what can be, randomise what cannot: the twin at the best guesses, episodes over their ranges
+        named = ", ".join(f"{k} {g['value']:.4g} over [{g['range'][0]:.4g}, {g['range'][1]:.4g}]" for k, g in guesses.items())
+        say(f"the identification's best guesses: {named}")
+        guessed = out / "calibrated.guessed.json"
+        guessed.write_text(guessed_profile(load_profile(profile_path), guesses).to_json())
+        profile_path = str(guessed)
     ranges_path = ""
     if profile_path and cfg.narrow > 0:
         ranges_path = str(out / "ranges.json")
-        Path(ranges_path).write_text(json.dumps(narrow_ranges(load_profile(profile_path), cfg.narrow), indent=1))
+        ranges = {**narrow_ranges(load_profile(profile_path), cfg.narrow), **{k: g["range"] for k, g in guesses.items()}}
+        Path(ranges_path).write_text(json.dumps(ranges, indent=1))
     error_model, error_report = None, None
     if cfg.inputs == "modelled" and profile_path:  # (offline without a twin drives none)
         if cfg.perception_error:
@@ -582,7 +619,7 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
               "data": {"recordings": ds.report.to_dict()["recordings"], "minutes": round(ds.minutes, 2),
                        "training_drives": len(train), "held_out_drives": len(held),
                        "recorded_transitions": int(len(real.valid_indices()))},
-              "calibrated": profile_path, "perception_error": error_report or (cfg.perception_error or None),
+              "calibrated": profile_path, "best_guesses": guesses, "perception_error": error_report or (cfg.perception_error or None),
               "held_out_routes": routes, "before": before, "after": after, "kept": kept,
               "history": history, "env_steps": env_steps, "updates": agent.updates, "figure": figure,
               "wall_s": round(time.time() - t0, 1), "config": dataclasses.asdict(cfg)}

@@ -113,12 +113,16 @@ class Identification:
     fidelity: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     traces: dict = field(default_factory=dict, repr=False)
+    best_guesses: dict = field(default_factory=dict)
+    """Fields the data estimate too loosely to calibrate (the profile keeps the twin's value), but which matter in
+    closed loop: ``{field: {"value", "range": [low, high], "why"}}``. ``snowlane fine-tune`` drives its twin at
+    the value and randomises its episodes over the range (identify what can be, randomise what cannot)."""
 
     def to_dict(self) -> dict:
         return {"minutes": round(self.minutes, 2), "fit_minutes": round(self.fit_minutes, 2),
                 "estimates": {k: e.to_dict() for k, e in self.estimates.items()},
-                "not_identified": self.not_identified, "fidelity": self.fidelity, "warnings": self.warnings,
-                "profile": self.profile.to_dict()}
+                "not_identified": self.not_identified, "best_guesses": self.best_guesses, "fidelity": self.fidelity,
+                "warnings": self.warnings, "profile": self.profile.to_dict()}
 
 
 # ---------------------------------------------------------------------------- windows of data
@@ -205,6 +209,10 @@ STEER_PARAMS = ("dead_time_s", "servo_tau_s", "servo_rate", "servo_backlash", "s
 STEER_BOUNDS = ([0.0, 0.0, 1.0, 0.0, -0.2, 0.1, -0.4], [0.3, 0.3, 40.0, 0.1, 0.2, 0.9, 0.4])
 NO_LIMIT = 1e3
 """A servo rate (units/s) that never limits."""
+RATE_GUESS_BELOW = 30.0
+"""A fitted servo rate (units/s) below this is a limit the data show (the fit's bound is 40: no limit seen)."""
+RATE_GUESS_FACTOR = 2.0
+"""A best-guessed servo rate is randomised over [fit / factor, fit * factor] by fine-tuning."""
 
 
 def steer_model(windows: list[_Window], p: np.ndarray, post: tuple[float, float, float] | None = None) -> np.ndarray:
@@ -709,6 +717,7 @@ def identify(paths, cfg: IdentifyConfig = IdentifyConfig(), progress=None) -> Id
     fit_minutes = sum(b - a for a, b in fit) / 60
     est: dict[str, Estimate] = {}
     missing: dict[str, str] = {}
+    guesses: dict[str, dict] = {}
     warnings: list[str] = []
     steps = sum(int(np.sum(np.abs(np.diff(d.action[:, 0])) > 0.08)) for d in drives)
     values: dict[str, float] = {}
@@ -772,6 +781,12 @@ def identify(paths, cfg: IdentifyConfig = IdentifyConfig(), progress=None) -> Id
                 "left against right gain of the steering fit")
             missing["actuators.servo_rate"] = ("at the T265's noise a slew limit cannot be told from the dead time and "
                                                f"the lag (a fit gives {p['servo_rate']:.1f}/s, not trusted): kept")
+            if p["servo_rate"] < RATE_GUESS_BELOW:  # a limit the data do show, if not where: a best guess
+                rate = float(p["servo_rate"])
+                guesses["actuators.servo_rate"] = {
+                    "value": rate, "range": [rate / RATE_GUESS_FACTOR, rate * RATE_GUESS_FACTOR],
+                    "why": "the slew limit's fit, a factor of 2 either way: a servo with no limit (the twin's) drives "
+                           "a lagging car much more calmly than any real servo"}
         say("drive fit")
         dead = values.get("actuators.dead_time_s", 0.0)
         thr_std = float(np.std(np.concatenate([d.action[:, 1] for d in drives])))
@@ -824,7 +839,7 @@ def identify(paths, cfg: IdentifyConfig = IdentifyConfig(), progress=None) -> Id
             key = f"{part}.{f.name}"
             if key not in values and key not in missing:
                 missing[key] = _WHY.get(key, _WHY.get(part, "not identifiable from commands, T265 and camera stamps"))
-    result = Identification(est, profile, missing, minutes, fit_minutes, warnings=warnings)
+    result = Identification(est, profile, missing, minutes, fit_minutes, warnings=warnings, best_guesses=guesses)
     say("fidelity check on held-out drives")
     result.fidelity, result.traces = fidelity(drives, held, profile)
     return result
@@ -977,6 +992,9 @@ def format_identify(d: dict) -> str:
                      f"calibrated {c['yaw_rate']:.3f} rad/s, speed RMSE {s['speed']:.3f} -> {c['speed']:.3f} m/s")
     lines += [f"  warning: {w}" for w in d["warnings"]]
     lines.append(f"  {len(d['not_identified'])} fields keep the twin's values (see {d['report']})")
+    for k, g in d.get("best_guesses", {}).items():
+        lo, hi = g["range"]
+        lines.append(f"  best guess {k} {g['value']:.4g} (fine-tuning randomises it over [{lo:.4g}, {hi:.4g}])")
     if d.get("figure"):
         lines.append(f"  figure: {d['figure']}   review: snowlane review {d['rrd']}")
     return "\n".join(lines)

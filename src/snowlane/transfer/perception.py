@@ -51,6 +51,9 @@ class PerceptionTuneConfig:
     steps: int = 800
     batch: int = 32
     lr: float = 3e-4
+    l2sp: float = 0.0
+    """Weight of L2-SP's penalty (Li et al. 2018): ``l2sp * sum((w - w_start)^2)`` over the layers that learn, which
+    keeps them near the sim-trained weights they started from (0: none)."""
     seed: int = 0
     every: int = 2
     """Label every this many frames (neighbouring frames are nearly the same picture)."""
@@ -84,6 +87,8 @@ class PerceptionTuneConfig:
             raise ValueError(f"layers must be one of {', '.join(LAYERS)}, not {self.layers!r}")
         if not 0 < self.rehearsal_share < 1:
             raise ValueError(f"rehearsal_share must be in (0, 1), not {self.rehearsal_share}")
+        if not (self.l2sp >= 0 and math.isfinite(self.l2sp)):
+            raise ValueError(f"l2sp must be >= 0, not {self.l2sp}")
         if self.rehearsal < 0 or self.twin_check < 0 or not (0 <= self.twin_tolerance < 10):
             raise ValueError("rehearsal and twin_check must be >= 0, twin_tolerance in [0, 10)")
 
@@ -215,7 +220,9 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     model.train()
-    opt = torch.optim.AdamW(trainable(model, cfg.layers), lr=cfg.lr, weight_decay=1e-4)
+    params = trainable(model, cfg.layers)
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=1e-4)
+    start_params = [p.detach().clone() for p in params]
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
     yt = torch.as_tensor(ty)
 
@@ -245,6 +252,8 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
             i, j = rng.integers(len(tx), size=cfg.batch - n_twin), rng.integers(len(rx), size=n_twin)
             xb, yb = np.concatenate([tx[i], rx[j]]), torch.cat([yt[i], ry[j]])
         loss = loss_fn(model, _augment(to_tensor(xb), gen), yb)
+        if cfg.l2sp > 0:
+            loss = loss + cfg.l2sp * sum(((p - p0) ** 2).sum() for p, p0 in zip(params, start_params))
         opt.zero_grad()
         loss.backward()
         opt.step()
