@@ -151,3 +151,18 @@ def test_rehearsal_frames_are_labelled_twin_frames_drawn_by_seed():
     err = np.abs(lateral_offsets(predict(load_centerline(SHIPPED_WEIGHTS), frames)) - lateral_offsets(coef))[:, 1]
     assert np.median(err) < 0.05
 
+
+
+def test_l2sp_keeps_the_learning_layers_near_the_sim_trained_weights(clear_drive, tmp_path):
+    from snowlane.perception.centerline import SHIPPED_WEIGHTS, load_centerline
+    from snowlane.transfer.perception import PerceptionTuneConfig, fine_tune_perception, trainable
+
+    start = [p.detach().clone() for p in trainable(load_centerline(SHIPPED_WEIGHTS), "early")]
+    moved = {}
+    for l2sp in (0.0, 100.0):
+        out = tmp_path / f"l2sp-{l2sp}.pt"
+        fine_tune_perception(clear_drive, PerceptionTuneConfig(out=str(out), steps=30, every=1, rehearsal=0,
+                                                               twin_check=0, l2sp=l2sp, lr=1e-3))
+        now = trainable(load_centerline(out), "early")
+        moved[l2sp] = sum(float(((p.detach() - q) ** 2).sum()) for p, q in zip(now, start))
+    assert 0 < moved[100.0] < 0.5 * moved[0.0], moved
