@@ -161,7 +161,7 @@ def test_l2sp_keeps_the_learning_layers_near_the_sim_trained_weights(clear_drive
     moved = {}
     for l2sp in (0.0, 100.0):
         out = tmp_path / f"l2sp-{l2sp}.pt"
-        fine_tune_perception(clear_drive, PerceptionTuneConfig(out=str(out), steps=30, every=1, rehearsal=0,
+        fine_tune_perception(clear_drive, PerceptionTuneConfig(out=str(out), steps=20, batch=16, every=1, rehearsal=0,
                                                                twin_check=0, l2sp=l2sp, lr=1e-3))
         now = trainable(load_centerline(out), "early")
         moved[l2sp] = sum(float(((p.detach() - q) ** 2).sum()) for p, q in zip(now, start))

@@ -96,7 +96,7 @@ class PerceptionTuneConfig:
 LAYERS = ("all", "encoder", "early", "stem")
 CHECK_SEED = 10_000
 """The twin check frames are drawn with seed CHECK_SEED + seed, apart from the rehearsal's (seed)."""
-INTERPOLATION = (0.25, 0.5, 0.75)
+INTERPOLATION = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 """Weights tried between the start (0) and the best checkpoint (1)."""
 CURVE_BANDS = 3
 """The twin check frames are split into this many equal bands by the curvature of their road (|c2|), and the
