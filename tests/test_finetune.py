@@ -147,6 +147,10 @@ def test_the_identifications_best_guesses_set_and_randomise_the_twin(drives, mis
     report.write_text(json.dumps({"best_guesses": {"actuators.servo_rate": {"value": 11.0, "range": [5.5, 2.0]}}}))
     with pytest.raises(ValueError, match="servo_rate must have a value inside"):
         best_guesses(str(profile))
+    from snowlane.transfer.finetune import guessed_profile
+
+    with pytest.raises(ValueError, match="'actuators.servo_speed' names no field"):
+        guessed_profile(load_profile("twin"), {"actuators.servo_speed": {"value": 1.0, "range": [0.0, 2.0]}})
     report.write_text(json.dumps({"best_guesses": {"actuators.servo_rate": {"value": 11.0, "range": [5.5, 22.0]}}}))
     r = _run(drives, mistrimmed, tmp_path, "twin", calibrated=str(profile), steps=60, eval_every=60, eval_routes=1,
              eval_max_s=3.0, critic_warmup=0)

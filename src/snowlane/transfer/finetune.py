@@ -364,6 +364,8 @@ def best_guesses(profile_path: str) -> dict:
         guesses = json.loads(report.read_text()).get("best_guesses", {})
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError) as e:
         raise ValueError(f"{report}: not an identification report ({type(e).__name__}: {e})") from None
+    if not isinstance(guesses, dict):
+        raise ValueError(f"{report}: best_guesses must be an object of 'part.field': {{value, range}}")
     for k, g in guesses.items():
         ok = isinstance(g, dict) and isinstance(g.get("value"), (int, float)) and isinstance(g.get("range"), list) \
             and len(g["range"]) == 2 and g["range"][0] <= g["value"] <= g["range"][1]
@@ -377,6 +379,9 @@ def guessed_profile(profile, guesses: dict):
     parts: dict[str, dict] = {}
     for key, g in guesses.items():
         part, _, name = key.partition(".")
+        sub = getattr(profile, part, None)
+        if not (dataclasses.is_dataclass(sub) and name in {f.name for f in dataclasses.fields(sub)}):
+            raise ValueError(f"best guess {key!r} names no field of a reality profile (PART.FIELD)")
         parts.setdefault(part, {})[name] = float(g["value"])
     out = dataclasses.replace(profile, **{p: dataclasses.replace(getattr(profile, p), **kw) for p, kw in parts.items()})
     out.validate()
