@@ -230,7 +230,7 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
         """Squared lateral offset error (m²) at 0, 0.5 and 1 m, per frame (n, 3)."""
         return (lateral_offsets(predict(model, xs)) - lateral_offsets(ys)) ** 2
 
-    bands = curvature_bands(cy) if cx is not None else []
+    bands = [b for b in curvature_bands(cy) if b.any()] if cx is not None else []  # (ties can empty one)
 
     def scored(step: int, alpha: float = 1.0) -> Candidate:
         """The model as it is now, scored on the held-out self-labels and (where measured) the twin check frames."""
@@ -269,7 +269,7 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
         for alpha in INTERPOLATION:
             model.load_state_dict(interpolate(first.state, best.state, alpha))
             candidates.append(scored(best.step, alpha))
-    kept = min((c for c in candidates if c.within(first, cfg.twin_tolerance)), key=lambda c: c.recorded)  # step 0 always is
+    kept = min((c for c in candidates if c.within(first, cfg.twin_tolerance)), key=lambda c: c.recorded)  # step 0 always is within
     model.load_state_dict(kept.state)
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
