@@ -106,7 +106,7 @@ def main() -> None:
     weights = str(out / "centerline.pt")
     cfg = PerceptionTuneConfig(out=weights, minutes=a.minutes, steps=a.steps, lr=a.lr, rehearsal=a.rehearsal,
                                rehearsal_share=a.rehearsal_share, layers=a.layers, twin_check=a.twin_check,
-                               twin_tolerance=a.twin_tolerance, camera_calibration=a.camera, seed=a.seed)
+                               twin_tolerance=a.twin_tolerance, camera_calibration=a.camera, seed=a.seed, l2sp=a.l2sp)
     tune = fine_tune_perception(a.train, cfg, progress=print)
     sim = str(SHIPPED_WEIGHTS)
     rows = {"reality, raw frames, sim-trained": score(sim, real, real_coef),
