@@ -357,10 +357,21 @@ def draw_profile(rng: np.random.Generator, ranges: dict = DEFAULT_RANGES, base: 
     return profile
 
 
+def with_fields(profile: RealityProfile, values: dict) -> RealityProfile:
+    """``profile`` with ``{"part.field": value}`` set (a key that names no field is an error that names it)."""
+    parts: dict[str, dict] = {}
+    for key, v in values.items():
+        part, fname = _split_key(key)
+        parts.setdefault(part, {})[fname] = v
+    out = dataclasses.replace(profile, **{p: dataclasses.replace(getattr(profile, p), **kw) for p, kw in parts.items()})
+    out.validate()
+    return out
+
+
 def _split_key(key: str) -> tuple[str, str]:
     part, _, fname = key.partition(".")
     if part not in _PARTS or fname not in {f.name for f in dataclasses.fields(_PARTS[part])}:
-        raise ValueError(f"unknown randomisation range {key!r}: use PART.FIELD with PART one of {', '.join(_PARTS)}")
+        raise ValueError(f"{key!r} names no field of a reality profile: use PART.FIELD with PART one of {', '.join(_PARTS)}")
     return part, fname
 
 

@@ -57,7 +57,7 @@ from snowlane.plotting import pyplot
 from snowlane.seeds import FINETUNE_SEED_BASE, MAX_RUN_SEED
 from snowlane.sim.env import LaneKeepingEnv
 from snowlane.sim.perception_error import ModelledPerception, PerceptionErrorModel
-from snowlane.sim.reality import load_profile
+from snowlane.sim.reality import load_profile, with_fields
 from snowlane.sim.task import LaneKeepingTask, RewardConfig, car_side_outcome
 from snowlane.transfer.dataset import Dataset, Drive, first_minutes, load
 from snowlane.transfer.perception_error import fit_error_model
@@ -376,16 +376,7 @@ def best_guesses(profile_path: str) -> dict:
 
 def guessed_profile(profile, guesses: dict):
     """``profile`` with each best-guessed field at its guessed value."""
-    parts: dict[str, dict] = {}
-    for key, g in guesses.items():
-        part, _, name = key.partition(".")
-        sub = getattr(profile, part, None)
-        if not (dataclasses.is_dataclass(sub) and name in {f.name for f in dataclasses.fields(sub)}):
-            raise ValueError(f"best guess {key!r} names no field of a reality profile (PART.FIELD)")
-        parts.setdefault(part, {})[name] = float(g["value"])
-    out = dataclasses.replace(profile, **{p: dataclasses.replace(getattr(profile, p), **kw) for p, kw in parts.items()})
-    out.validate()
-    return out
+    return with_fields(profile, {k: float(g["value"]) for k, g in guesses.items()})
 
 
 def twin_env_factory(cfg: FineTuneConfig, loaded, profile_path: str, ranges_path: str = "", error_model=None):
