@@ -51,9 +51,10 @@ class PerceptionTuneConfig:
     steps: int = 800
     batch: int = 32
     lr: float = 3e-4
-    l2sp: float = 0.0
+    l2sp: float = 30.0
     """Weight of L2-SP's penalty (Li et al. 2018): ``l2sp * sum((w - w_start)^2)`` over the layers that learn, which
-    keeps them near the sim-trained weights they started from (0: none)."""
+    keeps them near the sim-trained weights they started from (0: none; 30 closed more of tatami's gap over three
+    seeds than 0, docs/transfer.md)."""
     seed: int = 0
     every: int = 2
     """Label every this many frames (neighbouring frames are nearly the same picture)."""
