@@ -34,6 +34,9 @@ def main() -> None:
     ap.add_argument("--weights", default="")
     ap.add_argument("--camera", default="")
     ap.add_argument("--minutes", type=float, default=0.0)
+    ap.add_argument("--labels", default="hindsight", help="the truth-free fit's labels: hindsight or labeller")
+    ap.add_argument("--save-true", default="", help="also write the model fitted against the truth (a diagnostic: "
+                                                     "what --inputs modelled would play with a perfect fit)")
     a = ap.parse_args()
     ds = load(a.rec)
     if a.minutes:
@@ -54,8 +57,10 @@ def main() -> None:
     net = load_centerline(a.weights or SHIPPED_WEIGHTS)
     y = np.array(coef) @ _V
     e = predict(net, _inputs(frames, int(net.input_hw[0]), None)) @ _V - y
-    true = fit_errors(e, y, np.array(pairs).reshape(-1, 2))
-    fitted, report = fit_error_model([a.rec], a.weights, a.camera, a.minutes)
+    true = fit_errors(e, y, np.array(pairs).reshape(-1, 2), source=f"truth of {a.rec} (diagnostic)")
+    if a.save_true:
+        true.save(a.save_true)
+    fitted, report = fit_error_model([a.rec], a.weights, a.camera, a.minutes, labels=a.labels)
     print(json.dumps({"points_m": [0, 0.33, 0.67, 1.0], "true": {**summary(true, np.sqrt((e ** 2).mean(0))),
                                                                    "truth_rms_m": np.sqrt((y ** 2).mean(0)).round(4).tolist()},
                       "fitted": summary(fitted, np.array(list(report["error_rms_m"].values())))}, indent=1))

@@ -138,8 +138,10 @@ def test_bad_model_files_name_what_is_wrong(tmp_path):
 
 @pytest.mark.slow
 def test_fitted_on_recorded_frames_without_truth(tmp_path, monkeypatch):
-    """On a recording of the twin in light snow with every marking, the shipped DCNN's error model is small (its
-    measured errors there are a few cm) and the fit reads no truth file."""
+    """On a recording of the twin in light snow with every marking, fitted without opening a truth file: the
+    hindsight labels see the shipped DCNN's far-field error on curves (measured: 2.4 cm at 0 m, 11.9 cm at 1 m; the
+    truth, over every frame, 2.5 and 38.5 cm), the labeller's own labels, on the straight stretches they accept,
+    almost none of it (1.5 cm at 1 m)."""
     from snowlane.hil.record import RecordConfig, record
     from snowlane.logs import reader
 
@@ -151,10 +153,16 @@ def test_fitted_on_recorded_frames_without_truth(tmp_path, monkeypatch):
 
     monkeypatch.setattr(reader, "read_truth", no_truth)
     model, report = fit_error_model([tmp_path], every=1)
-    assert report["frames_labelled"] > 200 and model.pairs > 100
-    assert all(v < 0.08 for v in report["error_rms_m"].values()), report
+    assert report["label_source"] == "hindsight"
+    assert report["frames_labelled"] > 300 and model.pairs > 100
+    rms = list(report["error_rms_m"].values())
+    assert rms[0] < 0.05 and 0.06 < rms[-1] < 0.3 and rms == sorted(rms), report  # grows with the distance ahead
     assert 0.2 < model.rho < 1.0  # errors persist from frame to frame
     assert math.isclose(model.frame_dt_s, 1 / 30, rel_tol=0.05)
+    _, own = fit_error_model([tmp_path], every=1, labels="labeller")
+    assert own["error_rms_m"]["1.00"] < rms[-1] / 3
+    with pytest.raises(ValueError, match="labels must be one of"):
+        fit_error_model([tmp_path], labels="truth")
 
 
 def test_eval_drives_against_the_modelled_perception(tmp_path):

@@ -11,7 +11,7 @@ from snowlane.logs.reader import read_truth
 from snowlane.logs.recording import RolloutRecorder, session_metadata
 from snowlane.sim.env import LaneKeepingEnv
 from snowlane.transfer.dataset import load
-from snowlane.transfer.selflabel import SelfLabelConfig, self_label
+from snowlane.transfer.selflabel import HindsightConfig, SelfLabelConfig, hindsight_labels, self_label
 
 P = np.polynomial.polynomial
 
@@ -44,6 +44,40 @@ def test_labels_come_from_the_labeller_and_are_carried_where_it_refuses(clear_dr
     assert c["labelled"] + c["carried"] + sum(c["rejected"].values()) == c["frames"]
     err = _errors(ds, labels, read_truth(clear_drive / "session.mcap"))
     assert np.median(err[~labels.carried]) < 0.01 and np.median(err[labels.carried]) < 0.02  # against the truth
+
+
+def _truth_per_frame(folder, d):
+    truth = read_truth(folder / "session.mcap")
+    return np.array([[truth[int(d.step[i])]["lane"][f"c{k}"] for k in range(4)] for i in np.flatnonzero(d.has_frame)])
+
+
+def test_hindsight_labels_see_the_far_field_from_later_frames(clear_drive):
+    """Near-to-far labels: each frame's centreline up to 1 m ahead, from only the near 0.2 m of what the car
+    perceived at later frames (carried back by the T265). A perception that reports no curvature at all has its
+    far-field error measured by them as the truth measures it, where the labeller's own labels see none of it."""
+    ds = load(clear_drive)
+    d = ds.drives[0]
+    true = _truth_per_frame(clear_drive, d)
+    assert np.percentile(np.abs(true[:, 2]), 90) > 1.0  # the drive has sharp curves
+    row = {int(i): k for k, i in enumerate(np.flatnonzero(d.has_frame))}
+    at = np.array([0.0, 1 / 3, 2 / 3, 1.0])[None, :] ** np.arange(4)[:, None]
+    for near in (true, true * [1, 1, 0, 0]):
+        labels = hindsight_labels(ds, [near])
+        c = labels.counts
+        assert len(labels) >= 0.5 * c["frames"] and c["labelled"] + c["carried"] + sum(c["rejected"].values()) == c["frames"]
+        t = true[[row[int(i)] for i in labels.index]]
+        label_rms = np.sqrt((((labels.coefficients - t) @ at) ** 2).mean(0))
+        assert np.all(label_rms[1:] < 0.015), label_rms  # measured 0.3 / 0.7 / 0.8 cm with the true near field
+        perceived = near[[row[int(i)] for i in labels.index]]
+        true_err = np.sqrt((((perceived - t) @ at) ** 2).mean(0))[-1]
+        measured = np.sqrt((((perceived - labels.coefficients) @ at) ** 2).mean(0))[-1]
+        assert abs(measured - true_err) < 0.2 * true_err + 0.01, (measured, true_err)
+    assert true_err > 0.04  # no curvature reported: 5.9 cm off at 1 m on the frames labelled, and the labels say so
+    with pytest.raises(ValueError, match="drive 0"):
+        hindsight_labels(ds, [true[:-1]])
+    with pytest.raises(ValueError, match="for 2 drives"):
+        hindsight_labels(ds, [true, true])
+    assert len(hindsight_labels(ds, [true], HindsightConfig(reach_m=50.0))) == 0  # no drive this long
 
 
 def test_labels_the_odometry_contradicts_are_rejected(clear_drive):

@@ -211,7 +211,8 @@ def _perception_error(p) -> dict:
     if not (p.minutes >= 0 and math.isfinite(p.minutes)):
         raise ValueError(f"--minutes must be a non-negative number, got {p.minutes}")
     say = None if p.json else (lambda msg: print(msg, file=sys.stderr, flush=True))
-    model, report = fit_error_model(p.paths, p.centerline_weights, p.camera_calibration, p.minutes, progress=say)
+    model, report = fit_error_model(p.paths, p.centerline_weights, p.camera_calibration, p.minutes, progress=say,
+                                    labels=p.labels)
     out = Path(p.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
@@ -222,7 +223,8 @@ def _perception_error(p) -> dict:
 
 def _format_perception_error(r: dict) -> str:
     f = lambda d: " / ".join(f"{v * 100:.1f}" for v in d.values())  # noqa: E731
-    return (f"perception error model from {r['frames_labelled']} self-labelled frames -> {r['out']}\n"
+    return (f"perception error model from {r['frames_labelled']} frames labelled by {r.get('label_source', '?')} "
+            f"-> {r['out']}\n"
             f"  error RMS at {' / '.join(r['error_rms_m'])} m ahead: {f(r['error_rms_m'])} cm; bias {f(r['mean_m'])} cm; "
             f"noise {f(r['noise_rms_m'])} cm, frame-to-frame correlation {r['rho']:.2f}; gain "
             f"{' / '.join(f'{g:+.2f}' for g in r['gain_diagonal'])}")
@@ -338,7 +340,11 @@ COMMANDS: dict[str, Command] = {
               Arg(("--centerline-weights",), {"default": "", "help": "the car's centreline weights (default: shipped)"}),
               Arg(("--camera-calibration",), {"default": "", "help": "the car camera's calibration"}),
               Arg(("--minutes",), {"type": float, "default": 0.0, "help": "at most this many minutes of each "
-                                                                          "recording (0: all)"}))),
+                                                                          "recording (0: all)"}),
+              Arg(("--labels",), {"choices": ("hindsight", "labeller"), "default": "hindsight",
+                                  "help": "what the perception is compared with: 'hindsight' (the road near the car "
+                                          "a moment later, carried back by the T265; covers curves) or 'labeller' "
+                                          "(the classical labeller's own labels: straight stretches)"}))),
     "camera capture": Command("take the camera-calibration photos (hand-held board, floor board) through an emulated "
                               "reality's camera", lambda p: capture(p[CaptureConfig]), (CaptureConfig,),
                               lambda r: f"{r['views']} board views + floor.png + board.json -> {r['out']}"),

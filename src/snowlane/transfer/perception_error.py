@@ -84,33 +84,60 @@ def fit_errors(errors: np.ndarray, truth: np.ndarray, pair_index: np.ndarray, ri
     return model
 
 
+LABELS = ("hindsight", "labeller")
+
+
 def fit_error_model(paths, centerline_weights: str = "", camera_calibration: str = "", minutes: float = 0.0,
-                    every: int = 1, progress=None) -> tuple[PerceptionErrorModel, dict]:
-    """Fit the model on the recordings under ``paths`` (frames, T265, stamps only); (model, report)."""
+                    every: int = 1, progress=None, labels: str = "hindsight") -> tuple[PerceptionErrorModel, dict]:
+    """Fit the model on the recordings under ``paths`` (frames, T265, stamps only); (model, report).
+
+    ``labels``: 'hindsight' (the default: each frame's centreline from the car's own perception of the road near
+    it a moment later, carried back by the T265, :func:`~snowlane.transfer.selflabel.hindsight_labels`; covers
+    curves and junctions) or 'labeller' (the classical labeller's own label of each frame it accepts: mostly
+    straight stretches, so the far-field error on curves is missed)."""
     from snowlane.perception.centerline import SHIPPED_WEIGHTS
     from snowlane.transfer.dataset import first_minutes, load
     from snowlane.transfer.perception import _inputs, rectification
-    from snowlane.transfer.selflabel import SelfLabelConfig, frames_of, self_label
+    from snowlane.transfer.selflabel import HindsightConfig, SelfLabelConfig, frames_of, hindsight_labels, self_label
 
+    if labels not in LABELS:
+        raise ValueError(f"labels must be one of {', '.join(LABELS)}, not {labels!r}")
     say = progress or (lambda msg: None)
     ds = load(paths).require_drives()
     if minutes > 0:
         ds.drives = first_minutes(ds.drives, minutes)
     rectify, camera = rectification(ds, camera_calibration)
-    say(f"self-labelling the frames of {len(ds.drives)} drive(s) for the perception error model")
-    # the labeller's own labels, each from its own frame (not fused with or carried from neighbours: their errors
-    # would then be smooth in time and could not be told from the perception's)
-    labels = self_label(ds, SelfLabelConfig(every=every, fuse=False), camera=camera, progress=say, transform=rectify)
-    own = ~labels.carried
-    labels = dataclasses.replace(labels, drive=labels.drive[own], index=labels.index[own],
-                                 coefficients=labels.coefficients[own], carried=labels.carried[own])
-    if len(labels) < 20:
-        c = labels.counts
-        raise ValueError(f"only {len(labels)} frames could be labelled ({c['frames']} looked at; refused: {c['refused']}; "
-                         f"rejected: {c['rejected']}): record drives where the lane markings are visible most of the time")
     model = load_centerline(centerline_weights or SHIPPED_WEIGHTS)
-    say(f"perceiving {len(labels)} labelled frames")
-    pred = predict(model, _inputs(frames_of(ds, labels, rectify), int(model.input_hw[0]), None))
+    size = int(model.input_hw[0])
+    if labels == "hindsight":
+        say(f"perceiving every frame of {len(ds.drives)} drive(s) for hindsight labels")
+        near = []
+        for d in ds.drives:
+            idx, parts = np.flatnonzero(d.has_frame), [np.zeros((0, 4))]
+            for k in range(0, len(idx), 512):  # in chunks: a long drive's frames need not all be in memory
+                frames = [d.frame(int(i)) for i in idx[k:k + 512]]
+                frames = [rectify(f) for f in frames] if rectify is not None else frames
+                parts.append(predict(model, _inputs(frames, size, None)))
+            near.append(np.concatenate(parts))
+        found = hindsight_labels(ds, near, HindsightConfig(every=every))
+        pos = [{int(i): k for k, i in enumerate(np.flatnonzero(d.has_frame))} for d in ds.drives]
+        pred = np.array([near[n][pos[n][int(i)]] for n, i in zip(found.drive, found.index)], float).reshape(-1, 4)
+    else:
+        say(f"self-labelling the frames of {len(ds.drives)} drive(s) for the perception error model")
+        # the labeller's own labels, each from its own frame (not fused with or carried from neighbours: their
+        # errors would then be smooth in time and could not be told from the perception's)
+        found = self_label(ds, SelfLabelConfig(every=every, fuse=False), camera=camera, progress=say, transform=rectify)
+        own = ~found.carried
+        found = dataclasses.replace(found, drive=found.drive[own], index=found.index[own],
+                                    coefficients=found.coefficients[own], carried=found.carried[own])
+    if len(found) < 20:
+        c = found.counts
+        raise ValueError(f"only {len(found)} frames could be labelled ({c['frames']} looked at; refused: {c['refused']}; "
+                         f"rejected: {c['rejected']}): record drives where the lane markings are visible most of the time")
+    if labels == "labeller":
+        say(f"perceiving {len(found)} labelled frames")
+        pred = predict(model, _inputs(frames_of(ds, found, rectify), size, None))
+    source, labels = labels, found
     y = labels.coefficients @ _V
     e = np.asarray(pred, float) @ _V - y
     # consecutive labelled frames of one drive, `every` steps apart
@@ -134,7 +161,7 @@ def fit_error_model(paths, centerline_weights: str = "", camera_calibration: str
         fitted = PerceptionErrorModel(**{**asdict(fitted), "rho": float(fitted.rho ** (1.0 / every)),
                                          "frame_dt_s": dt / every})
     rms = np.sqrt((e ** 2).mean(0))
-    report = {"frames_labelled": int(len(labels)), "labels": labels.counts, "pairs": len(pairs),
+    report = {"frames_labelled": int(len(labels)), "label_source": source, "labels": labels.counts, "pairs": len(pairs),
               "error_rms_m": dict(zip(map(_fmt_x, OFFSETS_X), rms.tolist())),
               "noise_rms_m": dict(zip(map(_fmt_x, OFFSETS_X), fitted.stationary_rms_m())),
               "mean_m": dict(zip(map(_fmt_x, OFFSETS_X), fitted.mean_m)),

@@ -155,6 +155,81 @@ def self_label(ds: Dataset, cfg: SelfLabelConfig = SelfLabelConfig(), camera: Ca
     return SelfLabels(np.array(out["drive"], int), np.array(out["index"], int), coef, np.array(out["carried"], bool), counts)
 
 
+@dataclass(frozen=True)
+class HindsightConfig:
+    every: int = 1
+    """Label every this many frames."""
+    near_x: tuple[float, float] = (0.0, 0.2)
+    """The part of each later frame's perceived centreline (m ahead) that is carried back: near the car, where
+    perception is at its best."""
+    reach_m: float = 1.0
+    """A label needs later frames that reach this far on (the look-ahead it covers)."""
+    min_travel_m: float = 0.05
+    """Later frames nearer than this are not used (they share the frame's own near-field error)."""
+    camera_latency_s: float = 0.0
+    """The camera's capture latency (from ``snowlane identify``)."""
+    degree: int = 3
+    """Degree of the fitted centreline."""
+    tolerance_m: float = 0.03
+    """Largest RMS residual (m) of the carried points about the fit: larger means the later frames disagree."""
+    shape_tolerance_m: float = 0.005
+    """Largest part (m, RMS) of that residual that a quintic explains and the cubic does not: larger means the road
+    ahead is no cubic (a sharp turn inside a junction), which a label of c0..c3 cannot describe."""
+
+
+def hindsight_labels(ds: Dataset, near: list[np.ndarray], cfg: HindsightConfig = HindsightConfig()) -> SelfLabels:
+    """Labels of the far field from the car's later frames (near-to-far self-supervision, as in Hadsell et al.
+    2009): the road a frame sees 1 m ahead is under the car a second later, where its perception is good. Each
+    frame's label is a cubic through the near parts (``near_x``) of the centrelines the car perceived at its later
+    frames, moved into this frame by the T265 poses; it covers curves and junctions, where the labeller refuses.
+
+    ``near``: per drive, (F, 4) perceived c0..c3 at each of its frames (``np.flatnonzero(d.has_frame)`` order)."""
+    out = {"drive": [], "index": [], "coef": [], "carried": []}
+    counts = {"frames": 0, "labelled": 0, "carried": 0, "rejected": {}, "refused": {}}
+    xs = np.linspace(*cfg.near_x, 3)
+    if len(near) != len(ds.drives):
+        raise ValueError(f"near-field centrelines for {len(near)} drives, the dataset has {len(ds.drives)}")
+    for n, (d, coef) in enumerate(zip(ds.drives, near)):
+        idx = np.flatnonzero(d.has_frame)
+        coef = np.asarray(coef, float)
+        if coef.shape != (len(idx), 4):
+            raise ValueError(f"drive {n}: near-field centrelines of shape {coef.shape}, expected ({len(idx)}, 4)")
+        counts["frames"] += len(idx[::cfg.every])
+        if len(idx) < 3 or len(d.t265) < 10:
+            _reject(counts, "no T265 poses", len(idx[::cfg.every]))
+            continue
+        poses = d.t265_at(d.frame_stamp[idx] - cfg.camera_latency_s)[:, :3]
+        s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poses[:, :2], axis=0).T))])
+        pts = np.stack([np.broadcast_to(xs, (len(idx), len(xs))), coef @ (xs[None, :] ** np.arange(4)[:, None])], -1)
+        for k in range(0, len(idx), cfg.every):
+            ahead = s - s[k]
+            if ahead[-1] < cfg.reach_m:
+                _reject(counts, "the car did not drive the look-ahead on before the drive ended")
+                continue
+            js = np.flatnonzero((ahead >= cfg.min_travel_m) & (ahead <= cfg.reach_m))
+            js = js[js > k]
+            if len(js) < 4:
+                _reject(counts, "too few later frames")
+                continue
+            moved = np.concatenate([_move(pts[j], poses[j], poses[k]) for j in js])
+            if moved[:, 0].max() < cfg.reach_m or moved[:, 0].min() > 0.25:
+                _reject(counts, "the later frames do not span the look-ahead")
+                continue
+            c = _fit(moved, cfg.degree)
+            misfit = np.mean((moved[:, 1] - np.polynomial.polynomial.polyval(moved[:, 0], c)) ** 2)
+            if misfit > cfg.tolerance_m ** 2:
+                _reject(counts, "the later frames disagree")
+                continue
+            fine = np.polynomial.polynomial.polyfit(moved[:, 0], moved[:, 1], 5)
+            if misfit - np.mean((moved[:, 1] - np.polynomial.polynomial.polyval(moved[:, 0], fine)) ** 2) \
+                    > cfg.shape_tolerance_m ** 2:
+                _reject(counts, "the road ahead bends more than a cubic can follow")
+                continue
+            _accept(out, counts, n, int(idx[k]), c, True)
+    coef = np.array(out["coef"], float).reshape(-1, 4)
+    return SelfLabels(np.array(out["drive"], int), np.array(out["index"], int), coef, np.array(out["carried"], bool), counts)
+
+
 def _fit(pts: np.ndarray, degree: int) -> np.ndarray:
     """c0..c3 of a polynomial of ``degree`` through vehicle-frame points."""
     return np.pad(np.polynomial.polynomial.polyfit(pts[:, 0], pts[:, 1], degree), (0, 3 - degree))
@@ -168,8 +243,8 @@ def _accept(out, counts, n, i, coef, carried) -> None:
     counts["carried" if carried else "labelled"] += 1
 
 
-def _reject(counts, reason: str) -> None:
-    counts["rejected"][reason] = counts["rejected"].get(reason, 0) + 1
+def _reject(counts, reason: str, n: int = 1) -> None:
+    counts["rejected"][reason] = counts["rejected"].get(reason, 0) + n
 
 
 def frames_of(ds: Dataset, labels: SelfLabels, transform=None) -> list[np.ndarray]:
