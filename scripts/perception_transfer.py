@@ -92,6 +92,7 @@ def main() -> None:
                  "twin_tolerance"):
         value = getattr(d, name)
         ap.add_argument("--" + name.replace("_", "-"), type=type(value), default=value)
+    ap.add_argument("--hindsight", action=argparse.BooleanOptionalAction, default=d.hindsight)
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -106,7 +107,8 @@ def main() -> None:
     weights = str(out / "centerline.pt")
     cfg = PerceptionTuneConfig(out=weights, minutes=a.minutes, steps=a.steps, lr=a.lr, rehearsal=a.rehearsal,
                                rehearsal_share=a.rehearsal_share, layers=a.layers, twin_check=a.twin_check,
-                               twin_tolerance=a.twin_tolerance, camera_calibration=a.camera, seed=a.seed, l2sp=a.l2sp)
+                               twin_tolerance=a.twin_tolerance, camera_calibration=a.camera, seed=a.seed, l2sp=a.l2sp,
+                               hindsight=a.hindsight)
     tune = fine_tune_perception(a.train, cfg, progress=print)
     sim = str(SHIPPED_WEIGHTS)
     rows = {"reality, raw frames, sim-trained": score(sim, real, real_coef),

@@ -200,3 +200,23 @@ def test_l2sp_keeps_the_learning_layers_near_the_sim_trained_weights(clear_drive
         now = trainable(load_centerline(out), "early")
         moved[l2sp] = sum(float(((p.detach() - q) ** 2).sum()) for p, q in zip(now, start))
     assert 0 < moved[100.0] < 0.5 * moved[0.0], moved
+
+
+def test_hindsight_labels_fill_the_frames_the_labeller_leaves_out(clear_drive, tmp_path):
+    """`fine-tune perception --hindsight`: the frames neither labelled nor carried get hindsight labels, and no
+    frame gets two."""
+    from snowlane.transfer.perception import PerceptionTuneConfig, fine_tune_perception
+    from snowlane.transfer.selflabel import add_labels
+
+    counts = {}
+    for hindsight in (False, True):
+        r = fine_tune_perception(clear_drive, PerceptionTuneConfig(out=str(tmp_path / f"h{hindsight}.pt"), steps=2,
+                                                                   batch=8, every=1, rehearsal=0, twin_check=0,
+                                                                   hindsight=hindsight))
+        counts[hindsight] = r["frames_labelled"]
+        labels = r["labels"]
+    assert labels["hindsight"] >= 4 and counts[True] == counts[False] + labels["hindsight"]  # measured: 8 more
+    ds = load(clear_drive)
+    own = self_label(ds, SelfLabelConfig())
+    merged = add_labels(own, own, "again")
+    assert merged.counts["again"] == 0 and len(merged) == len(own)

@@ -33,7 +33,7 @@ from snowlane.perception.desnow import load_desnow
 from snowlane.perception.rectify import CameraCalibration, TwinView
 from snowlane.sim.dataset import rehearsal_frames
 from snowlane.transfer.dataset import first_minutes, load
-from snowlane.transfer.selflabel import SelfLabelConfig, frames_of, self_label
+from snowlane.transfer.selflabel import HindsightConfig, SelfLabelConfig, add_labels, frames_of, hindsight_labels, self_label
 
 
 @dataclass(frozen=True)
@@ -78,6 +78,10 @@ class PerceptionTuneConfig:
     camera_calibration: str = ""
     """The car camera's calibration ('snowlane camera calibrate'): frames are labelled and learnt as the twin's
     camera would see them, and the weights are then for a pipeline given the same calibration."""
+    hindsight: bool = False
+    """Also label the frames the labeller and the carried labels leave out (curves, junctions) by hindsight: the
+    starting weights' near-field centreline at the car's later frames, carried back by the T265
+    (:func:`~snowlane.transfer.selflabel.hindsight_labels`)."""
 
     def validate(self) -> None:
         if self.steps < 1 or self.batch < 2 or self.every < 1:
@@ -170,6 +174,20 @@ def _inputs(frames: list[np.ndarray], size: int, desnow) -> np.ndarray:
     return np.concatenate(res)
 
 
+def perceive_drives(ds, model, rectify=None, desnow=None, chunk: int = 512) -> list[np.ndarray]:
+    """Per drive, (F, 4) c0..c3 the DCNN reads from each of its frames (``np.flatnonzero(d.has_frame)`` order),
+    in chunks: a long drive's frames need not all be in memory."""
+    size, out = int(model.input_hw[0]), []
+    for d in ds.drives:
+        idx, parts = np.flatnonzero(d.has_frame), [np.zeros((0, 4), np.float32)]
+        for k in range(0, len(idx), chunk):
+            frames = [d.frame(int(i)) for i in idx[k:k + chunk]]
+            parts.append(predict(model, _inputs([rectify(f) for f in frames] if rectify is not None else frames,
+                                                size, desnow)))
+        out.append(np.concatenate(parts))
+    return out
+
+
 def rectification(ds, camera_calibration: str):
     """(rectify, camera) for a dataset's frames: the calibration's view through the twin's camera at the frames'
     size and that camera (for labelling), or (None, None) without a calibration."""
@@ -192,14 +210,20 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     rectify, camera = rectification(ds, cfg.camera_calibration)
     labels = self_label(ds, SelfLabelConfig(every=cfg.every, camera_latency_s=cfg.camera_latency_s), camera=camera,
                         progress=say, transform=rectify)
+    model = load_centerline(cfg.weights or SHIPPED_WEIGHTS)
+    size = int(model.input_hw[0])
+    desnow = load_desnow(DESNOW_WEIGHTS) if cfg.desnow else None
+    if cfg.hindsight:
+        say("perceiving every frame near the car for hindsight labels")
+        near = perceive_drives(ds, model, rectify, desnow)
+        labels = add_labels(labels, hindsight_labels(ds, near, HindsightConfig(
+            every=cfg.every, camera_latency_s=cfg.camera_latency_s)), "hindsight")
     c = labels.counts
     if len(labels) < 50:
         raise ValueError(f"only {len(labels)} frames could be labelled ({c['frames']} looked at; refused: {c['refused']}; "
                          f"rejected: {c['rejected']}): record drives where the lane markings are visible most of the time")
-    model = load_centerline(cfg.weights or SHIPPED_WEIGHTS)
-    size = int(model.input_hw[0])
-    desnow = load_desnow(DESNOW_WEIGHTS) if cfg.desnow else None
-    say(f"{len(labels)} labels ({c['labelled']} by the labeller, {c['carried']} carried); preparing inputs")
+    say(f"{len(labels)} labels ({c['labelled']} by the labeller, {c['carried']} carried"
+        + (f", {c['hindsight']} by hindsight" if "hindsight" in c else "") + "); preparing inputs")
     x = _inputs(frames_of(ds, labels, rectify), size, desnow)
     y = labels.coefficients.astype(np.float32)
     # hold out a tenth of the drives (whole drives: neighbouring frames are near copies)

@@ -97,7 +97,7 @@ def fit_error_model(paths, centerline_weights: str = "", camera_calibration: str
     straight stretches, so the far-field error on curves is missed)."""
     from snowlane.perception.centerline import SHIPPED_WEIGHTS
     from snowlane.transfer.dataset import first_minutes, load
-    from snowlane.transfer.perception import _inputs, rectification
+    from snowlane.transfer.perception import _inputs, perceive_drives, rectification
     from snowlane.transfer.selflabel import HindsightConfig, SelfLabelConfig, frames_of, hindsight_labels, self_label
 
     if labels not in LABELS:
@@ -111,14 +111,7 @@ def fit_error_model(paths, centerline_weights: str = "", camera_calibration: str
     size = int(model.input_hw[0])
     if labels == "hindsight":
         say(f"perceiving every frame of {len(ds.drives)} drive(s) for hindsight labels")
-        near = []
-        for d in ds.drives:
-            idx, parts = np.flatnonzero(d.has_frame), [np.zeros((0, 4))]
-            for k in range(0, len(idx), 512):  # in chunks: a long drive's frames need not all be in memory
-                frames = [d.frame(int(i)) for i in idx[k:k + 512]]
-                frames = [rectify(f) for f in frames] if rectify is not None else frames
-                parts.append(predict(model, _inputs(frames, size, None)))
-            near.append(np.concatenate(parts))
+        near = perceive_drives(ds, model, rectify)
         found = hindsight_labels(ds, near, HindsightConfig(every=every))
         pos = [{int(i): k for k, i in enumerate(np.flatnonzero(d.has_frame))} for d in ds.drives]
         pred = np.array([near[n][pos[n][int(i)]] for n, i in zip(found.drive, found.index)], float).reshape(-1, 4)

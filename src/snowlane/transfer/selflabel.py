@@ -230,6 +230,19 @@ def hindsight_labels(ds: Dataset, near: list[np.ndarray], cfg: HindsightConfig =
     return SelfLabels(np.array(out["drive"], int), np.array(out["index"], int), coef, np.array(out["carried"], bool), counts)
 
 
+def add_labels(labels: SelfLabels, extra: SelfLabels, name: str) -> SelfLabels:
+    """``labels`` with ``extra``'s labels of the frames it has none for (counted as ``name``), in drive and frame
+    order."""
+    have = set(zip(labels.drive.tolist(), labels.index.tolist()))
+    new = np.array([(n, i) not in have for n, i in zip(extra.drive.tolist(), extra.index.tolist())], bool)
+    drive = np.concatenate([labels.drive, extra.drive[new]])
+    index = np.concatenate([labels.index, extra.index[new]])
+    order = np.lexsort((index, drive))
+    counts = {**labels.counts, name: int(new.sum())}
+    return SelfLabels(drive[order], index[order], np.concatenate([labels.coefficients, extra.coefficients[new]])[order],
+                      np.concatenate([labels.carried, np.ones(int(new.sum()), bool)])[order], counts)
+
+
 def _fit(pts: np.ndarray, degree: int) -> np.ndarray:
     """c0..c3 of a polynomial of ``degree`` through vehicle-frame points."""
     return np.pad(np.polynomial.polynomial.polyfit(pts[:, 0], pts[:, 1], degree), (0, 3 - degree))
