@@ -68,13 +68,14 @@ class ExperimentConfig:
     """Evaluation routes per score."""
     max_route_s: float = 30.0
     """Longest evaluation route (s)."""
-    steps: int = 3000
-    """Fine-tuning env steps (twin, hybrid) or updates (offline and the baselines)."""
+    steps: int = FineTuneConfig.steps
+    """Fine-tuning env steps (twin, hybrid) or updates (offline and the baselines); the rest of each fine-tuning is
+    'snowlane fine-tune''s defaults (its scoring on held-out routes and the policy it keeps included)."""
     inputs: str = "perceived+map"
     """What the policies read in the scoring: the car's inputs."""
-    fine_tune_inputs: str = "truth"
-    """What the policy reads while fine-tuning in the calibrated twin ('snowlane fine-tune --inputs'): 'truth' (fast;
-    the twin's perception is not the car's anyway), 'perceived' or 'modelled'."""
+    fine_tune_inputs: str = FineTuneConfig.inputs
+    """What the policy reads while fine-tuning in the calibrated twin ('snowlane fine-tune --inputs'): 'perceived'
+    (the car's pipeline on the twin's frames), 'truth' (fast) or 'modelled'."""
     driver: str = "policy"
     """Who drives the recorded minutes: 'policy' (the sim policy itself) or 'manual' (a person with a gamepad; here the
     emulated driver). On jetracer-tatami the sim policy leaves the lane every few metres, so its drives barely
@@ -159,9 +160,9 @@ def run_cell(cell: dict) -> dict:
     ft = fine_tune(data, FineTuneConfig(
         policy=policy, out=str(folder), method=method, minutes_cap=cell["minutes"], calibrated=calibrated,
         centerline_weights=cfg.centerline_weights, camera_calibration=cfg.camera_calibration, steps=cfg.steps,
-        eval_every=max(cfg.steps, 1), eval_routes=0, seed=cell["seed"], progress=False, inputs=cfg.fine_tune_inputs,
-        from_scratch=row in BASELINES, bc_alpha=0.0 if row == "bc-scratch" else -1.0,
-        critic_warmup=0 if row == "bc-scratch" else min(1000, cfg.steps // 3)))
+        eval_every=min(FineTuneConfig.eval_every, cfg.steps), seed=cell["seed"], progress=False,
+        inputs=cfg.fine_tune_inputs, from_scratch=row in BASELINES, bc_alpha=0.0 if row == "bc-scratch" else -1.0,
+        critic_warmup=0 if row == "bc-scratch" else min(FineTuneConfig.critic_warmup, cfg.steps // 3)))
     return {**cell, **_score(cfg, ft["out"], cfg.reality), "fine_tune_wall_s": ft["wall_s"],
             "wall_s": round(time.time() - t0, 1)}
 
