@@ -106,6 +106,9 @@ class FineTuneConfig:
     perception_error: str = ""
     """A perception error model (JSON) for --inputs modelled; empty: fit one on the data now, with the given
     centerline weights and camera calibration (best on drives the DCNN was not fine-tuned on)."""
+    perception_error_labels: str = "hindsight"
+    """What that fit compares the perception with ('snowlane perception error --labels'): 'hindsight' or
+    'labeller'."""
     steps: int = 4000
     """Env steps in the calibrated twin (twin, hybrid), or gradient updates (offline)."""
     critic_warmup: int = 1000
@@ -158,6 +161,9 @@ class FineTuneConfig:
             raise ValueError(f"keep must be one of {', '.join(KEEP)}, got {self.keep!r}")
         if self.perception_error and self.inputs != "modelled":
             raise ValueError("a perception error model is used with --inputs modelled only")
+        if self.perception_error_labels not in ("hindsight", "labeller"):
+            raise ValueError(f"perception_error_labels must be 'hindsight' or 'labeller', got "
+                             f"{self.perception_error_labels!r}")
         if self.steps < 1 or self.eval_every < 1 or self.eval_routes < 0 or not self.utd > 0:
             raise ValueError("steps and eval_every must be >= 1, eval_routes >= 0 and utd > 0")
         if not (self.encoder_lr >= 0 and math.isfinite(self.encoder_lr)):
@@ -540,7 +546,8 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
         else:
             say("fitting the perception error model on the recorded frames")
             error_model, error_report = fit_error_model(data, cfg.centerline_weights, cfg.camera_calibration,
-                                                        cfg.minutes_cap, progress=say)
+                                                        cfg.minutes_cap, progress=say,
+                                                        labels=cfg.perception_error_labels)
             error_model.save(out / "perception_error.json")
     make = twin_env_factory(cfg, loaded, profile_path, ranges_path, error_model) if profile_path else None
     routes = held_out_routes(ds, held, cfg.eval_routes) if make is not None else []
