@@ -154,3 +154,21 @@ def test_perceived_inputs_run_state_and_image_policies(capsys):
     assert obs["kinematics"][1] == np.float32(info["perceived_lateral_m"])
     assert obs["kinematics"][1] != np.float32(info["lateral_error_m"])
     env.close()
+
+
+def test_stalls_count_as_failures_beside_departures():
+    from snowlane.eval.protocol import aggregate, format_table
+
+    def route(k, event, metres):
+        return {"route": k, "rmse_m": 0.02, "nrmse": 0.05, "std_m": 0.01, "completion": 0.5, "mean_speed_mps": 1.0,
+                "steering_smoothness": 0.1, "distance_m": metres, "departure": int(event == "departure"),
+                "departure_at_junction": 0, "collision": int(event == "collision"), "stall": int(event == "stall"),
+                "event": event}
+
+    out = aggregate(EvalConfig(policy="stanley", routes=4), [route(0, "departure", 200.0), route(1, "stall", 300.0),
+                                                            route(2, "stall", 100.0), route(3, "goal", 400.0)])
+    assert (out["departures"], out["stalls"], out["collisions"], out["failures"]) == (1, 2, 0, 3)
+    assert out["stalls_per_km"] == pytest.approx(2.0) and out["failures_per_km"] == pytest.approx(3.0)
+    assert out["departures_per_km"] == pytest.approx(1.0)
+    text = format_table(out)
+    assert "stalls" in text and "3.00 per km" in text

@@ -141,6 +141,7 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
             "departure": int(info["event"] == "departure"),
             "departure_at_junction": int(info["event"] == "departure" and at_junction),
             "collision": int(info["event"] == "collision"),
+            "stall": int(info["event"] == "stall"),
             "mean_speed_mps": float(np.mean(speed)),
             "steering_smoothness": float(np.sqrt(np.mean(np.diff(steer) ** 2))) if len(steer) > 1 else 0.0,
             "steps": len(lat), "event": info["event"] or ("time-limit" if trunc else None),
@@ -205,9 +206,11 @@ def evaluate_policy(cfg: EvalConfig) -> dict:
         pooled = aggregate(cfg, [r for part in parts for r in part["per_route"]])
         pooled["checkpoints"] = names
         pooled["per_checkpoint"] = [{k: part[k] for k in ("policy", "rmse_m", "nrmse", "std_m", "completion",
-                                                          "departures", "departures_per_km")} for part in parts]
+                                                          "departures", "departures_per_km", "stalls",
+                                                          "failures_per_km")} for part in parts]
         pooled["ci95_training_seeds"] = {k: t_interval([part[k] for part in parts])
-                                         for k in ("rmse_m", "nrmse", "std_m", "completion", "departures_per_km")}
+                                         for k in ("rmse_m", "nrmse", "std_m", "completion", "departures_per_km",
+                                                   "failures_per_km")}
         for k in ("rmse_m", "nrmse", "std_m", "completion"):  # the mean over checkpoints of their means
             pooled[k] = float(np.mean([part[k] for part in parts]))
         return pooled
@@ -242,9 +245,11 @@ def aggregate(cfg: EvalConfig, per_route: list[dict]) -> dict:
     out["departures"] = int(col("departure").sum())
     out["departures_at_junctions"] = int(col("departure_at_junction").sum())
     out["collisions"] = int(col("collision").sum())
+    out["stalls"] = int(col("stall").sum())
+    out["failures"] = out["departures"] + out["collisions"] + out["stalls"]  # every way a route ends short
     out["distance_km"] = km
-    out["departures_per_km"] = out["departures"] / km if km > 0 else math.inf
-    out["collisions_per_km"] = out["collisions"] / km if km > 0 else math.inf
+    for k in ("departures", "collisions", "stalls", "failures"):
+        out[f"{k}_per_km"] = out[k] / km if km > 0 else math.inf
     out["config"] = asdict(cfg)
     out["per_route"] = per_route
     return out
@@ -263,6 +268,9 @@ def format_table(res: dict) -> str:
     lines.append(f"{'departures':<22}{res['departures']:>10d}   ({res['departures_per_km']:.2f} per km over "
                  f"{res['distance_km'] * 1000:.0f} m; {res['departures_at_junctions']} inside junctions)")
     lines.append(f"{'collisions':<22}{res['collisions']:>10d}   ({res['collisions_per_km']:.2f} per km)")
+    lines.append(f"{'stalls':<22}{res['stalls']:>10d}   ({res['stalls_per_km']:.2f} per km)")
+    lines.append(f"{'failures':<22}{res['failures']:>10d}   ({res['failures_per_km']:.2f} per km: departures, "
+                 "collisions and stalls)")
     if "per_checkpoint" in res:
         ts = res["ci95_training_seeds"]
         lines.append(f"over {len(res['per_checkpoint'])} checkpoints (95 % t-interval): RMSE [{ts['rmse_m'][0]:.4f}, "

@@ -71,14 +71,15 @@ def markdown(results: dict, cfg: TableConfig) -> str:
     lines = [f"Table II on the twin: {cfg.routes} routes over the four towns, mu = {cfg.friction}, "
              f"snow {cfg.snow}, 2 hidden markers per route, evaluation seeds {first}..{first + cfg.routes - 1}; "
              "mean [95 % bootstrap CI] over routes.", "",
-             "| controller | RMSE (m) | nRMSE | sigma (m) | departures / km | completion | paper nRMSE |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+             "| controller | RMSE (m) | nRMSE | sigma (m) | departures / km | stalls / km | completion | paper nRMSE |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, r in results.items():
         ci = r["ci95"]
         paper = f"{PAPER_TABLE_II[name][1]:.3f}" if name in PAPER_TABLE_II else "—"
         lines.append(f"| {name} | {r['rmse_m']:.4f} [{ci['rmse_m'][0]:.4f}, {ci['rmse_m'][1]:.4f}] "
                      f"| {r['nrmse']:.3f} [{ci['nrmse'][0]:.3f}, {ci['nrmse'][1]:.3f}] "
                      f"| {r['std_m']:.4f} | {r['departures_per_km']:.2f} ({r['departures']}) "
+                     f"| {r['stalls_per_km']:.2f} ({r['stalls']}) "
                      f"| {r['completion']:.3f} | {paper} |")
     rl = [n for n in ("ddpg", "ar-ddpg", "ar-rdpg", "ar-cadpg") if n in results]
     if len(rl) == 4:
