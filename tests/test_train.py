@@ -36,6 +36,28 @@ def test_train_writes_config_metrics_checkpoints_policy_and_curve(algo, tmp_path
     assert a.shape == (2,) and np.all(np.abs(a) <= 1)
 
 
+@pytest.mark.parametrize("algo", ["ddpg", "ar-rdpg"])
+def test_a_seed_gives_the_same_run_twice(algo, tmp_path):
+    """Same seed, same machine: the same episodes, the same evaluations and the same weights (wall time aside);
+    another seed a different run."""
+    runs = {}
+    for name, seed in (("a", 3), ("b", 3), ("c", 4)):
+        train(TrainConfig(algo=algo, out=str(tmp_path / name), seed=seed, batch_size=16, **{**TINY, "steps": 360}))
+        rows = list(csv.DictReader(open(tmp_path / name / "metrics.csv")))
+        runs[name] = ([{k: v for k, v in r.items() if k != "wall_s"} for r in rows],
+                      torch.load(tmp_path / name / "policy.pt", weights_only=True))
+    (rows_a, pol_a), (rows_b, pol_b), (rows_c, _) = runs["a"], runs["b"], runs["c"]
+    assert rows_a == rows_b and any(r["kind"] == "eval" for r in rows_a)
+    flat = lambda d: {k: v for k, v in d.items() if isinstance(v, torch.Tensor)}  # noqa: E731
+    tensors = [(k, v) for part in pol_a.values() if isinstance(part, dict) for k, v in flat(part).items()]
+    assert tensors, "the policy file holds no tensors"
+    for key, part in pol_a.items():
+        if isinstance(part, dict):
+            for k, v in flat(part).items():
+                assert torch.equal(v, pol_b[key][k]), f"{key}.{k} differs between two runs of one seed"
+    assert rows_a != rows_c
+
+
 def test_resume_continues_from_the_checkpoint(tmp_path):
     train(TrainConfig(algo="ddpg", out=str(tmp_path / "a"), **TINY))
     res = train(TrainConfig(algo="ddpg", out=str(tmp_path / "a"), resume=str(tmp_path / "a" / "checkpoint.pt"),
