@@ -172,3 +172,13 @@ def test_stalls_count_as_failures_beside_departures():
     assert out["departures_per_km"] == pytest.approx(1.0)
     text = format_table(out)
     assert "stalls" in text and "3.00 per km" in text
+
+
+def test_a_controller_object_runs_the_same_protocol_as_its_name():
+    from snowlane.agents.registry import make_policy
+    from snowlane.eval.protocol import evaluate_controller
+
+    cfg = EvalConfig(policy="stanley", routes=2, max_route_s=5.0, workers=1)
+    by_name, by_object = evaluate_policy(cfg), evaluate_controller(cfg, make_policy("stanley"))
+    assert [r["rmse_m"] for r in by_object["per_route"]] == [r["rmse_m"] for r in by_name["per_route"]]
+    assert by_object["seeds"] == by_name["seeds"] == [EVALUATION_SEED_BASE, EVALUATION_SEED_BASE + 1]

@@ -227,6 +227,15 @@ def evaluate_policy(cfg: EvalConfig) -> dict:
     return aggregate(cfg, per_route)
 
 
+def evaluate_controller(cfg: EvalConfig, policy) -> dict:
+    """The protocol for a controller object rather than a name (e.g. a Stable-Baselines3 model wrapped as
+    ``policy(obs) -> action`` with an ``observation`` attribute, 'state' or 'image', and optional ``reset()``):
+    the same routes, seeds and aggregate as :func:`evaluate_policy`, in this process. ``cfg.policy`` only names
+    it in the result."""
+    cfg.validate()
+    return aggregate(cfg, [_run_route(cfg, k, policy) for k in range(cfg.routes)])
+
+
 def aggregate(cfg: EvalConfig, per_route: list[dict]) -> dict:
     col = lambda k: np.array([r[k] for r in per_route], float)  # noqa: E731
     km = col("distance_m").sum() / 1000.0
