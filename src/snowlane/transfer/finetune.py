@@ -60,6 +60,7 @@ from snowlane.sim.perception_error import ModelledPerception, PerceptionErrorMod
 from snowlane.sim.reality import load_profile, with_fields
 from snowlane.sim.task import LaneKeepingTask, RewardConfig, car_side_outcome
 from snowlane.transfer.dataset import Dataset, Drive, first_minutes, load
+from snowlane.transfer.perception_error import LABELS as ERROR_LABELS
 from snowlane.transfer.perception_error import fit_error_model
 
 METHODS = ("twin", "hybrid", "offline")
@@ -161,8 +162,8 @@ class FineTuneConfig:
             raise ValueError(f"keep must be one of {', '.join(KEEP)}, got {self.keep!r}")
         if self.perception_error and self.inputs != "modelled":
             raise ValueError("a perception error model is used with --inputs modelled only")
-        if self.perception_error_labels not in ("hindsight", "labeller"):
-            raise ValueError(f"perception_error_labels must be 'hindsight' or 'labeller', got "
+        if self.perception_error_labels not in ERROR_LABELS:
+            raise ValueError(f"perception_error_labels must be one of {', '.join(ERROR_LABELS)}, got "
                              f"{self.perception_error_labels!r}")
         if self.steps < 1 or self.eval_every < 1 or self.eval_routes < 0 or not self.utd > 0:
             raise ValueError("steps and eval_every must be >= 1, eval_routes >= 0 and utd > 0")

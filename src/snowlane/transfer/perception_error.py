@@ -130,13 +130,12 @@ def fit_error_model(paths, centerline_weights: str = "", camera_calibration: str
     if labels == "labeller":
         say(f"perceiving {len(found)} labelled frames")
         pred = predict(model, _inputs(frames_of(ds, found, rectify), size, None))
-    source, labels = labels, found
-    y = labels.coefficients @ _V
+    y = found.coefficients @ _V
     e = np.asarray(pred, float) @ _V - y
     # consecutive labelled frames of one drive, `every` steps apart
     pairs = []
-    for k in range(len(labels) - 1):
-        if labels.drive[k] == labels.drive[k + 1] and labels.index[k + 1] - labels.index[k] == every:
+    for k in range(len(found) - 1):
+        if found.drive[k] == found.drive[k + 1] and found.index[k + 1] - found.index[k] == every:
             pairs.append((k, k + 1))
     # the labels' own noise from their second differences over consecutive frames (the true centreline moves
     # smoothly in the car's frame: ~1 mm of curvature per frame at JetRacer speeds; white noise gives 6 N)
@@ -146,7 +145,7 @@ def fit_error_model(paths, centerline_weights: str = "", camera_calibration: str
         sd = y[triples[:, 0]] - 2 * y[triples[:, 1]] + y[triples[:, 2]]
         label_noise = sd.T @ sd / len(sd) / 6.0
     dt = _frame_period(ds) * every
-    fitted = fit_errors(e, y, np.array(pairs, int).reshape(-1, 2), frame_dt_s=dt, frames=len(labels),
+    fitted = fit_errors(e, y, np.array(pairs, int).reshape(-1, 2), frame_dt_s=dt, frames=len(found),
                         label_noise_cov=label_noise,
                         source=f"weights={centerline_weights or 'shipped'} calibration={camera_calibration or 'none'} "
                                f"data={', '.join(map(str, paths if isinstance(paths, list | tuple) else [paths]))}")
@@ -154,7 +153,7 @@ def fit_error_model(paths, centerline_weights: str = "", camera_calibration: str
         fitted = PerceptionErrorModel(**{**asdict(fitted), "rho": float(fitted.rho ** (1.0 / every)),
                                          "frame_dt_s": dt / every})
     rms = np.sqrt((e ** 2).mean(0))
-    report = {"frames_labelled": int(len(labels)), "label_source": source, "labels": labels.counts, "pairs": len(pairs),
+    report = {"frames_labelled": int(len(found)), "label_source": labels, "labels": found.counts, "pairs": len(pairs),
               "error_rms_m": dict(zip(map(_fmt_x, OFFSETS_X), rms.tolist())),
               "noise_rms_m": dict(zip(map(_fmt_x, OFFSETS_X), fitted.stationary_rms_m())),
               "mean_m": dict(zip(map(_fmt_x, OFFSETS_X), fitted.mean_m)),
