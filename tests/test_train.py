@@ -110,6 +110,29 @@ def test_bad_training_arguments(tmp_path, capsys):
         load_policy(str(tmp_path / "missing.pt"))
 
 
+def test_training_can_play_the_stock_jetracer_actuators(tmp_path, capsys):
+    """--reality jetracer-stock: every training (and validation) episode has the stock servo's 80 ms dead time; a command
+    held from rest moves the car's wheels only after it, where the plain twin steers at once."""
+    from snowlane.agents.train import make_env
+
+    def heading_after(cfg, steps):
+        env = make_env(cfg).unwrapped
+        env.reset(seed=3)
+        yaw0 = env.state.yaw
+        for _ in range(steps):
+            env.step(np.array([1.0, 0.5], np.float32))
+        return abs(env.state.yaw - yaw0), env.actuation
+
+    plain, none = heading_after(TrainConfig(algo="ddpg", town="maple"), 2)
+    stock, act = heading_after(TrainConfig(algo="ddpg", town="maple", reality="jetracer-stock"), 2)
+    assert none is None and act is not None and act.profile.dead_time_s == pytest.approx(0.08)
+    assert stock < 0.5 * plain  # two 33 ms periods: the stock car has hardly begun to turn
+    assert main(["train", "ddpg", "--reality", "no-such-car", "--steps", "10", "--out", str(tmp_path)]) == 2
+    assert "no-such-car" in capsys.readouterr().err
+    assert main(["train", "ddpg", "--env", "Pendulum-v1", "--reality", "jetracer-stock", "--out", str(tmp_path)]) == 2
+    assert "--reality apply to the snowlane env" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 def test_bench_train_prints_every_algorithm(capsys):
     assert main(["bench", "train", "--seconds", "0.3", "--forward-calls", "5", "--image-size", "32"]) == 0

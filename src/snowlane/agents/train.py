@@ -80,6 +80,11 @@ class TrainConfig:
     randomize: str = ""
     """Domain randomisation (snowlane env): 'default' or a ranges file; every training episode draws a reality
     profile (car, actuators, camera, track) from the ranges (snowlane.sim.reality.DEFAULT_RANGES)."""
+    reality: str = ""
+    """Reality profile every training (and validation) episode plays (snowlane env): 'jetracer-stock' (the plain
+    twin with a stock JetRacer's servo and ESC: 80 ms dead time, lags, play, mis-trim, as hil session plays it),
+    another shipped name or a profile file; with --randomize a ranges file, the profile its draws start from.
+    Empty: the plain twin with ideal actuators (the paper's setting)."""
 
     def validate(self) -> None:
         if self.algo not in ALGORITHMS:
@@ -99,9 +104,10 @@ def make_env(cfg: TrainConfig):
     """The training env; snowlane options only apply to the snowlane env."""
     if cfg.env == SNOWLANE_ENV:
         return gym.make(cfg.env, observation=preset(cfg.algo).observation_mode(), town=cfg.town, friction=cfg.friction,
-                        snow=cfg.snow, width=cfg.image_size, height=cfg.image_size, randomize=cfg.randomize)
-    if cfg.randomize:
-        raise ValueError(f"--randomize applies to the snowlane env, not {cfg.env!r}")
+                        snow=cfg.snow, width=cfg.image_size, height=cfg.image_size, randomize=cfg.randomize,
+                        reality=cfg.reality)
+    if cfg.randomize or cfg.reality:
+        raise ValueError(f"--randomize and --reality apply to the snowlane env, not {cfg.env!r}")
     try:
         return gym.make(cfg.env)
     except gym.error.Error as e:

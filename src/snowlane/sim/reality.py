@@ -269,6 +269,10 @@ def profile_from_dict(d: dict, source: str = "profile") -> RealityProfile:
 # ---------------------------------------------------------------------------- shipped profiles
 TWIN = RealityProfile()
 
+STOCK = RealityProfile(name="jetracer-stock", actuators=ActuatorProfile())
+"""The plain twin driven through a stock JetRacer's servo and ESC (80 ms dead time, lags, play, mis-trim): what
+``hil session`` plays without ``--reality``, and what ``train --reality jetracer-stock`` trains on."""
+
 TATAMI = RealityProfile(
     name="jetracer-tatami",
     dynamics=DynamicsProfile(mass_kg=2.9, cog_height_m=0.07, cog_forward_m=-0.02, stall_force_n=10.0,
@@ -398,7 +402,7 @@ def load_ranges(spec: str) -> dict:
 
 
 def load_profile(spec: str | RealityProfile) -> RealityProfile:
-    """``twin``, ``jetracer-tatami``, ``random:<seed>`` or a profile JSON file."""
+    """``twin``, ``jetracer-stock``, ``jetracer-tatami``, ``random:<seed>`` or a profile JSON file."""
     if isinstance(spec, RealityProfile):
         spec.validate()
         return spec
@@ -408,6 +412,8 @@ def load_profile(spec: str | RealityProfile) -> RealityProfile:
         return TWIN
     if spec == "jetracer-tatami":
         return TATAMI
+    if spec == "jetracer-stock":
+        return STOCK
     if spec.startswith("random:"):
         try:
             seed = int(spec.partition(":")[2])
@@ -418,7 +424,7 @@ def load_profile(spec: str | RealityProfile) -> RealityProfile:
     if path.is_dir():
         raise ValueError(f"reality {spec}: is a folder, not a profile file")
     if not path.exists():
-        raise ValueError(f"reality {spec!r}: not a profile name (twin, jetracer-tatami, random:<seed>) or a file")
+        raise ValueError(f"reality {spec!r}: not a profile name (twin, jetracer-stock, jetracer-tatami, random:<seed>) or a file")
     try:
         raw = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
