@@ -41,7 +41,7 @@ def test_identification_recovers_the_tatami_car(identified):
     assert e["dynamics.max_steer_rad"].value == pytest.approx(truth.dynamics.max_steer_rad, rel=0.05)
     assert e["actuators.steering_offset"].value == pytest.approx(truth.actuators.steering_offset, abs=0.01)
     assert e["actuators.servo_tau_s"].value == pytest.approx(truth.actuators.servo_tau_s, rel=0.20)
-    assert e["actuators.esc_tau_s"].value == pytest.approx(truth.actuators.esc_tau_s, rel=0.25)  # 2 of 8 runs miss 20 %
+    assert e["actuators.esc_tau_s"].value == pytest.approx(truth.actuators.esc_tau_s, rel=0.20)
     assert e["dynamics.max_speed_mps"].value == pytest.approx(truth.dynamics.max_speed_mps, rel=0.10)
     t265 = truth.t265
     assert e["t265.latency_s"].value == pytest.approx(t265.latency_s, abs=0.003)
@@ -57,6 +57,22 @@ def test_identification_recovers_the_tatami_car(identified):
     assert identified.profile.actuators.servo_rate == load_profile("twin").actuators.servo_rate
     lo, hi = identified.best_guesses["actuators.servo_rate"]["range"]
     assert lo <= truth.actuators.servo_rate <= hi, identified.best_guesses
+
+
+@pytest.mark.slow
+def test_the_bias_correction_moves_the_esc_lag_towards_the_truth(tatami, identified):
+    """The plain output-error fit lands tatami's ESC lag ~25 % short (a model-structure bias: the same fit on a
+    noise-free replay of the true car finds 0.092 s for 0.12); indirect inference on the calibrated twin's replay
+    takes most of that out without touching the other fields."""
+    plain = identify(tatami, IdentifyConfig(camera_minutes=0.0, bias_steps=0))
+    truth = load_profile("jetracer-tatami").actuators
+    err = lambda r: abs(r.estimates["actuators.esc_tau_s"].value / truth.esc_tau_s - 1)  # noqa: E731
+    assert err(identified) < err(plain) - 0.05, (err(plain), err(identified))
+    e = identified.estimates["actuators.esc_tau_s"]
+    assert "bias-corrected" in e.method and "bias-corrected" not in plain.estimates["actuators.esc_tau_s"].method
+    assert e.low <= e.value <= e.high
+    for k in ("actuators.steering_offset", "dynamics.max_steer_rad", "dynamics.max_speed_mps"):  # not corrected
+        assert identified.estimates[k].value == plain.estimates[k].value
 
 
 @pytest.mark.slow

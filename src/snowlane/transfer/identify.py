@@ -23,7 +23,10 @@ same name; the fields it cannot identify keep the twin's values and are listed.
 Every model fit runs twice: on the recording, and on the same commands replayed open-loop in the
 stock twin, whose values are known. The stock fit calibrates what the grey-box model does not
 capture (PyBullet's tyres, the physics step): an identified value is reported relative to the
-stock one (dead time minus the stock fit's, gains scaled by stock true over stock fit).
+stock one (dead time minus the stock fit's, gains scaled by stock true over stock fit). Then the dead time
+and the lags are bias-corrected by indirect inference (``bias_steps``, :func:`_correct_bias`): the commands
+are replayed in the twin calibrated so far, the same fits run on that replay, and each estimate moves by what
+the fits got wrong there, where the value is known.
 
 Only what the car recorded is read (:mod:`snowlane.transfer.dataset`); the twin used for the
 stock replay and the fidelity check is the training twin, never the reality the data came from.
@@ -76,8 +79,14 @@ class IdentifyConfig:
     """Only recordings of this car (default: the first recording's)."""
     minutes: float = 0.0
     """Use only the first this many minutes of each recording (0: all of it)."""
+    bias_steps: int = 1
+    """Bias-correction steps for the dead time and the lags (indirect inference): replay the recorded commands in
+    the twin calibrated so far, fit the same models to that replay, and move each estimate by what the fit got
+    wrong there (0: the fits' values as they are)."""
 
     def validate(self) -> None:
+        if not 0 <= self.bias_steps <= 5:
+            raise ValueError(f"bias_steps must be in [0, 5], got {self.bias_steps}")
         if self.minutes < 0:
             raise ValueError(f"minutes must be >= 0 (0: all), got {self.minutes}")
         if not 0 <= self.holdout < 0.9:
@@ -367,6 +376,7 @@ def replay(d: Drive, profile: RealityProfile, t0: float, t1: float, mu: float = 
             i = int(np.clip(np.searchsorted(tr[:, 0], t0), 0, len(tr) - 1))
             state0 = (float(_speed(tr[i:i + 1])[0]), float(tr[i, 7]), 0.0)
         w.reset_car(0.0, 0.0, 0.0, *state0)
+        w.car.driven_s = max(t0, 0.0)  # the battery has sagged for the recording's time so far, as on the car
         act = ActuatorEmulator(profile.actuators, h) if not profile.actuators.neutral else None
         cmd = lambda t: d.action[int(np.clip(np.searchsorted(d.cmd_stamp, t, "right") - 1, 0, len(d) - 1))]  # noqa: E731
         if act is not None:  # the actuators' state: the commands of the last half second
@@ -390,9 +400,10 @@ def replay(d: Drive, profile: RealityProfile, t0: float, t1: float, mu: float = 
             w.close()
 
 
-def _stock_drive(d: Drive, lo: float, hi: float, world: World) -> Drive:
-    """The drive as the stock twin answers its commands: T265-like samples (no noise) of a replay."""
-    rows = replay(d, TWIN, lo, hi, world=world)
+def _stock_drive(d: Drive, lo: float, hi: float, world: World, profile: RealityProfile = TWIN) -> Drive:
+    """The drive as the stock twin (or ``profile``'s) answers its commands: T265-like samples (no noise) of a
+    replay."""
+    rows = replay(d, profile, lo, hi, world=world)
     n = len(rows)
     t265 = np.zeros((n, 9))
     t265[:, 0] = t265[:, 1] = rows[:, 0]
@@ -827,6 +838,10 @@ def identify(paths, cfg: IdentifyConfig = IdentifyConfig(), progress=None) -> Id
                 "speed fit: steady deceleration beyond the stock twin's")
             v = p["battery_sag_per_min"]
             put("dynamics.battery_sag_per_min", v, *ci("battery_sag_per_min", v), m, "speed fit over the session clock")
+        plain = dict(est)  # the fits' own values: each correction step starts from them
+        for step in range(cfg.bias_steps if post is not None and ref is not None else 0):
+            say(f"bias correction {step + 1}: the same fits on the calibrated twin's replay")
+            _correct_bias(plain, est, values, drives, fit, cfg, post, ref, world)
     finally:
         world.close()
     for fld, why in imprecise_fits(est).items():  # a fit the data could not pin down keeps the twin's values
@@ -843,6 +858,40 @@ def identify(paths, cfg: IdentifyConfig = IdentifyConfig(), progress=None) -> Id
     say("fidelity check on held-out drives")
     result.fidelity, result.traces = fidelity(drives, held, profile)
     return result
+
+
+BIAS_CORRECTED = {"steering": ("dead_time_s", "servo_tau_s"), "drive": ("esc_tau_s",)}
+"""Raw fit parameters (profile fields under ``actuators.``) that the bias correction moves: the dead time and the
+lags, where the grey-box models' structure (a first-order ESC after a motor whose back-EMF already lags, for one)
+lands the plain fit short on the emulated cars (the ESC lag 0.092 s for 0.12 from a noise-free replay of the
+true car)."""
+
+
+def _correct_bias(plain, est, values, drives, spans, cfg, post, drive_ref, world) -> None:
+    """One step of indirect inference (Gourieroux, Monfort & Renault 1993; the iterated bias correction of Kuk
+    1995): replay the recorded commands in the twin calibrated by ``values`` (where every value is known), run the
+    same fits on that replay, and set each estimate in ``BIAS_CORRECTED`` to ``value + (plain fit on the car -
+    the fit on the replay)``, so that the fit would find on the replay what it found on the car; its interval
+    moves with it. ``plain``: the estimates of the fits on the car. Modifies ``est`` and ``values``."""
+    keys = [f"actuators.{k}" for group in BIAS_CORRECTED.values() for k in group]
+    if not all(k in values for k in keys):
+        return
+    profile = build_profile(values, name="bias-check")
+    sim = [_stock_drive(d, a, b, world, profile) if b - a > 4 else dataclasses.replace(d, t265=d.t265[:0])
+           for d, (a, b) in zip(drives, spans)]
+    steer = _steering(sim, spans, cfg, post)
+    drive = _drive(sim, spans, steer[0]["dead_time_s"], (0.0, drive_ref["lag_s"])) if steer is not None else None
+    if drive is None:
+        return
+    found = steer[0] | drive[0]
+    for key in keys:
+        name = key.partition(".")[2]
+        e = plain[key]
+        v = max(values[key] + e.value - float(found[name]), 0.0)
+        shift = v - e.value
+        est[key] = dataclasses.replace(e, value=v, low=max(e.low + shift, 0.0), high=max(e.high + shift, 0.0),
+                                       method=e.method + "; bias-corrected on the calibrated twin's replay")
+        values[key] = v
 
 
 PRECISION = {
