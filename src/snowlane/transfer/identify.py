@@ -400,9 +400,15 @@ def replay(d: Drive, profile: RealityProfile, t0: float, t1: float, mu: float = 
             w.close()
 
 
-def _stock_drive(d: Drive, lo: float, hi: float, world: World, profile: RealityProfile = TWIN) -> Drive:
-    """The drive as the stock twin (or ``profile``'s) answers its commands: T265-like samples (no noise) of a
-    replay."""
+def _replayed(drives: list[Drive], spans, world: World, profile: RealityProfile = TWIN) -> list[Drive]:
+    """The drives as the stock twin (or ``profile``'s) answers their commands over the fitting ``spans`` (a span
+    of 4 s or less: no samples)."""
+    return [_replayed_drive(d, a, b, world, profile) if b - a > 4 else dataclasses.replace(d, t265=d.t265[:0])
+            for d, (a, b) in zip(drives, spans)]
+
+
+def _replayed_drive(d: Drive, lo: float, hi: float, world: World, profile: RealityProfile) -> Drive:
+    """One drive as ``profile``'s twin answers its commands: T265-like samples (no noise) of a replay."""
     rows = replay(d, profile, lo, hi, world=world)
     n = len(rows)
     t265 = np.zeros((n, 9))
@@ -761,8 +767,7 @@ def identify(paths, cfg: IdentifyConfig = IdentifyConfig(), progress=None) -> Id
     try:
         say("stock replay of the commands (the stock twin's answers calibrate the models)")
         t_start = time.monotonic()
-        stock = [_stock_drive(d, a, b, world) if b - a > 4 else dataclasses.replace(d, t265=d.t265[:0])
-                 for d, (a, b) in zip(drives, fit)]
+        stock = _replayed(drives, fit, world)
         say(f"  {time.monotonic() - t_start:.0f} s")
         say("steering fit")
         if steps < 20:
@@ -877,8 +882,7 @@ def _correct_bias(plain, est, values, drives, spans, cfg, post, drive_ref, world
     if not all(k in values for k in keys):
         return
     profile = build_profile(values, name="bias-check")
-    sim = [_stock_drive(d, a, b, world, profile) if b - a > 4 else dataclasses.replace(d, t265=d.t265[:0])
-           for d, (a, b) in zip(drives, spans)]
+    sim = _replayed(drives, spans, world, profile)
     steer = _steering(sim, spans, cfg, post)
     drive = _drive(sim, spans, steer[0]["dead_time_s"], (0.0, drive_ref["lag_s"])) if steer is not None else None
     if drive is None:
