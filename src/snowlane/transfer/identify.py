@@ -865,8 +865,8 @@ def identify(paths, cfg: IdentifyConfig = IdentifyConfig(), progress=None) -> Id
     return result
 
 
-BIAS_CORRECTED = {"steering": ("dead_time_s", "servo_tau_s"), "drive": ("esc_tau_s",)}
-"""Raw fit parameters (profile fields under ``actuators.``) that the bias correction moves: the dead time and the
+BIAS_CORRECTED = ("actuators.dead_time_s", "actuators.servo_tau_s", "actuators.esc_tau_s")
+"""The profile fields (each a raw parameter of the steering or the drive fit) that the bias correction moves: the dead time and the
 lags, where the grey-box models' structure (a first-order ESC after a motor whose back-EMF already lags, for one)
 lands the plain fit short on the emulated cars (the ESC lag 0.092 s for 0.12 from a noise-free replay of the
 true car)."""
@@ -878,8 +878,7 @@ def _correct_bias(plain, est, values, drives, spans, cfg, post, drive_ref, world
     same fits on that replay, and set each estimate in ``BIAS_CORRECTED`` to ``value + (plain fit on the car -
     the fit on the replay)``, so that the fit would find on the replay what it found on the car; its interval
     moves with it. ``plain``: the estimates of the fits on the car. Modifies ``est`` and ``values``."""
-    keys = [f"actuators.{k}" for group in BIAS_CORRECTED.values() for k in group]
-    if not all(k in values for k in keys):
+    if not all(k in values for k in BIAS_CORRECTED):
         return
     profile = build_profile(values, name="bias-check")
     sim = _replayed(drives, spans, world, profile)
@@ -888,7 +887,7 @@ def _correct_bias(plain, est, values, drives, spans, cfg, post, drive_ref, world
     if drive is None:
         return
     found = steer[0] | drive[0]
-    for key in keys:
+    for key in BIAS_CORRECTED:
         name = key.partition(".")[2]
         e = plain[key]
         v = max(values[key] + e.value - float(found[name]), 0.0)
