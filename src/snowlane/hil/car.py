@@ -178,6 +178,10 @@ class CarNodeConfig:
     corrected by perception elsewhere."""
     frame_timeout_s: float = 0.5
     """Watchdog: stop when no frame came for this long (s)."""
+    lockstep: bool = False
+    """The twin runs the lock-step clock (``hil twin --clock lockstep``; ``hil session`` sets it): it advances only
+    on the car's answers, so a frame that is late on the wall clock is a slow twin with the sim paused, not a dead
+    camera, and the frame watchdog trips only once the twin's liveliness token is gone. A real car: False."""
     odom_timeout_s: float = 0.5
     """Watchdog: stop when no T265 sample came for this long (s)."""
     start_timeout_s: float = 120.0
@@ -430,7 +434,9 @@ class CarNode:
                 with self.lock:
                     # no frame for the watchdog's timeout: wheels straight and brake, every 50 ms (stale
                     # odometry is judged, and answered with a stop, at each frame by the stack itself)
-                    if self.stack.watchdog.check(now) == "frames" and now - last_stop >= 0.05:
+                    # (in lock-step the sim waits for the twin as well: a late frame is not a stopped camera)
+                    watched = not self.cfg.lockstep or self.peers.lost("twin")
+                    if watched and self.stack.watchdog.check(now) == "frames" and now - last_stop >= 0.05:
                         last_stop = now
                         self.actuators.write(self.stack.stop(now, self.last_frame_stamp))
                     if now - last_status >= 1.0:

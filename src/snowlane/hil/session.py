@@ -151,7 +151,8 @@ def run_session(twin, node, car, session: SessionConfig, faults: list[FaultSpec]
     started = tmp / "twin.started"
     node = dataclasses.replace(node, summary=str(twin_json), car_id=car.car_id, progress=node.progress and not quiet,
                                started_file=str(started))
-    car = dataclasses.replace(car, summary=str(car_json), debug_images=car.debug_images or bool(node.record))
+    car = dataclasses.replace(car, summary=str(car_json), debug_images=car.debug_images or bool(node.record),
+                              lockstep=node.clock == "lockstep")
     py = [sys.executable, "-m", "snowlane.cli", "hil"]
     twin_link, car_link = ["--listen", endpoint], ["--connect", endpoint]
     if session.secure:
