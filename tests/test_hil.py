@@ -83,18 +83,22 @@ def test_a_lockstep_session_repeats_exactly_under_load():
 
 
 @pytest.mark.slow
-def test_a_lockstep_twin_slower_than_the_frame_watchdog_is_waited_for():
-    """Frames that reach the car later than its frame watchdog's timeout (a twin slowed down by a busy machine;
-    here every frame is held 0.25 s against a 0.15 s timeout) change nothing in lock-step: the sim waits too, so
-    the car does not stop the wheels, and the drive is the one without the delay."""
+def test_a_lockstep_session_waits_out_a_slow_twin_and_makes_good_lost_messages():
+    """Frames that reach the car later than its frame watchdog's timeout (a twin slowed down by a busy machine; here
+    every frame is held 0.25 s against a 0.15 s timeout), a fifth of them never sent and a fifth of the commands
+    corrupted on the way change nothing in lock-step: the sim waits too, so the car does not stop the wheels, and
+    each side sends its last message again while it waits for the other. The drive is the one without them."""
     twin = dataclasses.replace(TWIN, duration_s=1.0)
     car = dataclasses.replace(CAR, frame_timeout_s=0.15)
     keys = ("sim_s", "distance_m", "rmse_m", "departures", "episodes", "failsafe_trips")
     prompt = run_session(twin, NODE, car, SessionConfig(), quiet=True)
-    late = run_session(twin, NODE, car, SessionConfig(), [parse_fault("camera/image:delay=0.25")], quiet=True)
+    late = run_session(twin, NODE, car, SessionConfig(), [parse_fault("camera/image:delay=0.25,drop=0.2"),
+                                                          parse_fault("cmd:corrupt=0.2")], quiet=True)
     assert prompt["exit_codes"] == late["exit_codes"] == {"twin": 0, "car": 0}
     assert {k: prompt[k] for k in keys} == {k: late[k] for k in keys}
     assert late["car"]["watchdog"] == [] and late["twin"]["lockstep_timeouts"] == 0
+    assert late["twin"]["lockstep_resends"] > 0 and late["car"]["command_repeats"] > 0
+    assert prompt["twin"]["lockstep_resends"] == prompt["car"]["command_repeats"] == 0
     assert late["twin"]["wall_s"] >= 30 * 0.25  # the frames were late
 
 

@@ -20,6 +20,7 @@ import zenoh
 
 from snowlane.agents.registry import make_policy, policy_hash
 from snowlane.hil import codec
+from snowlane.hil.clock import LockstepClock
 from snowlane.hil.faults import FaultyPublisher
 from snowlane.hil.keys import Keys
 from snowlane.hil.link import ChannelReader, NewestReader, Peers, close_node, declare_node, guarded_subscriber, new_sender, open_session
@@ -38,6 +39,10 @@ from snowlane.real.stack import CarStack, WatchdogConfig
 from snowlane.real.trackmap import MapAidedInputs
 
 GAMEPAD = "gamepad"
+LOCKSTEP_WAIT_S = 5.0
+"""How long a lock-step car waits for a frame's T265 samples or a new route's map (a real-time car: 0.25 and 0.5 s).
+The sim waits with it, so a loaded machine's late message changes nothing; only one lost for good (an injected
+drop) runs into it."""
 
 
 FRAME_JUMP = 90
@@ -149,13 +154,24 @@ class ZenohActuators:
 
     def __init__(self, publisher, stack, sender: int = 0):
         self.pub, self.stack, self.seq, self.sender = publisher, stack, 0, sender
+        self.last = None
+        """The last command sent, as put's arguments (:meth:`repeat`)."""
+        self.repeats = 0
 
     def write(self, cmd: Command) -> None:
         servo, esc = self.stack.servo_esc(cmd)
         self.seq += 1
         compute_us = int(cmd.info.get("compute_ms", 0.0) * 1e3)
-        self.pub.put(codec.encode_command(servo, esc, cmd.stamp_s),
+        self.last = (codec.encode_command(servo, esc, cmd.stamp_s),
                      codec.attachment(self.seq, time.time_ns(), cmd.frame_seq, compute_us, sender=self.sender), cmd.stamp_s)
+        self.pub.put(*self.last)
+
+    def repeat(self) -> None:
+        """The last command again, the same bytes (lock-step: one lost on the way is made good; the twin drops a
+        copy of one it has)."""
+        if self.last is not None:
+            self.repeats += 1
+            self.pub.put(*self.last)
 
 
 @dataclass(frozen=True)
@@ -334,7 +350,7 @@ class CarNode:
             self.stack.reset()
         self.episode = episode
         if self.track is not None:
-            track = self.track.wait_for(episode, 0.5)
+            track = self.track.wait_for(episode, LOCKSTEP_WAIT_S if self.cfg.lockstep else 0.5)
             if track is not None:
                 self.stack.map_aid.set_map(track)
             else:
@@ -365,7 +381,8 @@ class CarNode:
                 self.drops.drop("camera/image", "episode")
                 continue
             if meta.ref > 0:  # the T265 samples sent before the frame (late ones would make a lock-step
-                self.odometry.wait_for(meta.ref, 0.25)  # session differ from the in-process run)
+                # session differ from the in-process run)
+                self.odometry.wait_for(meta.ref, LOCKSTEP_WAIT_S if self.cfg.lockstep else 0.25)
             with self.lock:
                 now = time.monotonic()
                 self._consume_odometry(now)
@@ -439,6 +456,10 @@ class CarNode:
                     if watched and self.stack.watchdog.check(now) == "frames" and now - last_stop >= 0.05:
                         last_stop = now
                         self.actuators.write(self.stack.stop(now, self.last_frame_stamp))
+                    elif self.cfg.lockstep and now - max(self.stack.watchdog.last_frame or now, last_stop) \
+                            >= LockstepClock.RESEND_S:  # waiting on the twin: the answer again, in case it was lost
+                        last_stop = now
+                        self.actuators.repeat()
                     if now - last_status >= 1.0:
                         last_status = now
                         self._status("running")
@@ -466,7 +487,8 @@ class CarNode:
         out.update({"ended": ended, "policy": self.cfg.policy, "watchdog": self.stack.watchdog.trips[:20],
                     "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
                     "kf_updates": self.stack.kf.updates, "kf_skipped": self.stack.kf.skipped,
-                    "odometry_waits_timed_out": self.odometry.timeouts, "scheduling": self.scheduling,
+                    "odometry_waits_timed_out": self.odometry.timeouts, "command_repeats": self.actuators.repeats,
+                    "scheduling": self.scheduling,
                     "stage_ms": {k: percentiles(v) for k, v in self.stack.stats.stage_ms.items()},
                     "map_frames": self.stack.map_aid.used_map if self.stack.map_aid else 0,
                     "perception_refused": self.stack.map_aid.refused if self.stack.map_aid else 0,

@@ -73,29 +73,44 @@ class CommandInbox:
 
 
 class LockstepClock:
-    def __init__(self, timeout_s: float, car_alive=lambda: False):
+    RESEND_S = 0.5
+    """Wall seconds without the answer after which the frame is sent again (with the period's last T265 sample and
+    the route's map): a message lost on the way costs time, not the run. A slow car gets duplicates it drops."""
+
+    def __init__(self, timeout_s: float, car_alive=lambda: False, resend=None):
         self.timeout_s = timeout_s
         self.car_alive = car_alive
         """Whether the car's liveliness token is present (while it is, the clock waits for the answer)."""
+        self.resend = resend
+        """Sends the frame being waited on again (None: never)."""
         self.timeouts = 0
         """Frames stepped without their answer (the car was gone)."""
+        self.resends = 0
         self.longest_wait_s = 0.0
 
     def wait(self, inbox: CommandInbox, seq: int, steps: int, dt: float) -> tuple[float, float] | None:
+        start = last_sent = time.monotonic()
+        gone_since = None
+        while True:
+            with inbox.cond:
+                if not (inbox.new and (inbox.ref >= seq or inbox.is_stop)):
+                    inbox.cond.wait(0.05)
+                if inbox.new and (inbox.ref >= seq or inbox.is_stop):
+                    break
+            now = time.monotonic()
+            if self.car_alive():
+                gone_since = None
+            else:
+                gone_since = gone_since or now
+                if now - gone_since >= self.timeout_s:
+                    self.timeouts += 1
+                    break
+            if self.resend is not None and now - last_sent >= self.RESEND_S:  # outside the inbox's lock
+                last_sent = now
+                self.resends += 1
+                self.resend()
+        self.longest_wait_s = max(self.longest_wait_s, time.monotonic() - start)
         with inbox.cond:
-            start = time.monotonic()
-            gone_since = None
-            while not (inbox.new and (inbox.ref >= seq or inbox.is_stop)):
-                now = time.monotonic()
-                if self.car_alive():
-                    gone_since = None
-                else:
-                    gone_since = gone_since or now
-                    if now - gone_since >= self.timeout_s:
-                        self.timeouts += 1
-                        break
-                inbox.cond.wait(0.05)
-            self.longest_wait_s = max(self.longest_wait_s, time.monotonic() - start)
             return inbox.take()
 
 
@@ -113,9 +128,9 @@ class RealtimeClock:
             return inbox.take()
 
 
-def make_clock(name: str, lockstep_timeout_s: float, car_alive=lambda: False):
+def make_clock(name: str, lockstep_timeout_s: float, car_alive=lambda: False, resend=None):
     if name == "lockstep":
-        return LockstepClock(lockstep_timeout_s, car_alive)
+        return LockstepClock(lockstep_timeout_s, car_alive, resend)
     if name == "realtime":
         return RealtimeClock(time.monotonic())
     raise ValueError(f"clock must be one of {CLOCKS}, got {name!r}")

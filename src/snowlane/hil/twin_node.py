@@ -109,6 +109,10 @@ class TwinNode:
         self.pose_seq = 0
         self._map_payload = None
         self.map_sent = 0.0
+        self._last: list = []
+        """The frame last sent and the T265 sample before it, as (publisher, payload, attachment): what a lock-step
+        resend repeats."""
+        self.clock = None
         self.scheduling: dict = {}
 
     # ------------------------------------------------------------ callbacks (guarded: see link.guarded_subscriber)
@@ -148,12 +152,15 @@ class TwinNode:
         core = self.core
         wall = time.time_ns()
         split = core.episode_split if core.episode_split is not None else 0
+        self._last = []
         for i, p in enumerate(core.poses):  # the old episode's last samples keep its number (the car resets after them)
             self.pose_seq += 1
             att = codec.attachment(self.pose_seq, wall, episode=core.episode - 1 if i < split else core.episode,
                                    sender=self.sender)
-            self.pubs["odom"].put(codec.encode_pose(p), att, core.t)
-            self.pubs["imu"].put(codec.encode_imu(p), att, core.t)
+            odom, imu = codec.encode_pose(p), codec.encode_imu(p)
+            self.pubs["odom"].put(odom, att, core.t)
+            self.pubs["imu"].put(imu, att, core.t)
+            self._last = [("odom", odom, att), ("imu", imu, att)]  # the frame's ref: what a resend repeats
         self.pubs["clock"].put(codec.encode_clock(core.t), codec.attachment(core.steps, wall, sender=self.sender), core.t)
         self.frame_img, stamp = core.frame(), core.frame_stamp()
         self.frame_stamp = stamp
@@ -164,10 +171,20 @@ class TwinNode:
         seq = self.frame_seq
         sent = self.inbox.sent(seq)
         # ref = the last T265 sample sent before this frame, so the car can wait for it
-        self.pubs["camera"].put(payload, codec.attachment(seq, sent, ref=self.pose_seq, episode=core.episode,
-                                                             sender=self.sender), core.t)
+        att = codec.attachment(seq, sent, ref=self.pose_seq, episode=core.episode, sender=self.sender)
+        self.pubs["camera"].put(payload, att, core.t)
+        self._last.append(("camera", payload, att))
         self.frame_seq += 1
         return seq
+
+    def _resend(self) -> None:
+        """The frame waited on again, after the period's last T265 sample and the route's map (lock-step: the same
+        bytes, so a copy lost or corrupted on the way is made good and the car drops any it already has)."""
+        core = self.core
+        if self._map_payload is not None and self._map_payload[0] == core.episode:
+            self._publish_map()
+        for key, payload, att in self._last:
+            self.pubs[key].put(payload, att, core.t)
 
     def _publish_map(self) -> None:
         """This route's map; encoded once per route, the 2 s reminders resend the same bytes."""
@@ -198,7 +215,8 @@ class TwinNode:
         self.scheduling = realtime(self.node.rt_priority)
         time.sleep(0.2)  # let the car's subscriptions settle
         self._publish_map()
-        clock = make_clock(self.node.clock, self.node.lockstep_timeout_s, lambda: self.peers.is_alive("car"))
+        clock = self.clock = make_clock(self.node.clock, self.node.lockstep_timeout_s,
+                                        lambda: self.peers.is_alive("car"), self._resend)
         if self.node.started_file:
             Path(self.node.started_file).touch()
         start, last_status, lost_since, ended = time.monotonic(), 0.0, None, "duration"
@@ -250,6 +268,7 @@ class TwinNode:
     def _finish(self, ended: str, lockstep_timeouts: int, wall_s: float) -> dict:
         out = self.core.summary()
         out.update({"ended": ended, "clock": self.node.clock, "wall_s": wall_s, "lockstep_timeouts": lockstep_timeouts,
+                    "lockstep_resends": getattr(self.clock, "resends", 0),
                     "latency_ms": percentiles(self.inbox.latency_ms), "transport_ms": percentiles(self.inbox.transport_ms),
                     "commands": len(self.inbox.latency_ms), "frames": self.frame_seq, "scheduling": self.scheduling,
                     "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
