@@ -102,6 +102,16 @@ def test_a_lockstep_session_waits_out_a_slow_twin_and_makes_good_lost_messages()
     assert late["twin"]["wall_s"] >= 30 * 0.25  # the frames were late
 
 
+def test_a_car_relaxes_its_frame_watchdog_only_when_it_and_the_twin_both_run_lock_step():
+    from snowlane.hil.car import CarNode
+
+    node = CarNode.__new__(CarNode)  # the decision alone, no link
+    for told, twin_says, relaxed in ((True, "lockstep", True), (True, "realtime", False), (True, None, False),
+                                     (False, "lockstep", False)):
+        node.cfg, node.twin_state = dataclasses.replace(CAR, lockstep=told), {"clock": twin_says} if twin_says else {}
+        assert node._lockstep() is relaxed, (told, twin_says)
+
+
 @pytest.mark.slow
 def test_commands_stop_then_the_twin_failsafe_brakes_within_0_2_s():
     twin = dataclasses.replace(TWIN, duration_s=3.0)

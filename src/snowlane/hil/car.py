@@ -350,7 +350,7 @@ class CarNode:
             self.stack.reset()
         self.episode = episode
         if self.track is not None:
-            track = self.track.wait_for(episode, LOCKSTEP_WAIT_S if self.cfg.lockstep else 0.5)
+            track = self.track.wait_for(episode, LOCKSTEP_WAIT_S if self._lockstep() else 0.5)
             if track is not None:
                 self.stack.map_aid.set_map(track)
             else:
@@ -382,7 +382,7 @@ class CarNode:
                 continue
             if meta.ref > 0:  # the T265 samples sent before the frame (late ones would make a lock-step
                 # session differ from the in-process run)
-                self.odometry.wait_for(meta.ref, LOCKSTEP_WAIT_S if self.cfg.lockstep else 0.25)
+                self.odometry.wait_for(meta.ref, LOCKSTEP_WAIT_S if self._lockstep() else 0.25)
             with self.lock:
                 now = time.monotonic()
                 self._consume_odometry(now)
@@ -424,6 +424,12 @@ class CarNode:
         except BaseException as e:  # noqa: BLE001  (re-raised by the supervisor)
             self.failure = e
 
+    def _lockstep(self) -> bool:
+        """Whether frames are waited for as long as the twin lives: only when this car was started for a lock-step
+        session (``--lockstep``) and the twin's own status says it runs that clock. A car on hardware (no twin) or
+        facing a real-time twin keeps its frame watchdog on the wall clock, whatever it was told."""
+        return self.cfg.lockstep and self.twin_state.get("clock") == "lockstep"
+
     # ------------------------------------------------------------ the supervisor (main thread)
     def run(self) -> dict:
         t0 = time.monotonic()
@@ -452,11 +458,12 @@ class CarNode:
                     # no frame for the watchdog's timeout: wheels straight and brake, every 50 ms (stale
                     # odometry is judged, and answered with a stop, at each frame by the stack itself)
                     # (in lock-step the sim waits for the twin as well: a late frame is not a stopped camera)
-                    watched = not self.cfg.lockstep or self.peers.lost("twin")
+                    lockstep = self._lockstep()
+                    watched = not lockstep or self.peers.lost("twin")
                     if watched and self.stack.watchdog.check(now) == "frames" and now - last_stop >= 0.05:
                         last_stop = now
                         self.actuators.write(self.stack.stop(now, self.last_frame_stamp))
-                    elif self.cfg.lockstep and now - max(self.stack.watchdog.last_frame or now, last_stop) \
+                    elif lockstep and now - max(self.stack.watchdog.last_frame or now, last_stop) \
                             >= LockstepClock.RESEND_S:  # waiting on the twin: the answer again, in case it was lost
                         last_stop = now
                         self.actuators.repeat()

@@ -201,7 +201,7 @@ class TwinNode:
         out = {"node": "twin", "state": state, "t": core.t, "v": core.env.state.vx,
                "d": core.lateral[-1] if core.lateral else 0.0, "episode": core.episode, **core.events,
                "latency_ms": percentiles(self.inbox.latency_ms[-300:]), "drops": dict(self.drops),
-               "car_alive": self.peers.is_alive("car"), "failsafe": core.failsafe}
+               "car_alive": self.peers.is_alive("car"), "failsafe": core.failsafe, "clock": self.node.clock}
         self.pubs["status"].put(codec.encode_status(out), codec.attachment(core.steps, time.time_ns(), sender=self.sender), core.t)
         return out
 
