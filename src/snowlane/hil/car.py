@@ -197,7 +197,8 @@ class CarNodeConfig:
     lockstep: bool = False
     """The twin runs the lock-step clock (``hil twin --clock lockstep``; ``hil session`` sets it): it advances only
     on the car's answers, so a frame that is late on the wall clock is a slow twin with the sim paused, not a dead
-    camera, and the frame watchdog trips only once the twin's liveliness token is gone. A real car: False."""
+    camera, and the frame watchdog trips only once the twin's liveliness token is gone (and only while the twin's
+    status says it runs that clock too: :meth:`CarNode._lockstep`). A real car: False."""
     odom_timeout_s: float = 0.5
     """Watchdog: stop when no T265 sample came for this long (s)."""
     start_timeout_s: float = 120.0

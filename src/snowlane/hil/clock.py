@@ -91,11 +91,10 @@ class LockstepClock:
     def wait(self, inbox: CommandInbox, seq: int, steps: int, dt: float) -> tuple[float, float] | None:
         start = last_sent = time.monotonic()
         gone_since = None
+        answered = lambda: inbox.new and (inbox.ref >= seq or inbox.is_stop)  # noqa: E731
         while True:
             with inbox.cond:
-                if not (inbox.new and (inbox.ref >= seq or inbox.is_stop)):
-                    inbox.cond.wait(0.05)
-                if inbox.new and (inbox.ref >= seq or inbox.is_stop):
+                if inbox.cond.wait_for(answered, 0.05):
                     break
             now = time.monotonic()
             if self.car_alive():

@@ -110,7 +110,7 @@ class TwinNode:
         self._map_payload = None
         self.map_sent = 0.0
         self._last: list = []
-        """The frame last sent and the T265 sample before it, as (publisher, payload, attachment): what a lock-step
+        """The frame last sent and the T265 sample before it, as (publisher key, payload, attachment): what a lock-step
         resend repeats."""
         self.clock = None
         self.scheduling: dict = {}
