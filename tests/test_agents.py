@@ -8,6 +8,7 @@ import torch
 from snowlane.agents import robust
 from snowlane.agents.common import ObsSpec, ReplayBuffer, load_checkpoint, save_checkpoint, soft_update
 from snowlane.agents.config import ALGORITHMS, preset
+from snowlane.agents.feedforward import random_shift
 from snowlane.agents.loop import OffPolicyLoop, evaluate
 from snowlane.agents.networks import CNNAttentionEncoder, SpatialAttention, conv_flops, count_parameters
 from snowlane.agents.registry import make_agent
@@ -113,6 +114,20 @@ def test_soft_update_is_polyak_averaging():
         assert torch.allclose(e, t)
 
 
+def test_random_shift_is_replicate_padding_and_a_crop_at_each_images_own_offset():
+    rng = np.random.default_rng(0)
+    hwc = torch.as_tensor(rng.integers(0, 256, (6, 10, 12, 3), dtype=np.uint8))
+    for img in (hwc.permute(0, 3, 1, 2), hwc.permute(0, 3, 1, 2).contiguous()):  # the replay's view, and NCHW
+        out = random_shift(img, 3, torch.Generator().manual_seed(5))
+        off = torch.randint(0, 7, (6, 2), generator=torch.Generator().manual_seed(5))  # the offsets it drew
+        padded = torch.nn.functional.pad(img.float(), (3, 3, 3, 3), mode="replicate")
+        assert out.dtype == torch.float32 and out.shape == (6, 3, 10, 12)
+        for i, (y, x) in enumerate(off.tolist()):
+            assert torch.equal(out[i], padded[i, :, y:y + 10, x:x + 12])
+        assert len({tuple(o) for o in off.tolist()}) > 1  # the images moved by different offsets
+    assert random_shift(img, 0, torch.Generator()) is img
+
+
 # ------------------------------------------------------------------ replay
 def test_replay_stores_each_frame_once_and_pairs_next_observations():
     env = Target1D(image=True)
@@ -128,6 +143,25 @@ def test_replay_stores_each_frame_once_and_pairs_next_observations():
     x1 = (col(b.next_image) + 1) / 31 * 2 - 1
     moved = torch.clamp(x0 + 0.25 * b.action[:, 0], -1, 1)
     assert torch.mean((torch.abs(x1 - moved) < 0.1).float()) > 0.9
+
+
+def test_replay_draws_only_rows_with_a_successor_of_their_episode_through_wraps_and_partial_episodes():
+    spec = ObsSpec.from_space(gym.spaces.Box(-1.0, 1.0, (1,), np.float32))
+    rng = np.random.default_rng(1)
+    rb = ReplayBuffer(97, spec, 1, seed=0)
+    for step in range(400):  # episodes of 1-30 steps, some ended by termination, the last one still running
+        ended = rng.random() < 0.06
+        rb.add(np.array([step], np.float32), np.zeros(1, np.float32), 0.0, np.array([-step], np.float32),
+               ended and rng.random() < 0.5, ended)
+        if step in (0, 1, 50, 96, 97, 150, 399):
+            i = np.arange(rb.size)  # the definition, row by row: not final, successor of the same episode
+            j = (i + 1) % rb.capacity
+            ok = i[~rb.is_final[i] & (rb.episode[j] == rb.episode[i]) & (j != rb.ptr)]
+            assert np.array_equal(rb.valid_indices(), ok)
+            if len(ok):
+                assert set(rb._draw(2000).tolist()) == set(ok.tolist())  # every valid row, and nothing else
+    with pytest.raises(ValueError, match="no complete transition"):
+        ReplayBuffer(4, spec, 1).sample(2, torch.device("cpu"))
 
 
 def test_sequence_windows_never_cross_an_episode_boundary():

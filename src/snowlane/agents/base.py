@@ -66,10 +66,12 @@ class AgentBase:
         encoder = list(n["encoder"].parameters())  # a group of its own, so fine-tuning can move it slowly
         self.optims = {
             "critic": torch.optim.Adam(([{"params": encoder, "name": "encoder"}] if encoder else [])
-                                       + [{"params": list(n["critic"].parameters()), "name": "critic"}], lr=cfg.critic_lr),
-            "actor": torch.optim.Adam(n["actor"].parameters(), lr=cfg.actor_lr)}
+                                       + [{"params": list(n["critic"].parameters()), "name": "critic"}], lr=cfg.critic_lr,
+                                      foreach=True),
+            "actor": torch.optim.Adam(n["actor"].parameters(), lr=cfg.actor_lr, foreach=True)}
         if cfg.adversary:
-            self.optims["adversary"] = torch.optim.Adam(n["adversary"].parameters(), lr=cfg.actor_lr)
+            self.optims["adversary"] = torch.optim.Adam(n["adversary"].parameters(), lr=cfg.actor_lr, foreach=True)
+        # foreach: one kernel call per step for all of a network's tensors (the numbers of the per-tensor loop)
 
     def _update_targets(self) -> None:
         for k in ("encoder", "critic", "actor", "adversary"):
@@ -99,11 +101,15 @@ class AgentBase:
         self.noise.reset()
 
     # ------------------------------------------------------------------ optimisation
-    def _step(self, name: str, loss: torch.Tensor, params) -> None:
+    def _step(self, name: str, loss: torch.Tensor, params=None) -> None:
+        """Backpropagate ``loss`` and step optimiser ``name``, the gradient norm of ``params`` (default: every
+        parameter that optimiser steps) clipped to ``grad_clip``."""
         opt = self.optims[name]
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+        if params is None:
+            params = [p for g in opt.param_groups for p in g["params"]]
+        torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip, foreach=True)
         opt.step()
 
     # ------------------------------------------------------------------ checkpoints

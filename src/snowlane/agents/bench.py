@@ -26,6 +26,9 @@ class TrainBenchConfig:
     """Camera image side for ar-cadpg (px)."""
     forward_calls: int = 200
     """Policy calls timed for the forward latency."""
+    replay_rows: int = 40_000
+    """Rows in the replay the updates sample from (the shipped budget's 40 000 steps): the 1 500 collected
+    transitions repeated, as a late training's replay would be sized."""
 
 
 def bench_train(cfg: TrainBenchConfig) -> dict:
@@ -37,14 +40,15 @@ def bench_train(cfg: TrainBenchConfig) -> dict:
                        width=cfg.image_size, height=cfg.image_size)
         acfg = preset(algo)
         agent = make_agent(acfg, env.observation_space, env.action_space, seed=0)
-        replay = ReplayBuffer(4000, agent.spec, agent.action_dim, seed=0)
+        collected = ReplayBuffer(2000, agent.spec, agent.action_dim, seed=0)
         rng = np.random.default_rng(0)
         obs, _ = env.reset(seed=0)
         for k in range(1500):
             a = rng.uniform(-1, 1, 2).astype(np.float32)
             nxt, r, term, trunc, _ = env.step(a)
-            replay.add(obs, a, r, nxt, term, trunc)
+            collected.add(obs, a, r, nxt, term, trunc)
             obs = nxt if not (term or trunc) else env.reset(seed=k)[0]
+        replay = _repeated(collected, max(cfg.replay_rows, collected.size))
         agent.fit_normalizer(replay)
         agent.update(replay)
         n, t0 = 0, time.perf_counter()
@@ -60,7 +64,7 @@ def bench_train(cfg: TrainBenchConfig) -> dict:
         fwd = (time.perf_counter() - t0) / cfg.forward_calls * 1e3
         policy_params = sum(count_parameters(agent.nets[k]) for k in agent.policy_nets)
         entry = {"updates_per_s": round(ups, 1), "forward_ms": round(fwd, 3), "batch": acfg.batch_size,
-                 "policy_parameters": policy_params}
+                 "replay_rows": replay.size, "policy_parameters": policy_params}
         if acfg.encoder == "recurrent":
             entry["window_steps"] = acfg.burn_in + acfg.sequence_length
         if image:
@@ -70,3 +74,19 @@ def bench_train(cfg: TrainBenchConfig) -> dict:
         env.close()
     result["threads"] = 1
     return result
+
+
+def _repeated(replay: ReplayBuffer, rows: int) -> ReplayBuffer:
+    """A replay of ``rows`` rows: ``replay``'s (whole episodes) repeated, each copy's episodes numbered anew."""
+    out = ReplayBuffer(rows, replay.spec, replay.action.shape[1], seed=0)
+    n, copies = replay.size, -(-rows // replay.size)
+    for name in ("image", "vector", "action", "reward", "terminated", "is_final"):
+        src = getattr(replay, name)
+        if src is not None:
+            getattr(out, name)[:] = np.concatenate([src[:n]] * copies)[:rows]
+    episodes = replay.episode[:n] - replay.episode[0]
+    span = int(episodes.max()) + 1
+    out.episode[:] = np.concatenate([episodes + c * span for c in range(copies)])[:rows]
+    out.is_final[n - 1::n] = True  # each copy's last row: its episode goes on in no copy
+    out.size, out.ptr, out.episode_id = rows, 0, int(out.episode.max()) + 1
+    return out

@@ -175,17 +175,33 @@ class ReplayBuffer:
             self._write(nimg, nvec, np.zeros_like(action), 0.0, False, True)
             self.episode_id += 1
 
+    def _invalid_rows(self) -> np.ndarray:
+        """Sorted rows that start no transition: episodes' final observations, and the newest row (its
+        successor is not written yet, or is the oldest row after a wrap). Every other row is followed by a row
+        of its own episode, as :meth:`add` writes them (an episode ends in a final row, the next starts after)."""
+        inv = np.flatnonzero(self.is_final[: self.size])
+        newest = (self.ptr - 1) % self.capacity
+        if newest < self.size and not self.is_final[newest]:
+            inv = np.insert(inv, np.searchsorted(inv, newest), newest)
+        return inv
+
     def valid_indices(self) -> np.ndarray:
         """Rows whose successor row (the next observation) is written and from the same episode."""
-        i = np.arange(self.size)
-        j = (i + 1) % self.capacity
-        return np.flatnonzero(~self.is_final[i] & (self.episode[j] == self.episode[i]))
+        return np.delete(np.arange(self.size), self._invalid_rows())
+
+    def _draw(self, batch_size: int) -> np.ndarray:
+        """``batch_size`` rows drawn uniformly from :meth:`valid_indices` without building it: the k-th valid row
+        is ``k`` plus the number of invalid rows at or before it, a binary search over the few invalid ones (a
+        batch costs the same with 4 000 rows or 800 000)."""
+        inv = self._invalid_rows()
+        n = self.size - len(inv)
+        if n <= 0:
+            raise ValueError("replay has no complete transition yet")
+        k = self.rng.integers(n, size=batch_size)
+        return k + np.searchsorted(inv - np.arange(len(inv)), k, side="right")
 
     def sample(self, batch_size: int, device: torch.device) -> Batch:
-        valid = self.valid_indices()
-        if len(valid) == 0:
-            raise ValueError("replay has no complete transition yet")
-        i = valid[self.rng.integers(len(valid), size=batch_size)]
+        i = self._draw(batch_size)
         j = (i + 1) % self.capacity
         t = lambda a, dt=torch.float32: torch.as_tensor(a, dtype=dt, device=device)  # noqa: E731
         img = nimg = None
@@ -197,10 +213,7 @@ class ReplayBuffer:
 
     def sample_sequences(self, batch_size: int, length: int, device: torch.device) -> SequenceBatch:
         """Windows of ``length`` steps from one episode each; steps past its end are masked."""
-        valid = self.valid_indices()
-        if len(valid) == 0:
-            raise ValueError("replay has no complete transition yet")
-        start = valid[self.rng.integers(len(valid), size=batch_size)]
+        start = self._draw(batch_size)
         offs = np.arange(length + 1)
         rows = (start[:, None] + offs[None, :]) % self.capacity  # (B, T+1)
         same_ep = self.episode[rows] == self.episode[start][:, None]
@@ -234,7 +247,7 @@ class MixedReplay:
         self.online.add(*args, **kwargs)
 
     def _split(self, batch_size: int) -> tuple[int, int]:
-        if self.online is None or self.online.size < 2 or len(self.online.valid_indices()) == 0:
+        if self.online is None or self.online.size < 2 or self.online.size == len(self.online._invalid_rows()):
             return batch_size, 0
         k = max(1, int(round(self.share * batch_size)))
         return k, batch_size - k
@@ -293,8 +306,11 @@ def make_noise(kind: str, dim: int, sigma: float, rng: np.random.Generator):
 @torch.no_grad()
 def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
     """Polyak: theta' <- tau theta + (1 - tau) theta'."""
-    for tp, sp in zip(target.parameters(), source.parameters()):
-        tp.mul_(1.0 - tau).add_(sp, alpha=tau)
+    tps, sps = list(target.parameters()), list(source.parameters())
+    if not tps:  # a parameter-free network (the vector encoder)
+        return
+    torch._foreach_mul_(tps, 1.0 - tau)  # one call for every tensor, the numbers of a per-tensor loop
+    torch._foreach_add_(tps, sps, alpha=tau)
 
 
 def file_hash(path) -> str:

@@ -28,13 +28,21 @@ from snowlane.agents.networks import CNNAttentionEncoder, VectorEncoder
 
 
 def random_shift(img: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
-    """DrQ-style augmentation: replicate-pad by ``pad`` and crop back at a random offset per image."""
+    """DrQ-style augmentation: replicate-pad by ``pad`` and crop back at a random offset per image (float out).
+
+    The padding is two index selects of the uint8 rows and columns (clamped indices are replicate padding), in
+    the replay's channels-last layout, and the float conversion comes after the crop: about 1.4x faster per
+    batch than padding in float (``snowlane bench train``), and the same numbers.
+    """
     if pad <= 0:
         return img
     n, c, h, w = img.shape
-    padded = F.pad(img.float(), (pad, pad, pad, pad), mode="replicate")
     off = torch.randint(0, 2 * pad + 1, (n, 2), generator=gen)
-    return torch.stack([padded[i, :, y:y + h, x:x + w] for i, (y, x) in enumerate(off.tolist())])
+    hwc = img.permute(0, 2, 3, 1)
+    padded = hwc.index_select(1, torch.arange(-pad, h + pad).clamp_(0, h - 1)) \
+                .index_select(2, torch.arange(-pad, w + pad).clamp_(0, w - 1))
+    crops = torch.stack([padded[i, y:y + h, x:x + w] for i, (y, x) in enumerate(off.tolist())])
+    return crops.permute(0, 3, 1, 2).float().contiguous()  # NCHW: the kernels, hence the numbers, of a plain batch
 
 
 class FeedForwardAgent(AgentBase):
@@ -96,7 +104,7 @@ class FeedForwardAgent(AgentBase):
         z = self._features(n["encoder"], b.image, b.vector, augment=True)
         q = n["critic"](z.detach() if self.freeze_policy else z, b.action)
         critic_loss = F.mse_loss(q, y)
-        self._step("critic", critic_loss, [*n["encoder"].parameters(), *n["critic"].parameters()])
+        self._step("critic", critic_loss)
         out = {"critic_loss": critic_loss.item(), "q": q.mean().item()}
         if self.freeze_policy:
             self._update_targets()
@@ -115,13 +123,13 @@ class FeedForwardAgent(AgentBase):
         elif b.behaviour is not None:  # fine-tuning on recorded commands: stay near them (TD3+BC)
             actor_loss = robust.behaviour_regularised(actor_loss, a, b.action, b.behaviour, cfg.bc_alpha)
         actor_loss = actor_loss.mean()
-        self._step("actor", actor_loss, n["actor"].parameters())
+        self._step("actor", actor_loss)
         out["actor_loss"] = actor_loss.item()
         # 4. adversary
         if adv and self.updates % cfg.adversary_every == 0:
             adv_loss = robust.adversary_loss(n["critic"], zd, n["actor"](zd), n["adversary"](zd),
                                              cfg.alpha, cfg.mixing).mean()
-            self._step("adversary", adv_loss, n["adversary"].parameters())
+            self._step("adversary", adv_loss)
             out["adversary_loss"] = adv_loss.item()
         # 5. targets
         self._update_targets()

@@ -80,7 +80,7 @@ class RecurrentAgent(AgentBase):
         z = h[:, :-1]
         q = n["critic"](z.detach() if self.freeze_policy else z, act)  # a frozen policy keeps its encoder too
         critic_loss = masked_mean((q - y) ** 2, mask)
-        self._step("critic", critic_loss, [*n["encoder"].parameters(), *n["critic"].parameters()])
+        self._step("critic", critic_loss)
         out = {"critic_loss": critic_loss.item(), "q": masked_mean(q, mask).item()}
         if self.freeze_policy:
             self._update_targets()
@@ -101,12 +101,12 @@ class RecurrentAgent(AgentBase):
         elif b.behaviour is not None:  # fine-tuning on recorded commands: stay near them (TD3+BC)
             actor_loss = robust.behaviour_regularised(actor_loss, pi, act, b.behaviour, cfg.bc_alpha, mask)
         actor_loss = masked_mean(actor_loss, mask)
-        self._step("actor", actor_loss, n["actor"].parameters())
+        self._step("actor", actor_loss)
         out["actor_loss"] = actor_loss.item()
         if adv and self.updates % cfg.adversary_every == 0:
             adv_loss = masked_mean(robust.adversary_loss(n["critic"], zd, n["actor"](zd), n["adversary"](zd),
                                                          cfg.alpha, cfg.mixing), mask)
-            self._step("adversary", adv_loss, n["adversary"].parameters())
+            self._step("adversary", adv_loss)
             out["adversary_loss"] = adv_loss.item()
         self._update_targets()
         self.updates += 1
