@@ -128,6 +128,27 @@ def test_random_shift_is_replicate_padding_and_a_crop_at_each_images_own_offset(
     assert random_shift(img, 0, torch.Generator()) is img
 
 
+def test_kinematics_dropout_hides_d_and_phi_of_a_share_of_samples_in_both_observations():
+    env = gym.make("snowlane/LaneKeeping-v0", observation="image", width=32, height=32)
+    agent = make_agent(preset("ar-cadpg", kinematics_dropout=0.5, batch_size=400), env.observation_space,
+                       env.action_space, seed=0)
+    rb = ReplayBuffer(500, agent.spec, agent.action_dim, seed=0)
+    _fill(rb, env, 300, np.random.default_rng(0))
+    agent.fit_normalizer(rb)
+    b = rb.sample(400, torch.device("cpu"))
+    h = agent._hide_kinematics(b)
+    hidden = (h.vector[:, 1:] == torch.as_tensor(agent.norm.mean[1:])).all(1)
+    assert 0.4 < hidden.float().mean() < 0.6  # about half
+    assert torch.equal(hidden, (h.next_vector[:, 1:] == torch.as_tensor(agent.norm.mean[1:])).all(1))
+    assert torch.equal(h.vector[:, 0], b.vector[:, 0]) and torch.equal(h.vector[~hidden], b.vector[~hidden])
+    assert torch.equal(h.image, b.image)
+    agent.update(rb)  # trains with it
+    with pytest.raises(ValueError, match="reads no image"):
+        preset("ar-rdpg", kinematics_dropout=0.5)
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        preset("ar-cadpg", kinematics_dropout=1.5)
+
+
 # ------------------------------------------------------------------ replay
 def test_replay_stores_each_frame_once_and_pairs_next_observations():
     env = Target1D(image=True)

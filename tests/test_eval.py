@@ -8,7 +8,7 @@ from snowlane.contract.metrics import lateral_metrics
 from snowlane.eval.protocol import EvalConfig, bootstrap_ci, evaluate_policy
 from snowlane.seeds import EVALUATION_SEED_BASE, VALIDATION_SEED_BASE, train_seed
 from snowlane.sim.env import LaneKeepingEnv
-from snowlane.sim.wrappers import ActionDeadTime, RandomActionPerturbation
+from snowlane.sim.wrappers import ActionDeadTime, ImageAblation, RandomActionPerturbation
 
 
 def test_metrics_match_the_paper_definitions():
@@ -59,6 +59,31 @@ def test_random_perturbation_mixes_in_bounded_noise():
     env.reset(seed=0)
     s = [env.step(np.array([1.0, 0.2]))[4]["steering"] for _ in range(20)]
     assert all(0.4 - 1e-6 <= v <= 1.0 for v in s) and len(set(s)) > 5
+
+
+def test_image_ablations_take_away_the_image_or_the_kinematics_and_nothing_else(capsys):
+    base = LaneKeepingEnv(observation="image", width=32, height=32)
+    obs, _ = base.reset(seed=3)
+    seen = {}
+    for image in ("camera", "black", "shuffled"):
+        env = ImageAblation(LaneKeepingEnv(observation="image", width=32, height=32), image, seed=7)
+        seen[image] = env.reset(seed=3)[0]
+        assert np.array_equal(seen[image]["kinematics"], obs["kinematics"])
+    assert np.array_equal(seen["camera"]["image"], obs["image"])
+    assert not seen["black"]["image"].any()
+    shuffled, pixels = seen["shuffled"]["image"].reshape(-1, 3), obs["image"].reshape(-1, 3)
+    assert not np.array_equal(shuffled, pixels)  # the same pixels, elsewhere
+    assert np.array_equal(np.sort(shuffled, axis=0), np.sort(pixels, axis=0))
+    hidden = ImageAblation(LaneKeepingEnv(observation="image", width=32, height=32), hide_kinematics=True)
+    o = hidden.reset(seed=3)[0]
+    assert o["kinematics"][0] == obs["kinematics"][0] and not o["kinematics"][1:].any()
+    assert np.array_equal(o["image"], obs["image"])
+    with pytest.raises(ValueError, match="image observation"):
+        ImageAblation(LaneKeepingEnv(), "black")
+    assert main(["eval", "stanley", "--routes", "1", "--image", "black"]) == 2
+    assert "apply to image policies" in capsys.readouterr().err
+    assert main(["eval", "ar-cadpg", "--routes", "1", "--image", "grey"]) == 2
+    assert "image must be one of" in capsys.readouterr().err
 
 
 def test_eval_cli_json_and_errors(capsys):

@@ -42,6 +42,10 @@ class AgentConfig:
     """Add CBAM channel attention before the spatial attention."""
     augment_shift_px: int = 4
     """Random-shift augmentation of replayed images (pixels, 0 = off)."""
+    kinematics_dropout: float = 0.0
+    """Image encoder: the share of replayed samples whose kinematics after the speed (the twin's d and phi) are
+    hidden in every update — set to the normaliser's mean, the same in both of the sample's observations — so
+    that the camera has to carry where the lane is (0: off; acting always sees them)."""
     gamma: float = 0.95
     """Discount (paper Table I)."""
     actor_lr: float = 2e-5
@@ -79,6 +83,11 @@ class AgentConfig:
             raise ValueError(f"unknown encoder {self.encoder!r}")
         if self.adversary_every < 1 or self.batch_size < 1 or self.sequence_length < 1 or self.burn_in < 0:
             raise ValueError("adversary_every, batch_size and sequence_length must be >= 1, burn_in >= 0")
+        if not 0.0 <= self.kinematics_dropout <= 1.0:
+            raise ValueError(f"kinematics_dropout must be in [0, 1], got {self.kinematics_dropout}")
+        if self.kinematics_dropout and self.encoder != "cnn-attention":
+            raise ValueError("kinematics_dropout hides kinematics from an image encoder; "
+                             f"the {self.encoder!r} encoder reads no image")
         if not 0 < self.gamma < 1 or not 0 < self.tau <= 1:
             raise ValueError("gamma must be in (0, 1) and tau in (0, 1]")
 

@@ -89,9 +89,24 @@ class FeedForwardAgent(AgentBase):
             image = random_shift(image, self.cfg.augment_shift_px, self.gen)
         return encoder(image, self.norm(vector))
 
+    def _hide_kinematics(self, b):
+        """The batch with d and phi (vector entries after the speed) of a ``kinematics_dropout`` share of its
+        samples set to the normaliser's mean (normalised: 0), in the observation and the next one alike."""
+        hide = torch.rand(len(b.reward), generator=self.gen) < self.cfg.kinematics_dropout
+        mean = torch.as_tensor(self.norm.mean[1:], device=self.device)
+
+        def hidden(v):
+            v = v.clone()
+            v[hide, 1:] = mean
+            return v
+
+        return b._replace(vector=hidden(b.vector), next_vector=hidden(b.next_vector))
+
     def update(self, replay: ReplayBuffer) -> dict[str, float]:
         cfg, n = self.cfg, self.nets
         b = replay.sample(cfg.batch_size, self.device)
+        if cfg.kinematics_dropout:
+            b = self._hide_kinematics(b)
         adv = cfg.adversary
         # 1. target
         with torch.no_grad():

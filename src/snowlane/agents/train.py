@@ -75,6 +75,9 @@ class TrainConfig:
     """Override the actor/adversary learning rate (0 keeps the paper's 2e-5)."""
     critic_lr: float = 0.0
     """Override the critic learning rate (0 keeps the paper's 2e-4)."""
+    kinematics_dropout: float = 0.0
+    """ar-cadpg: the share of replayed samples whose d and phi are hidden in each update, so the policy must find
+    the lane in its image (0: off; AgentConfig.kinematics_dropout)."""
     progress: bool = True
     """Show a progress bar."""
     randomize: str = ""
@@ -122,6 +125,8 @@ def agent_config(cfg: TrainConfig):
         over["actor_lr"] = cfg.actor_lr
     if cfg.critic_lr:
         over["critic_lr"] = cfg.critic_lr
+    if cfg.kinematics_dropout:
+        over["kinematics_dropout"] = cfg.kinematics_dropout
     return preset(cfg.algo, **over)
 
 

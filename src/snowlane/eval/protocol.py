@@ -25,7 +25,7 @@ from snowlane.seeds import EVALUATION_SEED_BASE
 from snowlane.sim.env import LaneKeepingEnv
 from snowlane.sim.reality import load_profile
 from snowlane.sim.town import TOWN_NAMES
-from snowlane.sim.wrappers import ActionDeadTime, RandomActionPerturbation
+from snowlane.sim.wrappers import IMAGE_ABLATIONS, ActionDeadTime, ImageAblation, RandomActionPerturbation
 
 
 @dataclass(frozen=True)
@@ -74,6 +74,11 @@ class EvalConfig:
     rectified to the twin's camera, as on the car."""
     desnow: bool = True
     """Perceived inputs: desnow each frame before the centreline DCNN (--no-desnow: the cheaper pipeline)."""
+    image: str = "camera"
+    """Image policies: what they see of the camera — 'camera', 'black' or 'shuffled' (its pixels in a fixed random
+    order): does the policy use its image?"""
+    hide_kinematics: bool = False
+    """Image policies: d and phi set to 0 (the image and the speed alone)."""
 
     def validate(self) -> None:
         if self.routes <= 0:
@@ -85,6 +90,8 @@ class EvalConfig:
             raise ValueError(f"test_alpha must be in [0, 1], got {self.test_alpha}")
         if self.dead_time_s < 0:
             raise ValueError(f"dead_time_s must be >= 0, got {self.dead_time_s}")
+        if self.image not in IMAGE_ABLATIONS:
+            raise ValueError(f"image must be one of {', '.join(IMAGE_ABLATIONS)}, got {self.image!r}")
         if self.inputs not in ("truth", "perceived", "perceived+map", "modelled"):
             raise ValueError(f"inputs must be 'truth', 'perceived', 'perceived+map' or 'modelled', got {self.inputs!r}")
         if (self.inputs == "modelled") != bool(self.perception_error):
@@ -115,6 +122,11 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
         from snowlane.sim.perception_error import ModelledPerception, PerceptionErrorModel
 
         wrapped = ModelledPerception(wrapped, PerceptionErrorModel.load(cfg.perception_error))
+    if cfg.image != "camera" or cfg.hide_kinematics:
+        if obs_mode != "image":
+            raise ValueError(f"--image {cfg.image} and --hide-kinematics apply to image policies; {cfg.policy} "
+                             f"reads the {obs_mode} observation")
+        wrapped = ImageAblation(wrapped, cfg.image, cfg.hide_kinematics, seed=EVALUATION_SEED_BASE + index)
     if cfg.dead_time_s > 0:
         wrapped = ActionDeadTime(wrapped, cfg.dead_time_s)
     if cfg.test_alpha > 0:
@@ -243,7 +255,8 @@ def aggregate(cfg: EvalConfig, per_route: list[dict]) -> dict:
     out = {"policy": cfg.policy, "routes": len(per_route), "reality": cfg.reality or "none",
            "friction": track_mu or cfg.friction,
            "snow": cfg.snow,
-           "hidden_markers": cfg.hidden_markers, "inputs": cfg.inputs, "test_alpha": cfg.test_alpha,
+           "hidden_markers": cfg.hidden_markers, "inputs": cfg.inputs, "image": cfg.image, "hide_kinematics": cfg.hide_kinematics,
+           "test_alpha": cfg.test_alpha,
            "dead_time_s": cfg.dead_time_s,
            "seeds": [EVALUATION_SEED_BASE + cfg.seed_offset, EVALUATION_SEED_BASE + cfg.seed_offset + len(per_route) - 1]}
     ci = {}

@@ -43,3 +43,37 @@ class RandomActionPerturbation(gym.ActionWrapper):
     def action(self, action):
         noise = self.rng.uniform(self.action_space.low, self.action_space.high)
         return ((1.0 - self.alpha) * np.asarray(action, np.float64) + self.alpha * noise).astype(np.float32)
+
+
+IMAGE_ABLATIONS = ("camera", "black", "shuffled")
+
+
+class ImageAblation(gym.ObservationWrapper):
+    """What an image policy sees, taken away: ``black`` (every pixel 0), ``shuffled`` (the frame's pixels in a
+    fixed random order: its colours stay, where they are goes), and/or ``hide_kinematics`` (d and phi, the
+    kinematics after the speed, set to 0). The test of whether a policy uses its camera: it should drive worse
+    without the image, and still drive on the image alone."""
+
+    def __init__(self, env: gym.Env, image: str = "camera", hide_kinematics: bool = False, seed: int = 0):
+        super().__init__(env)
+        if image not in IMAGE_ABLATIONS:
+            raise ValueError(f"image must be one of {IMAGE_ABLATIONS}, got {image!r}")
+        space = env.observation_space
+        if not isinstance(space, gym.spaces.Dict) or "image" not in space.spaces:
+            raise ValueError("image ablations apply to the image observation (an image policy)")
+        self.image, self.hide_kinematics = image, hide_kinematics
+        h, w = space["image"].shape[:2]
+        self.order = np.random.default_rng(seed).permutation(h * w)
+
+    def observation(self, obs):
+        obs = dict(obs)
+        if self.image == "black":
+            obs["image"] = np.zeros_like(obs["image"])
+        elif self.image == "shuffled":
+            img = obs["image"]
+            obs["image"] = img.reshape(-1, img.shape[2])[self.order].reshape(img.shape)
+        if self.hide_kinematics:
+            k = np.array(obs["kinematics"], np.float32)
+            k[1:] = 0.0
+            obs["kinematics"] = k
+        return obs
