@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from snowlane.cli import main
-from snowlane.hil.car import CarNodeConfig, build_stack
+from snowlane.hil.car import LOCKSTEP_WAIT_S, CarNodeConfig, build_stack
 from snowlane.hil.faults import parse_fault
 from snowlane.hil.session import SessionConfig, run_session
 from snowlane.hil.twin import TwinConfig, TwinCore, run_inprocess
@@ -87,16 +87,21 @@ def test_a_lockstep_session_waits_out_a_slow_twin_and_makes_good_lost_messages()
     """Frames that reach the car later than its frame watchdog's timeout (a twin slowed down by a busy machine; here
     every frame is held 0.25 s against a 0.15 s timeout), a fifth of them never sent and a fifth of the commands
     corrupted on the way change nothing in lock-step: the sim waits too, so the car does not stop the wheels, and
-    each side sends its last message again while it waits for the other. The drive is the one without them."""
+    each side sends its last message again while it waits for the other. T265 samples that come after their frame
+    and a map 0.8 s late (longer than a real-time car waits, and from the first frame, before the twin's first
+    status says its clock) are waited for. The drive is the one without them."""
     twin = dataclasses.replace(TWIN, duration_s=1.0)
     car = dataclasses.replace(CAR, frame_timeout_s=0.15)
     keys = ("sim_s", "distance_m", "rmse_m", "departures", "episodes", "failsafe_trips")
     prompt = run_session(twin, NODE, car, SessionConfig(), quiet=True)
     late = run_session(twin, NODE, car, SessionConfig(), [parse_fault("camera/image:delay=0.25,drop=0.2"),
-                                                          parse_fault("cmd:corrupt=0.2")], quiet=True)
+                                                          parse_fault("cmd:corrupt=0.2"),
+                                                          parse_fault("t265/odom:delay=0.4"),  # after their frames
+                                                          parse_fault("map:delay=0.8")], quiet=True)
     assert prompt["exit_codes"] == late["exit_codes"] == {"twin": 0, "car": 0}
     assert {k: prompt[k] for k in keys} == {k: late[k] for k in keys}
     assert late["car"]["watchdog"] == [] and late["twin"]["lockstep_timeouts"] == 0
+    assert late["car"]["routes_without_map"] == 0 and late["car"]["odometry_waits_timed_out"] == 0
     assert late["twin"]["lockstep_resends"] > 0 and late["car"]["command_repeats"] > 0
     assert prompt["twin"]["lockstep_resends"] == prompt["car"]["command_repeats"] == 0
     assert late["twin"]["wall_s"] >= 30 * 0.25  # the frames were late
@@ -110,6 +115,10 @@ def test_a_car_relaxes_its_frame_watchdog_only_when_it_and_the_twin_both_run_loc
                                      (False, "lockstep", False)):
         node.cfg, node.twin_state = dataclasses.replace(CAR, lockstep=told), {"clock": twin_says} if twin_says else {}
         assert node._lockstep() is relaxed, (told, twin_says)
+    for told, twin_says, wait in ((True, "lockstep", LOCKSTEP_WAIT_S), (True, None, LOCKSTEP_WAIT_S),
+                                  (True, "realtime", 0.25), (False, None, 0.25), (False, "lockstep", 0.25)):
+        node.cfg, node.twin_state = dataclasses.replace(CAR, lockstep=told), {"clock": twin_says} if twin_says else {}
+        assert node._wait_s(0.25) == wait, (told, twin_says)  # data waits: lock-step from the first frame on
 
 
 @pytest.mark.slow

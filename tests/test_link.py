@@ -76,6 +76,24 @@ def test_fault_specs_parse_and_fail_clearly():
             parse_fault(bad)
 
 
+def test_a_delay_fault_holds_every_message_as_long_and_keeps_their_order():
+    """A burst (a control period's T265 samples) sent through a delay comes out in the order it went in, none of
+    it before the delay: a timer per message let bursts overtake themselves, and the car rightly dropped the
+    overtaken samples as stale."""
+    import time
+
+    pub = FakePub()
+    fp = FaultyPublisher(pub, FaultSpec("t265/odom", delay=0.05), seed=0)
+    t0 = time.monotonic()
+    for i in range(200):
+        fp.put(i.to_bytes(2, "little"), b"")
+    deadline = time.monotonic() + 10.0
+    while len(pub.sent) < 200 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert time.monotonic() - t0 >= 0.05
+    assert [int.from_bytes(m, "little") for m in pub.sent] == list(range(200)) and fp.counts["delay"] == 200
+
+
 def test_faulty_publisher_drops_duplicates_reorders_and_corrupts():
     pub = FakePub()
     fp = FaultyPublisher(pub, FaultSpec("cmd", drop=0.3), seed=0)

@@ -312,6 +312,8 @@ class CarNode:
         self.debug_pubs = (self.session.declare_publisher(k.desnowed), self.session.declare_publisher(k.attention)) \
             if cfg.debug_images else None
         self.twin_state = {}
+        self.routes_without_map = 0
+        """Routes whose map did not come in time (driven on perception alone)."""
         self.status_sub = guarded_subscriber(self.session, k.status("twin"), self.drops, "status/twin",
                                              self._on_twin_status, accept=from_twin)
         self.stack.warm_up()  # before the twin can see the car: its first frames are answered in time
@@ -351,11 +353,12 @@ class CarNode:
             self.stack.reset()
         self.episode = episode
         if self.track is not None:
-            track = self.track.wait_for(episode, LOCKSTEP_WAIT_S if self._lockstep() else 0.5)
+            track = self.track.wait_for(episode, self._wait_s(0.5))
             if track is not None:
                 self.stack.map_aid.set_map(track)
             else:
                 self.stack.map_aid.set_map(None)  # no map for this route: perception only
+                self.routes_without_map += 1
 
     def _consume_odometry(self, now: float) -> None:
         """Fold the queued T265 samples into the filter, in order; a sample of a newer episode resets first."""
@@ -383,7 +386,7 @@ class CarNode:
                 continue
             if meta.ref > 0:  # the T265 samples sent before the frame (late ones would make a lock-step
                 # session differ from the in-process run)
-                self.odometry.wait_for(meta.ref, LOCKSTEP_WAIT_S if self._lockstep() else 0.25)
+                self.odometry.wait_for(meta.ref, self._wait_s(0.25))
             with self.lock:
                 now = time.monotonic()
                 self._consume_odometry(now)
@@ -430,6 +433,15 @@ class CarNode:
         session (``--lockstep``) and the twin's own status says it runs that clock. A car on hardware (no twin) or
         facing a real-time twin keeps its frame watchdog on the wall clock, whatever it was told."""
         return self.cfg.lockstep and self.twin_state.get("clock") == "lockstep"
+
+    def _wait_s(self, realtime_s: float) -> float:
+        """How long to wait for a frame's T265 samples or a route's map: :data:`LOCKSTEP_WAIT_S` for a car started
+        for a lock-step session unless the twin says it runs real time — also before the twin's first status,
+        which comes after the first frame (the first route's map and first samples would otherwise be waited for
+        on the real-time clock, and a loaded machine could change the drive); ``realtime_s`` otherwise. A wait
+        ends as soon as what it waits for arrives, so only a message lost for good waits the longer time."""
+        return LOCKSTEP_WAIT_S if self.cfg.lockstep and self.twin_state.get("clock", "lockstep") == "lockstep" \
+            else realtime_s
 
     # ------------------------------------------------------------ the supervisor (main thread)
     def run(self) -> dict:
@@ -502,6 +514,7 @@ class CarNode:
                     "perception_refused": self.stack.map_aid.refused if self.stack.map_aid else 0,
                     "speed_limited": self.stack.stats.speed_limited,
                     "map_reminders": self.track.reminders if self.track is not None else 0,
+                    "routes_without_map": self.routes_without_map,
                     "faults": {"cmd": self.cmd_pub.counts} if self.cmd_pub.spec else {}})
         if self.cfg.summary:
             Path(self.cfg.summary).write_text(json.dumps(out))

@@ -9,6 +9,8 @@ sent on the key). Example: ``--fault cmd:drop=0.2,delay=0.05 --fault camera/imag
 from __future__ import annotations
 
 import threading
+import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,6 +59,9 @@ class FaultyPublisher:
         self.rng = np.random.default_rng(seed)
         self.held = None
         self.counts = {f: 0 for f in FAULTS}
+        self.lock = threading.Condition()
+        self.queue: deque[tuple[float, bytes, bytes]] = deque()
+        self.sender: threading.Thread | None = None
 
     def put(self, payload: bytes, attachment: bytes, sim_time_s: float = 0.0) -> None:
         s = self.spec
@@ -95,6 +100,32 @@ class FaultyPublisher:
     def _send(self, payload: bytes, attachment: bytes) -> None:
         if self.spec is not None and self.spec.delay > 0:
             self.counts["delay"] += 1
-            threading.Timer(self.spec.delay, self.pub.put, args=(payload,), kwargs={"attachment": attachment}).start()
+            self._delayed(payload, attachment)
         else:
             self.pub.put(payload, attachment=attachment)
+
+    def _delayed(self, payload: bytes, attachment: bytes) -> None:
+        """Send ``delay`` seconds from now, in the order sent, as a slow link delays a stream (a timer per message
+        would let a burst, such as a period's T265 samples, overtake itself)."""
+        with self.lock:
+            self.queue.append((time.monotonic() + self.spec.delay, payload, attachment))
+            if self.sender is None:
+                self.sender = threading.Thread(target=self._send_delayed, daemon=True)
+                self.sender.start()
+            self.lock.notify()
+
+    def _send_delayed(self) -> None:
+        while True:
+            with self.lock:
+                while not self.queue:
+                    self.lock.wait()
+                due, payload, attachment = self.queue[0]
+            wait = due - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            with self.lock:
+                self.queue.popleft()
+            try:
+                self.pub.put(payload, attachment=attachment)
+            except Exception:  # noqa: BLE001  (the session closed its publisher: nothing left to send to)
+                return
