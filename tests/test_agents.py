@@ -178,7 +178,7 @@ def test_replay_draws_only_rows_with_a_successor_of_their_episode_through_wraps_
             i = np.arange(rb.size)  # the definition, row by row: not final, successor of the same episode
             j = (i + 1) % rb.capacity
             ok = i[~rb.is_final[i] & (rb.episode[j] == rb.episode[i]) & (j != rb.ptr)]
-            assert np.array_equal(rb.valid_indices(), ok)
+            assert np.array_equal(rb.valid_indices(), ok) and rb.transitions == len(ok)
             if len(ok):
                 assert set(rb._draw(2000).tolist()) == set(ok.tolist())  # every valid row, and nothing else
     with pytest.raises(ValueError, match="no complete transition"):

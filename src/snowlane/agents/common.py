@@ -185,6 +185,11 @@ class ReplayBuffer:
             inv = np.insert(inv, np.searchsorted(inv, newest), newest)
         return inv
 
+    @property
+    def transitions(self) -> int:
+        """How many rows start a transition (``len(valid_indices())``, without building them)."""
+        return self.size - len(self._invalid_rows())
+
     def valid_indices(self) -> np.ndarray:
         """Rows whose successor row (the next observation) is written and from the same episode."""
         return np.delete(np.arange(self.size), self._invalid_rows())
@@ -247,7 +252,7 @@ class MixedReplay:
         self.online.add(*args, **kwargs)
 
     def _split(self, batch_size: int) -> tuple[int, int]:
-        if self.online is None or self.online.size < 2 or self.online.size == len(self.online._invalid_rows()):
+        if self.online is None or self.online.size < 2 or self.online.transitions == 0:
             return batch_size, 0
         k = max(1, int(round(self.share * batch_size)))
         return k, batch_size - k

@@ -225,7 +225,7 @@ def recorded_replay(agent, drives: list[Drive], observe: RecordedObservations, s
             replay.add(obs, to_agent_units(agent, d.action[idx[k]]), float(d.reward[idx[k]]), nxt,
                        last and d.terminal, last and not d.terminal)
             obs = nxt
-    if len(replay.valid_indices()) == 0:
+    if replay.transitions == 0:
         raise ValueError("the recordings hold no complete transition (two answered frames in a row)")
     return replay
 
@@ -622,7 +622,7 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
     report = {"policy": cfg.policy, "out": str(out / "policy.pt"), "method": cfg.method, "algo": agent.cfg.algo,
               "data": {"recordings": ds.report.to_dict()["recordings"], "minutes": round(ds.minutes, 2),
                        "training_drives": len(train), "held_out_drives": len(held),
-                       "recorded_transitions": int(len(real.valid_indices()))},
+                       "recorded_transitions": real.transitions},
               "calibrated": profile_path, "best_guesses": guesses, "perception_error": error_report or (cfg.perception_error or None),
               "held_out_routes": routes, "before": before, "after": after, "kept": kept,
               "history": history, "env_steps": env_steps, "updates": agent.updates, "figure": figure,
