@@ -338,3 +338,25 @@ def test_each_algorithm_learns_the_small_task(algo):
     OffPolicyLoop(agent, env, rb, lambda k: 100 + k, random_until=300).run(300 + LEARN_BUDGET[algo])
     after = evaluate(agent, eval_env, 10, 10_000, 20)["return"]
     assert after > before + 2.0 and after > -3.0, (before, after)
+
+
+def test_an_action_history_extends_the_vector_and_is_kept_newest_first():
+    from snowlane.contract import observation as oc
+
+    box = gym.spaces.Box(np.array([-1.0, 0.0], np.float32), np.array([1.0, 2.0], np.float32), dtype=np.float32)
+    h = oc.ActionHistory(2, box)
+    state = oc.state_space()
+    assert oc.action_history_space(state, 2, 2).shape == (7 + 4,)
+    image = oc.action_history_space(oc.image_space(8, 8), 2, 2)
+    assert image["kinematics"].shape == (3 + 4,) and image["image"].shape == (8, 8, 3)
+    h.push([1.0, 0.0])   # agent units: [1, -1]
+    h.push([-1.0, 1.0])  # [-1, 0]
+    assert h.values.tolist() == [-1.0, 0.0, 1.0, -1.0]
+    h.push([0.0, 2.0])
+    assert h.values.tolist() == [0.0, 1.0, -1.0, 0.0]  # the oldest is dropped
+    obs = h.observe({"image": np.zeros((8, 8, 3), np.uint8), "kinematics": np.ones(3, np.float32)})
+    assert obs["kinematics"].tolist() == [1, 1, 1, 0, 1, -1, 0]
+    with pytest.raises(ValueError, match="at least one step"):
+        oc.ActionHistory(0, box)
+    with pytest.raises(ValueError, match="action_history"):
+        preset("ddpg", action_history=-1)

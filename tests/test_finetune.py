@@ -193,9 +193,14 @@ def test_a_policy_of_another_observation_space_is_refused():
 
     from snowlane.agents.config import preset
     from snowlane.agents.registry import make_agent
+    from snowlane.contract import observation as oc
 
     agent = make_agent(preset("ddpg"), gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-1, 1, (1,)))
     with pytest.raises(ValueError, match="3-dim observation"):
+        RecordedObservations(agent, 64)
+    steer = gym.spaces.Box(-1, 1, (2,))
+    agent = make_agent(preset("ddpg", action_history=2), oc.action_history_space(oc.state_space(), 2, 2), steer)
+    with pytest.raises(ValueError, match="last 2 commands"):
         RecordedObservations(agent, 64)
 
 

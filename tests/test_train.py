@@ -140,3 +140,46 @@ def test_bench_train_prints_every_algorithm(capsys):
     for algo in ("ddpg", "ar-ddpg", "ar-rdpg", "ar-cadpg"):
         assert out[algo]["updates_per_s"] > 0 and out[algo]["forward_ms"] > 0
     assert out["ar-cadpg"]["image"] == "32x32" and out["ar-cadpg"]["encoder_flops_per_frame"] > 0
+
+
+def test_action_history_is_what_the_policy_sent_in_training_and_when_it_drives(tmp_path):
+    """A policy trained with --action-history reads its last commands, newest first, in agent units: the env's
+    wrapper builds them in training, the loaded policy itself when it drives the plain env (as the car does),
+    and both give the agent the same vectors for the same commands; ONNX Runtime reads them too."""
+    from snowlane.agents.onnx_policy import OnnxPolicy
+    from snowlane.sim.wrappers import ActionHistoryObservation
+
+    res = train(TrainConfig(algo="ddpg", out=str(tmp_path), action_history=3, reality="jetracer-stock", **TINY))
+    assert res["steps"] == TINY["steps"]
+    policy = load_policy(str(tmp_path / "policy.pt"))
+    assert policy.agent.cfg.action_history == 3 and policy.agent.spec.vector_dim == 7 + 3 * 2
+    seen = []
+    act = policy.agent.act
+    policy.agent.act = lambda obs, state, explore=False: (seen.append(np.array(obs)), act(obs, state, explore))[1]
+    plain = LaneKeepingEnv(town="alder")
+    wrapped = ActionHistoryObservation(LaneKeepingEnv(town="alder"), 3)
+    obs, _ = plain.reset(seed=4)
+    wobs, _ = wrapped.reset(seed=4)
+    policy.reset()
+    sent = []
+    for _ in range(6):
+        a = policy(obs)
+        assert np.array_equal(seen[-1], wobs)  # the same vector the wrapper gives in training
+        sent.append(a)
+        obs, *_ = plain.step(a)
+        wobs, *_ = wrapped.step(a)
+    units = [2 * (a - policy.agent.low) / (policy.agent.high - policy.agent.low) - 1 for a in sent]
+    assert np.allclose(wobs[7:], np.concatenate(units[::-1][:3]), atol=1e-6)  # newest first
+    policy.reset()
+    assert np.array_equal(policy.observe(obs)[7:], np.zeros(6, np.float32))  # a new episode forgets
+    fast, torch_policy = OnnxPolicy(load_policy(str(tmp_path / "policy.pt"))), load_policy(str(tmp_path / "policy.pt"))
+    obs, _ = plain.reset(seed=5)
+    for _ in range(8):
+        a, b = torch_policy(obs), fast(obs)
+        assert np.abs(a - b).max() <= 1e-4
+        obs, *_ = plain.step(a)
+    assert np.allclose(fast.history.values, torch_policy.history.values, atol=1e-4)
+    assert np.abs(fast.history.values).sum() > 0
+    with pytest.raises(ValueError, match="--action-history 3"):
+        train(TrainConfig(algo="ddpg", out=str(tmp_path / "b"), resume=str(tmp_path / "checkpoint.pt"),
+                          **{**TINY, "steps": 360}))

@@ -46,6 +46,10 @@ class AgentConfig:
     """Image encoder: the share of replayed samples whose kinematics after the speed (the twin's d and phi) are
     hidden in every update — set to the normaliser's mean, the same in both of the sample's observations — so
     that the camera has to carry where the lane is (0: off; acting always sees them)."""
+    action_history: int = 0
+    """Past commands the policy reads beside its observation (agent units, newest first; 0: none). The env's
+    observation is extended by ``sim.wrappers.ActionHistoryObservation`` in training and by the policy itself
+    when it drives (``agents.registry.Policy``), so the car sends its own last commands as it would."""
     gamma: float = 0.95
     """Discount (paper Table I)."""
     actor_lr: float = 2e-5
@@ -88,6 +92,8 @@ class AgentConfig:
         if self.kinematics_dropout and self.encoder != "cnn-attention":
             raise ValueError("kinematics_dropout hides kinematics from an image encoder; "
                              f"the {self.encoder!r} encoder reads no image")
+        if not 0 <= self.action_history <= 32:
+            raise ValueError(f"action_history must be in [0, 32] steps, got {self.action_history}")
         if not 0 < self.gamma < 1 or not 0 < self.tau <= 1:
             raise ValueError("gamma must be in (0, 1) and tau in (0, 1]")
 

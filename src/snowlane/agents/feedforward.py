@@ -90,14 +90,14 @@ class FeedForwardAgent(AgentBase):
         return encoder(image, self.norm(vector))
 
     def _hide_kinematics(self, b):
-        """The batch with d and phi (vector entries after the speed) of a ``kinematics_dropout`` share of its
+        """The batch with d and phi (the vector's entries 1 and 2) of a ``kinematics_dropout`` share of its
         samples set to the normaliser's mean (normalised: 0), in the observation and the next one alike."""
         hide = torch.rand(len(b.reward), generator=self.gen) < self.cfg.kinematics_dropout
-        mean = torch.as_tensor(self.norm.mean[1:], device=self.device)
+        mean = torch.as_tensor(self.norm.mean[1:3], device=self.device)
 
         def hidden(v):
             v = v.clone()
-            v[hide, 1:] = mean
+            v[hide, 1:3] = mean  # d and phi (an action history after them stays)
             return v
 
         return b._replace(vector=hidden(b.vector), next_vector=hidden(b.next_vector))

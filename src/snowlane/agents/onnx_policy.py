@@ -4,7 +4,8 @@ The graph is the whole deterministic policy of :class:`~snowlane.agents.registry
 normalisation, the encoder, the actor, the clip and the map to the env's action bounds. Its inputs
 and outputs:
 
-* ``vector`` (1, D) float32, the raw vector observation; ``image`` (1, H, W, C) uint8 for image
+* ``vector`` (1, D) float32, the raw vector observation (with the policy's last commands at its end for a
+  policy trained with an action history: :class:`OnnxPolicy` appends them, as ``Policy`` does); ``image`` (1, H, W, C) uint8 for image
   policies (AR-CADPG), as the env gives it;
 * ``state_in`` (1, 1, H) float32 for the recurrent agent (AR-RDPG), the hidden state made explicit
   (``state_out`` is the next one; an LSTM adds ``cell_in``/``cell_out``);
@@ -16,6 +17,7 @@ tested here.
 
 from __future__ import annotations
 
+import copy
 import io
 import warnings
 
@@ -106,14 +108,17 @@ class OnnxPolicy:
         self.inputs = [i.name for i in self.session.get_inputs()]
         self.outputs = [o.name for o in self.session.get_outputs()]
         self.state: list[np.ndarray] = []
+        self.history = copy.deepcopy(policy.history)  # the graph reads it in its vector, as the agent does
         self._attention = None
         self.reset()
 
     def reset(self) -> None:
         self.state = [np.zeros(i.shape, np.float32) for i in self.session.get_inputs() if i.name in ("state_in", "cell_in")]
+        if self.history is not None:
+            self.history.reset()
 
     def __call__(self, obs) -> np.ndarray:
-        img, vec = self.spec.split(obs)
+        img, vec = self.spec.split(obs if self.history is None else self.history.observe(obs))
         feed = {"vector": np.asarray(vec, np.float32).reshape(1, -1)}
         if img is not None:
             feed["image"] = np.ascontiguousarray(img, np.uint8)[None]
@@ -122,7 +127,10 @@ class OnnxPolicy:
         out = dict(zip(self.outputs, self.session.run(self.outputs, feed)))
         self.state = [out[n] for n in ("state_out", "cell_out") if n in out]
         self._attention = out.get("attention")
-        return out["action"][0].astype(np.float32)
+        action = out["action"][0].astype(np.float32)
+        if self.history is not None:
+            self.history.push(action)
+        return action
 
     def attention_map(self):
         return None if self._attention is None else self._attention[0]

@@ -32,6 +32,7 @@ from snowlane.agents.feedforward import FeedForwardAgent
 from snowlane.agents.recurrent import RecurrentAgent
 from snowlane.contract import observation as obs_contract
 from snowlane.contract.files import state_dict_error
+from snowlane.contract.observation import ActionHistory
 
 CLASSICAL = tuple(CONTROLLERS)
 """Classical controllers by name (they read the state vector)."""
@@ -140,7 +141,9 @@ def load_agent(name_or_path: str | Path, device: str = "cpu") -> LoadedAgent:
 
 
 class Policy:
-    """Observation -> action in the env's units; ``reset()`` at every episode start."""
+    """Observation -> action in the env's units; ``reset()`` at every episode start. A policy trained with an
+    action history (``AgentConfig.action_history``) keeps its own last commands and reads them beside the
+    observation, so the caller passes the env's observation as for any other policy."""
 
     def __init__(self, agent, obs_mode: str, image_size: int, name: str):
         self.agent = agent
@@ -148,13 +151,24 @@ class Policy:
         self.image_size = image_size
         self.name = name
         self.state = agent.initial_state()
+        k = agent.cfg.action_history
+        self.history = ActionHistory(k, gym.spaces.Box(agent.low, agent.high, dtype=np.float32)) if k else None
 
     def reset(self) -> None:
         self.state = self.agent.initial_state()
+        if self.history is not None:
+            self.history.reset()
+
+    def observe(self, obs):
+        """What the agent reads: the observation, with the history where the policy has one."""
+        return obs if self.history is None else self.history.observe(obs)
 
     def __call__(self, obs) -> np.ndarray:
-        a, self.state = self.agent.act(obs, self.state, explore=False)
-        return self.agent.to_env(a)
+        a, self.state = self.agent.act(self.observe(obs), self.state, explore=False)
+        action = self.agent.to_env(a)
+        if self.history is not None:
+            self.history.push(action)
+        return action
 
     def attention_map(self):
         fn = getattr(self.agent, "attention_map", None)

@@ -27,6 +27,7 @@ from snowlane.agents.curves import plot_training
 from snowlane.agents.loop import EpisodeEnd, Hook, OffPolicyLoop, evaluate
 from snowlane.agents.registry import make_agent, space_to_json
 from snowlane.seeds import VALIDATION_SEED_BASE, train_seed
+from snowlane.sim.wrappers import ActionHistoryObservation
 
 SNOWLANE_ENV = "snowlane/LaneKeeping-v0"
 
@@ -78,6 +79,9 @@ class TrainConfig:
     kinematics_dropout: float = 0.0
     """ar-cadpg: the share of replayed samples whose d and phi are hidden in each update, so the policy must find
     the lane in its image (0: off; AgentConfig.kinematics_dropout)."""
+    action_history: int = 0
+    """The policy also reads its last N commands (0: off; AgentConfig.action_history): what a dead time and
+    actuator lags still hold back, e.g. 4 with --reality jetracer-stock (80 ms dead time at 30 Hz)."""
     progress: bool = True
     """Show a progress bar."""
     randomize: str = ""
@@ -104,7 +108,13 @@ class TrainConfig:
 
 
 def make_env(cfg: TrainConfig):
-    """The training env; snowlane options only apply to the snowlane env."""
+    """The training env (with the policy's own last commands in its observation when ``action_history``)."""
+    env = _base_env(cfg)
+    return ActionHistoryObservation(env, cfg.action_history) if cfg.action_history else env
+
+
+def _base_env(cfg: TrainConfig):
+    """The env itself; snowlane options only apply to the snowlane env."""
     if cfg.env == SNOWLANE_ENV:
         return gym.make(cfg.env, observation=preset(cfg.algo).observation_mode(), town=cfg.town, friction=cfg.friction,
                         snow=cfg.snow, width=cfg.image_size, height=cfg.image_size, randomize=cfg.randomize,
@@ -127,6 +137,8 @@ def agent_config(cfg: TrainConfig):
         over["critic_lr"] = cfg.critic_lr
     if cfg.kinematics_dropout:
         over["kinematics_dropout"] = cfg.kinematics_dropout
+    if cfg.action_history:
+        over["action_history"] = cfg.action_history
     return preset(cfg.algo, **over)
 
 
@@ -198,6 +210,9 @@ def build_agent(cfg: TrainConfig, env):
         acfg = config_from_checkpoint(ck)
         if acfg.algo != cfg.algo:
             raise ValueError(f"checkpoint {cfg.resume} is {acfg.algo}, not {cfg.algo}")
+        if acfg.action_history != cfg.action_history:
+            raise ValueError(f"checkpoint {cfg.resume} reads {acfg.action_history} past commands; resume it with "
+                             f"--action-history {acfg.action_history}")
     agent = make_agent(acfg, env.observation_space, env.action_space, cfg.seed, cfg.device)
     if ck is None:
         return agent, 0

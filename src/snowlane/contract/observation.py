@@ -9,6 +9,9 @@ a change here is a change everywhere (and a new env version, see ``sim/env.py``)
   vehicle-frame centreline cubic ``y(x) = c0 + c1 x + c2 x^2 + c3 x^3``.
 * **Kinematics** ``[v, d, phi]`` (``KINEMATICS_NAMES``): AR-CADPG's vector beside the image,
   in the paper's order.
+* **Action history** (a policy's option, ``AgentConfig.action_history``): the policy's last N commands in
+  agent units ([-1, 1]), newest first, appended to the state vector or to the kinematics
+  (:class:`ActionHistory`); the env never sends it, the policy keeps it.
 """
 
 from __future__ import annotations
@@ -73,3 +76,55 @@ def observation_space(mode: str, height: int = 64, width: int | None = None) -> 
     if mode == "image":
         return image_space(height, width or height)
     raise ValueError(f"unknown observation mode {mode!r}: one of {OBSERVATION_MODES}")
+
+
+def action_history_space(space: spaces.Space, steps: int, action_dim: int) -> spaces.Space:
+    """``space`` with ``steps`` past actions (agent units, [-1, 1]) appended to its vector: a Box observation
+    gets them at its end, the image observation at the end of its kinematics vector."""
+    def extended(box: spaces.Box) -> spaces.Box:
+        if len(box.shape) != 1:
+            raise ValueError(f"an action history extends a 1-D vector observation, not one of shape {box.shape}")
+        n = steps * action_dim
+        return spaces.Box(np.concatenate([box.low, -np.ones(n, box.dtype)]),
+                              np.concatenate([box.high, np.ones(n, box.dtype)]), dtype=box.dtype)
+    if isinstance(space, spaces.Box):
+        return extended(space)
+    if isinstance(space, spaces.Dict) and KINEMATICS_KEY in space.spaces:
+        return spaces.Dict({**space.spaces, KINEMATICS_KEY: extended(space[KINEMATICS_KEY])})
+    raise ValueError(f"an action history needs a vector observation or a 'kinematics' vector, not {space}")
+
+
+def with_action_history(obs, history: np.ndarray):
+    """The observation with the flat history (newest action first) appended, as :func:`action_history_space`
+    lays it out. The env's wrapper in training and the policy when it drives both build it here."""
+    if isinstance(obs, dict):
+        return {**obs, KINEMATICS_KEY: np.concatenate([np.asarray(obs[KINEMATICS_KEY], np.float32), history])}
+    return np.concatenate([np.asarray(obs, np.float32).ravel(), history])
+
+
+class ActionHistory:
+    """The last ``steps`` commands (agent units: the action space mapped to [-1, 1]), newest first, for a
+    policy to read beside its observation. Under a dead time and actuator lags the observation alone does not
+    say what the car will do next: the commands still on their way do (the augmented state of a delayed MDP,
+    Katsikopoulos & Engelbrecht 2003)."""
+
+    def __init__(self, steps: int, action_space: spaces.Box):
+        if steps < 1:
+            raise ValueError(f"an action history needs at least one step, got {steps}")
+        self.low = np.asarray(action_space.low, np.float32)
+        self.high = np.asarray(action_space.high, np.float32)
+        self.steps, self.dim = steps, int(action_space.shape[0])
+        self.values = np.zeros(steps * self.dim, np.float32)
+
+    def reset(self) -> None:
+        self.values[:] = 0.0
+
+    def push(self, env_action) -> None:
+        """Record a command in the env's units."""
+        a = 2.0 * (np.asarray(env_action, np.float32) - self.low) / (self.high - self.low) - 1.0
+        self.values[self.dim:] = self.values[:-self.dim]
+        self.values[: self.dim] = np.clip(a, -1.0, 1.0)
+
+    def observe(self, obs):
+        return with_action_history(obs, self.values.copy())
+

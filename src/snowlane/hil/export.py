@@ -138,6 +138,7 @@ def _export_policy(cfg: ExportConfig, out: Path) -> dict:
     mlp = sum(2 * p.numel() for n in ("encoder", "actor") for p in policy.agent.nets[n].parameters() if p.ndim == 2)
     gf = gf or mlp / 1e9
     return {"target": cfg.target, "algo": policy.agent.cfg.algo, "observation": policy.observation,
+            "action_history": policy.agent.cfg.action_history,  # past commands at the vector's end, newest first
             "nets": {"policy.onnx": {**_io(fast.session), **_budget(gf),
                                      "trtexec": "trtexec --onnx=policy.onnx --fp16 --saveEngine=policy.plan"}},
             "check_steps": cfg.check_frames, "max_abs_diff": {"action": diff}}

@@ -7,6 +7,8 @@ from collections import deque
 import gymnasium as gym
 import numpy as np
 
+from snowlane.contract.observation import ActionHistory, action_history_space
+
 
 class ActionDeadTime(gym.ActionWrapper):
     """Commands reach the car ``dead_time_s`` later (rounded to whole control periods)."""
@@ -74,6 +76,26 @@ class ImageAblation(gym.ObservationWrapper):
             obs["image"] = img.reshape(-1, img.shape[2])[self.order].reshape(img.shape)
         if self.hide_kinematics:
             k = np.array(obs["kinematics"], np.float32)
-            k[1:] = 0.0
+            k[1:3] = 0.0  # d and phi; an action history after them stays
             obs["kinematics"] = k
         return obs
+
+
+class ActionHistoryObservation(gym.Wrapper):
+    """The env's observation with :class:`ActionHistory` appended (training a policy that reads its commands;
+    outermost, so the history holds what the policy sent, before any delay or perturbation layer)."""
+
+    def __init__(self, env: gym.Env, steps: int):
+        super().__init__(env)
+        self.history = ActionHistory(steps, env.action_space)
+        self.observation_space = action_history_space(env.observation_space, steps, self.history.dim)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.history.reset()
+        return self.history.observe(obs), info
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        self.history.push(action)
+        return self.history.observe(obs), r, term, trunc, info

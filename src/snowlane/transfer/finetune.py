@@ -184,6 +184,9 @@ class RecordedObservations:
         self.spec = agent.spec
         self.image_size = image_size
         self.rectify = TwinView(CameraCalibration.load(camera_calibration)) if camera_calibration else None
+        if agent.cfg.action_history:
+            raise ValueError(f"this policy reads its last {agent.cfg.action_history} commands beside its observation "
+                             "(train --action-history); fine-tuning such a policy is not supported yet")
         if self.spec.image_shape is None and self.spec.vector_dim != obs_contract.STATE_DIM:
             raise ValueError(f"this policy reads a {self.spec.vector_dim}-dim observation; recordings hold the car's "
                              f"{obs_contract.STATE_DIM}-dim inputs {obs_contract.STATE_NAMES}: it was not trained on "
