@@ -354,8 +354,10 @@ def test_an_action_history_extends_the_vector_and_is_kept_newest_first():
     assert h.values.tolist() == [-1.0, 0.0, 1.0, -1.0]
     h.push([0.0, 2.0])
     assert h.values.tolist() == [0.0, 1.0, -1.0, 0.0]  # the oldest is dropped
+    h.replace([1.0, 1.0])  # the car sent something else for the newest
+    assert h.values.tolist() == [1.0, 0.0, -1.0, 0.0]
     obs = h.observe({"image": np.zeros((8, 8, 3), np.uint8), "kinematics": np.ones(3, np.float32)})
-    assert obs["kinematics"].tolist() == [1, 1, 1, 0, 1, -1, 0]
+    assert obs["kinematics"].tolist() == [1, 1, 1, 1, 0, -1, 0]
     with pytest.raises(ValueError, match="at least one step"):
         oc.ActionHistory(0, box)
     with pytest.raises(ValueError, match="action_history"):

@@ -192,13 +192,18 @@ def test_the_curve_speed_limit_cuts_the_throttle_before_a_sharp_curve_only():
     line = TrackMap(np.c_[np.linspace(0, 6, 1000), np.zeros(1000)], np.zeros(1000, bool))
     img = np.zeros((32, 32, 3), np.uint8)
 
+    class Told(Recorder):  # a policy with an action history is told what was sent
+        def sent(self, action):
+            self.told = tuple(action)
+
     def throttle(track, speed, limit=1.0):
         aid = MapAidedInputs()
         aid.set_map(track)
-        stack = CarStack(Recorder(), pipeline=FakePipeline(), map_aid=aid, curve_lat_accel=limit)
+        stack = CarStack(pol := Told(), pipeline=FakePipeline(), map_aid=aid, curve_lat_accel=limit)
         poses = [T265Pose(k / 200, 1.5 + speed * k / 200, 0.0, 0.0, speed, 0.0, 0.0, 3) for k in range(40)]
         stack.odometry(poses, 0.0)
         cmd = stack.step(Frame(img, 0.2, 0), [], now=0.2)
+        assert pol.told == (cmd.steering, cmd.throttle)  # the command as sent, limits applied
         return cmd.throttle, stack.stats.speed_limited
 
     assert MapAidedInputs().speed_limit(1.0) == math.inf  # no map

@@ -97,7 +97,7 @@ def export_policy_onnx(agent) -> bytes:
 
 
 class OnnxPolicy:
-    """:class:`~snowlane.agents.registry.Policy`'s interface (``reset``, ``__call__``, ``attention_map``,
+    """:class:`~snowlane.agents.registry.Policy`'s interface (``reset``, ``__call__``, ``sent``, ``attention_map``,
     ``observation``, ``image_size``, ``name``) on an ONNX graph run by ONNX Runtime."""
 
     def __init__(self, policy, model: bytes | None = None, threads: int = 1):
@@ -131,6 +131,10 @@ class OnnxPolicy:
         if self.history is not None:
             self.history.push(action)
         return action
+
+    def sent(self, action) -> None:
+        if self.history is not None:
+            self.history.replace(action)
 
     def attention_map(self):
         return None if self._attention is None else self._attention[0]

@@ -170,6 +170,12 @@ class Policy:
             self.history.push(action)
         return action
 
+    def sent(self, action) -> None:
+        """The command that went to the car for the last observation, where it differs from what the policy
+        returned (the car stack's speed limit or rate limiter): a policy with an action history reads that."""
+        if self.history is not None:
+            self.history.replace(action)
+
     def attention_map(self):
         fn = getattr(self.agent, "attention_map", None)
         return fn() if fn else None

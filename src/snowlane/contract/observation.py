@@ -121,8 +121,13 @@ class ActionHistory:
 
     def push(self, env_action) -> None:
         """Record a command in the env's units."""
-        a = 2.0 * (np.asarray(env_action, np.float32) - self.low) / (self.high - self.low) - 1.0
         self.values[self.dim:] = self.values[:-self.dim]
+        self.replace(env_action)
+
+    def replace(self, env_action) -> None:
+        """Make the newest entry ``env_action``: what was sent instead of what the policy asked for (the car's
+        speed limit, rate limiter or an identification signal changed it)."""
+        a = 2.0 * (np.asarray(env_action, np.float32) - self.low) / (self.high - self.low) - 1.0
         self.values[: self.dim] = np.clip(a, -1.0, 1.0)
 
     def observe(self, obs):

@@ -166,6 +166,8 @@ class CarStack:
         if reason:
             return self.stop(now, frame.stamp_s)
         steering, throttle = self.limiter(steering, throttle, frame.stamp_s)
+        if hasattr(self.policy, "sent"):  # a policy that reads its last commands reads what was sent
+            self.policy.sent((steering, throttle))
         self.kf.set_throttle(throttle)
         ms = (time.perf_counter() - t0) * 1e3
         self.stats.frames += 1
