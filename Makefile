@@ -2,7 +2,7 @@
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test test-serial test-fast lint bench towns policies dr-policies gap transfer perception table clean
+.PHONY: demo test test-serial test-fast lint bench towns policies dr-policies car-policies gap transfer perception table clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -41,6 +41,11 @@ policies: $(VENV)/.installed
 
 dr-policies: $(VENV)/.installed
 	scripts/train_dr_policies.sh
+
+car-policies: $(VENV)/.installed  # ddpg-car: three seeds through jetracer-stock with an action history, the best by validation
+	scripts/train_car_policies.sh ddpg 0 & scripts/train_car_policies.sh ddpg 1 & wait
+	scripts/train_car_policies.sh ddpg 2
+	$(PY) scripts/ship_best_seed.py ddpg-car runs/train/ddpg-car-s0 runs/train/ddpg-car-s1 runs/train/ddpg-car-s2
 
 gap: $(VENV)/.installed
 	scripts/reality_gap.sh 10

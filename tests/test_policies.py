@@ -35,3 +35,25 @@ def test_every_shipped_policy_file_loads_by_name_and_is_small():
         loaded = load_agent(name)
         assert {"actor", "encoder"} <= set(loaded.trained), name
         assert load_policy(name).name == name
+
+
+def test_the_car_trained_ddpg_reads_its_commands_and_keeps_the_lane_through_the_stock_actuators():
+    """``ddpg-car`` (scripts/train_car_policies.sh): trained through jetracer-stock's 80 ms dead time, lags and
+    play with its last four commands in its observation; it drives a held-out route through them, and without
+    its history (the commands it sent hidden from it) it drives worse."""
+    policy = load_policy("ddpg-car")
+    assert policy.agent.cfg.action_history == 4 and policy.history is not None
+
+    def drive(p):
+        env = LaneKeepingEnv(town="maple", friction=0.6, snow="heavy", max_episode_s=20.0, reality="jetracer-stock")
+        log = run_episode(env, p, seed=EVALUATION_SEED_BASE + 1000)
+        env.close()
+        return log
+
+    log = drive(policy)
+    assert log.event in ("goal", "time-limit"), log.event
+    tracked = np.sqrt(np.mean(np.square(log.lateral_error_m)))
+    assert tracked < 0.02 and np.mean(log.speed_mps) > 0.5
+    policy.history.push = lambda action: None  # it never hears what it sent: zeros
+    blind = drive(policy)
+    assert blind.event == "departure" or np.sqrt(np.mean(np.square(blind.lateral_error_m))) > 2 * tracked
