@@ -193,15 +193,34 @@ def test_a_policy_of_another_observation_space_is_refused():
 
     from snowlane.agents.config import preset
     from snowlane.agents.registry import make_agent
-    from snowlane.contract import observation as oc
 
     agent = make_agent(preset("ddpg"), gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-1, 1, (1,)))
     with pytest.raises(ValueError, match="3-dim observation"):
         RecordedObservations(agent, 64)
-    steer = gym.spaces.Box(-1, 1, (2,))
-    agent = make_agent(preset("ddpg", action_history=2), oc.action_history_space(oc.state_space(), 2, 2), steer)
-    with pytest.raises(ValueError, match="last 2 commands"):
+    agent = make_agent(preset("ddpg", action_history=2), gym.spaces.Box(-1, 1, (7,)), gym.spaces.Box(-1, 1, (2,)))
+    with pytest.raises(ValueError, match="7-dim observation"):  # a history policy reads 7 + 2 x 2
         RecordedObservations(agent, 64)
+
+
+def test_a_policy_with_an_action_history_reads_the_recorded_commands_before_each_step(drives):
+    """What the car's policy read when it drove: the commands of the answered steps before, newest first."""
+    import gymnasium as gym
+
+    from snowlane.agents.config import preset
+    from snowlane.agents.registry import make_agent
+    from snowlane.contract import observation as oc
+
+    steer = gym.spaces.Box(np.array([-1, -1], np.float32), np.array([1, 1], np.float32))
+    agent = make_agent(preset("ddpg", action_history=3), oc.action_history_space(oc.state_space(), 3, 2), steer)
+    observe = RecordedObservations(agent, 64)
+    d = next(d for d in load(drives).drives if d.has_frame.sum() > 10)
+    idx = np.flatnonzero(d.has_frame)
+    first, later = observe(d, int(idx[0])), observe(d, int(idx[5]))
+    assert first.shape == (7 + 6,) and np.array_equal(first[7:], np.zeros(6))  # nothing sent before the first frame
+    assert np.allclose(later[:7], d.inputs[idx[5]])
+    assert np.allclose(later[7:], np.concatenate([d.action[idx[4]], d.action[idx[3]], d.action[idx[2]]]))
+    replay = recorded_replay(agent, [d], observe, 0)
+    assert np.allclose(replay.vector[5, 7:], later[7:])
 
 
 def test_the_best_scored_policy_is_kept_and_restored():
@@ -228,3 +247,15 @@ def test_the_best_scored_policy_is_kept_and_restored():
     nudge(0.9)
     best.restore(agent)
     assert best.step == 300 and float(actor[0].detach()) == pytest.approx(0.4)
+
+
+def test_a_policy_with_an_action_history_fine_tunes_in_the_calibrated_twin(drives, tmp_path):
+    """ddpg-car (4 past commands) through the twin method: the rollouts and the held-out scoring read the history
+    too, and the result is a policy of the same kind."""
+    r = fine_tune(drives, FineTuneConfig(policy="ddpg-car", out=str(tmp_path), method="twin", calibrated="twin",
+                                         inputs="truth", steps=300, eval_every=300, critic_warmup=100, eval_routes=1,
+                                         eval_max_s=6.0, progress=False, seed=1))
+    assert r["before"]["failures"] == 0 and r["after"]["failures"] == 0 and r["after"]["metres"] > 4
+    assert r["after"]["offline_command_gap_steering"] < 0.5  # scored on the recordings with their commands as history
+    policy = load_policy(str(tmp_path / "policy.pt"))
+    assert policy.agent.cfg.action_history == 4 and policy.agent.spec.vector_dim == 7 + 8

@@ -59,6 +59,7 @@ from snowlane.sim.env import LaneKeepingEnv
 from snowlane.sim.perception_error import ModelledPerception, PerceptionErrorModel
 from snowlane.sim.reality import load_profile, with_fields
 from snowlane.sim.task import LaneKeepingTask, RewardConfig, car_side_outcome
+from snowlane.sim.wrappers import ActionHistoryObservation
 from snowlane.transfer.dataset import Dataset, Drive, first_minutes, load
 from snowlane.transfer.perception_error import LABELS as ERROR_LABELS
 from snowlane.transfer.perception_error import fit_error_model
@@ -184,10 +185,11 @@ class RecordedObservations:
         self.spec = agent.spec
         self.image_size = image_size
         self.rectify = TwinView(CameraCalibration.load(camera_calibration)) if camera_calibration else None
-        if agent.cfg.action_history:
-            raise ValueError(f"this policy reads its last {agent.cfg.action_history} commands beside its observation "
-                             "(train --action-history); fine-tuning such a policy is not supported yet")
-        if self.spec.image_shape is None and self.spec.vector_dim != obs_contract.STATE_DIM:
+        self.history = obs_contract.ActionHistory(agent.cfg.action_history, gym.spaces.Box(agent.low, agent.high)) \
+            if agent.cfg.action_history else None
+        """A policy that reads its last commands reads the ones the car recorded before each step."""
+        extra = self.history.values.size if self.history is not None else 0
+        if self.spec.image_shape is None and self.spec.vector_dim != obs_contract.STATE_DIM + extra:
             raise ValueError(f"this policy reads a {self.spec.vector_dim}-dim observation; recordings hold the car's "
                              f"{obs_contract.STATE_DIM}-dim inputs {obs_contract.STATE_NAMES}: it was not trained on "
                              f"the snowlane env")
@@ -196,6 +198,16 @@ class RecordedObservations:
                              f"the car records")
 
     def __call__(self, d: Drive, i: int):
+        obs = self._observation(d, i)
+        if self.history is None:
+            return obs
+        self.history.reset()  # the commands of the answered steps before i, pushed oldest first
+        answered = np.flatnonzero(d.has_frame[:i])
+        for j in answered[len(answered) - self.history.steps:]:
+            self.history.push(d.action[j])
+        return self.history.observe(obs)
+
+    def _observation(self, d: Drive, i: int):
         inputs = d.inputs[i]
         if self.spec.image_shape is None:
             return inputs
@@ -402,7 +414,9 @@ def twin_env_factory(cfg: FineTuneConfig, loaded, profile_path: str, ranges_path
                              randomize=ranges_path if randomize else "", map_in_junctions=perceived or modelled,
                              perceived_kinematics=image and perceived, centerline_weights=cfg.centerline_weights,
                              desnow=False, max_episode_s=max_s)
-        return ModelledPerception(env, error_model) if modelled else env
+        env = ModelledPerception(env, error_model) if modelled else env
+        return ActionHistoryObservation(env, history) if history else env
+    history = loaded.agent.cfg.action_history
     return make
 
 
