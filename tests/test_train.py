@@ -183,3 +183,19 @@ def test_action_history_is_what_the_policy_sent_in_training_and_when_it_drives(t
     with pytest.raises(ValueError, match="--action-history 3"):
         train(TrainConfig(algo="ddpg", out=str(tmp_path / "b"), resume=str(tmp_path / "checkpoint.pt"),
                           **{**TINY, "steps": 360}))
+
+
+def test_training_on_the_cars_inputs_makes_the_perceived_env():
+    from snowlane.agents.train import make_env
+
+    env = make_env(TrainConfig(algo="ddpg", inputs="perceived+map", action_history=2))
+    cfg = env.unwrapped.config
+    assert cfg.observation == "perceived" and cfg.map_in_junctions and not cfg.desnow
+    assert env.observation_space.shape == (7 + 4,)
+    env.close()
+    image = make_env(TrainConfig(algo="ar-cadpg", inputs="perceived+map")).unwrapped.config
+    assert image.observation == "image" and image.perceived_kinematics and image.map_in_junctions
+    with pytest.raises(ValueError, match="inputs must be one of"):
+        TrainConfig(inputs="perceived").validate()
+    with pytest.raises(ValueError, match="snowlane env"):
+        TrainConfig(env="Pendulum-v1", inputs="perceived+map").validate()

@@ -30,6 +30,7 @@ from snowlane.seeds import VALIDATION_SEED_BASE, train_seed
 from snowlane.sim.wrappers import ActionHistoryObservation
 
 SNOWLANE_ENV = "snowlane/LaneKeeping-v0"
+TRAIN_INPUTS = ("truth", "perceived+map")
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,10 @@ class TrainConfig:
     kinematics_dropout: float = 0.0
     """ar-cadpg: the share of replayed samples whose d and phi are hidden in each update, so the policy must find
     the lane in its image (0: off; AgentConfig.kinematics_dropout)."""
+    inputs: str = "truth"
+    """What the policy reads in training (snowlane env): 'truth' (the twin's d, phi, c0..c3) or 'perceived+map' (the
+    car's: the centreline DCNN on the snowy frame without desnowing, the route map inside junctions; for ar-cadpg its
+    d and phi), so it learns on the errors it will drive with."""
     action_history: int = 0
     """The policy also reads its last N commands (0: off; AgentConfig.action_history): what a dead time and
     actuator lags still hold back, e.g. 4 with --reality jetracer-stock (80 ms dead time at 30 Hz)."""
@@ -98,6 +103,10 @@ class TrainConfig:
             raise ValueError(f"unknown algorithm {self.algo!r}: choose one of {', '.join(ALGORITHMS)}")
         if self.steps <= 0 or self.learning_starts < 0 or self.eval_every <= 0 or self.eval_episodes <= 0:
             raise ValueError("steps and eval_every must be positive, learning_starts >= 0")
+        if self.inputs not in TRAIN_INPUTS:
+            raise ValueError(f"inputs must be one of {TRAIN_INPUTS}, got {self.inputs!r}")
+        if self.inputs != "truth" and self.env != SNOWLANE_ENV:
+            raise ValueError(f"--inputs {self.inputs} applies to the snowlane env, not {self.env!r}")
         if self.replay_size < 1000:
             raise ValueError(f"replay_size must be at least 1000, got {self.replay_size}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
@@ -116,9 +125,12 @@ def make_env(cfg: TrainConfig):
 def _base_env(cfg: TrainConfig):
     """The env itself; snowlane options only apply to the snowlane env."""
     if cfg.env == SNOWLANE_ENV:
-        return gym.make(cfg.env, observation=preset(cfg.algo).observation_mode(), town=cfg.town, friction=cfg.friction,
-                        snow=cfg.snow, width=cfg.image_size, height=cfg.image_size, randomize=cfg.randomize,
-                        reality=cfg.reality)
+        mode = preset(cfg.algo).observation_mode()
+        car = {} if cfg.inputs == "truth" else {"map_in_junctions": True, "desnow": False,
+                                                 **({"perceived_kinematics": True} if mode == "image" else {})}
+        return gym.make(cfg.env, observation="perceived" if car and mode == "state" else mode, town=cfg.town,
+                        friction=cfg.friction, snow=cfg.snow, width=cfg.image_size, height=cfg.image_size,
+                        randomize=cfg.randomize, reality=cfg.reality, **car)
     if cfg.randomize or cfg.reality:
         raise ValueError(f"--randomize and --reality apply to the snowlane env, not {cfg.env!r}")
     try:
