@@ -146,8 +146,8 @@ def test_action_history_is_what_the_policy_sent_in_training_and_when_it_drives(t
     """A policy trained with --action-history reads its last commands, newest first, in agent units: the env's
     wrapper builds them in training, the loaded policy itself when it drives the plain env (as the car does),
     and both give the agent the same vectors for the same commands; ONNX Runtime reads them too."""
+    from snowlane.agents.common import ActionHistoryObservation
     from snowlane.agents.onnx_policy import OnnxPolicy
-    from snowlane.sim.wrappers import ActionHistoryObservation
 
     res = train(TrainConfig(algo="ddpg", out=str(tmp_path), action_history=3, reality="jetracer-stock", **TINY))
     assert res["steps"] == TINY["steps"]

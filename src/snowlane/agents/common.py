@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from snowlane.contract.files import load_torch
+from snowlane.contract.observation import ActionHistory, action_history_space
 
 
 # ---------------------------------------------------------------------------- observations
@@ -66,6 +67,26 @@ class ObsSpec:
         if self.image_shape is not None:
             return np.asarray(obs), np.zeros(0, np.float32)
         return None, np.asarray(obs, np.float32).ravel()
+
+
+class ActionHistoryObservation(gym.Wrapper):
+    """The env's observation with :class:`ActionHistory` appended (training a policy that reads its commands;
+    outermost, so the history holds what the policy sent, before any delay or perturbation layer)."""
+
+    def __init__(self, env: gym.Env, steps: int):
+        super().__init__(env)
+        self.history = ActionHistory(steps, env.action_space)
+        self.observation_space = action_history_space(env.observation_space, steps, self.history.dim)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.history.reset()
+        return self.history.observe(obs), info
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        self.history.push(action)
+        return self.history.observe(obs), r, term, trunc, info
 
 
 class Normalizer:

@@ -48,7 +48,7 @@ class AgentConfig:
     that the camera has to carry where the lane is (0: off; acting always sees them)."""
     action_history: int = 0
     """Past commands the policy reads beside its observation (agent units, newest first; 0: none). The env's
-    observation is extended by ``sim.wrappers.ActionHistoryObservation`` in training and by the policy itself
+    observation is extended by ``agents.common.ActionHistoryObservation`` in training and by the policy itself
     when it drives (``agents.registry.Policy``), so the car sends its own last commands as it would."""
     gamma: float = 0.95
     """Discount (paper Table I)."""

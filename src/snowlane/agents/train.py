@@ -21,13 +21,12 @@ from tqdm import tqdm
 
 import snowlane  # noqa: F401  (registers the envs)
 from snowlane.agents.base import config_from_checkpoint
-from snowlane.agents.common import ReplayBuffer, load_checkpoint, save_checkpoint
+from snowlane.agents.common import ActionHistoryObservation, ReplayBuffer, load_checkpoint, save_checkpoint
 from snowlane.agents.config import ALGORITHMS, preset
 from snowlane.agents.curves import plot_training
 from snowlane.agents.loop import EpisodeEnd, Hook, OffPolicyLoop, evaluate
 from snowlane.agents.registry import make_agent, space_to_json
 from snowlane.seeds import VALIDATION_SEED_BASE, train_seed
-from snowlane.sim.wrappers import ActionHistoryObservation
 
 SNOWLANE_ENV = "snowlane/LaneKeeping-v0"
 TRAIN_INPUTS = ("truth", "perceived+map")

@@ -7,8 +7,6 @@ from collections import deque
 import gymnasium as gym
 import numpy as np
 
-from snowlane.contract.observation import ActionHistory, action_history_space
-
 
 class ActionDeadTime(gym.ActionWrapper):
     """Commands reach the car ``dead_time_s`` later (rounded to whole control periods)."""
@@ -80,22 +78,3 @@ class ImageAblation(gym.ObservationWrapper):
             obs["kinematics"] = k
         return obs
 
-
-class ActionHistoryObservation(gym.Wrapper):
-    """The env's observation with :class:`ActionHistory` appended (training a policy that reads its commands;
-    outermost, so the history holds what the policy sent, before any delay or perturbation layer)."""
-
-    def __init__(self, env: gym.Env, steps: int):
-        super().__init__(env)
-        self.history = ActionHistory(steps, env.action_space)
-        self.observation_space = action_history_space(env.observation_space, steps, self.history.dim)
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        self.history.reset()
-        return self.history.observe(obs), info
-
-    def step(self, action):
-        obs, r, term, trunc, info = self.env.step(action)
-        self.history.push(action)
-        return self.history.observe(obs), r, term, trunc, info

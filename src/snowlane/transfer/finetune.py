@@ -46,7 +46,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from snowlane.agents.common import MixedReplay, ReplayBuffer, load_checkpoint, save_checkpoint
+from snowlane.agents.common import ActionHistoryObservation, MixedReplay, ReplayBuffer, load_checkpoint, save_checkpoint
 from snowlane.agents.loop import Hook, OffPolicyLoop
 from snowlane.agents.registry import load_agent, make_agent, space_from_json
 from snowlane.agents.train import ProgressBar
@@ -59,7 +59,6 @@ from snowlane.sim.env import LaneKeepingEnv
 from snowlane.sim.perception_error import ModelledPerception, PerceptionErrorModel
 from snowlane.sim.reality import load_profile, with_fields
 from snowlane.sim.task import LaneKeepingTask, RewardConfig, car_side_outcome
-from snowlane.sim.wrappers import ActionHistoryObservation
 from snowlane.transfer.dataset import Dataset, Drive, first_minutes, load
 from snowlane.transfer.perception_error import LABELS as ERROR_LABELS
 from snowlane.transfer.perception_error import fit_error_model
