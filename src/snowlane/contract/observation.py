@@ -102,6 +102,11 @@ def with_action_history(obs, history: np.ndarray):
     return np.concatenate([np.asarray(obs, np.float32).ravel(), history])
 
 
+def agent_units(action, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Commands in the env's units (bounds ``low``, ``high``) -> an agent's [-1, 1], clipped (any leading shape)."""
+    return np.clip(2.0 * (np.asarray(action, np.float32) - low) / (high - low) - 1.0, -1.0, 1.0)
+
+
 class ActionHistory:
     """The last ``steps`` commands (agent units: the action space mapped to [-1, 1]), newest first, for a
     policy to read beside its observation. Under a dead time and actuator lags the observation alone does not
@@ -127,8 +132,7 @@ class ActionHistory:
     def replace(self, env_action) -> None:
         """Make the newest entry ``env_action``: what was sent instead of what the policy asked for (the car's
         speed limit, rate limiter or an identification signal changed it)."""
-        a = 2.0 * (np.asarray(env_action, np.float32) - self.low) / (self.high - self.low) - 1.0
-        self.values[: self.dim] = np.clip(a, -1.0, 1.0)
+        self.values[: self.dim] = agent_units(env_action, self.low, self.high)
 
     def observe(self, obs):
         return with_action_history(obs, self.values.copy())

@@ -221,7 +221,7 @@ class RecordedObservations:
 
 def to_agent_units(agent, action: np.ndarray) -> np.ndarray:
     """Commands in the env's units -> the agent's [-1, 1] (the inverse of ``agent.to_env``)."""
-    return np.clip(2.0 * (np.asarray(action, np.float32) - agent.low) / (agent.high - agent.low) - 1.0, -1.0, 1.0)
+    return obs_contract.agent_units(action, agent.low, agent.high)
 
 
 def recorded_replay(agent, drives: list[Drive], observe: RecordedObservations, seed: int) -> ReplayBuffer:
