@@ -404,6 +404,7 @@ def twin_env_factory(cfg: FineTuneConfig, loaded, profile_path: str, ranges_path
     """``make(town, max_s, car_inputs) -> env`` of the calibrated twin for the loaded policy; ``car_inputs``: the
     inputs the car has (perceived, or modelled when ``error_model`` is given) whatever ``cfg.inputs`` says."""
     image = loaded.observation == "image"
+    history = loaded.agent.cfg.action_history  # a policy that reads its last commands gets them in the twin too
 
     def make(town: str = "all", max_s: float = 60.0, car_inputs: bool = True, randomize: bool = False):
         modelled = error_model is not None and (car_inputs or cfg.inputs == "modelled")
@@ -415,7 +416,6 @@ def twin_env_factory(cfg: FineTuneConfig, loaded, profile_path: str, ranges_path
                              desnow=False, max_episode_s=max_s)
         env = ModelledPerception(env, error_model) if modelled else env
         return ActionHistoryObservation(env, history) if history else env
-    history = loaded.agent.cfg.action_history
     return make
 
 
