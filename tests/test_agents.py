@@ -362,3 +362,58 @@ def test_an_action_history_extends_the_vector_and_is_kept_newest_first():
         oc.ActionHistory(0, box)
     with pytest.raises(ValueError, match="action_history"):
         preset("ddpg", action_history=-1)
+
+
+# ------------------------------------------------------------------ auxiliary road head
+def test_the_road_head_learns_the_road_from_the_image_features_alone_and_travels_with_the_policy(tmp_path):
+    from snowlane.agents.train import export_policy
+    from snowlane.contract.observation import ROAD_AHEAD_KEY, ROAD_AHEAD_NAMES
+
+    torch.set_num_threads(1)
+    env = gym.make("snowlane/LaneKeeping-v0", observation="image", width=32, height=32)
+    obs, info = env.reset(seed=3)
+    truth = env.unwrapped.coefficients()
+    assert np.allclose(info[ROAD_AHEAD_KEY][:4], truth, atol=1e-6)  # the target is the frame's own road
+    agent = make_agent(preset("ar-cadpg", aux_road=1.0, batch_size=64, critic_lr=1e-3), env.observation_space,
+                       env.action_space, seed=0)
+    rb = ReplayBuffer(3000, agent.spec, agent.action_dim, seed=0, aux_dim=len(ROAD_AHEAD_NAMES))
+    OffPolicyLoop(agent, env, rb, lambda k: 500 + k, random_until=800, aux_key=ROAD_AHEAD_KEY).run(800)
+    rows = rb.aux[: rb.size]
+    assert not np.isnan(rows).any()  # every observation, the episodes' last ones too, has its target
+    # the replay pairs each observation with its own road: c0 (centreline left of the car) against d (car left)
+    assert np.corrcoef(rows[:, 0], rb.vector[: rb.size, 1])[0, 1] < -0.8
+    road = agent.nets["road"]
+    assert torch.allclose(road.mean, torch.as_tensor(rows.mean(0)), atol=1e-5)  # scaled when the warm-up ended
+    # its gradient reaches the CNN and not the kinematics branch: the image alone must answer it
+    b = rb.sample(64, torch.device("cpu"))
+    enc = agent.nets["encoder"]
+    enc.zero_grad()
+    road.loss(agent._features(enc, b.image, b.vector, augment=False, visual=True)[1], b.aux).backward()
+    assert enc.cnn[0].weight.grad.abs().sum() > 0 and enc.kin[0].weight.grad is None
+    held = rb.sample(256, torch.device("cpu"))
+    err = lambda: road.loss(agent._features(enc, held.image, held.vector, augment=False, visual=True)[1],  # noqa: E731
+                            held.aux).item()
+    before = err()
+    losses = [agent.update(rb)["road_loss"] for _ in range(300)]
+    assert err() < 0.5 * before and np.mean(losses[-20:]) < 0.5 * np.mean(losses[:20]), (before, err())
+    # the head is saved and loads with the policy; an agent without the option has none
+    ck = tmp_path / "ck.pt"
+    save_checkpoint(ck, {**agent.state_dict(), "env_steps": 800})
+    export_policy(ck, tmp_path / "policy.pt")
+    assert "road" in load_checkpoint(tmp_path / "policy.pt")["nets"]
+    assert "road" not in make_agent(preset("ar-cadpg"), env.observation_space, env.action_space).nets
+    with pytest.raises(ValueError, match="reads no image"):
+        preset("ddpg", aux_road=1.0)
+
+
+def test_mixing_recordings_without_targets_drops_the_auxiliary_term():
+    from snowlane.agents.common import MixedReplay
+
+    spec = ObsSpec.from_space(gym.spaces.Box(-1.0, 1.0, (1,), np.float32))
+    off, on = ReplayBuffer(100, spec, 1, seed=0), ReplayBuffer(100, spec, 1, seed=1, aux_dim=2)
+    for k in range(20):
+        off.add(np.zeros(1), np.zeros(1), 0.0, np.zeros(1), False, k == 19)
+        on.add(np.zeros(1), np.zeros(1), 0.0, np.zeros(1), False, k == 19, aux=[k, -k], next_aux=[0, 0])
+    assert on.sample(8, torch.device("cpu")).aux.shape == (8, 2)
+    b = MixedReplay(off, on).sample(8, torch.device("cpu"))
+    assert b.aux is None and b.behaviour.tolist() == [1.0] * 4 + [0.0] * 4

@@ -125,6 +125,8 @@ class Batch(NamedTuple):
     terminated: torch.Tensor
     behaviour: torch.Tensor | None = None
     """(B,) 1 where ``action`` is a recorded command the policy should stay near (TD3+BC's term); None: no term."""
+    aux: torch.Tensor | None = None
+    """(B, K) auxiliary targets of the observation (NaN rows: none was given), or None (the replay keeps none)."""
 
 
 class SequenceBatch(NamedTuple):
@@ -149,7 +151,7 @@ class SequenceBatch(NamedTuple):
 class ReplayBuffer:
     """Circular replay of observation rows (see module doc)."""
 
-    def __init__(self, capacity: int, spec: ObsSpec, action_dim: int, seed: int = 0):
+    def __init__(self, capacity: int, spec: ObsSpec, action_dim: int, seed: int = 0, aux_dim: int = 0):
         if capacity < 2:
             raise ValueError(f"replay capacity must be at least 2, got {capacity}")
         self.capacity = capacity
@@ -162,6 +164,8 @@ class ReplayBuffer:
         self.terminated = np.zeros(capacity, bool)
         self.is_final = np.zeros(capacity, bool)  # rows holding an episode's final observation
         self.episode = np.full(capacity, -1, np.int64)
+        self.aux = np.full((capacity, aux_dim), np.nan, np.float32) if aux_dim else None
+        """Auxiliary targets of each row's observation (``AgentConfig.aux_road``: the road the frame shows)."""
         self.ptr = 0
         self.size = 0
         self.episode_id = 0
@@ -172,10 +176,14 @@ class ReplayBuffer:
         per = self.vector.itemsize * self.vector.shape[1] + self.action.itemsize * self.action.shape[1] + 4 + 1 + 1 + 8
         if self.image is not None:
             per += int(np.prod(self.image.shape[1:]))
+        if self.aux is not None:
+            per += self.aux.itemsize * self.aux.shape[1]
         return per
 
-    def _write(self, image, vector, action, reward, terminated, final: bool) -> None:
+    def _write(self, image, vector, action, reward, terminated, final: bool, aux=None) -> None:
         i = self.ptr
+        if self.aux is not None:
+            self.aux[i] = np.nan if aux is None else aux
         if self.image is not None:
             self.image[i] = image
         self.vector[i] = vector
@@ -187,13 +195,15 @@ class ReplayBuffer:
         self.ptr = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def add(self, obs, action, reward: float, next_obs, terminated: bool, truncated: bool) -> None:
-        """Add one step; ``next_obs`` is stored only when the episode ends here."""
+    def add(self, obs, action, reward: float, next_obs, terminated: bool, truncated: bool,
+            aux=None, next_aux=None) -> None:
+        """Add one step; ``next_obs`` is stored only when the episode ends here. ``aux`` and ``next_aux``: the
+        observations' auxiliary targets (kept when the replay has ``aux_dim``; None: unknown)."""
         img, vec = self.spec.split(obs)
-        self._write(img, vec, action, reward, terminated, False)
+        self._write(img, vec, action, reward, terminated, False, aux)
         if terminated or truncated:
             nimg, nvec = self.spec.split(next_obs)
-            self._write(nimg, nvec, np.zeros_like(action), 0.0, False, True)
+            self._write(nimg, nvec, np.zeros_like(action), 0.0, False, True, next_aux)
             self.episode_id += 1
 
     def _invalid_rows(self) -> np.ndarray:
@@ -235,7 +245,7 @@ class ReplayBuffer:
             img = t(self.image[i], torch.uint8).permute(0, 3, 1, 2)
             nimg = t(self.image[j], torch.uint8).permute(0, 3, 1, 2)
         return Batch(img, t(self.vector[i]), t(self.action[i]), t(self.reward[i]), nimg, t(self.vector[j]),
-                     t(self.terminated[i]))
+                     t(self.terminated[i]), aux=t(self.aux[i]) if self.aux is not None else None)
 
     def sample_sequences(self, batch_size: int, length: int, device: torch.device) -> SequenceBatch:
         """Windows of ``length`` steps from one episode each; steps past its end are masked."""
@@ -288,9 +298,9 @@ class MixedReplay:
         """``draw(replay, n)`` from each replay in its share, concatenated, the recorded rows marked."""
         k, rest = self._split(batch_size)
         parts = [(draw(self.offline, k), 1.0)] + ([(draw(self.online, rest), 0.0)] if rest else [])
-        return kind(*[None if getattr(parts[0][0], f) is None else torch.cat([getattr(b, f) for b, _ in parts])
-                      for f in kind._fields[:-1]],
-                    behaviour=torch.cat([torch.full((len(b.reward),), v, device=device) for b, v in parts]))
+        fields = {f: None if any(getattr(b, f) is None for b, _ in parts) else torch.cat([getattr(b, f) for b, _ in parts])
+                  for f in kind._fields if f != "behaviour"}  # a part without a field (recordings: no aux) drops it
+        return kind(**fields, behaviour=torch.cat([torch.full((len(b.reward),), v, device=device) for b, v in parts]))
 
 
 # ---------------------------------------------------------------------------- noise

@@ -46,6 +46,10 @@ class AgentConfig:
     """Image encoder: the share of replayed samples whose kinematics after the speed (the twin's d and phi) are
     hidden in every update — set to the normaliser's mean, the same in both of the sample's observations — so
     that the camera has to carry where the lane is (0: off; acting always sees them)."""
+    aux_road: float = 0.0
+    """Image encoder: weight of an auxiliary loss beside the critic's (``networks.RoadHead``): predict from the visual
+    features alone the road the frame shows (the centreline cubic and the curvature ahead, the twin's truth in
+    training only), so the camera learns what the kinematics do not say (0: off)."""
     action_history: int = 0
     """Past commands the policy reads beside its observation (agent units, newest first; 0: none). The env's
     observation is extended by ``agents.common.ActionHistoryObservation`` in training and by the policy itself
@@ -92,6 +96,10 @@ class AgentConfig:
         if self.kinematics_dropout and self.encoder != "cnn-attention":
             raise ValueError("kinematics_dropout hides kinematics from an image encoder; "
                              f"the {self.encoder!r} encoder reads no image")
+        if self.aux_road < 0:
+            raise ValueError(f"aux_road must be >= 0, got {self.aux_road}")
+        if self.aux_road and self.encoder != "cnn-attention":
+            raise ValueError(f"aux_road trains an image encoder; the {self.encoder!r} encoder reads no image")
         if not 0 <= self.action_history <= 32:
             raise ValueError(f"action_history must be in [0, 32] steps, got {self.action_history}")
         if not 0 < self.gamma < 1 or not 0 < self.tau <= 1:

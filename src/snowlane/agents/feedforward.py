@@ -6,7 +6,7 @@ features detached (the encoder is shared, as in the paper, without letting the p
 losses pull it). Update:
 
 1. y = r + gamma (1 - terminated) Q'(z', mix(mu'(z'), mu_bar'(z')))     (robust.bootstrap_q)
-2. critic + encoder: minimise (Q(z, a) - y)^2
+2. critic + encoder: minimise (Q(z, a) - y)^2 (+ aux_road x the road head's error from the visual features)
 3. actor: minimise actor_loss(z)          (on the same s as the adversary)
    (a batch of recorded commands adds TD3+BC's behaviour term: ``robust.behaviour_regularised``)
 4. adversary, every ``adversary_every`` updates: minimise Q under its action
@@ -24,7 +24,8 @@ from snowlane.agents import robust
 from snowlane.agents.base import AgentBase
 from snowlane.agents.common import ReplayBuffer
 from snowlane.agents.config import AgentConfig
-from snowlane.agents.networks import CNNAttentionEncoder, VectorEncoder
+from snowlane.agents.networks import CNNAttentionEncoder, RoadHead, VectorEncoder
+from snowlane.contract.observation import ROAD_AHEAD_NAMES
 
 
 def random_shift(img: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
@@ -62,7 +63,15 @@ class FeedForwardAgent(AgentBase):
         else:
             raise ValueError(f"FeedForwardAgent does not take the {cfg.encoder!r} encoder")
         self._build(encoder)
+        if cfg.aux_road:  # trained with the encoder by the critic's optimiser, read by nothing that acts
+            self.nets["road"] = RoadHead(encoder.visual[0].out_features, len(ROAD_AHEAD_NAMES)).to(self.device)
+            self.optims["critic"].add_param_group({"params": list(self.nets["road"].parameters()), "name": "road"})
         self.gen = torch.Generator().manual_seed(seed)
+
+    def fit_normalizer(self, replay: ReplayBuffer) -> None:
+        super().fit_normalizer(replay)
+        if "road" in self.nets and replay.aux is not None:
+            self.nets["road"].fit(torch.as_tensor(replay.aux[: replay.size], device=self.device))
 
     def initial_state(self):
         return None
@@ -84,10 +93,11 @@ class FeedForwardAgent(AgentBase):
         m = getattr(self.nets["encoder"], "last_attention", None)
         return None if m is None else m[0].cpu().numpy()
 
-    def _features(self, encoder, image, vector, augment: bool):
+    def _features(self, encoder, image, vector, augment: bool, visual: bool = False):
+        """The encoder's features (and, with ``visual``, its visual features alone: (z, z_v))."""
         if image is not None and augment:
             image = random_shift(image, self.cfg.augment_shift_px, self.gen)
-        return encoder(image, self.norm(vector))
+        return encoder.encode(image, self.norm(vector)) if visual else encoder(image, self.norm(vector))
 
     def _hide_kinematics(self, b):
         """The batch with d and phi (the vector's entries 1 and 2) of a ``kinematics_dropout`` share of its
@@ -116,11 +126,16 @@ class FeedForwardAgent(AgentBase):
             q2 = robust.bootstrap_q(n["target_critic"], z2, a2, abar2, cfg.alpha, cfg.mixing)
             y = robust.td_target(b.reward, b.terminated, cfg.gamma, q2)
         # 2. critic (and encoder, unless the policy is frozen: the encoder is the actor's too)
-        z = self._features(n["encoder"], b.image, b.vector, augment=True)
+        road = "road" in n and b.aux is not None and not self.freeze_policy
+        z, zv = self._features(n["encoder"], b.image, b.vector, augment=True, visual=True) if road else \
+            (self._features(n["encoder"], b.image, b.vector, augment=True), None)
         q = n["critic"](z.detach() if self.freeze_policy else z, b.action)
         critic_loss = F.mse_loss(q, y)
-        self._step("critic", critic_loss)
+        aux_loss = n["road"].loss(zv, b.aux) if road else None
+        self._step("critic", critic_loss if aux_loss is None else critic_loss + cfg.aux_road * aux_loss)
         out = {"critic_loss": critic_loss.item(), "q": q.mean().item()}
+        if aux_loss is not None:
+            out["road_loss"] = aux_loss.item()
         if self.freeze_policy:
             self._update_targets()
             self.updates += 1

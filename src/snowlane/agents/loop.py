@@ -57,6 +57,8 @@ class OffPolicyLoop:
     """No update before this env step, though the agent acts from ``random_until`` (fine-tuning a trained
     policy: it drives at once, and learns once its replay holds a few transitions)."""
     hooks: list = field(default_factory=list)
+    aux_key: str = ""
+    """Info key of each observation's auxiliary targets, stored with it in the replay (empty: none)."""
     seed: int = 0
     """Seeds the random warm-up actions."""
     episode: int = 0
@@ -70,23 +72,30 @@ class OffPolicyLoop:
         """Run from ``self.step`` to ``end_step`` env steps."""
         agent, env, replay = self.agent, self.env, self.replay
         rng = np.random.default_rng(self.seed)
-        obs, _ = env.reset(seed=self.episode_seed(self.episode))
+        obs, info = env.reset(seed=self.episode_seed(self.episode))
         state = agent.initial_state()
         ret, errors, length, debt = 0.0, [], 0, 0.0
+        aux_of = (lambda i: i.get(self.aux_key)) if self.aux_key else (lambda i: None)  # noqa: E731
+        aux = aux_of(info)
         while self.step < end_step:
             if self.step < self.random_until:
                 a = rng.uniform(-1, 1, agent.action_dim).astype(np.float32)
             else:
                 a, state = agent.act(obs, state, explore=True)
             next_obs, r, term, trunc, info = env.step(agent.to_env(a))
-            replay.add(obs, a, float(r), next_obs, term, trunc)
-            ret, length, obs = ret + float(r), length + 1, next_obs
+            next_aux = aux_of(info)
+            if self.aux_key:
+                replay.add(obs, a, float(r), next_obs, term, trunc, aux=aux, next_aux=next_aux)
+            else:
+                replay.add(obs, a, float(r), next_obs, term, trunc)
+            ret, length, obs, aux = ret + float(r), length + 1, next_obs, next_aux
             if "lateral_error_m" in info:
                 errors.append(info["lateral_error_m"])
             self.step += 1
             if term or trunc:
                 self._episode_end(EpisodeEnd(self.step, ret, rmse(errors), length, info.get("event") in FAILURES))
-                obs, _ = env.reset(seed=self.episode_seed(self.episode))
+                obs, info = env.reset(seed=self.episode_seed(self.episode))
+                aux = aux_of(info)
                 state = agent.initial_state()
                 agent.reset_noise()
                 ret, errors, length = 0.0, [], 0

@@ -101,15 +101,48 @@ class CNNAttentionEncoder(nn.Module):
         self.last_attention: torch.Tensor | None = None
 
     def forward(self, image: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
+        return self.encode(image, vector)[0]
+
+    def encode(self, image: torch.Tensor, vector: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(z, z_v): the fused features, and the visual ones alone (what an auxiliary head reads)."""
         f = self.cnn(image.float() / 255.0)
         if self.channel is not None:
             f = self.channel(f)
         f, m = self.spatial(f)
         self.last_attention = m.detach()
-        z = self.visual(f.flatten(1))
-        if self.kin is not None:
-            z = torch.cat([z, self.kin(vector)], dim=-1)
-        return self.fuse(z)
+        zv = self.visual(f.flatten(1))
+        z = torch.cat([zv, self.kin(vector)], dim=-1) if self.kin is not None else zv
+        return self.fuse(z), zv
+
+
+class RoadHead(nn.Module):
+    """An auxiliary head: the road a frame shows (``contract.observation.ROAD_AHEAD_NAMES``) from the image's
+    visual features alone, in units scaled by the targets' spread (``fit``), so that the encoder must learn to see
+    the lane (Jaderberg et al. 2017's auxiliary tasks; the kinematics cannot answer it for the image)."""
+
+    def __init__(self, feat: int, targets: int):
+        super().__init__()
+        self.net = nn.Linear(feat, targets)
+        self.register_buffer("mean", torch.zeros(targets))
+        self.register_buffer("std", torch.ones(targets))
+
+    def fit(self, targets: torch.Tensor) -> None:
+        """Scale from rows of targets (NaN rows skipped)."""
+        ok = targets[~torch.isnan(targets).any(dim=1)]
+        if len(ok) >= 2:
+            self.mean.copy_(ok.mean(dim=0))
+            self.std.copy_(ok.std(dim=0).clamp_min(1e-4))
+
+    def loss(self, zv: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """Mean squared error in scaled units over the rows that have targets (0 when none has)."""
+        ok = ~torch.isnan(targets).any(dim=1)
+        if not ok.any():
+            return zv.sum() * 0.0
+        return ((self.net(zv[ok]) - (targets[ok] - self.mean) / self.std) ** 2).mean()
+
+    def forward(self, zv: torch.Tensor) -> torch.Tensor:
+        """The predicted targets, in their own units."""
+        return self.net(zv) * self.std + self.mean
 
 
 class RecurrentEncoder(nn.Module):

@@ -26,6 +26,7 @@ from snowlane.agents.config import ALGORITHMS, preset
 from snowlane.agents.curves import plot_training
 from snowlane.agents.loop import EpisodeEnd, Hook, OffPolicyLoop, evaluate
 from snowlane.agents.registry import make_agent, space_to_json
+from snowlane.contract.observation import ROAD_AHEAD_KEY, ROAD_AHEAD_NAMES
 from snowlane.seeds import VALIDATION_SEED_BASE, train_seed
 
 SNOWLANE_ENV = "snowlane/LaneKeeping-v0"
@@ -83,6 +84,9 @@ class TrainConfig:
     """What the policy reads in training (snowlane env): 'truth' (the twin's d, phi, c0..c3) or 'perceived+map' (the
     car's: the centreline DCNN on the snowy frame without desnowing, the route map inside junctions; for ar-cadpg its
     d and phi), so it learns on the errors it will drive with."""
+    aux_road: float = 0.0
+    """ar-cadpg: weight of the auxiliary loss that predicts the road the frame shows (the centreline cubic and the
+    curvature ahead) from the image's features alone (0: off; AgentConfig.aux_road). Snowlane env only."""
     action_history: int = 0
     """The policy also reads its last N commands (0: off; AgentConfig.action_history): what a dead time and
     actuator lags still hold back, e.g. 4 with --reality jetracer-stock (80 ms dead time at 30 Hz)."""
@@ -106,6 +110,8 @@ class TrainConfig:
             raise ValueError(f"inputs must be one of {TRAIN_INPUTS}, got {self.inputs!r}")
         if self.inputs != "truth" and self.env != SNOWLANE_ENV:
             raise ValueError(f"--inputs {self.inputs} applies to the snowlane env, not {self.env!r}")
+        if self.aux_road and self.env != SNOWLANE_ENV:
+            raise ValueError(f"--aux-road needs the snowlane env's road truth, not {self.env!r}")
         if self.replay_size < 1000:
             raise ValueError(f"replay_size must be at least 1000, got {self.replay_size}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
@@ -150,6 +156,8 @@ def agent_config(cfg: TrainConfig):
         over["kinematics_dropout"] = cfg.kinematics_dropout
     if cfg.action_history:
         over["action_history"] = cfg.action_history
+    if cfg.aux_road:
+        over["aux_road"] = cfg.aux_road
     return preset(cfg.algo, **over)
 
 
@@ -221,6 +229,9 @@ def build_agent(cfg: TrainConfig, env):
         acfg = config_from_checkpoint(ck)
         if acfg.algo != cfg.algo:
             raise ValueError(f"checkpoint {cfg.resume} is {acfg.algo}, not {cfg.algo}")
+        if bool(acfg.aux_road) != bool(cfg.aux_road):
+            raise ValueError(f"checkpoint {cfg.resume} was trained with aux_road {acfg.aux_road}; resume it with "
+                             f"--aux-road {acfg.aux_road}")
         if acfg.action_history != cfg.action_history:
             raise ValueError(f"checkpoint {cfg.resume} reads {acfg.action_history} past commands; resume it with "
                              f"--action-history {acfg.action_history}")
@@ -239,7 +250,9 @@ def train(cfg: TrainConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     env, eval_env = make_env(cfg), make_env(cfg)
     agent, start = build_agent(cfg, env)
-    replay = ReplayBuffer(cfg.replay_size, agent.spec, agent.action_dim, cfg.seed)
+    road = bool(agent.cfg.aux_road)
+    replay = ReplayBuffer(cfg.replay_size, agent.spec, agent.action_dim, cfg.seed,
+                          aux_dim=len(ROAD_AHEAD_NAMES) if road else 0)
     (out / "config.json").write_text(json.dumps({"train": dataclasses.asdict(cfg), "agent": dataclasses.asdict(agent.cfg),
                                                  "bytes_per_transition": replay.bytes_per_transition}, indent=2))
     save = lambda name, step: _save(agent, out / name, step, cfg, env)  # noqa: E731
@@ -251,6 +264,7 @@ def train(cfg: TrainConfig) -> dict:
     warm = min(cfg.learning_starts, 1000) if cfg.resume else cfg.learning_starts  # a resumed run refills replay
     loop = OffPolicyLoop(agent, env, replay, lambda k: train_seed(cfg.seed, k), random_until=start + warm,
                          fit_normalizer=not cfg.resume, updates_per_step=cfg.updates_per_step, hooks=hooks,
+                         aux_key=ROAD_AHEAD_KEY if road else "",
                          seed=cfg.seed, episode=start // 1000, step=start)  # a resumed run gets fresh episode seeds
     t0 = time.time()
     try:
@@ -293,9 +307,9 @@ def _save(agent, path: Path, env_steps: int, cfg: TrainConfig, env) -> None:
 
 POLICY_KEYS = ("config", "norm", "updates", "action_low", "action_high", "env_steps", "obs_mode", "image_size", "env",
                "observation_space", "action_space")
-EXPORTED_NETS = ("encoder", "actor", "critic", "adversary")
-"""What a shipped policy keeps: the networks to act, and the critic and adversary that fine-tuning
-continues from (targets and optimiser states are rebuilt from them)."""
+EXPORTED_NETS = ("encoder", "actor", "critic", "adversary", "road")
+"""What a shipped policy keeps: the networks to act, the critic and adversary that fine-tuning
+continues from (targets and optimiser states are rebuilt from them), and an auxiliary road head (``--aux-road``)."""
 
 
 def export_policy(checkpoint: Path, out: Path) -> Path:

@@ -41,6 +41,15 @@ OBSERVATION_MODES = ("state", "image", "perceived")
 'image': a Dict of the camera image and the kinematics vector."""
 IMAGE_KEY, KINEMATICS_KEY = "image", "kinematics"
 
+ROAD_AHEAD_KEY = "road_ahead"
+"""Info key of the twin's image observations: what the frame shows of the road, ``ROAD_AHEAD_NAMES``, from the
+twin's truth. A training target for an image encoder's auxiliary head (``AgentConfig.aux_road``), never an input:
+a car has no such thing."""
+ROAD_AHEAD_NAMES = ("c0", "c1", "c2", "c3", "curvature_ahead")
+"""The centreline cubic (the state vector's c0..c3) and the signed largest curvature within the look-ahead (1/m)."""
+ROAD_AHEAD_LOW = np.append(STATE_LOW[3:], -10.0).astype(np.float32)
+ROAD_AHEAD_HIGH = np.append(STATE_HIGH[3:], 10.0).astype(np.float32)
+
 
 def state_vector(d: float, phi: float, v: float, coefficients) -> np.ndarray:
     """The clipped float32 state vector ``[d, phi, v, c0..c3]``."""
@@ -48,6 +57,12 @@ def state_vector(d: float, phi: float, v: float, coefficients) -> np.ndarray:
     obs[0], obs[1], obs[2] = d, phi, v
     obs[3:] = coefficients
     return np.minimum(np.maximum(obs, STATE_LOW, out=obs), STATE_HIGH, out=obs)
+
+
+def road_ahead(coefficients, curvature_ahead: float) -> np.ndarray:
+    """The clipped float32 ``ROAD_AHEAD_NAMES`` vector."""
+    out = np.append(np.asarray(coefficients, np.float32), np.float32(curvature_ahead))
+    return np.clip(out, ROAD_AHEAD_LOW, ROAD_AHEAD_HIGH)
 
 
 def kinematics(state: np.ndarray) -> np.ndarray:

@@ -355,6 +355,8 @@ class LaneKeepingEnv(gym.Env):
             "slip_angle_rad": st.slip_angle, "event": event, "time_s": self.world.time_s,
             "x": st.x, "y": st.y, "yaw": st.yaw, "town": self.town.name,
         }
+        if self.config.observation == "image":  # the auxiliary head's target (AgentConfig.aux_road), not an input
+            info[obs_contract.ROAD_AHEAD_KEY] = obs_contract.road_ahead(self.coefficients(), info["curvature_ahead"])
         if self.perceived is not None:
             info["perceived_lateral_m"] = self.perceived.lateral_m
             info["perceived_heading_rad"] = self.perceived.heading_rad
