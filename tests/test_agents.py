@@ -417,3 +417,34 @@ def test_mixing_recordings_without_targets_drops_the_auxiliary_term():
     assert on.sample(8, torch.device("cpu")).aux.shape == (8, 2)
     b = MixedReplay(off, on).sample(8, torch.device("cpu"))
     assert b.aux is None and b.behaviour.tolist() == [1.0] * 4 + [0.0] * 4
+
+
+# ------------------------------------------------------------------ CAPS smoothness
+def test_caps_terms_make_the_actor_less_sensitive_to_input_noise_and_to_the_next_step():
+    torch.set_num_threads(1)
+    env = Target1D()
+    rb = ReplayBuffer(2000, ObsSpec.from_space(env.observation_space), 1, seed=0)
+    _fill(rb, env, 600, np.random.default_rng(0))
+    probe = rb.sample(512, torch.device("cpu"))
+    gen = torch.Generator().manual_seed(7)
+
+    def trained(**caps):
+        agent = make_agent(preset("ddpg", actor_lr=1e-3, critic_lr=1e-3, batch_size=64, **caps),
+                           env.observation_space, env.action_space, seed=0)
+        agent.fit_normalizer(rb)
+        outs = [agent.update(rb) for _ in range(200)]
+        actor = lambda v: agent.nets["actor"](agent.norm(v))  # noqa: E731
+        with torch.no_grad():
+            noisy = probe.vector + 0.2 * agent.norm.std[0] * torch.randn(probe.vector.shape, generator=gen)
+            spatial = (actor(probe.vector) - actor(noisy)).abs().mean().item()
+            temporal = (actor(probe.vector) - actor(probe.next_vector)).abs().mean().item()
+        return spatial, temporal, outs[-1]
+
+    s0, t0, out0 = trained()
+    s1, _, out1 = trained(smooth_spatial=100.0, smooth_sigma=0.2)  # weights against |Q| scaled to 1
+    _, t2, out2 = trained(smooth_temporal=50.0)
+    assert "smoothness" not in out0 and out1["smoothness"] >= 0 and out2["smoothness"] >= 0
+    assert s1 < 0.5 * s0, (s0, s1)
+    assert t2 < 0.5 * t0, (t0, t2)
+    with pytest.raises(ValueError, match="smooth_sigma"):
+        preset("ddpg", smooth_spatial=1.0, smooth_sigma=0.0)

@@ -46,6 +46,16 @@ class AgentConfig:
     """Image encoder: the share of replayed samples whose kinematics after the speed (the twin's d and phi) are
     hidden in every update — set to the normaliser's mean, the same in both of the sample's observations — so
     that the camera has to carry where the lane is (0: off; acting always sees them)."""
+    smooth_temporal: float = 0.0
+    """CAPS (Mysore et al. 2021): weight of the temporal smoothness term ``|mu(s) - mu(s')|^2`` in the actor's loss,
+    consecutive observations asking for alike actions (0: off). With either CAPS term on, the Q term is scaled by its
+    mean magnitude (as TD3+BC's lambda), so the weights read the same whatever the reward's scale."""
+    smooth_spatial: float = 0.0
+    """CAPS: weight of the spatial term ``|mu(s) - mu(s~)|^2``, ``s~`` the observation's vector with Gaussian noise of
+    ``smooth_sigma`` (in the normaliser's standard deviations) added: an input error of that size moves the action
+    little (perceived d and phi are the true ones plus such errors). 0: off."""
+    smooth_sigma: float = 0.1
+    """CAPS: the spatial term's noise, in standard deviations of each normalised entry."""
     aux_road: float = 0.0
     """Image encoder: weight of an auxiliary loss beside the critic's (``networks.RoadHead``): predict from the visual
     features alone the road the frame shows (the centreline cubic and the curvature ahead, the twin's truth in
@@ -96,6 +106,11 @@ class AgentConfig:
         if self.kinematics_dropout and self.encoder != "cnn-attention":
             raise ValueError("kinematics_dropout hides kinematics from an image encoder; "
                              f"the {self.encoder!r} encoder reads no image")
+        if min(self.smooth_temporal, self.smooth_spatial) < 0 or self.smooth_sigma <= 0:
+            raise ValueError("smooth_temporal and smooth_spatial must be >= 0 and smooth_sigma > 0, got "
+                             f"{self.smooth_temporal}, {self.smooth_spatial}, {self.smooth_sigma}")
+        if (self.smooth_temporal or self.smooth_spatial) and self.encoder == "recurrent":
+            raise ValueError("the CAPS smoothness terms are built for the feed-forward agents, not the recurrent one")
         if self.aux_road < 0:
             raise ValueError(f"aux_road must be >= 0, got {self.aux_road}")
         if self.aux_road and self.encoder != "cnn-attention":

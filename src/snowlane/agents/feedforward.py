@@ -8,7 +8,8 @@ losses pull it). Update:
 1. y = r + gamma (1 - terminated) Q'(z', mix(mu'(z'), mu_bar'(z')))     (robust.bootstrap_q)
 2. critic + encoder: minimise (Q(z, a) - y)^2 (+ aux_road x the road head's error from the visual features)
 3. actor: minimise actor_loss(z)          (on the same s as the adversary)
-   (a batch of recorded commands adds TD3+BC's behaviour term: ``robust.behaviour_regularised``)
+   (a batch of recorded commands adds TD3+BC's behaviour term: ``robust.behaviour_regularised``;
+   CAPS's smoothness terms, when asked for: ``_smoothness``)
 4. adversary, every ``adversary_every`` updates: minimise Q under its action
 5. Polyak-average every target network.
 """
@@ -112,6 +113,26 @@ class FeedForwardAgent(AgentBase):
 
         return b._replace(vector=hidden(b.vector), next_vector=hidden(b.next_vector))
 
+    def _smoothness(self, b) -> torch.Tensor:
+        """CAPS (Mysore et al. 2021): ``smooth_temporal |mu(s) - mu(s')|^2 + smooth_spatial |mu(s) - mu(s~)|^2``,
+        batch means; s~ is s with N(0, smooth_sigma) added to its normalised vector. The features of s, s' and s~
+        come from the online encoder without gradient and without augmentation (the actor reads the encoder
+        detached, as everywhere), so the terms compare like with like."""
+        cfg, n = self.cfg, self.nets
+        with torch.no_grad():
+            z = self._features(n["encoder"], b.image, b.vector, augment=False)
+            pairs = []
+            if cfg.smooth_temporal:
+                pairs.append((cfg.smooth_temporal, self._features(n["encoder"], b.next_image, b.next_vector,
+                                                                  augment=False)))
+            if cfg.smooth_spatial:
+                v = self.norm(b.vector)
+                noise = torch.randn(v.shape, generator=self.gen).to(v.device)
+                noise[:, v.shape[1] - self.action_dim * cfg.action_history:] = 0  # its own commands: known exactly
+                pairs.append((cfg.smooth_spatial, n["encoder"](b.image, v + cfg.smooth_sigma * noise)))
+        a = n["actor"](z)
+        return sum(w * ((a - n["actor"](other)) ** 2).sum(-1).mean() for w, other in pairs)
+
     def update(self, replay: ReplayBuffer) -> dict[str, float]:
         cfg, n = self.cfg, self.nets
         b = replay.sample(cfg.batch_size, self.device)
@@ -153,6 +174,10 @@ class FeedForwardAgent(AgentBase):
         elif b.behaviour is not None:  # fine-tuning on recorded commands: stay near them (TD3+BC)
             actor_loss = robust.behaviour_regularised(actor_loss, a, b.action, b.behaviour, cfg.bc_alpha)
         actor_loss = actor_loss.mean()
+        if cfg.smooth_temporal or cfg.smooth_spatial:
+            smooth = self._smoothness(b)
+            actor_loss = actor_loss / actor_loss.abs().detach().clamp_min(1e-6) + smooth
+            out["smoothness"] = smooth.item()
         self._step("actor", actor_loss)
         out["actor_loss"] = actor_loss.item()
         # 4. adversary

@@ -84,6 +84,13 @@ class TrainConfig:
     """What the policy reads in training (snowlane env): 'truth' (the twin's d, phi, c0..c3) or 'perceived+map' (the
     car's: the centreline DCNN on the snowy frame without desnowing, the route map inside junctions; for ar-cadpg its
     d and phi), so it learns on the errors it will drive with."""
+    smooth_temporal: float = 0.0
+    """Feed-forward agents: CAPS's temporal smoothness weight (AgentConfig.smooth_temporal; 0: off)."""
+    smooth_spatial: float = 0.0
+    """Feed-forward agents: CAPS's spatial smoothness weight, an input error of --smooth-sigma moving the action
+    little (AgentConfig.smooth_spatial; 0: off)."""
+    smooth_sigma: float = 0.1
+    """CAPS's spatial noise, in the normaliser's standard deviations."""
     aux_road: float = 0.0
     """ar-cadpg: weight of the auxiliary loss that predicts the road the frame shows (the centreline cubic and the
     curvature ahead) from the image's features alone (0: off; AgentConfig.aux_road). Snowlane env only."""
@@ -158,6 +165,9 @@ def agent_config(cfg: TrainConfig):
         over["action_history"] = cfg.action_history
     if cfg.aux_road:
         over["aux_road"] = cfg.aux_road
+    if cfg.smooth_temporal or cfg.smooth_spatial:
+        over.update(smooth_temporal=cfg.smooth_temporal, smooth_spatial=cfg.smooth_spatial,
+                    smooth_sigma=cfg.smooth_sigma)
     return preset(cfg.algo, **over)
 
 
