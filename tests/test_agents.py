@@ -367,35 +367,41 @@ def test_an_action_history_extends_the_vector_and_is_kept_newest_first():
 # ------------------------------------------------------------------ auxiliary road head
 def test_the_road_head_learns_the_road_from_the_image_features_alone_and_travels_with_the_policy(tmp_path):
     from snowlane.agents.train import export_policy
-    from snowlane.contract.observation import ROAD_AHEAD_KEY, ROAD_AHEAD_NAMES
+    from snowlane.contract.observation import ROAD_AHEAD_KEY, ROAD_AHEAD_NAMES, road_ahead
 
     torch.set_num_threads(1)
     env = gym.make("snowlane/LaneKeeping-v0", observation="image", width=32, height=32)
     obs, info = env.reset(seed=3)
-    truth = env.unwrapped.coefficients()
-    assert np.allclose(info[ROAD_AHEAD_KEY][:4], truth, atol=1e-6)  # the target is the frame's own road
+    c = env.unwrapped.coefficients()
+    assert np.allclose(info[ROAD_AHEAD_KEY], road_ahead(c, info["curvature_ahead"]))  # the frame's own road
+    assert info[ROAD_AHEAD_KEY][0] == pytest.approx(c[0]) and info[ROAD_AHEAD_KEY][-1] == info["curvature_ahead"]
     agent = make_agent(preset("ar-cadpg", aux_road=1.0, batch_size=64, critic_lr=1e-3), env.observation_space,
                        env.action_space, seed=0)
     rb = ReplayBuffer(3000, agent.spec, agent.action_dim, seed=0, aux_dim=len(ROAD_AHEAD_NAMES))
+    held = ReplayBuffer(1000, agent.spec, agent.action_dim, seed=1, aux_dim=len(ROAD_AHEAD_NAMES))
     OffPolicyLoop(agent, env, rb, lambda k: 500 + k, random_until=800, aux_key=ROAD_AHEAD_KEY).run(800)
+    OffPolicyLoop(agent, env, held, lambda k: 9000 + k, random_until=300, fit_normalizer=False,
+                  aux_key=ROAD_AHEAD_KEY).run(300)  # other episodes, never trained on
     rows = rb.aux[: rb.size]
     assert not np.isnan(rows).any()  # every observation, the episodes' last ones too, has its target
-    # the replay pairs each observation with its own road: c0 (centreline left of the car) against d (car left)
+    # the replay pairs each observation with its own road: the centreline's offset under the car against d
     assert np.corrcoef(rows[:, 0], rb.vector[: rb.size, 1])[0, 1] < -0.8
-    road = agent.nets["road"]
-    assert torch.allclose(road.mean, torch.as_tensor(rows.mean(0)), atol=1e-5)  # scaled when the warm-up ended
+    road, enc = agent.nets["road"], agent.nets["encoder"]
     # its gradient reaches the CNN and not the kinematics branch: the image alone must answer it
     b = rb.sample(64, torch.device("cpu"))
-    enc = agent.nets["encoder"]
     enc.zero_grad()
     road.loss(agent._features(enc, b.image, b.vector, augment=False, visual=True)[1], b.aux).backward()
     assert enc.cnn[0].weight.grad.abs().sum() > 0 and enc.kin[0].weight.grad is None
-    held = rb.sample(256, torch.device("cpu"))
-    err = lambda: road.loss(agent._features(enc, held.image, held.vector, augment=False, visual=True)[1],  # noqa: E731
-                            held.aux).item()
-    before = err()
+    test = held.sample(256, torch.device("cpu"))
+
+    def r2():  # of the offsets 0.75-1.5 m ahead, on the held-out frames
+        with torch.no_grad():
+            p = road(agent._features(enc, test.image, test.vector, augment=False, visual=True)[1])
+        return (1 - ((p - test.aux) ** 2).mean(0) / test.aux.var(0))[2:5].mean().item()
+
+    before = r2()
     losses = [agent.update(rb)["road_loss"] for _ in range(300)]
-    assert err() < 0.5 * before and np.mean(losses[-20:]) < 0.5 * np.mean(losses[:20]), (before, err())
+    assert r2() > max(before, 0) + 0.3 and np.mean(losses[-20:]) < 0.7 * np.mean(losses[:20]), (before, r2())
     # the head is saved and loads with the policy; an agent without the option has none
     ck = tmp_path / "ck.pt"
     save_checkpoint(ck, {**agent.state_dict(), "env_steps": 800})

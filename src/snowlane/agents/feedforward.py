@@ -26,7 +26,7 @@ from snowlane.agents.base import AgentBase
 from snowlane.agents.common import ReplayBuffer
 from snowlane.agents.config import AgentConfig
 from snowlane.agents.networks import CNNAttentionEncoder, RoadHead, VectorEncoder
-from snowlane.contract.observation import ROAD_AHEAD_NAMES
+from snowlane.contract.observation import ROAD_AHEAD_SCALE
 
 
 def random_shift(img: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
@@ -65,14 +65,9 @@ class FeedForwardAgent(AgentBase):
             raise ValueError(f"FeedForwardAgent does not take the {cfg.encoder!r} encoder")
         self._build(encoder)
         if cfg.aux_road:  # trained with the encoder by the critic's optimiser, read by nothing that acts
-            self.nets["road"] = RoadHead(encoder.visual[0].out_features, len(ROAD_AHEAD_NAMES)).to(self.device)
+            self.nets["road"] = RoadHead(encoder.visual[0].out_features, ROAD_AHEAD_SCALE).to(self.device)
             self.optims["critic"].add_param_group({"params": list(self.nets["road"].parameters()), "name": "road"})
         self.gen = torch.Generator().manual_seed(seed)
-
-    def fit_normalizer(self, replay: ReplayBuffer) -> None:
-        super().fit_normalizer(replay)
-        if "road" in self.nets and replay.aux is not None:
-            self.nets["road"].fit(torch.as_tensor(replay.aux[: replay.size], device=self.device))
 
     def initial_state(self):
         return None

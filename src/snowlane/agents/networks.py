@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -117,32 +118,26 @@ class CNNAttentionEncoder(nn.Module):
 
 class RoadHead(nn.Module):
     """An auxiliary head: the road a frame shows (``contract.observation.ROAD_AHEAD_NAMES``) from the image's
-    visual features alone, in units scaled by the targets' spread (``fit``), so that the encoder must learn to see
-    the lane (Jaderberg et al. 2017's auxiliary tasks; the kinematics cannot answer it for the image)."""
+    visual features alone, so that the encoder must learn to see the lane (Jaderberg et al. 2017's auxiliary
+    tasks; the kinematics cannot answer it for the image). Its loss is a Huber loss in each target's fixed unit
+    (``scale``): a fixed unit, not one fitted to a warm-up whose straights show little of the curves to come, and
+    Huber, so the few frames at a route's end or a junction's tightest turn do not drown the critic's loss."""
 
-    def __init__(self, feat: int, targets: int):
+    def __init__(self, feat: int, scale):
         super().__init__()
-        self.net = nn.Linear(feat, targets)
-        self.register_buffer("mean", torch.zeros(targets))
-        self.register_buffer("std", torch.ones(targets))
-
-    def fit(self, targets: torch.Tensor) -> None:
-        """Scale from rows of targets (NaN rows skipped)."""
-        ok = targets[~torch.isnan(targets).any(dim=1)]
-        if len(ok) >= 2:
-            self.mean.copy_(ok.mean(dim=0))
-            self.std.copy_(ok.std(dim=0).clamp_min(1e-4))
+        self.net = nn.Linear(feat, len(scale))
+        self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32))
 
     def loss(self, zv: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-        """Mean squared error in scaled units over the rows that have targets (0 when none has)."""
+        """Mean Huber loss (beta 1 unit) over the rows that have targets (0 when none has)."""
         ok = ~torch.isnan(targets).any(dim=1)
         if not ok.any():
             return zv.sum() * 0.0
-        return ((self.net(zv[ok]) - (targets[ok] - self.mean) / self.std) ** 2).mean()
+        return F.smooth_l1_loss(self.net(zv[ok]), targets[ok] / self.scale)
 
     def forward(self, zv: torch.Tensor) -> torch.Tensor:
         """The predicted targets, in their own units."""
-        return self.net(zv) * self.std + self.mean
+        return self.net(zv) * self.scale
 
 
 class RecurrentEncoder(nn.Module):

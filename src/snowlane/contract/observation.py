@@ -45,10 +45,16 @@ ROAD_AHEAD_KEY = "road_ahead"
 """Info key of the twin's image observations: what the frame shows of the road, ``ROAD_AHEAD_NAMES``, from the
 twin's truth. A training target for an image encoder's auxiliary head (``AgentConfig.aux_road``), never an input:
 a car has no such thing."""
-ROAD_AHEAD_NAMES = ("c0", "c1", "c2", "c3", "curvature_ahead")
-"""The centreline cubic (the state vector's c0..c3) and the signed largest curvature within the look-ahead (1/m)."""
-ROAD_AHEAD_LOW = np.append(STATE_LOW[3:], -10.0).astype(np.float32)
-ROAD_AHEAD_HIGH = np.append(STATE_HIGH[3:], 10.0).astype(np.float32)
+ROAD_AHEAD_STATIONS_M = (0.0, 0.375, 0.75, 1.125, 1.5)
+"""Distances ahead (m, over the centreline fit's look-ahead) at which the road's lateral offset is a target."""
+ROAD_AHEAD_NAMES = tuple(f"y{x:g}" for x in ROAD_AHEAD_STATIONS_M) + ("curvature_ahead",)
+"""The centreline's lateral offset (m, + left) at each station, then the signed largest curvature within the
+look-ahead (1/m): the centreline cubic c0..c3 as offsets, which stay on one scale where the cubic's coefficients
+do not (c3 spreads 100x wider on curves than on the straights a warm-up sees)."""
+ROAD_AHEAD_SCALE = np.array([0.05] * len(ROAD_AHEAD_STATIONS_M) + [1.0], np.float32)
+"""The unit of each target in the head's loss: 5 cm of offset (the lane is 0.5 m wide in the twin), 1 per metre."""
+ROAD_AHEAD_LIMIT = np.array([1.0] * len(ROAD_AHEAD_STATIONS_M) + [10.0], np.float32)
+"""Targets are clipped to +- this (a route's end, a junction's tightest turn)."""
 
 
 def state_vector(d: float, phi: float, v: float, coefficients) -> np.ndarray:
@@ -60,9 +66,11 @@ def state_vector(d: float, phi: float, v: float, coefficients) -> np.ndarray:
 
 
 def road_ahead(coefficients, curvature_ahead: float) -> np.ndarray:
-    """The clipped float32 ``ROAD_AHEAD_NAMES`` vector."""
-    out = np.append(np.asarray(coefficients, np.float32), np.float32(curvature_ahead))
-    return np.clip(out, ROAD_AHEAD_LOW, ROAD_AHEAD_HIGH)
+    """The clipped float32 ``ROAD_AHEAD_NAMES`` vector from the centreline cubic and the curvature ahead."""
+    c0, c1, c2, c3 = (float(c) for c in coefficients)
+    x = np.asarray(ROAD_AHEAD_STATIONS_M, np.float64)
+    out = np.append(c0 + x * (c1 + x * (c2 + x * c3)), curvature_ahead).astype(np.float32)
+    return np.clip(out, -ROAD_AHEAD_LIMIT, ROAD_AHEAD_LIMIT)
 
 
 def kinematics(state: np.ndarray) -> np.ndarray:
