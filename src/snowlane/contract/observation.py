@@ -52,7 +52,7 @@ ROAD_AHEAD_NAMES = tuple(f"y{x:g}" for x in ROAD_AHEAD_STATIONS_M) + ("curvature
 look-ahead (1/m): the centreline cubic c0..c3 as offsets, which stay on one scale where the cubic's coefficients
 do not (c3 spreads 100x wider on curves than on the straights a warm-up sees)."""
 ROAD_AHEAD_SCALE = np.array([0.05] * len(ROAD_AHEAD_STATIONS_M) + [1.0], np.float32)
-"""The unit of each target in the head's loss: 5 cm of offset (the lane is 0.5 m wide in the twin), 1 per metre."""
+"""The unit of each target in the head's loss: 5 cm of offset (the twin's lanes are 0.4 m wide), 1 per metre."""
 ROAD_AHEAD_LIMIT = np.array([1.0] * len(ROAD_AHEAD_STATIONS_M) + [10.0], np.float32)
 """Targets are clipped to +- this (a route's end, a junction's tightest turn)."""
 
