@@ -370,7 +370,9 @@ def test_the_road_head_learns_the_road_from_the_image_features_alone_and_travels
     from snowlane.contract.observation import ROAD_AHEAD_KEY, ROAD_AHEAD_NAMES, road_ahead
 
     torch.set_num_threads(1)
-    env = gym.make("snowlane/LaneKeeping-v0", observation="image", width=32, height=32)
+    assert ROAD_AHEAD_KEY not in gym.make("snowlane/LaneKeeping-v0", observation="image", width=32,
+                                          height=32).reset(seed=3)[1]  # only when asked for: it costs a fit a step
+    env = gym.make("snowlane/LaneKeeping-v0", observation="image", width=32, height=32, road_ahead=True)
     obs, info = env.reset(seed=3)
     c = env.unwrapped.coefficients()
     assert np.allclose(info[ROAD_AHEAD_KEY], road_ahead(c, info["curvature_ahead"]))  # the frame's own road

@@ -199,3 +199,14 @@ def test_training_on_the_cars_inputs_makes_the_perceived_env():
         TrainConfig(inputs="perceived").validate()
     with pytest.raises(ValueError, match="snowlane env"):
         TrainConfig(env="Pendulum-v1", inputs="perceived+map").validate()
+
+
+def test_aux_road_training_envs_carry_the_road_in_their_info_and_no_other_env_does():
+    from snowlane.agents.train import make_env
+    from snowlane.contract.observation import ROAD_AHEAD_KEY, ROAD_AHEAD_NAMES
+
+    env = make_env(TrainConfig(algo="ar-cadpg", aux_road=1.0, image_size=32, action_history=2))
+    assert env.reset(seed=0)[1][ROAD_AHEAD_KEY].shape == (len(ROAD_AHEAD_NAMES),)
+    assert ROAD_AHEAD_KEY not in make_env(TrainConfig(algo="ar-cadpg", image_size=32)).reset(seed=0)[1]
+    with pytest.raises(ValueError, match="road truth"):
+        TrainConfig(algo="ar-cadpg", env="Pendulum-v1", aux_road=1.0).validate()

@@ -140,9 +140,10 @@ def _base_env(cfg: TrainConfig):
         mode = preset(cfg.algo).observation_mode()
         car = {} if cfg.inputs == "truth" else {"map_in_junctions": True, "desnow": False,
                                                  **({"perceived_kinematics": True} if mode == "image" else {})}
+        road = {"road_ahead": True} if cfg.aux_road else {}  # the auxiliary head's targets, in the info
         return gym.make(cfg.env, observation="perceived" if car and mode == "state" else mode, town=cfg.town,
                         friction=cfg.friction, snow=cfg.snow, width=cfg.image_size, height=cfg.image_size,
-                        randomize=cfg.randomize, reality=cfg.reality, **car)
+                        randomize=cfg.randomize, reality=cfg.reality, **car, **road)
     if cfg.randomize or cfg.reality:
         raise ValueError(f"--randomize and --reality apply to the snowlane env, not {cfg.env!r}")
     try:

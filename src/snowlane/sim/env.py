@@ -94,6 +94,10 @@ class LaneKeepingConfig:
     perceived_kinematics: bool = False
     """'image' mode: d and phi of the kinematics come from the perception pipeline, as on the car (the camera
     renders at the pipeline's input size, the policy's image is that frame resized to ``width`` x ``height``)."""
+    road_ahead: bool = False
+    """'image' mode: put the road the frame shows in each step's info (``contract.observation.ROAD_AHEAD_KEY``, the
+    twin's truth), the target of an image encoder's auxiliary head in training (``train --aux-road``); ~75 us a step,
+    so off unless asked for."""
     reality: str = ""
     """Reality profile the twin plays (:mod:`snowlane.sim.reality`): 'twin', 'jetracer-tatami', 'random:<seed>',
     a profile file or a RealityProfile; empty: the plain twin. Its car, camera and track replace ``car``,
@@ -355,7 +359,7 @@ class LaneKeepingEnv(gym.Env):
             "slip_angle_rad": st.slip_angle, "event": event, "time_s": self.world.time_s,
             "x": st.x, "y": st.y, "yaw": st.yaw, "town": self.town.name,
         }
-        if self.config.observation == "image":  # the auxiliary head's target (AgentConfig.aux_road), not an input
+        if self.config.road_ahead and self.config.observation == "image":  # an auxiliary head's target, not an input
             info[obs_contract.ROAD_AHEAD_KEY] = obs_contract.road_ahead(self.coefficients(), info["curvature_ahead"])
         if self.perceived is not None:
             info["perceived_lateral_m"] = self.perceived.lateral_m
