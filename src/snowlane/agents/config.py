@@ -58,7 +58,7 @@ class AgentConfig:
     """CAPS: the spatial term's noise, in standard deviations of each normalised entry."""
     aux_road: float = 0.0
     """Image encoder: weight of an auxiliary loss beside the critic's (``networks.RoadHead``): predict from the visual
-    features alone the road the frame shows (the centreline cubic and the curvature ahead, the twin's truth in
+    features alone the road the frame shows (the centreline's offsets ahead and the curvature ahead, the twin's truth in
     training only), so the camera learns what the kinematics do not say (0: off)."""
     action_history: int = 0
     """Past commands the policy reads beside its observation (agent units, newest first; 0: none). The env's

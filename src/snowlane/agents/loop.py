@@ -84,10 +84,7 @@ class OffPolicyLoop:
                 a, state = agent.act(obs, state, explore=True)
             next_obs, r, term, trunc, info = env.step(agent.to_env(a))
             next_aux = aux_of(info)
-            if self.aux_key:
-                replay.add(obs, a, float(r), next_obs, term, trunc, aux=aux, next_aux=next_aux)
-            else:
-                replay.add(obs, a, float(r), next_obs, term, trunc)
+            replay.add(obs, a, float(r), next_obs, term, trunc, aux=aux, next_aux=next_aux)
             ret, length, obs, aux = ret + float(r), length + 1, next_obs, next_aux
             if "lateral_error_m" in info:
                 errors.append(info["lateral_error_m"])

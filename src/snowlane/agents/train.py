@@ -92,8 +92,8 @@ class TrainConfig:
     smooth_sigma: float = 0.1
     """CAPS's spatial noise, in the normaliser's standard deviations."""
     aux_road: float = 0.0
-    """ar-cadpg: weight of the auxiliary loss that predicts the road the frame shows (the centreline cubic and the
-    curvature ahead) from the image's features alone (0: off; AgentConfig.aux_road). Snowlane env only."""
+    """ar-cadpg: weight of the auxiliary loss that predicts the road the frame shows (the centreline's offsets 0-1.5 m
+    ahead and the curvature ahead) from the image's features alone (0: off; AgentConfig.aux_road). Snowlane env only."""
     action_history: int = 0
     """The policy also reads its last N commands (0: off; AgentConfig.action_history): what a dead time and
     actuator lags still hold back, e.g. 4 with --reality jetracer-stock (80 ms dead time at 30 Hz)."""
