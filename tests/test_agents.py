@@ -424,6 +424,60 @@ def test_mixing_recordings_without_targets_drops_the_auxiliary_term():
     assert b.aux is None and b.behaviour.tolist() == [1.0] * 4 + [0.0] * 4
 
 
+def test_road_pretraining_fits_the_eyes_then_rl_leaves_them_fixed(tmp_path):
+    from snowlane.agents.pretrain import _predict, collect_road_frames, cubic_from_offsets, pretrain_visual, r2_scores, visual_parameters
+    from snowlane.agents.train import TrainConfig, build_agent, make_env
+    from snowlane.contract.observation import ROAD_AHEAD_STATIONS_M
+
+    torch.set_num_threads(1)
+    c = np.array([0.03, -0.1, 0.2, -0.05])
+    x = np.asarray(ROAD_AHEAD_STATIONS_M)
+    assert np.allclose(cubic_from_offsets(c[0] + x * (c[1] + x * (c[2] + x * c[3]))), c)
+    env = gym.make("snowlane/LaneKeeping-v0", observation="image", width=64, height=64, road_ahead=True)
+    data = collect_road_frames(env, 3000, lambda k: 700 + k, seed=0, max_episode_steps=400)
+    assert data.images.shape == (3000, 64, 64, 3) and len(np.unique(data.episodes)) >= 7
+    # the noisy driver holds the car off-centre (what a learning policy sees), mostly inside its lane (0.4 m)
+    assert 0.02 < data.targets[:, 0].std() < 0.15 and np.median(np.abs(data.targets[:, 0])) < 0.1
+    agent = make_agent(preset("ar-cadpg", freeze_visual=True, batch_size=32), env.observation_space,
+                       env.action_space, seed=0)
+    enc = agent.nets["encoder"]
+    assert not any(p.requires_grad for p in visual_parameters(enc)) and enc.kin[0].weight.requires_grad
+    fit = np.isin(data.episodes, [0, 1, 2])  # frames it will fit (episodes 0-2 are not all held out)
+    images = torch.as_tensor(data.images).permute(0, 3, 1, 2)
+    before = r2_scores(_predict(enc, agent.nets["road"], images, fit), data.targets[fit])
+    report = pretrain_visual(enc, agent.nets["road"], data, epochs=4, seed=0)
+    # it learns the road from the pixels (on 3 000 frames the fit does not carry to held-out episodes; 30 000 frames
+    # give a held-out R² of 0.5-0.7: docs/controllers.md)
+    fit &= ~np.isin(data.episodes, report["held_out_episodes"])
+    after = r2_scores(_predict(enc, agent.nets["road"], images, fit), data.targets[fit])
+    assert report["train_loss"][-1] < 0.8 * report["train_loss"][0]
+    offsets = [k for k in after if k.startswith("y")]
+    assert max(before.values()) < 0.05 and min(after["y0"], after["y0.375"]) > 0.2, (before, after)
+    assert np.mean([after[k] for k in offsets]) > 0.15, after
+    assert not any(p.requires_grad for p in visual_parameters(enc))
+    # RL on top: the critic trains the fusion layers, the visual layers and their target stay as fitted
+    agent.nets["target_encoder"].load_state_dict(enc.state_dict())
+    rb = ReplayBuffer(2000, agent.spec, agent.action_dim, seed=0)
+    OffPolicyLoop(agent, env, rb, lambda k: 800 + k, random_until=300).run(300)
+    fixed = [p.clone() for p in visual_parameters(enc)]
+    fuse0 = enc.fuse[0].weight.clone()
+    for _ in range(5):
+        agent.update(rb)
+    assert all(torch.equal(a, b) for a, b in zip(fixed, visual_parameters(enc)))
+    assert all(torch.equal(a, b) for a, b in zip(fixed, visual_parameters(agent.nets["target_encoder"])))
+    assert not torch.equal(fuse0, enc.fuse[0].weight)
+    with pytest.raises(ValueError, match="one or the other"):
+        preset("ar-cadpg", freeze_visual=True, aux_road=1.0)
+    with pytest.raises(ValueError, match="pretrain-road"):
+        TrainConfig(algo="ddpg", pretrain_road=100).validate()
+    # a run trained with a fixed, pretrained encoder resumes only as one
+    ck = tmp_path / "ck.pt"
+    save_checkpoint(ck, {**agent.state_dict(), "env_steps": 300})
+    cfg = TrainConfig(algo="ar-cadpg", resume=str(ck))
+    with pytest.raises(ValueError, match="pretrain-road"):
+        build_agent(cfg, make_env(cfg))
+
+
 # ------------------------------------------------------------------ CAPS smoothness
 def test_caps_terms_make_the_actor_less_sensitive_to_input_noise_and_to_the_next_step():
     torch.set_num_threads(1)

@@ -341,8 +341,10 @@ def make_noise(kind: str, dim: int, sigma: float, rng: np.random.Generator):
 # ---------------------------------------------------------------------------- targets, checkpoints
 @torch.no_grad()
 def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
-    """Polyak: theta' <- tau theta + (1 - tau) theta'."""
-    tps, sps = list(target.parameters()), list(source.parameters())
+    """Polyak: theta' <- tau theta + (1 - tau) theta' (a fixed parameter of ``source``, one that requires no gradient,
+    keeps its target as it is)."""
+    pairs = [(t, s) for t, s in zip(target.parameters(), source.parameters()) if s.requires_grad]
+    tps, sps = [t for t, _ in pairs], [s for _, s in pairs]
     if not tps:  # a parameter-free network (the vector encoder)
         return
     torch._foreach_mul_(tps, 1.0 - tau)  # one call for every tensor, the numbers of a per-tensor loop

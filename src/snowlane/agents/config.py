@@ -60,6 +60,10 @@ class AgentConfig:
     """Image encoder: weight of an auxiliary loss beside the critic's (``networks.RoadHead``): predict from the visual
     features alone the road the frame shows (the centreline's offsets ahead and the curvature ahead, the twin's truth in
     training only), so the camera learns what the kinematics do not say (0: off)."""
+    freeze_visual: bool = False
+    """Image encoder: the CNN, its attention and the visual layer are fixed in every update (fitted beforehand to the
+    road the frames show: ``snowlane train --pretrain-road``, ``agents.pretrain``); the critic trains the kinematics
+    and fusion layers only."""
     action_history: int = 0
     """Past commands the policy reads beside its observation (agent units, newest first; 0: none). The env's
     observation is extended by ``agents.common.ActionHistoryObservation`` in training and by the policy itself
@@ -115,6 +119,10 @@ class AgentConfig:
             raise ValueError(f"aux_road must be >= 0, got {self.aux_road}")
         if self.aux_road and self.encoder != "cnn-attention":
             raise ValueError(f"aux_road trains an image encoder; the {self.encoder!r} encoder reads no image")
+        if self.freeze_visual and self.encoder != "cnn-attention":
+            raise ValueError(f"freeze_visual fixes an image encoder's layers; the {self.encoder!r} encoder has none")
+        if self.freeze_visual and self.aux_road:
+            raise ValueError("aux_road trains the visual layers that freeze_visual fixes: use one or the other")
         if not 0 <= self.action_history <= 32:
             raise ValueError(f"action_history must be in [0, 32] steps, got {self.action_history}")
         if not 0 < self.gamma < 1 or not 0 < self.tau <= 1:

@@ -26,6 +26,7 @@ from snowlane.agents.base import AgentBase
 from snowlane.agents.common import ReplayBuffer
 from snowlane.agents.config import AgentConfig
 from snowlane.agents.networks import CNNAttentionEncoder, RoadHead, VectorEncoder
+from snowlane.agents.pretrain import visual_parameters
 from snowlane.contract.observation import ROAD_AHEAD_SCALE
 
 
@@ -64,9 +65,13 @@ class FeedForwardAgent(AgentBase):
         else:
             raise ValueError(f"FeedForwardAgent does not take the {cfg.encoder!r} encoder")
         self._build(encoder)
-        if cfg.aux_road:  # trained with the encoder by the critic's optimiser, read by nothing that acts
+        if cfg.aux_road or cfg.freeze_visual:  # read by nothing that acts
             self.nets["road"] = RoadHead(encoder.visual[0].out_features, ROAD_AHEAD_SCALE).to(self.device)
+        if cfg.aux_road:  # trained with the encoder by the critic's optimiser
             self.optims["critic"].add_param_group({"params": list(self.nets["road"].parameters()), "name": "road"})
+        if cfg.freeze_visual:  # fitted by agents.pretrain, then fixed: the critic's gradient stops at the fusion
+            for p in visual_parameters(encoder) + list(self.nets["road"].parameters()):
+                p.requires_grad_(False)
         self.gen = torch.Generator().manual_seed(seed)
 
     def initial_state(self):
@@ -142,7 +147,7 @@ class FeedForwardAgent(AgentBase):
             q2 = robust.bootstrap_q(n["target_critic"], z2, a2, abar2, cfg.alpha, cfg.mixing)
             y = robust.td_target(b.reward, b.terminated, cfg.gamma, q2)
         # 2. critic (and encoder, unless the policy is frozen: the encoder is the actor's too)
-        road = "road" in n and b.aux is not None and not self.freeze_policy
+        road = bool(cfg.aux_road) and b.aux is not None and not self.freeze_policy
         z, zv = self._features(n["encoder"], b.image, b.vector, augment=True, visual=True) if road else \
             (self._features(n["encoder"], b.image, b.vector, augment=True), None)
         q = n["critic"](z.detach() if self.freeze_policy else z, b.action)

@@ -106,14 +106,18 @@ class CNNAttentionEncoder(nn.Module):
 
     def encode(self, image: torch.Tensor, vector: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(z, z_v): the fused features, and the visual ones alone (what an auxiliary head reads)."""
+        zv, m = self.visual_features(image)
+        self.last_attention = m.detach()
+        z = torch.cat([zv, self.kin(vector)], dim=-1) if self.kin is not None else zv
+        return self.fuse(z), zv
+
+    def visual_features(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(z_v, attention map) of images (B, C, H, W) in 0..255, uint8 or float."""
         f = self.cnn(image.float() / 255.0)
         if self.channel is not None:
             f = self.channel(f)
         f, m = self.spatial(f)
-        self.last_attention = m.detach()
-        zv = self.visual(f.flatten(1))
-        z = torch.cat([zv, self.kin(vector)], dim=-1) if self.kin is not None else zv
-        return self.fuse(z), zv
+        return self.visual(f.flatten(1)), m
 
 
 class RoadHead(nn.Module):

@@ -25,6 +25,7 @@ from snowlane.agents.common import ActionHistoryObservation, ReplayBuffer, load_
 from snowlane.agents.config import ALGORITHMS, preset
 from snowlane.agents.curves import plot_training
 from snowlane.agents.loop import EpisodeEnd, Hook, OffPolicyLoop, evaluate
+from snowlane.agents.pretrain import PRETRAIN_EPISODE_BASE, collect_road_frames, pretrain_visual
 from snowlane.agents.registry import make_agent, space_to_json
 from snowlane.contract.observation import ROAD_AHEAD_KEY, ROAD_AHEAD_NAMES
 from snowlane.seeds import VALIDATION_SEED_BASE, train_seed
@@ -94,6 +95,12 @@ class TrainConfig:
     aux_road: float = 0.0
     """ar-cadpg: weight of the auxiliary loss that predicts the road the frame shows (the centreline's offsets 0-1.5 m
     ahead and the curvature ahead) from the image's features alone (0: off; AgentConfig.aux_road). Snowlane env only."""
+    pretrain_road: int = 0
+    """ar-cadpg: before RL, fit the CNN, its attention and the visual layer on this many frames of the training env
+    (a noisy Stanley driving on the twin's road truth) to predict the road each frame shows, then keep them fixed
+    (agents.pretrain; AgentConfig.freeze_visual). 0: off. Snowlane env only."""
+    pretrain_epochs: int = 8
+    """Epochs of that fit over the collected frames."""
     action_history: int = 0
     """The policy also reads its last N commands (0: off; AgentConfig.action_history): what a dead time and
     actuator lags still hold back, e.g. 4 with --reality jetracer-stock (80 ms dead time at 30 Hz)."""
@@ -119,6 +126,11 @@ class TrainConfig:
             raise ValueError(f"--inputs {self.inputs} applies to the snowlane env, not {self.env!r}")
         if self.aux_road and self.env != SNOWLANE_ENV:
             raise ValueError(f"--aux-road needs the snowlane env's road truth, not {self.env!r}")
+        if self.pretrain_road < 0 or self.pretrain_epochs < 1:
+            raise ValueError(f"pretrain_road must be >= 0 frames and pretrain_epochs >= 1, got {self.pretrain_road}, "
+                             f"{self.pretrain_epochs}")
+        if self.pretrain_road and (self.env != SNOWLANE_ENV or self.algo != "ar-cadpg"):
+            raise ValueError("--pretrain-road fits ar-cadpg's image encoder on the snowlane env's road truth")
         if self.replay_size < 1000:
             raise ValueError(f"replay_size must be at least 1000, got {self.replay_size}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
@@ -134,13 +146,14 @@ def make_env(cfg: TrainConfig):
     return ActionHistoryObservation(env, cfg.action_history) if cfg.action_history else env
 
 
-def _base_env(cfg: TrainConfig):
-    """The env itself; snowlane options only apply to the snowlane env."""
+def _base_env(cfg: TrainConfig, road_ahead: bool = False):
+    """The env itself (with the road truth in its info for the auxiliary head or ``road_ahead``); snowlane options
+    only apply to the snowlane env."""
     if cfg.env == SNOWLANE_ENV:
         mode = preset(cfg.algo).observation_mode()
         car = {} if cfg.inputs == "truth" else {"map_in_junctions": True, "desnow": False,
                                                  **({"perceived_kinematics": True} if mode == "image" else {})}
-        road = {"road_ahead": True} if cfg.aux_road else {}  # the auxiliary head's targets, in the info
+        road = {"road_ahead": True} if cfg.aux_road or road_ahead else {}  # the road head's targets, in the info
         return gym.make(cfg.env, observation="perceived" if car and mode == "state" else mode, town=cfg.town,
                         friction=cfg.friction, snow=cfg.snow, width=cfg.image_size, height=cfg.image_size,
                         randomize=cfg.randomize, reality=cfg.reality, **car, **road)
@@ -166,6 +179,8 @@ def agent_config(cfg: TrainConfig):
         over["action_history"] = cfg.action_history
     if cfg.aux_road:
         over["aux_road"] = cfg.aux_road
+    if cfg.pretrain_road:
+        over["freeze_visual"] = True
     if cfg.smooth_temporal or cfg.smooth_spatial:
         over.update(smooth_temporal=cfg.smooth_temporal, smooth_spatial=cfg.smooth_spatial,
                     smooth_sigma=cfg.smooth_sigma)
@@ -243,6 +258,10 @@ def build_agent(cfg: TrainConfig, env):
         if bool(acfg.aux_road) != bool(cfg.aux_road):
             raise ValueError(f"checkpoint {cfg.resume} was trained with aux_road {acfg.aux_road}; resume it with "
                              f"--aux-road {acfg.aux_road}")
+        if acfg.freeze_visual != bool(cfg.pretrain_road):
+            raise ValueError(f"checkpoint {cfg.resume} was trained {'with' if acfg.freeze_visual else 'without'} a "
+                             f"pretrained, fixed image encoder; resume it {'with' if acfg.freeze_visual else 'without'} "
+                             "--pretrain-road (its weights are kept, not refitted)")
         if acfg.action_history != cfg.action_history:
             raise ValueError(f"checkpoint {cfg.resume} reads {acfg.action_history} past commands; resume it with "
                              f"--action-history {acfg.action_history}")
@@ -261,6 +280,8 @@ def train(cfg: TrainConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     env, eval_env = make_env(cfg), make_env(cfg)
     agent, start = build_agent(cfg, env)
+    if cfg.pretrain_road and not cfg.resume:
+        pretrain_road(agent, cfg, out)
     road = bool(agent.cfg.aux_road)
     replay = ReplayBuffer(cfg.replay_size, agent.spec, agent.action_dim, cfg.seed,
                           aux_dim=len(ROAD_AHEAD_NAMES) if road else 0)
@@ -291,6 +312,26 @@ def train(cfg: TrainConfig) -> dict:
     eval_env.close()
     return {"out": str(out), "steps": cfg.steps, "wall_s": round(time.time() - t0, 1),
             "updates": agent.updates, "bytes_per_transition": replay.bytes_per_transition, **loop.last}
+
+
+def pretrain_road(agent, cfg: TrainConfig, out: Path) -> dict:
+    """Collect ``cfg.pretrain_road`` frames, fit the agent's visual layers and road head on them (then fixed), start
+    the target encoder at the result and write ``pretrain.json``."""
+    env = _base_env(cfg, road_ahead=True)
+    t0 = time.time()
+    try:
+        data = collect_road_frames(env, cfg.pretrain_road, lambda k: train_seed(cfg.seed, PRETRAIN_EPISODE_BASE + k),
+                                   cfg.seed)
+    finally:
+        env.close()
+    t1 = time.time()
+    enc = agent.nets["encoder"]
+    report = pretrain_visual(enc, agent.nets["road"], data, cfg.pretrain_epochs, cfg.seed,
+                             shift_px=agent.cfg.augment_shift_px)
+    agent.nets["target_encoder"].load_state_dict(enc.state_dict())
+    report.update(collect_s=round(t1 - t0, 1), fit_s=round(time.time() - t1, 1))
+    (out / "pretrain.json").write_text(json.dumps(report, indent=2))
+    return report
 
 
 def _best_so_far(out: Path) -> float:
