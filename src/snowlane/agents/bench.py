@@ -31,14 +31,19 @@ class TrainBenchConfig:
     transitions repeated, as a late training's replay would be sized."""
 
 
+VARIANTS = {**{a: (a, {}) for a in ALGORITHMS}, "ar-cadpg-fixed-visual": ("ar-cadpg", {"freeze_visual": True})}
+"""Bench name -> (algorithm, config overrides): the four, and AR-CADPG with its visual layers fixed after
+``train --pretrain-road`` (its RL updates; the weights need not be pretrained for the timing)."""
+
+
 def bench_train(cfg: TrainBenchConfig) -> dict:
     torch.set_num_threads(1)
     result = {}
-    for algo in ALGORITHMS:
+    for name, (algo, overrides) in VARIANTS.items():
         image = algo == "ar-cadpg"
         env = gym.make("snowlane/LaneKeeping-v0", observation="image" if image else "state",
                        width=cfg.image_size, height=cfg.image_size)
-        acfg = preset(algo)
+        acfg = preset(algo, **overrides)
         agent = make_agent(acfg, env.observation_space, env.action_space, seed=0)
         collected = ReplayBuffer(2000, agent.spec, agent.action_dim, seed=0)
         rng = np.random.default_rng(0)
@@ -70,7 +75,7 @@ def bench_train(cfg: TrainBenchConfig) -> dict:
         if image:
             entry["image"] = f"{cfg.image_size}x{cfg.image_size}"
             entry["encoder_flops_per_frame"] = conv_flops(agent.nets["encoder"], agent.spec.image_shape)
-        result[algo] = entry
+        result[name] = entry
         env.close()
     result["threads"] = 1
     return result
