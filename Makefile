@@ -2,7 +2,7 @@
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test test-serial test-fast lint bench towns policies dr-policies car-policies gap transfer perception table clean
+.PHONY: demo test test-serial test-fast lint bench towns policies dr-policies car-policies road-policies gap transfer perception table clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
@@ -46,6 +46,11 @@ car-policies: $(VENV)/.installed  # ddpg-car: three seeds through jetracer-stock
 	scripts/train_car_policies.sh ddpg 0 & scripts/train_car_policies.sh ddpg 1 & wait
 	scripts/train_car_policies.sh ddpg 2
 	$(PY) scripts/ship_best_seed.py ddpg-car runs/train/ddpg-car-s0 runs/train/ddpg-car-s1 runs/train/ddpg-car-s2
+
+road-policies: $(VENV)/.installed  # ar-cadpg-road: AR-CADPG with road-pretrained, fixed eyes; three seeds, the best by validation
+	scripts/train_road_policies.sh 0 & scripts/train_road_policies.sh 1 & wait
+	scripts/train_road_policies.sh 2
+	$(PY) scripts/ship_best_seed.py ar-cadpg-road runs/train/ar-cadpg-road-s0 runs/train/ar-cadpg-road-s1 runs/train/ar-cadpg-road-s2
 
 gap: $(VENV)/.installed
 	scripts/reality_gap.sh 10
