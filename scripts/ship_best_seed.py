@@ -3,7 +3,8 @@
     python scripts/ship_best_seed.py ddpg-car runs/train/ddpg-car-s0 runs/train/ddpg-car-s1 runs/train/ddpg-car-s2
 
 copies that run's ``policy.pt`` (its best validation checkpoint, exported) to ``src/snowlane/policies/NAME.pt``
-and its ``metrics.csv`` and ``config.json`` to ``src/snowlane/policies/NAME/``, and prints each run's best.
+and its ``metrics.csv``, ``config.json`` (and ``pretrain.json``, if the run has one) to
+``src/snowlane/policies/NAME/``, and prints each run's best.
 """
 
 from __future__ import annotations
@@ -34,8 +35,9 @@ def main() -> None:
     dest = Path(__file__).resolve().parents[1] / "src" / "snowlane" / "policies"
     shutil.copy(Path(chosen["run"]) / "policy.pt", dest / f"{a.name}.pt")
     (dest / a.name).mkdir(exist_ok=True)
-    for f in ("metrics.csv", "config.json"):
-        shutil.copy(Path(chosen["run"]) / f, dest / a.name / f)
+    for f in ("metrics.csv", "config.json", "pretrain.json"):  # pretrain.json: runs with --pretrain-road only
+        if (Path(chosen["run"]) / f).exists():
+            shutil.copy(Path(chosen["run"]) / f, dest / a.name / f)
     print(json.dumps({"shipped": a.name, "chosen": chosen, "runs": bests}, indent=1))
 
 

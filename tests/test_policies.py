@@ -57,3 +57,25 @@ def test_the_car_trained_ddpg_reads_its_commands_and_keeps_the_lane_through_the_
     policy.history.push = lambda action: None  # it never hears what it sent: zeros
     blind = drive(policy)
     assert blind.event == "departure" or np.sqrt(np.mean(np.square(blind.lateral_error_m))) > 2 * tracked
+
+
+def test_the_road_pretrained_ar_cadpg_drives_worse_without_its_camera():
+    """``ar-cadpg-road`` (scripts/train_road_policies.sh): its visual layers were fitted to the road before RL and
+    kept fixed, so its image carries the road; a black frame costs it tracking on a held-out route, where the
+    shipped ``ar-cadpg`` does not notice (docs/controllers.md: Table II's routes, +86 % RMSE black)."""
+    from snowlane.sim.wrappers import ImageAblation
+
+    def rmse(name, image):
+        policy = load_policy(name)
+        env = ImageAblation(LaneKeepingEnv(observation="image", width=policy.image_size, height=policy.image_size,
+                                           town="maple", friction=0.6, snow="heavy", max_episode_s=20.0), image)
+        log = run_episode(env, policy, seed=EVALUATION_SEED_BASE + 1000)
+        env.close()
+        assert log.event in ("goal", "time-limit"), (name, image, log.event)
+        return float(np.sqrt(np.mean(np.square(log.lateral_error_m))))
+
+    seen, blind = rmse("ar-cadpg-road", "camera"), rmse("ar-cadpg-road", "black")
+    assert load_policy("ar-cadpg-road").agent.cfg.freeze_visual
+    assert blind > 1.3 * seen, (seen, blind)
+    shipped, shipped_blind = rmse("ar-cadpg", "camera"), rmse("ar-cadpg", "black")
+    assert abs(shipped_blind - shipped) < 0.05 * shipped, (shipped, shipped_blind)
