@@ -99,7 +99,7 @@ class TrainConfig:
     """ar-cadpg: before RL, fit the CNN, its attention and the visual layer on this many frames of the training env
     (a noisy Stanley driving on the twin's road truth) to predict the road each frame shows, then keep them fixed
     (agents.pretrain; AgentConfig.freeze_visual). 0: off. Snowlane env only."""
-    pretrain_epochs: int = 8
+    pretrain_epochs: int = 10
     """Epochs of that fit over the collected frames."""
     action_history: int = 0
     """The policy also reads its last N commands (0: off; AgentConfig.action_history): what a dead time and
