@@ -317,7 +317,7 @@ def train(cfg: TrainConfig) -> dict:
 def pretrain_road(agent, cfg: TrainConfig, out: Path) -> dict:
     """Collect ``cfg.pretrain_road`` frames, fit the agent's visual layers and road head on them (then fixed), start
     the target encoder at the result and write ``pretrain.json``."""
-    env = _base_env(cfg, road_ahead=True)
+    env = _base_env(cfg, road_ahead=True)  # the training env's own frames (with --inputs perceived+map, the car's)
     t0 = time.time()
     try:
         data = collect_road_frames(env, cfg.pretrain_road, lambda k: train_seed(cfg.seed, PRETRAIN_EPISODE_BASE + k),
