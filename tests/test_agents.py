@@ -425,7 +425,7 @@ def test_mixing_recordings_without_targets_drops_the_auxiliary_term():
 
 
 def test_road_pretraining_fits_the_eyes_then_rl_leaves_them_fixed(tmp_path):
-    from snowlane.agents.pretrain import _predict, collect_road_frames, cubic_from_offsets, pretrain_visual, r2_scores, visual_parameters
+    from snowlane.agents.pretrain import _predict, collect_road_frames, cubic_from_offsets, pretrain_visual, r2_scores
     from snowlane.agents.train import TrainConfig, build_agent, make_env
     from snowlane.contract.observation import ROAD_AHEAD_STATIONS_M
 
@@ -441,7 +441,7 @@ def test_road_pretraining_fits_the_eyes_then_rl_leaves_them_fixed(tmp_path):
     agent = make_agent(preset("ar-cadpg", freeze_visual=True, batch_size=32), env.observation_space,
                        env.action_space, seed=0)
     enc = agent.nets["encoder"]
-    assert not any(p.requires_grad for p in visual_parameters(enc)) and enc.kin[0].weight.requires_grad
+    assert not any(p.requires_grad for p in enc.visual_parameters()) and enc.kin[0].weight.requires_grad
     fit = np.isin(data.episodes, [0, 1, 2])  # frames it will fit (episodes 0-2 are not all held out)
     images = torch.as_tensor(data.images).permute(0, 3, 1, 2)
     before = r2_scores(_predict(enc, agent.nets["road"], images, fit), data.targets[fit])
@@ -454,17 +454,17 @@ def test_road_pretraining_fits_the_eyes_then_rl_leaves_them_fixed(tmp_path):
     offsets = [k for k in after if k.startswith("y")]
     assert max(before.values()) < 0.05 and min(after["y0"], after["y0.375"]) > 0.2, (before, after)
     assert np.mean([after[k] for k in offsets]) > 0.15, after
-    assert not any(p.requires_grad for p in visual_parameters(enc))
+    assert not any(p.requires_grad for p in enc.visual_parameters())
     # RL on top: the critic trains the fusion layers, the visual layers and their target stay as fitted
     agent.nets["target_encoder"].load_state_dict(enc.state_dict())
     rb = ReplayBuffer(2000, agent.spec, agent.action_dim, seed=0)
     OffPolicyLoop(agent, env, rb, lambda k: 800 + k, random_until=300).run(300)
-    fixed = [p.clone() for p in visual_parameters(enc)]
+    fixed = [p.clone() for p in enc.visual_parameters()]
     fuse0 = enc.fuse[0].weight.clone()
     for _ in range(5):
         agent.update(rb)
-    assert all(torch.equal(a, b) for a, b in zip(fixed, visual_parameters(enc)))
-    assert all(torch.equal(a, b) for a, b in zip(fixed, visual_parameters(agent.nets["target_encoder"])))
+    assert all(torch.equal(a, b) for a, b in zip(fixed, enc.visual_parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(fixed, agent.nets["target_encoder"].visual_parameters()))
     assert not torch.equal(fuse0, enc.fuse[0].weight)
     with pytest.raises(ValueError, match="one or the other"):
         preset("ar-cadpg", freeze_visual=True, aux_road=1.0)

@@ -26,7 +26,6 @@ from snowlane.agents.base import AgentBase
 from snowlane.agents.common import ReplayBuffer
 from snowlane.agents.config import AgentConfig
 from snowlane.agents.networks import CNNAttentionEncoder, RoadHead, VectorEncoder
-from snowlane.agents.pretrain import visual_parameters
 from snowlane.contract.observation import ROAD_AHEAD_SCALE
 
 
@@ -70,7 +69,7 @@ class FeedForwardAgent(AgentBase):
         if cfg.aux_road:  # trained with the encoder by the critic's optimiser
             self.optims["critic"].add_param_group({"params": list(self.nets["road"].parameters()), "name": "road"})
         if cfg.freeze_visual:  # fitted by agents.pretrain, then fixed: the critic's gradient stops at the fusion
-            for p in visual_parameters(encoder) + list(self.nets["road"].parameters()):
+            for p in encoder.visual_parameters() + list(self.nets["road"].parameters()):
                 p.requires_grad_(False)
         self.gen = torch.Generator().manual_seed(seed)
 

@@ -111,6 +111,12 @@ class CNNAttentionEncoder(nn.Module):
         z = torch.cat([zv, self.kin(vector)], dim=-1) if self.kin is not None else zv
         return self.fuse(z), zv
 
+    def visual_parameters(self) -> list[nn.Parameter]:
+        """The layers between the pixels and z_v: the CNN, the attention and the visual layer (what road pretraining
+        fits and ``AgentConfig.freeze_visual`` then fixes)."""
+        parts = [self.cnn, self.spatial, self.visual] + ([self.channel] if self.channel is not None else [])
+        return [p for m in parts for p in m.parameters()]
+
     def visual_features(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(z_v, attention map) of images (B, C, H, W) in 0..255, uint8 or float."""
         f = self.cnn(image.float() / 255.0)

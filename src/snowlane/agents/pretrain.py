@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from snowlane.agents.classical import Stanley
+from snowlane.agents.feedforward import random_shift
 from snowlane.agents.networks import CNNAttentionEncoder, RoadHead
 from snowlane.contract.observation import IMAGE_KEY, ROAD_AHEAD_KEY, ROAD_AHEAD_NAMES, ROAD_AHEAD_STATIONS_M
 
@@ -90,12 +91,6 @@ def collect_road_frames(env, frames: int, episode_seed, seed: int, max_episode_s
     return RoadFrames(np.stack(images), np.stack(targets).astype(np.float32), np.asarray(episodes))
 
 
-def visual_parameters(encoder: CNNAttentionEncoder) -> list[torch.nn.Parameter]:
-    """What the road pretraining fits and then freezes: the CNN, the attention and the visual layer."""
-    parts = [encoder.cnn, encoder.spatial, encoder.visual] + ([encoder.channel] if encoder.channel is not None else [])
-    return [p for m in parts for p in m.parameters()]
-
-
 def r2_scores(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     """Coefficient of determination per ``ROAD_AHEAD_NAMES`` target."""
     ss_res = ((pred - truth) ** 2).sum(0)
@@ -109,8 +104,6 @@ def pretrain_visual(encoder: CNNAttentionEncoder, head: RoadHead, data: RoadFram
     the training frames, which become the head's ``scale``; DrQ shifts), whole episodes held out; return the
     per-epoch losses, the held-out loss before and after, and the held-out R² per target. The visual layers are
     left frozen."""
-    from snowlane.agents.feedforward import random_shift  # the agent's own augmentation
-
     gen = torch.Generator().manual_seed(seed)
     eps = np.unique(data.episodes)
     n_test = max(1, int(round(holdout * len(eps)))) if len(eps) > 1 else 0
@@ -121,7 +114,7 @@ def pretrain_visual(encoder: CNNAttentionEncoder, head: RoadHead, data: RoadFram
     targets = torch.as_tensor(data.targets)
     # each target in its own spread on these frames (the head's unit; the far offsets swing ten times the near)
     head.scale.copy_(torch.as_tensor(data.targets[train_idx].std(0)).clamp_min(1e-3))
-    params = visual_parameters(encoder) + list(head.parameters())
+    params = encoder.visual_parameters() + list(head.parameters())
     held_out_before = _loss(encoder, head, images, targets, test) if test.any() else None
     for p in params:
         p.requires_grad_(True)
@@ -139,7 +132,7 @@ def pretrain_visual(encoder: CNNAttentionEncoder, head: RoadHead, data: RoadFram
             opt.step()
             total += loss.item() * len(idx)
         losses.append(total / max(len(order), 1))
-    for p in visual_parameters(encoder):
+    for p in encoder.visual_parameters():
         p.requires_grad_(False)
         p.grad = None
     report = {"frames": len(data.images), "episodes": int(len(eps)), "held_out_episodes": sorted(int(e) for e in test_eps),
