@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from snowlane.agents.classical import Stanley
+from snowlane.agents.common import OUNoise
 from snowlane.agents.feedforward import random_shift
 from snowlane.agents.networks import CNNAttentionEncoder, RoadHead
 from snowlane.contract.observation import IMAGE_KEY, ROAD_AHEAD_KEY, ROAD_AHEAD_NAMES, ROAD_AHEAD_STATIONS_M
@@ -46,22 +47,20 @@ def cubic_from_offsets(offsets: np.ndarray) -> np.ndarray:
 
 
 class NoisyStanley:
-    """Stanley on the road truth with OU steering noise (theta per step, sigma in steering units)."""
+    """Stanley on the road truth with the agents' OU noise on its steering (theta per step, sigma in steering units)."""
 
     def __init__(self, seed: int, sigma: float = 0.2, theta: float = 0.15):
-        self.stanley, self.sigma, self.theta = Stanley(), sigma, theta
-        self.rng = np.random.default_rng(seed)
-        self.x = 0.0
+        self.stanley = Stanley()
+        self.noise = OUNoise(1, sigma, np.random.default_rng(seed), theta=theta)
 
     def reset(self) -> None:
-        self.x = 0.0
+        self.noise.reset()
 
     def __call__(self, info: dict) -> np.ndarray:
         road = np.asarray(info[ROAD_AHEAD_KEY], np.float64)
         obs = np.concatenate([[0.0, 0.0, info["speed_mps"]], cubic_from_offsets(road[:len(ROAD_AHEAD_STATIONS_M)])])
         a = np.asarray(self.stanley(obs), np.float32)
-        self.x += -self.theta * self.x + self.sigma * self.rng.standard_normal()
-        a[0] = np.clip(a[0] + self.x, -1.0, 1.0)
+        a[0] = np.clip(a[0] + self.noise()[0], -1.0, 1.0)
         return a
 
 
@@ -146,13 +145,17 @@ def pretrain_visual(encoder: CNNAttentionEncoder, head: RoadHead, data: RoadFram
 
 
 @torch.no_grad()
-def _predict(encoder, head, images: torch.Tensor, rows: np.ndarray) -> np.ndarray:
+def _visual(encoder, images: torch.Tensor, rows: np.ndarray) -> torch.Tensor:
+    """z_v of the selected frames, 256 at a time."""
     chunks = np.array_split(np.flatnonzero(rows), max(1, int(rows.sum()) // 256))
-    return torch.cat([head(encoder.visual_features(images[torch.as_tensor(c)])[0]) for c in chunks]).numpy()
+    return torch.cat([encoder.visual_features(images[torch.as_tensor(c)])[0] for c in chunks])
+
+
+@torch.no_grad()
+def _predict(encoder, head, images: torch.Tensor, rows: np.ndarray) -> np.ndarray:
+    return head(_visual(encoder, images, rows)).numpy()
 
 
 @torch.no_grad()
 def _loss(encoder, head, images: torch.Tensor, targets: torch.Tensor, rows: np.ndarray) -> float:
-    idx = torch.as_tensor(np.flatnonzero(rows))
-    return float(torch.nn.functional.smooth_l1_loss(torch.as_tensor(_predict(encoder, head, images, rows)) / head.scale,
-                                                    targets[idx] / head.scale))
+    return float(head.loss(_visual(encoder, images, rows), targets[torch.as_tensor(np.flatnonzero(rows))]))
