@@ -478,6 +478,53 @@ def test_road_pretraining_fits_the_eyes_then_rl_leaves_them_fixed(tmp_path):
         build_agent(cfg, make_env(cfg))
 
 
+def test_fixed_visual_features_are_computed_once_per_frame_and_update_as_the_pixels_do():
+    from snowlane.agents.feedforward import shifted
+
+    torch.set_num_threads(1)
+    env = gym.make("snowlane/LaneKeeping-v0", observation="image", width=64, height=64)
+
+    def agent_and_replay(**over):
+        agent = make_agent(preset("ar-cadpg", freeze_visual=True, batch_size=16, **over), env.observation_space,
+                           env.action_space, seed=0)
+        rb = ReplayBuffer(400, agent.spec, agent.action_dim, seed=0)
+        OffPolicyLoop(agent, env, rb, lambda k: 800 + k, random_until=10**9).run(150)
+        agent.fit_normalizer(rb)
+        return agent, rb
+
+    # one unshifted variant: the cached features give the updates that the pixels give
+    cached, rb_c = agent_and_replay(augment_shift_px=0, cached_shifts=1)
+    pixels, rb_p = agent_and_replay(augment_shift_px=0, cached_shifts=0)
+    for _ in range(4):
+        out_c, out_p = cached.update(rb_c), pixels.update(rb_p)
+        assert out_c.keys() == out_p.keys()
+        assert all(np.isclose(out_c[k], out_p[k], rtol=1e-5, atol=1e-6) for k in out_c), (out_c, out_p)
+    assert rb_p.visual is None and rb_c.visual.shape[1:] == (1, cached.nets["encoder"].visual[0].out_features)
+    for a, b in zip(cached.nets["critic"].parameters(), pixels.nets["critic"].parameters()):
+        assert torch.allclose(a, b, atol=1e-6)
+    # each row is computed once, when first drawn; a row written again is computed anew
+    known = rb_c.visual_known.copy()
+    assert 0 < known.sum() <= 4 * 2 * 16 and rb_c.fill_visual(np.flatnonzero(known)) == 0
+    obs, _ = env.reset(seed=5)
+    row = rb_c.ptr
+    rb_c.add(obs, np.zeros(2, np.float32), 0.0, obs, False, False)
+    assert not rb_c.visual_known[row] and rb_c.fill_visual(np.array([row])) == 1
+    # shifted variants: each is the fixed layers' features of one of the (2 pad + 1)^2 crops
+    agent, rb = agent_and_replay(augment_shift_px=4, cached_shifts=4)
+    agent.update(rb)
+    rb.fill_visual(np.array([7]))
+    assert rb.visual_known[7] and rb.bytes_per_transition > rb_p.bytes_per_transition
+    img = torch.as_tensor(rb.image[7]).permute(2, 0, 1)[None].repeat(81, 1, 1, 1)
+    offsets = torch.tensor([(y, x) for y in range(9) for x in range(9)])
+    with torch.no_grad():
+        every = agent.nets["encoder"].visual_features(shifted(img, 4, offsets))[0].numpy()
+    nearest = [np.abs(every - v).max(axis=1).min() for v in rb.visual[7]]
+    assert max(nearest) < 1e-5, nearest
+    assert np.abs(rb.visual[7] - rb.visual[7][0]).max() > 1e-3  # not four copies of one crop
+    with pytest.raises(ValueError, match="cached_shifts"):
+        preset("ar-cadpg", freeze_visual=True, cached_shifts=-1)
+
+
 # ------------------------------------------------------------------ CAPS smoothness
 def test_caps_terms_make_the_actor_less_sensitive_to_input_noise_and_to_the_next_step():
     torch.set_num_threads(1)

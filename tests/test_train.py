@@ -137,8 +137,9 @@ def test_training_can_play_the_stock_jetracer_actuators(tmp_path, capsys):
 def test_bench_train_prints_every_algorithm(capsys):
     assert main(["bench", "train", "--seconds", "0.3", "--forward-calls", "5", "--image-size", "32"]) == 0
     out = json.loads(capsys.readouterr().out)
-    for algo in ("ddpg", "ar-ddpg", "ar-rdpg", "ar-cadpg", "ar-cadpg-fixed-visual"):
+    for algo in ("ddpg", "ar-ddpg", "ar-rdpg", "ar-cadpg", "ar-cadpg-fixed-visual", "ar-cadpg-fixed-visual-uncached"):
         assert out[algo]["updates_per_s"] > 0 and out[algo]["forward_ms"] > 0
+    assert out["ar-cadpg-fixed-visual"]["cached_shifts"] == 4 and "cached_shifts" not in out["ar-cadpg"]
     assert out["ar-cadpg"]["image"] == "32x32" and out["ar-cadpg"]["encoder_flops_per_frame"] > 0
 
 

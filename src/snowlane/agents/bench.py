@@ -31,9 +31,12 @@ class TrainBenchConfig:
     transitions repeated, as a late training's replay would be sized."""
 
 
-VARIANTS = {**{a: (a, {}) for a in ALGORITHMS}, "ar-cadpg-fixed-visual": ("ar-cadpg", {"freeze_visual": True})}
+VARIANTS = {**{a: (a, {}) for a in ALGORITHMS},
+            "ar-cadpg-fixed-visual": ("ar-cadpg", {"freeze_visual": True}),
+            "ar-cadpg-fixed-visual-uncached": ("ar-cadpg", {"freeze_visual": True, "cached_shifts": 0})}
 """Bench name -> (algorithm, config overrides): the four, and AR-CADPG with its visual layers fixed after
-``train --pretrain-road`` (its RL updates; the weights need not be pretrained for the timing)."""
+``train --pretrain-road`` (its RL updates; the weights need not be pretrained for the timing), with the replay's
+cache of their features (the default) and without it."""
 
 
 def bench_train(cfg: TrainBenchConfig) -> dict:
@@ -56,8 +59,14 @@ def bench_train(cfg: TrainBenchConfig) -> dict:
         replay = _repeated(collected, max(cfg.replay_rows, collected.size))
         agent.fit_normalizer(replay)
         agent.update(replay)
+        cached = replay.visual is not None
+        if cached:  # a late training's cache: every row computed once, but the one each step writes
+            replay.fill_visual()
         n, t0 = 0, time.perf_counter()
         while time.perf_counter() - t0 < cfg.seconds:
+            if cached:  # one new frame per update (updates_per_step 1): in the long run each is computed once
+                replay.visual_known[n % replay.size] = False
+                replay.fill_visual(np.array([n % replay.size]))
             agent.update(replay)
             n += 1
         ups = n / (time.perf_counter() - t0)
@@ -72,6 +81,8 @@ def bench_train(cfg: TrainBenchConfig) -> dict:
                  "replay_rows": replay.size, "policy_parameters": policy_params}
         if acfg.encoder == "recurrent":
             entry["window_steps"] = acfg.burn_in + acfg.sequence_length
+        if cached:
+            entry["cached_shifts"] = replay.visual.shape[1]
         if image:
             entry["image"] = f"{cfg.image_size}x{cfg.image_size}"
             entry["encoder_flops_per_frame"] = conv_flops(agent.nets["encoder"], agent.spec.image_shape)

@@ -127,6 +127,10 @@ class Batch(NamedTuple):
     """(B,) 1 where ``action`` is a recorded command the policy should stay near (TD3+BC's term); None: no term."""
     aux: torch.Tensor | None = None
     """(B, K) auxiliary targets of the observation (NaN rows: none was given), or None (the replay keeps none)."""
+    visual: torch.Tensor | None = None
+    """(B, F) cached visual features of the image (:meth:`ReplayBuffer.cache_visual`), or None: none cached."""
+    next_visual: torch.Tensor | None = None
+    """(B, F) the same of the next image."""
 
 
 class SequenceBatch(NamedTuple):
@@ -170,6 +174,32 @@ class ReplayBuffer:
         self.size = 0
         self.episode_id = 0
         self.rng = np.random.default_rng(seed)
+        self.visual = self.visual_known = self._featurize = None
+
+    def cache_visual(self, featurize, shifts: int, dim: int) -> None:
+        """Keep each image's visual features, computed once by ``featurize(uint8 images (N, H, W, C)) -> (N,
+        shifts, dim)`` when a batch first draws the row, and reused by every batch after (a row rewritten is
+        computed anew). Only for features that never change: fixed visual layers (``AgentConfig.freeze_visual``).
+        A batch gets one of each row's ``shifts`` variants at random (augmented copies: DrQ's shifts, drawn once
+        per row instead of per draw), for the image and the next image independently."""
+        if self.image is None:
+            raise ValueError("a replay without images has no visual features to cache")
+        if shifts < 1:
+            raise ValueError(f"cache_visual needs at least 1 variant per image, got {shifts}")
+        # lazily mapped like the images: only rows written cost memory
+        self.visual = np.zeros((self.capacity, shifts, dim), np.float32)
+        self.visual_known = np.zeros(self.capacity, bool)
+        self._featurize = featurize
+
+    def fill_visual(self, rows: np.ndarray | None = None) -> int:
+        """Compute the visual features of the ``rows`` (all written rows by default) not cached yet; returns
+        how many were computed."""
+        rows = np.arange(self.size) if rows is None else np.unique(rows)
+        missing = rows[~self.visual_known[rows]]
+        if len(missing):
+            self.visual[missing] = self._featurize(self.image[missing])
+            self.visual_known[missing] = True
+        return len(missing)
 
     @property
     def bytes_per_transition(self) -> int:
@@ -178,6 +208,8 @@ class ReplayBuffer:
             per += int(np.prod(self.image.shape[1:]))
         if self.aux is not None:
             per += self.aux.itemsize * self.aux.shape[1]
+        if self.visual is not None:
+            per += self.visual.itemsize * int(np.prod(self.visual.shape[1:]))
         return per
 
     def _write(self, image, vector, action, reward, terminated, final: bool, aux=None) -> None:
@@ -186,6 +218,8 @@ class ReplayBuffer:
             self.aux[i] = np.nan if aux is None else aux
         if self.image is not None:
             self.image[i] = image
+        if self.visual_known is not None:
+            self.visual_known[i] = False
         self.vector[i] = vector
         self.action[i] = action
         self.reward[i] = reward
@@ -240,12 +274,17 @@ class ReplayBuffer:
         i = self._draw(batch_size)
         j = (i + 1) % self.capacity
         t = lambda a, dt=torch.float32: torch.as_tensor(a, dtype=dt, device=device)  # noqa: E731
-        img = nimg = None
+        img = nimg = vis = nvis = None
         if self.image is not None:
             img = t(self.image[i], torch.uint8).permute(0, 3, 1, 2)
             nimg = t(self.image[j], torch.uint8).permute(0, 3, 1, 2)
+        if self.visual is not None:
+            self.fill_visual(np.concatenate([i, j]))
+            k = self.visual.shape[1]
+            vis, nvis = t(self.visual[i, self.rng.integers(k, size=len(i))]), t(self.visual[j, self.rng.integers(k, size=len(j))])
         return Batch(img, t(self.vector[i]), t(self.action[i]), t(self.reward[i]), nimg, t(self.vector[j]),
-                     t(self.terminated[i]), aux=t(self.aux[i]) if self.aux is not None else None)
+                     t(self.terminated[i]), aux=t(self.aux[i]) if self.aux is not None else None,
+                     visual=vis, next_visual=nvis)
 
     def sample_sequences(self, batch_size: int, length: int, device: torch.device) -> SequenceBatch:
         """Windows of ``length`` steps from one episode each; steps past its end are masked."""

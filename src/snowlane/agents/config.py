@@ -64,6 +64,11 @@ class AgentConfig:
     """Image encoder: the CNN, its attention and the visual layer are fixed in every update (fitted beforehand to the
     road the frames show: ``snowlane train --pretrain-road``, ``agents.pretrain``); the critic trains the kinematics
     and fusion layers only."""
+    cached_shifts: int = 4
+    """With ``freeze_visual``: each replayed frame's visual features are computed once, for this many random shifts of
+    it (``augment_shift_px``; one variant when that is 0), and reused by every update that draws the frame — fixed
+    layers give the same features every time (``ReplayBuffer.cache_visual``). 0: recompute them from the pixels in
+    every update, with a fresh shift each time."""
     action_history: int = 0
     """Past commands the policy reads beside its observation (agent units, newest first; 0: none). The env's
     observation is extended by ``agents.common.ActionHistoryObservation`` in training and by the policy itself
@@ -123,6 +128,8 @@ class AgentConfig:
             raise ValueError(f"freeze_visual fixes an image encoder's layers; the {self.encoder!r} encoder has none")
         if self.freeze_visual and self.aux_road:
             raise ValueError("aux_road trains the visual layers that freeze_visual fixes: use one or the other")
+        if not 0 <= self.cached_shifts <= 64:
+            raise ValueError(f"cached_shifts must be in [0, 64] variants per frame, got {self.cached_shifts}")
         if not 0 <= self.action_history <= 32:
             raise ValueError(f"action_history must be in [0, 32] steps, got {self.action_history}")
         if not 0 < self.gamma < 1 or not 0 < self.tau <= 1:

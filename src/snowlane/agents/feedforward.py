@@ -38,8 +38,13 @@ def random_shift(img: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Ten
     """
     if pad <= 0:
         return img
+    return shifted(img, pad, torch.randint(0, 2 * pad + 1, (img.shape[0], 2), generator=gen))
+
+
+def shifted(img: torch.Tensor, pad: int, off: torch.Tensor) -> torch.Tensor:
+    """Images (N, C, H, W) replicate-padded by ``pad`` and cropped back at offsets ``off`` (N, 2: row, column in
+    0..2 pad), as float."""
     n, c, h, w = img.shape
-    off = torch.randint(0, 2 * pad + 1, (n, 2), generator=gen)
     hwc = img.permute(0, 2, 3, 1)
     padded = hwc.index_select(1, torch.arange(-pad, h + pad).clamp_(0, h - 1)) \
                 .index_select(2, torch.arange(-pad, w + pad).clamp_(0, w - 1))
@@ -93,11 +98,35 @@ class FeedForwardAgent(AgentBase):
         m = getattr(self.nets["encoder"], "last_attention", None)
         return None if m is None else m[0].cpu().numpy()
 
-    def _features(self, encoder, image, vector, augment: bool, visual: bool = False):
-        """The encoder's features (and, with ``visual``, its visual features alone: (z, z_v))."""
+    def _features(self, encoder, image, vector, augment: bool, visual: bool = False, zv=None):
+        """The encoder's features (and, with ``visual``, its visual features alone: (z, z_v)); ``zv``: the image's
+        visual features, already computed (the replay's cache), instead of the pixels."""
+        if zv is not None:
+            z = encoder.fused(zv, self.norm(vector))
+            return (z, zv) if visual else z
         if image is not None and augment:
             image = random_shift(image, self.cfg.augment_shift_px, self.gen)
         return encoder.encode(image, self.norm(vector)) if visual else encoder(image, self.norm(vector))
+
+    def _cache_visual(self, replay) -> None:
+        """With fixed visual layers, let the replay keep each frame's features (``cached_shifts`` shifted variants),
+        so an update runs no CNN at all. A mixed replay of recordings and rollouts keeps none (its batches carry
+        pixels)."""
+        cfg = self.cfg
+        if cfg.freeze_visual and cfg.cached_shifts and isinstance(replay, ReplayBuffer) and replay.visual is None:
+            shifts = cfg.cached_shifts if cfg.augment_shift_px else 1
+            replay.cache_visual(self._featurize, shifts, self.nets["encoder"].visual[0].out_features)
+
+    @torch.no_grad()
+    def _featurize(self, images: np.ndarray) -> np.ndarray:
+        """Visual features (N, K, F) of uint8 frames (N, H, W, C): K randomly shifted copies of each through the
+        fixed layers (the online encoder's; the target encoder's are the same, fixed)."""
+        n, k = len(images), self.cfg.cached_shifts if self.cfg.augment_shift_px else 1
+        x = torch.as_tensor(images, device=self.device).permute(0, 3, 1, 2).repeat_interleave(k, dim=0)
+        x = random_shift(x, self.cfg.augment_shift_px, self.gen)
+        enc = self.nets["encoder"]
+        zv = torch.cat([enc.visual_features(chunk)[0] for chunk in x.split(512)])
+        return zv.reshape(n, k, -1).cpu().numpy()
 
     def _hide_kinematics(self, b):
         """The batch with d and phi (the vector's entries 1 and 2) of a ``kinematics_dropout`` share of its
@@ -134,13 +163,14 @@ class FeedForwardAgent(AgentBase):
 
     def update(self, replay: ReplayBuffer) -> dict[str, float]:
         cfg, n = self.cfg, self.nets
+        self._cache_visual(replay)
         b = replay.sample(cfg.batch_size, self.device)
         if cfg.kinematics_dropout:
             b = self._hide_kinematics(b)
         adv = cfg.adversary
         # 1. target
         with torch.no_grad():
-            z2 = self._features(n["target_encoder"], b.next_image, b.next_vector, augment=True)
+            z2 = self._features(n["target_encoder"], b.next_image, b.next_vector, augment=True, zv=b.next_visual)
             a2 = n["target_actor"](z2)
             abar2 = n["target_adversary"](z2) if adv else None
             q2 = robust.bootstrap_q(n["target_critic"], z2, a2, abar2, cfg.alpha, cfg.mixing)
@@ -148,7 +178,7 @@ class FeedForwardAgent(AgentBase):
         # 2. critic (and encoder, unless the policy is frozen: the encoder is the actor's too)
         road = bool(cfg.aux_road) and b.aux is not None and not self.freeze_policy
         z, zv = self._features(n["encoder"], b.image, b.vector, augment=True, visual=True) if road else \
-            (self._features(n["encoder"], b.image, b.vector, augment=True), None)
+            (self._features(n["encoder"], b.image, b.vector, augment=True, zv=b.visual), None)
         q = n["critic"](z.detach() if self.freeze_policy else z, b.action)
         critic_loss = F.mse_loss(q, y)
         aux_loss = n["road"].loss(zv, b.aux) if road else None

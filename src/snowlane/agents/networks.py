@@ -108,8 +108,11 @@ class CNNAttentionEncoder(nn.Module):
         """(z, z_v): the fused features, and the visual ones alone (what an auxiliary head reads)."""
         zv, m = self.visual_features(image)
         self.last_attention = m.detach()
-        z = torch.cat([zv, self.kin(vector)], dim=-1) if self.kin is not None else zv
-        return self.fuse(z), zv
+        return self.fused(zv, vector), zv
+
+    def fused(self, zv: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
+        """The fused features of visual features ``zv`` (from :meth:`visual_features`) and the vector."""
+        return self.fuse(torch.cat([zv, self.kin(vector)], dim=-1) if self.kin is not None else zv)
 
     def visual_parameters(self) -> list[nn.Parameter]:
         """The layers between the pixels and z_v: the CNN, the attention and the visual layer (what road pretraining

@@ -101,6 +101,9 @@ class TrainConfig:
     (agents.pretrain; AgentConfig.freeze_visual). 0: off. Snowlane env only."""
     pretrain_epochs: int = 10
     """Epochs of that fit over the collected frames."""
+    cached_shifts: int = 4
+    """With --pretrain-road: each replayed frame's fixed visual features are computed once, for this many random
+    shifts, and reused (AgentConfig.cached_shifts); 0: recomputed from the pixels in every update."""
     action_history: int = 0
     """The policy also reads its last N commands (0: off; AgentConfig.action_history): what a dead time and
     actuator lags still hold back, e.g. 4 with --reality jetracer-stock (80 ms dead time at 30 Hz)."""
@@ -180,7 +183,7 @@ def agent_config(cfg: TrainConfig):
     if cfg.aux_road:
         over["aux_road"] = cfg.aux_road
     if cfg.pretrain_road:
-        over["freeze_visual"] = True
+        over.update(freeze_visual=True, cached_shifts=cfg.cached_shifts)
     if cfg.smooth_temporal or cfg.smooth_spatial:
         over.update(smooth_temporal=cfg.smooth_temporal, smooth_spatial=cfg.smooth_spatial,
                     smooth_sigma=cfg.smooth_sigma)
