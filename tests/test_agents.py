@@ -523,6 +523,9 @@ def test_fixed_visual_features_are_computed_once_per_frame_and_update_as_the_pix
     assert np.abs(rb.visual[7] - rb.visual[7][0]).max() > 1e-3  # not four copies of one crop
     with pytest.raises(ValueError, match="cached_shifts"):
         preset("ar-cadpg", freeze_visual=True, cached_shifts=-1)
+    from snowlane.agents.train import TrainConfig
+    with pytest.raises(ValueError, match="cached_shifts"):
+        TrainConfig(algo="ar-cadpg", pretrain_road=100, cached_shifts=65).validate()
 
 
 # ------------------------------------------------------------------ CAPS smoothness

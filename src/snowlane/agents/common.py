@@ -196,9 +196,9 @@ class ReplayBuffer:
         how many were computed."""
         rows = np.arange(self.size) if rows is None else np.unique(rows)
         missing = rows[~self.visual_known[rows]]
-        if len(missing):
-            self.visual[missing] = self._featurize(self.image[missing])
-            self.visual_known[missing] = True
+        for part in np.array_split(missing, -(-len(missing) // 256)) if len(missing) else ():  # bounded memory
+            self.visual[part] = self._featurize(self.image[part])
+        self.visual_known[missing] = True
         return len(missing)
 
     @property

@@ -125,7 +125,7 @@ class FeedForwardAgent(AgentBase):
         x = torch.as_tensor(images, device=self.device).permute(0, 3, 1, 2).repeat_interleave(k, dim=0)
         x = random_shift(x, self.cfg.augment_shift_px, self.gen)
         enc = self.nets["encoder"]
-        zv = torch.cat([enc.visual_features(chunk)[0] for chunk in x.split(512)])
+        zv = torch.cat([enc.visual_features(chunk)[0] for chunk in x.split(256)])
         return zv.reshape(n, k, -1).cpu().numpy()
 
     def _hide_kinematics(self, b):

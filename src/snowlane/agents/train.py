@@ -132,6 +132,8 @@ class TrainConfig:
         if self.pretrain_road < 0 or self.pretrain_epochs < 1:
             raise ValueError(f"pretrain_road must be >= 0 frames and pretrain_epochs >= 1, got {self.pretrain_road}, "
                              f"{self.pretrain_epochs}")
+        if not 0 <= self.cached_shifts <= 64:
+            raise ValueError(f"cached_shifts must be in [0, 64] variants per frame, got {self.cached_shifts}")
         if self.pretrain_road and (self.env != SNOWLANE_ENV or self.algo != "ar-cadpg"):
             raise ValueError("--pretrain-road fits ar-cadpg's image encoder on the snowlane env's road truth")
         if self.replay_size < 1000:
