@@ -114,14 +114,18 @@ class FeedForwardAgent(AgentBase):
         pixels)."""
         cfg = self.cfg
         if cfg.freeze_visual and cfg.cached_shifts and isinstance(replay, ReplayBuffer) and replay.visual is None:
-            shifts = cfg.cached_shifts if cfg.augment_shift_px else 1
-            replay.cache_visual(self._featurize, shifts, self.nets["encoder"].visual[0].out_features)
+            replay.cache_visual(self._featurize, self._variants, self.nets["encoder"].visual[0].out_features)
+
+    @property
+    def _variants(self) -> int:
+        """Cached variants per frame: ``cached_shifts`` shifted copies, or one unshifted without augmentation."""
+        return self.cfg.cached_shifts if self.cfg.augment_shift_px else 1
 
     @torch.no_grad()
     def _featurize(self, images: np.ndarray) -> np.ndarray:
         """Visual features (N, K, F) of uint8 frames (N, H, W, C): K randomly shifted copies of each through the
         fixed layers (the online encoder's; the target encoder's are the same, fixed)."""
-        n, k = len(images), self.cfg.cached_shifts if self.cfg.augment_shift_px else 1
+        n, k = len(images), self._variants
         x = torch.as_tensor(images, device=self.device).permute(0, 3, 1, 2).repeat_interleave(k, dim=0)
         x = random_shift(x, self.cfg.augment_shift_px, self.gen)
         enc = self.nets["encoder"]
