@@ -21,7 +21,7 @@ def drives(tmp_path_factory):
     """One minute of the emulated driver in the twin, recorded as a car would (no excitation, light snow)."""
     out = tmp_path_factory.mktemp("ft-data")
     record(RecordConfig(reality="twin", manual=True, minutes=1.0, out=str(out), snow="light", hidden_markers=0,
-                        desnow=False, seed=5, progress=False))
+                        desnow=False, seed=5, rrd=False, progress=False))
     return out
 
 

@@ -146,7 +146,7 @@ def test_fitted_on_recorded_frames_without_truth(tmp_path, monkeypatch):
     from snowlane.logs import reader
 
     record(RecordConfig(reality="twin", manual=True, minutes=0.5, out=str(tmp_path), snow="light", hidden_markers=0,
-                        desnow=False, seed=5, progress=False))
+                        desnow=False, seed=5, rrd=False, progress=False))
 
     def no_truth(*a, **k):
         raise AssertionError("the fit opened a truth file")

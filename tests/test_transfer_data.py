@@ -48,6 +48,7 @@ def test_a_recording_holds_what_the_car_had_and_no_truth(drive):
     assert np.all(fs - np.round(fs * 30) / 30 >= 0) and np.any(fs - np.round(fs * 30) / 30 > 1e-4)
     assert row["excited_steps"] > 60 and row["departures"] == 0
     assert read_truth(path)  # the truth went to its own file
+    assert (path.parent / "session.rrd").stat().st_size > 10_000  # and rerun's view beside it, by default
 
 
 def test_the_dataset_aligns_transitions_windows_and_frames(drive):
@@ -169,8 +170,9 @@ def test_record_over_zenoh_writes_the_same_kind_of_recording(tmp_path):
     from snowlane.hil.record import record
 
     out = record(RecordConfig(reality="twin", policy="stanley", excite=True, desnow=False, minutes=0.2,
-                              transport="zenoh", out=str(tmp_path), progress=False))
+                              transport="zenoh", out=str(tmp_path), rrd=False, progress=False))
     ds = load(tmp_path)
+    assert sorted(p.name for p in (tmp_path / "session-000").iterdir()) == ["session.mcap", "session.truth.mcap"]
     d = ds.drives[0]
     assert out["sessions"][0]["sim_s"] == pytest.approx(12.0, abs=0.1) and not ds.report.to_dict()["skipped"]
     assert len(d.t265) > 0.9 * 200 * 12  # every T265 sample, over the link too

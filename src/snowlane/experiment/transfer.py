@@ -191,7 +191,7 @@ def _record(cfg: ExperimentConfig, policy: str, seed: int, minutes: float) -> st
     if not (folder / "session-000" / "session.mcap").exists():
         record(RecordConfig(reality=cfg.reality, policy=policy, manual=manual, minutes=minutes, out=str(folder), seed=seed,
                             desnow=False, camera_calibration=cfg.camera_calibration,
-                            centerline_weights=cfg.centerline_weights, excite=cfg.excite, progress=False))
+                            centerline_weights=cfg.centerline_weights, excite=cfg.excite, rrd=False, progress=False))
     return str(folder)
 
 

@@ -67,6 +67,9 @@ class RecordConfig:
     """The car's centreline weights (adapted ones from 'snowlane fine-tune perception'; empty: the shipped ones)."""
     hidden_markers: int = 2
     """Lane markers removed per route (the labeller needs both markings: 0 for perception data)."""
+    rrd: bool = True
+    """Also write each session's session.rrd (rerun's view; identification and fine-tuning read only session.mcap,
+    and without it a recording costs ~40 % less; 'snowlane review' converts the MCAP instead)."""
     progress: bool = True
 
     def validate(self) -> None:
@@ -103,12 +106,13 @@ def record(cfg: RecordConfig) -> dict:
         twin, car = cfg.twin(k), cfg.car(k)
         t0 = time.monotonic()
         if cfg.transport == "zenoh":
-            s = run_session(twin, TwinNodeConfig(record=str(folder), car_id=cfg.car_id, progress=cfg.progress, rt_priority=0),
+            s = run_session(twin, TwinNodeConfig(record=str(folder), rrd=cfg.rrd, car_id=cfg.car_id, progress=cfg.progress,
+                                           rt_priority=0),
                             car, SessionConfig(), quiet=not cfg.progress)
             row = {"recording": s["recording"], "sim_s": s["sim_s"], "episodes": s["episodes"],
                    "departures": s["departures"], "distance_m": s["distance_m"]}
         else:
-            row = record_inprocess(twin, car, folder, cfg.progress)
+            row = record_inprocess(twin, car, folder, cfg.progress, rrd=cfg.rrd)
         row["wall_s"] = round(time.monotonic() - t0, 1)
         rows.append(row)
     return {"sessions": rows, "out": str(out), "minutes": cfg.minutes, "reality": cfg.reality,
@@ -116,14 +120,16 @@ def record(cfg: RecordConfig) -> dict:
             "excite": cfg.excite}
 
 
-def record_inprocess(twin: TwinConfig, car: CarNodeConfig, folder: Path, progress: bool = False) -> dict:
-    """One session in one process (:func:`snowlane.hil.twin.run_inprocess`) into ``folder``."""
+def record_inprocess(twin: TwinConfig, car: CarNodeConfig, folder: Path, progress: bool = False,
+                     rrd: bool = True) -> dict:
+    """One session in one process (:func:`snowlane.hil.twin.run_inprocess`) into ``folder`` (``rrd``: with its
+    session.rrd)."""
     core = TwinCore(twin)
     driver = EmulatedDriver(core.env, DriverConfig(seed=twin.seed)) if car.policy == GAMEPAD else None
     stack = build_stack(car, gamepad=driver)
     node = {"car_id": car.car_id, "clock": "lockstep", "transport": "inprocess", "record": str(folder)}
     seen, truth_meta = session_metadata(core, node)
-    rec = TwinRecording(str(folder), seen, core, truth_meta)
+    rec = TwinRecording(str(folder), seen, core, truth_meta, rrd=rrd)
     rec.rec.mcap.main.w.add_metadata("car", {"policy": car.policy, "inputs": car.inputs, "excite": str(car.excite),
                                               "car_id": car.car_id})
     steps = int(round(twin.duration_s / core.dt))

@@ -45,7 +45,10 @@ class TwinNodeConfig:
     car_lost_s: float = 3.0
     """End the session when the car has been gone this long (wall s) and the car stands still."""
     record: str = ""
-    """Folder to record the session into (session.mcap + session.truth.mcap)."""
+    """Folder to record the session into (session.mcap + session.truth.mcap, and session.rrd)."""
+    rrd: bool = True
+    """With --record: also write session.rrd (rerun's view of the session, ~40 % of a recording's cost; without
+    it 'snowlane review' converts session.mcap on the fly)."""
     summary: str = ""
     """Write the twin's summary JSON here."""
     started_file: str = ""
@@ -210,7 +213,7 @@ class TwinNode:
         self._wait_for_car()
         if self.node.record:
             seen, truth = session_metadata(self.core, dataclasses.asdict(self.node))
-            self.recording = TwinRecording(self.node.record, seen, self.core, truth)
+            self.recording = TwinRecording(self.node.record, seen, self.core, truth, rrd=self.node.rrd)
         quiet_gc()
         self.scheduling = realtime(self.node.rt_priority)
         time.sleep(0.2)  # let the car's subscriptions settle

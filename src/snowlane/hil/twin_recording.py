@@ -42,10 +42,11 @@ def session_metadata(core: TwinCore, node: dict) -> tuple[dict, dict]:
 class TwinRecording:
     """The session recording of one twin node; ``step`` after every control period."""
 
-    def __init__(self, folder: str, metadata: dict, core: TwinCore, truth_metadata: dict | None = None):
+    def __init__(self, folder: str, metadata: dict, core: TwinCore, truth_metadata: dict | None = None,
+                 rrd: bool = True):
         self.core = core
         e = core.env
-        self.rec = Recording(folder, "session", metadata, truth_metadata=truth_metadata)
+        self.rec = Recording(folder, "session", metadata, rrd=rrd, truth_metadata=truth_metadata)
         self.rec.begin_episode(0.0, e, town=core.cfg.town, seed=core.cfg.seed)
         self.reward_task = LaneKeepingTask(e.config.reward, e.town.lane_width_m, e.config.car.width_m,
                                            e.town.lane_width_m / 2, core.dt)
@@ -119,4 +120,4 @@ class TwinRecording:
         """End the last episode, close the files; their paths for the summary."""
         self.rec.end_episode(self.core.t, ended)
         self.rec.close()
-        return {"recording": str(self.rec.mcap.path), "rrd": str(self.rec.rrd.path)}
+        return {"recording": str(self.rec.mcap.path), "rrd": str(self.rec.rrd.path) if self.rec.rrd else None}
