@@ -22,7 +22,7 @@ def tatami(tmp_path_factory):
     deleted, so nothing below can have read it."""
     folder = tmp_path_factory.mktemp("tatami")
     cfg = RecordConfig(reality="jetracer-tatami", manual=True, excite=True, desnow=False, minutes=MINUTES, progress=False)
-    row = record_inprocess(cfg.twin(0), cfg.car(0), folder / "session-000")
+    row = record_inprocess(cfg.twin(0), cfg.car(0), folder / "session-000", rrd=False)  # identify reads the MCAP
     truth_path(row["recording"]).unlink()
     return folder
 
@@ -171,3 +171,37 @@ def test_a_fit_the_data_cannot_pin_down_keeps_the_twins_values():
     assert "dynamics.max_speed_mps 11.13 [5.4, 16.87]" in bad["dynamics.stall_force_n"]
     est["actuators.steering_offset"] = e("actuators.steering_offset", 0.03, -0.01, 0.07)
     assert "actuators.dead_time_s" in imprecise_fits(est)  # an imprecise offset: the steering fit goes too
+
+
+def test_the_drive_model_is_the_esc_and_motor_stepped_sample_by_sample():
+    """The vectorised drive model (lags filtered over the whole grid, only the speed stepped) against the model's
+    equations stepped one sample at a time in plain Python: lag, lag, dead band, battery sag, motor, brake, drag."""
+    import math
+    from types import SimpleNamespace
+
+    from snowlane.transfer import identify as idm
+
+    rng = np.random.default_rng(3)
+    stamps = np.arange(600) / 30
+    levels = rng.choice([-0.3, 0.0, 0.05, 0.2, 0.4, 0.6], size=40)
+    action = np.stack([np.zeros(600), np.repeat(levels, 15)], axis=1)
+    drive = SimpleNamespace(cmd_stamp=stamps, period_s=1 / 30, action=action)
+    h = 1 / idm.GRID_HZ
+    k = int(round(2.0 / h))
+    wins = [idm._Window(drive, t0, np.zeros(1), np.zeros(1), np.full(k, v0)) for t0, v0 in ((1.0, 0.0), (7.5, 1.2))]
+    tau, band, accel, vmax, drag, sag = p = np.array([0.1, 0.06, 4.0, 3.0, 0.2, 0.1])
+    dead, tau0 = 0.08, 0.03
+    got = idm.drive_model(wins, p, dead, (0.0, tau0))
+    u = idm._delayed(wins, 1, dead)
+    a, a0 = math.exp(-h / tau), math.exp(-h / tau0)
+    for w, win in enumerate(wins):
+        y = y0 = u[w, 0]
+        v = win.speed_grid[0]
+        for j in range(k):
+            y = u[w, j] + (y - u[w, j]) * a
+            y0 = y + (y0 - y) * a0
+            thr = y0 * 0.5 * (1 + math.tanh((abs(y0) - band) / idm.DEADBAND_EDGE)) * max(1 - sag * (win.t0 + j * h) / 60, 0.2)
+            dv = idm.BRAKE_MPS2 * thr if thr < 0 and v > 0.05 else accel * min(max(thr - v / vmax, -1.0), 1.0)
+            v = max(v + h * (dv - (drag if v > 0.01 else 0.0)), 0.0)
+            assert got[w, j] == pytest.approx(v, abs=1e-12), (w, j)
+    assert got[0, -1] > 0.25 and got[1, -1] < 0.5  # one window sped up from rest, the other slowed from 1.2 m/s

@@ -239,22 +239,24 @@ def steer_model(windows: list[_Window], p: np.ndarray, post: tuple[float, float,
     y_bl = y_rate.copy()
     wheel = wheel_lag = None
     out = np.empty_like(u)
-    for k in range(u.shape[1]):
-        y_rate = y_rate + np.clip(u[:, k] - y_rate, -step, step)
+    u = u.T.copy()  # (K, W): one row a step (np.minimum/maximum: np.clip's wrapper costs more than the step)
+    out = out.T
+    for k in range(len(u)):
+        y_rate = y_rate + np.minimum(np.maximum(u[k] - y_rate, -step), step)
         y_lag = y_rate + (y_lag - y_rate) * a
-        y_bl = np.where(y_lag > y_bl + play / 2, y_lag - play / 2, np.where(y_lag < y_bl - play / 2, y_lag + play / 2, y_bl))
-        s = np.clip(y_bl + offset, -1.0, 1.0)
+        y_bl = np.minimum(np.maximum(y_bl, y_lag - play / 2), y_lag + play / 2)  # the backlash's dead zone
+        s = np.minimum(np.maximum(y_bl + offset, -1.0), 1.0)
         target = s * gain * np.where(s < 0, 1 + 0.5 * asym, 1 - 0.5 * asym)  # JetRacer: + steers right
         if post is None:
-            out[:, k] = target
+            out[k] = target
             continue
         if wheel is None:
             wheel, wheel_lag = target.copy(), target.copy()
-        wheel = wheel + np.clip(target - wheel, -step0, step0) if slew0 > 0 else target
+        wheel = wheel + np.minimum(np.maximum(target - wheel, -step0), step0) if slew0 > 0 else target
         wheel_lag = wheel + (wheel_lag - wheel) * a0
-        out[:, k] = wheel_lag
+        out[k] = wheel_lag
     v = np.array([w.speed_grid for w in windows])
-    return -v * np.tan(out) / WHEELBASE_M
+    return -v * np.tan(out.T) / WHEELBASE_M
 
 
 # ---------------------------------------------------------------------------- drive model
@@ -264,32 +266,40 @@ BRAKE_MPS2 = CarParams().brake_force_n / (CarParams().mass_kg + 4 * CarParams().
 """Deceleration per unit of negative throttle (the twin's brake over its mass; braking is rare in the data)."""
 
 
+def _lag(u: np.ndarray, a: float) -> np.ndarray:
+    """First-order lag along axis 1, started at rest on the first input: ``y[k] = u[k] + (y[k-1] - u[k]) a``."""
+    if a == 0.0:
+        return u
+    y, _ = signal.lfilter([1.0 - a], [1.0, -a], u, axis=1, zi=a * u[:, :1])
+    return y
+
+
 def drive_model(windows: list[_Window], p: np.ndarray, dead_time: float, post: tuple[float, float] | None = None) -> np.ndarray:
     """Forward speed (W, K) from each window's measured starting speed, for parameters ``p`` (DRIVE_PARAMS);
     ``post``: the stock twin's own dead time and lag (its fit on the stock replay). The dead band is a steep
-    smooth step (a hard one gives the fit no gradient)."""
+    smooth step (a hard one gives the fit no gradient). The ESC's lags, dead band and battery sag are computed
+    for the whole grid at once; only the speed, which feeds back, is stepped."""
     tau, band, accel, vmax, drag, sag = p
     T0, tau0 = post or (0.0, 0.0)
     h = 1.0 / GRID_HZ
     u = _delayed(windows, 1, dead_time + T0)
     a = math.exp(-h / tau) if tau > 1e-4 else 0.0
     a0 = math.exp(-h / tau0) if tau0 > 1e-4 else 0.0
-    t_abs = np.array([w.t0 for w in windows])
+    y0 = _lag(_lag(u, a), a0)
+    t_abs = np.array([w.t0 for w in windows])[:, None] + h * np.arange(u.shape[1])
+    gate = 0.5 * (1 + np.tanh((np.abs(y0) - band) / DEADBAND_EDGE))
+    thr = (y0 * gate * np.maximum(1 - sag * t_abs / 60.0, 0.2)).T.copy()  # (K, W): one row a step
+    brake = BRAKE_MPS2 * thr
+    reverse = thr < 0
     v = np.array([w.speed_grid[0] for w in windows])
-    y = u[:, 0].copy()
-    y0 = y.copy()
-    out = np.empty_like(u)
-    for k in range(u.shape[1]):
-        y = u[:, k] + (y - u[:, k]) * a
-        y0 = y + (y0 - y) * a0
-        gate = 0.5 * (1 + np.tanh((np.abs(y0) - band) / DEADBAND_EDGE))
-        thr = y0 * gate * np.maximum(1 - sag * (t_abs + k * h) / 60.0, 0.2)
-        motor = accel * np.clip(thr - v / vmax, -1.0, 1.0)
-        braking = (thr < 0) & (v > 0.05)  # negative throttle while rolling brakes (the JetRacer ESC)
-        dv = np.where(braking, BRAKE_MPS2 * thr, motor) - np.where(v > 0.01, drag, 0.0)
+    out = np.empty_like(thr)
+    for k in range(len(thr)):
+        motor = accel * np.minimum(np.maximum(thr[k] - v / vmax, -1.0), 1.0)
+        braking = reverse[k] & (v > 0.05)  # negative throttle while rolling brakes (the JetRacer ESC)
+        dv = np.where(braking, brake[k], motor) - drag * (v > 0.01)
         v = np.maximum(v + h * dv, 0.0)
-        out[:, k] = v
-    return out
+        out[k] = v
+    return out.T
 
 
 DEADBAND_EDGE = 0.004
