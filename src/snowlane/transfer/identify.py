@@ -184,32 +184,43 @@ def _zoh(d: Drive, column: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _delayed(windows: list[_Window], column: int, delay: float) -> np.ndarray:
-    """(W, K) the command averaged over each grid cell, ``delay`` s late (continuous in the delay)."""
+    """(W, K) the command averaged over each grid cell, ``delay`` s late (continuous in the delay); the windows of
+    one drive in one interpolation."""
     h = 1.0 / GRID_HZ
-    k = int(round(len(windows[0].speed_grid)))
-    cache = {}
-    rows = []
-    for w in windows:
-        key = id(w.drive)
-        if key not in cache:
-            cache[key] = _zoh(w.drive, column)
-        knots, integral = cache[key]
-        t = w.t0 + h * np.arange(1, k + 1) - delay
-        first = w.drive.action[0, column]  # before the first stamp, the first command (not zero)
+    steps = h * np.arange(1, len(windows[0].speed_grid) + 1)
+    out = np.empty((len(windows), len(steps)))
+    by_drive: dict[int, list[int]] = {}
+    for i, w in enumerate(windows):
+        by_drive.setdefault(id(w.drive), []).append(i)
+    for rows in by_drive.values():
+        drive = windows[rows[0]].drive
+        knots, integral = _zoh(drive, column)
+        t = np.array([windows[i].t0 for i in rows])[:, None] + steps - delay
+        first = drive.action[0, column]  # before the first stamp, the first command (not zero)
         hi = np.interp(t, knots, integral) + np.minimum(t - knots[0], 0) * first
         lo = np.interp(t - h, knots, integral) + np.minimum(t - h - knots[0], 0) * first
-        rows.append((hi - lo) / h)
-    return np.array(rows)
+        out[rows] = (hi - lo) / h
+    return out
 
 
-def _sample(windows: list[_Window], model: np.ndarray) -> np.ndarray:
-    """The model's grid values at each window's measurement stamps, concatenated."""
+def _sampler(windows: list[_Window], k: int):
+    """``model (W, K) -> values at each window's measurement stamps, concatenated``: np.interp's linear
+    interpolation on each window's grid, its weights worked out once for a fit's thousands of calls."""
     h = 1.0 / GRID_HZ
-    out = []
-    for w, row in zip(windows, model):
-        grid = w.t0 + h * np.arange(1, len(row) + 1)
-        out.append(np.interp(w.t_meas, grid, row))
-    return np.concatenate(out)
+    index, frac = [], []
+    for j, w in enumerate(windows):
+        grid = w.t0 + h * np.arange(1, k + 1)
+        x = np.clip(w.t_meas, grid[0], grid[-1])
+        i = np.clip(np.searchsorted(grid, x, side="right") - 1, 0, k - 2)
+        index.append(j * k + i)
+        frac.append((x - grid[i]) / (grid[i + 1] - grid[i]))
+    index, frac = np.concatenate(index), np.concatenate(frac)
+
+    def sample(model: np.ndarray) -> np.ndarray:
+        flat = model.ravel()
+        lo = flat[index]
+        return lo + (flat[index + 1] - lo) * frac
+    return sample
 
 
 # ---------------------------------------------------------------------------- steering model
@@ -438,7 +449,8 @@ def _objective(wins: list[_Window], simulate):
     """(residuals(p), scale): the model's grid output ``simulate(p)`` against the windows' measurements, scaled."""
     y = np.concatenate([w.y_meas for w in wins])
     scale = max(float(np.std(y)), 1e-3)
-    return (lambda p: (_sample(wins, simulate(p)) - y) / scale), scale
+    sample = _sampler(wins, len(wins[0].speed_grid))
+    return (lambda p: (sample(simulate(p)) - y) / scale), scale
 
 
 def _stock_steering(stock, spans, cfg):
