@@ -67,3 +67,24 @@ def test_one_side_labels_from_the_other_marking_and_the_lane_width():
     assert res.ok and res.reason == "ok (right marking only)"
     xs = np.array([0.5, 1.0])
     assert np.all(np.abs(P.polyval(xs, res.coefficients) - P.polyval(xs, gt)) < 0.02)
+
+
+def test_a_hypothesis_scores_the_best_cell_within_one_column_of_each_boundary():
+    """The score's gather against its definition, cell by cell: per row the best of the columns next to the boundary
+    (none counted off the grid), averaged over rows; the weaker side plus a tenth of the stronger."""
+    from snowlane.contract.camera import CameraConfig
+
+    lab = ClothoidLabeller(CameraConfig(width=224, height=224))
+    rng = np.random.default_rng(0)
+    ev = (rng.random((len(lab.xs), len(lab.ys))) * (rng.random((len(lab.xs), len(lab.ys))) > 0.7)).astype(np.float32)
+    hyps = np.column_stack([rng.uniform(-0.6, 0.6, 300), rng.uniform(-1, 1, 300), rng.uniform(-2, 2, 300)])
+    rows = np.arange(0, len(lab.xs), 2)
+    sides = []
+    for sign in (1.0, -1.0):
+        col = np.rint(lab._boundary_cols(hyps, lab.xs[rows], sign)).astype(int)
+        per_row = [[max([ev[r, c] for c in (k - 1, k, k + 1) if 0 <= c < ev.shape[1]], default=0.0)
+                    for r, k in zip(rows, cols)] for cols in col]
+        sides.append(np.mean(per_row, axis=1))
+    want = np.minimum(*sides) + 0.1 * np.maximum(*sides)
+    assert np.any(np.abs(col) > ev.shape[1])  # some boundaries run off the grid
+    np.testing.assert_allclose(lab._score(ev, hyps, rows), want, rtol=1e-12, atol=0)

@@ -133,14 +133,15 @@ class ClothoidLabeller:
         """Evidence along both boundaries of each hypothesis: per side, the mean over rows of the best cell within
         a cell of the boundary; the hypothesis scores the weaker side plus a tenth of the stronger."""
         xs = self.xs[rows]
+        n = ev.shape[1]
+        # near[:, c + 2]: the best cell among columns c-1, c, c+1 (0 outside the grid), for c in [-2, n + 1]
+        padded = np.pad(ev[rows].astype(float), ((0, 0), (2, 2)))
+        near = np.zeros_like(padded)
+        near[:, 1:-1] = np.maximum(np.maximum(padded[:, :-2], padded[:, 1:-1]), padded[:, 2:])
         sides = []
         for sign in (1.0, -1.0):
             col = np.rint(self._boundary_cols(hyps, xs, sign)).astype(int)
-            best = np.zeros(col.shape)
-            for dc in (-1, 0, 1):
-                cc = col + dc
-                inside = (cc >= 0) & (cc < ev.shape[1])
-                best = np.maximum(best, np.where(inside, ev[rows, np.clip(cc, 0, ev.shape[1] - 1)], 0.0))
+            best = near[np.arange(len(rows)), np.clip(col + 2, 0, n + 3)]
             sides.append(best.mean(axis=-1))
         lo, hi = np.minimum(*sides), np.maximum(*sides)
         return (hi if self.cfg.one_side else lo) + 0.1 * (lo if self.cfg.one_side else hi)
