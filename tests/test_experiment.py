@@ -71,3 +71,22 @@ def test_the_same_cells_run_on_a_local_ray_cluster(tmp_path):
         ray.shutdown()
     local = [run_cell(c) for c in cells]
     assert [r["rmse_m"] for r in remote] == [r["rmse_m"] for r in local]  # the same cells, the same numbers
+
+
+def test_every_row_is_scored_with_the_pipeline_the_car_recorded_and_fine_tuned_with(monkeypatch, tmp_path):
+    """No desnowing in the scores, as in the recordings, the fine-tuning and 'fine-tune perception' (which adapts the
+    DCNN on raw frames): a score through the desnowing net would feed adapted weights frames they never saw."""
+    from snowlane.experiment import transfer as tx
+
+    seen = []
+    monkeypatch.setattr(tx, "evaluate_policy", lambda c: seen.append(c) or {
+        "rmse_m": 0.1, "departures": 0, "departures_per_km": 0.0, "completion": 1.0, "distance_km": 0.1,
+        "mean_speed_mps": 1.0, "ci95": {"rmse_m": [0.1, 0.1]}})
+    monkeypatch.setattr(tx, "record", lambda c: seen.append(c))
+    cfg = ExperimentConfig(reality="random:7", policy="ddpg", centerline_weights="adapted.pt", out=str(tmp_path))
+    tx._record(cfg, "ddpg", 0, 0.1)
+    tx._score(cfg, "ddpg", cfg.reality)
+    tx._score(cfg, "ddpg", "twin", adapted=False)
+    assert [type(c).__name__ for c in seen] == ["RecordConfig", "EvalConfig", "EvalConfig"]
+    assert [c.desnow for c in seen] == [False, False, False]
+    assert seen[1].centerline_weights == "adapted.pt" and seen[2].centerline_weights == ""

@@ -130,9 +130,10 @@ class ExperimentConfig:
 
 # ---------------------------------------------------------------------------- cells
 def _score(cfg: ExperimentConfig, policy: str, reality: str, adapted: bool = True) -> dict:
-    """Evaluation routes of ``reality``; ``adapted``: with the experiment's perception (else the twin's own)."""
+    """Evaluation routes of ``reality``; ``adapted``: with the experiment's perception (else the twin's own). The car's
+    pipeline, as recorded and fine-tuned: no desnowing (and 'fine-tune perception' adapts the DCNN on raw frames)."""
     r = evaluate_policy(EvalConfig(policy=policy, routes=cfg.routes, reality=reality, inputs=cfg.inputs,
-                                   max_route_s=cfg.max_route_s, workers=1,
+                                   max_route_s=cfg.max_route_s, workers=1, desnow=False,
                                    centerline_weights=cfg.centerline_weights if adapted else "",
                                    camera_calibration=cfg.camera_calibration if adapted else ""))
     return {k: r[k] for k in ("rmse_m", "departures", "departures_per_km", "completion", "distance_km", "mean_speed_mps")} | \
