@@ -156,7 +156,10 @@ def test_t265_stops_then_the_car_watchdog_stops_the_car_without_waiting_on_every
     car = res["car"]
     assert res["exit_codes"] == {"twin": 0, "car": 0}
     assert [w["reason"] for w in car["watchdog"]] == ["odometry"]
-    assert car["odometry_waits_timed_out"] == 1  # one wait for the lost sample, then the watchdog acts
+    # one wait for the lost sample, then the watchdog acts. A sample that reaches a loaded car after a wait gave up
+    # on it re-arms the wait once more (2 in a CI run with a perception fine-tuning beside it), but never a wait on
+    # each of the ~45 frames after the stop
+    assert 1 <= car["odometry_waits_timed_out"] <= 3
 
 
 @pytest.mark.slow
