@@ -249,9 +249,8 @@ def steer_model(windows: list[_Window], p: np.ndarray, post: tuple[float, float,
     y_lag = y_rate.copy()
     y_bl = y_rate.copy()
     wheel = wheel_lag = None
-    out = np.empty_like(u)
     u = u.T.copy()  # (K, W): one row a step (np.minimum/maximum: np.clip's wrapper costs more than the step)
-    out = out.T
+    out = np.empty_like(u)
     for k in range(len(u)):
         y_rate = y_rate + np.minimum(np.maximum(u[k] - y_rate, -step), step)
         y_lag = y_rate + (y_lag - y_rate) * a
