@@ -37,6 +37,7 @@ import numpy as np
 
 from snowlane.agents.registry import checkpoint_path
 from snowlane.eval.protocol import EvalConfig, evaluate_policy
+from snowlane.hil.car import CarNodeConfig
 from snowlane.hil.record import RecordConfig, record
 from snowlane.plotting import pyplot
 from snowlane.sim.reality import load_profile
@@ -129,11 +130,14 @@ class ExperimentConfig:
 
 
 # ---------------------------------------------------------------------------- cells
+CAR_DESNOWS = CarNodeConfig.desnow
+"""Whether the car's pipeline desnows (its default: no): every recording and score of the experiment runs it."""
+
 def _score(cfg: ExperimentConfig, policy: str, reality: str, adapted: bool = True) -> dict:
     """Evaluation routes of ``reality``; ``adapted``: with the experiment's perception (else the twin's own). The car's
     pipeline, as recorded and fine-tuned: no desnowing (and 'fine-tune perception' adapts the DCNN on raw frames)."""
     r = evaluate_policy(EvalConfig(policy=policy, routes=cfg.routes, reality=reality, inputs=cfg.inputs,
-                                   max_route_s=cfg.max_route_s, workers=1, desnow=False,
+                                   max_route_s=cfg.max_route_s, workers=1, desnow=CAR_DESNOWS,
                                    centerline_weights=cfg.centerline_weights if adapted else "",
                                    camera_calibration=cfg.camera_calibration if adapted else ""))
     return {k: r[k] for k in ("rmse_m", "departures", "departures_per_km", "completion", "distance_km", "mean_speed_mps")} | \
@@ -191,7 +195,7 @@ def _record(cfg: ExperimentConfig, policy: str, seed: int, minutes: float) -> st
     folder = Path(cfg.out) / "data" / (f"manual-s{seed}" if manual else f"{Path(policy).stem}-s{seed}")
     if not (folder / "session-000" / "session.mcap").exists():
         record(RecordConfig(reality=cfg.reality, policy=policy, manual=manual, minutes=minutes, out=str(folder), seed=seed,
-                            desnow=False, camera_calibration=cfg.camera_calibration,
+                            desnow=CAR_DESNOWS, camera_calibration=cfg.camera_calibration,
                             centerline_weights=cfg.centerline_weights, excite=cfg.excite, rrd=False, progress=False))
     return str(folder)
 
