@@ -140,6 +140,43 @@ def test_estimator_wraps_the_yaw_residual_across_pi():
     assert kf.speed == pytest.approx(1.0, abs=0.05)  # forward speed, heading west at 1 m/s
 
 
+def test_estimator_turns_with_the_steering_it_sent_through_a_t265_gap():
+    """An S-bend driven through a 0.25 s T265 gap: the yaw follows the commands (delayed and lagged as the
+    servo does), not the yaw rate of the last sample, and a car whose lock differs from the nominal model's
+    by 15 % is still followed far better than by holding that rate."""
+    def drive(lock_rad, told=True):
+        kf = SpeedPoseEstimator()
+        kf.set_throttle(1.0 / kf.k)  # the throttle that holds 1 m/s in the filter's speed model
+        dt, v, yaw, wheel = 0.005, 1.0, 0.0, 0.0
+        sent = []  # (stamp, steering) as the stack sends them, one a frame
+        gap = (1.0, 1.25)
+        errors = []
+        for k in range(int(1.4 / dt)):
+            t = k * dt
+            if k % 7 == 0:  # ~30 Hz frames: steer left, then right from 0.9 s (the second corner)
+                steering = -0.6 if t < 0.9 else 0.6
+                kf.predict_to(t)
+                if told:
+                    kf.set_steering(steering, t)
+                sent.append((t, steering))
+            due = [s for stamp, s in sent if stamp <= t - 0.08]  # the car: 80 ms dead time, 50 ms servo lag
+            cmd = due[-1] if due else 0.0
+            wheel = cmd + (wheel - cmd) * math.exp(-dt / 0.05)
+            rate = -v * math.tan(lock_rad * wheel) / 0.26
+            yaw += rate * dt
+            if not gap[0] <= t < gap[1]:
+                kf.update(T265Pose(t, v * t, 0.0, yaw, v * math.cos(yaw), v * math.sin(yaw), rate, 3))
+            else:
+                kf.predict_to(t)
+                errors.append(abs(kf.pose[2] - yaw))
+        return max(errors)
+
+    nominal, mismatched, untold = drive(0.44), drive(0.44 * 1.15), drive(0.44, told=False)
+    assert nominal < 0.01  # the nominal car (measured 0.004 rad)
+    assert mismatched < 0.1  # 15 % more lock than the model (0.058: the change of rate is 2.1 rad/s)
+    assert untold > 0.25  # not told the commands, the last sample's yaw rate is held through the gap (0.34)
+
+
 class Recorder:
     observation = "state"
 

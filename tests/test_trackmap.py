@@ -134,3 +134,20 @@ def test_perception_that_disagrees_with_the_map_is_refused_then_the_map_reanchor
         d, phi, c, from_map = aid((1.3 + 0.03 * k, 0.0, 0.0), 0.2, 0.0, np.array([-0.2, 0, 0, 0]))
     assert aid.reanchored == 1 and not from_map and d == 0.2
     assert aid((1.65, 0.0, 0.0), 0.2, 0.0, np.zeros(4))[3] is False  # the map now agrees with the camera
+
+
+def test_through_a_t265_gap_the_map_position_is_carried_to_the_frame_by_the_estimated_speed():
+    m = straight()  # along x, 2 cm points
+    aid = MapAidedInputs()
+    aid.set_map(m)
+    for k in range(100):  # 0.5 s at 1 m/s, 200 Hz
+        t = k * 0.005
+        aid.odometry(t, t, 0.0, 1.0, 0.0)
+    last = 99 * 0.005
+    for gap_s in (0.1, 0.25):  # frames in a T265 gap: the car moved on, no sample says so yet
+        aid((last + gap_s, 0.0, 0.0), 0.0, 0.0, np.zeros(4), stamp_s=last + gap_s, speed=1.0)
+        assert m.s[m.index] == pytest.approx(last + gap_s, abs=0.021)
+        aid((last + gap_s, 0.0, 0.0), 0.0, 0.0, np.zeros(4))  # without the stamp: where the last sample left it
+        assert m.s[m.index] == pytest.approx(last, abs=0.021)
+    aid.odometry(last + 0.3, last + 0.3, 0.0, 1.0, 0.0)  # the next sample folds the gap in; the carry added nothing
+    assert aid.along.s == pytest.approx(last + 0.3, abs=0.021)

@@ -3,6 +3,13 @@
 State ``[x, y, yaw, v]`` (world position, heading, forward speed). Prediction: unicycle motion
 with the T265's yaw rate as input, and first-order speed dynamics ``dv/dt = (k * throttle - v) / tau``
 (k = 3.8 m/s per unit throttle and tau = 0.87 s: the twin car's step response at mu 0.5).
+
+Between T265 samples the yaw rate is the last measured one plus what the steering commanded since
+changed it: the commands, delayed by the actuators' dead time and lagged like the servo, turn a
+kinematic bicycle (``yaw rate = -v tan(max_steer * steering) / wheelbase``), and only the model's
+*change* since the sample is added, so a trim or lock the car does not share with the nominal model
+cancels. A T265 gap (0.1-0.3 s, docs/twin.md) on a sharp S-bend otherwise holds the yaw rate of the
+first corner through the second: 0.27 rad of heading lost in 0.25 s, and a departure.
 Update: the T265 pose and forward speed, with the measurement noise raised 16x at low tracker
 confidence and the sample skipped at confidence 0.
 
@@ -15,6 +22,7 @@ The yaw residual is wrapped by moving the measured yaw next to the estimate befo
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 from filterpy.kalman import update as kf_update
@@ -26,8 +34,16 @@ _H = np.eye(4)
 
 class SpeedPoseEstimator:
     def __init__(self, speed_gain: float = 3.8, speed_tau_s: float = 0.87, pos_sigma_m: float = 0.01,
-                 yaw_sigma: float = 0.01, speed_sigma: float = 0.05):
+                 yaw_sigma: float = 0.01, speed_sigma: float = 0.05, wheelbase_m: float = 0.26,
+                 max_steer_rad: float = 0.44, steer_delay_s: float = 0.08, servo_tau_s: float = 0.05):
         self.k, self.tau = speed_gain, speed_tau_s
+        self.wheelbase, self.max_steer = wheelbase_m, max_steer_rad
+        """The nominal JetRacer's (the twin's car): the yaw-rate model between T265 samples."""
+        self.steer_delay, self.servo_tau = steer_delay_s, servo_tau_s
+        """A command turns the wheels this long after its stamp (the stock servo's dead time), through a lag."""
+        self.commands: deque[tuple[float, float]] = deque(maxlen=64)  # (stamp, steering), newest last
+        self.wheel = 0.0  # the steering the wheels are modelled to have now
+        self.rate_ref = 0.0  # the model's yaw rate at the last T265 sample
         self.x = np.zeros(4)
         self.P = np.eye(4)
         self.r_base = np.diag([pos_sigma_m ** 2, pos_sigma_m ** 2, yaw_sigma ** 2, speed_sigma ** 2])
@@ -40,6 +56,8 @@ class SpeedPoseEstimator:
     def reset(self) -> None:
         self.initialised = False
         self.t = None
+        self.commands.clear()
+        self.wheel = self.rate_ref = 0.0
 
     @property
     def speed(self) -> float:
@@ -53,6 +71,21 @@ class SpeedPoseEstimator:
     def set_throttle(self, throttle: float) -> None:
         self.throttle = float(throttle)
 
+    def set_steering(self, steering: float, stamp_s: float) -> None:
+        """The steering command sent for the frame stamped ``stamp_s`` (agent units, [-1, 1])."""
+        self.commands.append((float(stamp_s), float(steering)))
+
+    def _commanded(self, t: float) -> float:
+        """The steering command in force at the wheels' input at ``t`` (the newest sent before t - delay)."""
+        due = t - self.steer_delay
+        for stamp, steering in reversed(self.commands):
+            if stamp <= due:
+                return steering
+        return self.wheel  # nothing sent that long ago yet: the wheels stay as they are
+
+    def _turn(self, wheel: float, v: float) -> float:
+        return -v * math.tan(self.max_steer * max(-1.0, min(1.0, wheel))) / self.wheelbase
+
     def predict_to(self, t: float) -> None:
         if not self.initialised or self.t is None or t <= self.t:
             return
@@ -62,7 +95,10 @@ class SpeedPoseEstimator:
         c, s = math.cos(yaw), math.sin(yaw)
         a = math.exp(-dt / self.tau)
         v_new = self.k * self.throttle + (v - self.k * self.throttle) * a
-        self.x = np.array([x + v * c * dt, y + v * s * dt, math.remainder(yaw + self.yaw_rate * dt, math.tau), v_new])
+        wheel0, cmd = self.wheel, self._commanded(t)
+        self.wheel = cmd + (wheel0 - cmd) * math.exp(-dt / self.servo_tau)
+        rate = self.yaw_rate + self._turn(0.5 * (wheel0 + self.wheel), v) - self.rate_ref
+        self.x = np.array([x + v * c * dt, y + v * s * dt, math.remainder(yaw + rate * dt, math.tau), v_new])
         f = np.array([[1, 0, -v * s * dt, c * dt], [0, 1, v * c * dt, s * dt], [0, 0, 1, 0], [0, 0, 0, a]])
         q = np.diag([0.02 * dt, 0.02 * dt, 0.05 * dt, 0.5 * dt])  # process noise grows with dt
         self.P = f @ self.P @ f.T + q
@@ -77,10 +113,10 @@ class SpeedPoseEstimator:
             self.x = z.copy()
             self.P = self.r_base * 4
             self.initialised, self.t = True, pose.stamp_s
-            self.yaw_rate = pose.yaw_rate
+            self.yaw_rate, self.rate_ref = pose.yaw_rate, self._turn(self.wheel, speed)
             return
         self.predict_to(pose.stamp_s)
-        self.yaw_rate = pose.yaw_rate
+        self.yaw_rate, self.rate_ref = pose.yaw_rate, self._turn(self.wheel, float(self.x[3]))
         if pose.confidence <= 0:
             self.skipped += 1
             return

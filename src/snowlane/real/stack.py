@@ -146,7 +146,7 @@ class CarStack:
             p = self.last_perceived = self.pipeline(frame.image)
             d, phi, coef, from_map = p.lateral_m, p.heading_rad, p.coefficients, False
             if self.map_aid is not None and self.kf.initialised:  # no pose yet: no place on the map either
-                d, phi, coef, from_map = self.map_aid(self.kf.pose, d, phi, coef)
+                d, phi, coef, from_map = self.map_aid(self.kf.pose, d, phi, coef, stamp_s=frame.stamp_s, speed=v)
             inputs = self.last_inputs = obs_contract.state_vector(d, phi, v, coef)
             obs = self._observation(p, frame.image, inputs)
             t_policy = time.perf_counter()
@@ -169,6 +169,7 @@ class CarStack:
         if hasattr(self.policy, "sent"):  # a policy that reads its last commands reads what was sent
             self.policy.sent((steering, throttle))
         self.kf.set_throttle(throttle)
+        self.kf.set_steering(steering, frame.stamp_s)
         ms = (time.perf_counter() - t0) * 1e3
         self.stats.frames += 1
         self.stats.compute_ms.append(ms)
@@ -201,6 +202,7 @@ class CarStack:
         self.kf.predict_to(stamp_s)
         throttle = -1.0 if self.kf.speed > 0.1 else 0.0
         self.kf.set_throttle(0.0)
+        self.kf.set_steering(0.0, stamp_s)
         self.limiter.reset()
         return Command(0.0, throttle, stamp_s, -1, {"watchdog": self.watchdog.tripped})
 

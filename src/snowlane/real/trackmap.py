@@ -103,6 +103,14 @@ class AlongTrack:
         k = lo + int(np.argmin(dd))
         self.index, self.s = k, float(m.s[k])
 
+    def predicted(self, stamp_s: float, speed: float, yaw: float) -> np.ndarray:
+        """The position at ``stamp_s``: the last sample's, carried on trapezoidally between its velocity and
+        ``speed`` along ``yaw`` (the filter's estimate now), without folding it in (the next sample does)."""
+        if self.last is None or not 0 < stamp_s - self.last[0] < 1.0:
+            return self.xy
+        dt = stamp_s - self.last[0]
+        return self.xy + 0.5 * dt * np.array([self.last[1] + speed * math.cos(yaw), self.last[2] + speed * math.sin(yaw)])
+
     def advance(self, stamp_s: float, vx: float, vy: float) -> None:
         """Fold in one T265 sample's world-frame velocity."""
         if self.xy is None:
@@ -168,26 +176,33 @@ class MapAidedInputs:
             self.along.start(x + self.offset[0], y + self.offset[1])
         self.along.advance(stamp_s, vx, vy)
 
-    def _position(self, x: float, y: float) -> tuple[float, float]:
+    def _position(self, x: float, y: float, t265_yaw: float, stamp_s: float | None,
+                  speed: float | None) -> tuple[float, float]:
         """The car's map position: the dead-reckoned one when there is one (plus the perception's slow pull
-        across the road, ``self.across``), else the drift-corrected T265 position."""
+        across the road, ``self.across``), carried from the last T265 sample to the frame's stamp at the
+        estimated speed and heading; else the drift-corrected T265 position."""
         if self.along is None or self.along.xy is None:
             return x, y
-        return self.along.xy[0] + self.across[0], self.along.xy[1] + self.across[1]
+        px, py = self.along.predicted(stamp_s, speed, t265_yaw) if stamp_s is not None and speed is not None \
+            else self.along.xy
+        return px + self.across[0], py + self.across[1]
 
     def _from_map(self, x: float, y: float, yaw: float, k: int, d_m: float, phi_m: float) -> tuple:
         self.used_map += 1
         return d_m, phi_m, self.map.coefficients(x, y, yaw, k), True
 
     def __call__(self, pose: tuple[float, float, float], perceived_d: float, perceived_phi: float,
-                 perceived_c: np.ndarray) -> tuple[float, float, np.ndarray, bool]:
-        """(d, phi, c0..c3, from_map)."""
+                 perceived_c: np.ndarray, stamp_s: float | None = None,
+                 speed: float | None = None) -> tuple[float, float, np.ndarray, bool]:
+        """(d, phi, c0..c3, from_map). ``pose`` is the filter's at the frame's ``stamp_s``; with the stamp and
+        the speed, the along-track position is carried to it over the time since the last T265 sample (a
+        T265 gap of 0.1-0.3 s at 1 m/s would otherwise leave the car 10-30 cm behind itself on the map)."""
         self.frames += 1
         self.at_junction = False
         if self.map is None:
             return perceived_d, perceived_phi, perceived_c, False
         x, y, yaw = pose[0] + self.offset[0], pose[1] + self.offset[1], pose[2] + self.offset[2]
-        x, y = self._position(x, y)
+        x, y = self._position(x, y, pose[2], stamp_s, speed)  # (the T265's own heading, as its velocities)
         k, d_m, phi_m = self.map.project(x, y, yaw)
         self.at_junction = self.map.junction_ahead(k)
         if self.at_junction or self.map.sharp_curve_ahead(k, self.curve_kappa):
