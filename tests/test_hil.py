@@ -103,6 +103,8 @@ def test_a_lockstep_session_waits_out_a_slow_twin_and_makes_good_lost_messages()
     assert late["car"]["watchdog"] == [] and late["twin"]["lockstep_timeouts"] == 0
     assert late["car"]["routes_without_map"] == 0 and late["car"]["odometry_waits_timed_out"] == 0
     assert late["twin"]["lockstep_resends"] > 0 and late["car"]["command_repeats"] > 0
+    # a repeat the twin already has is a duplicate, not a drop (one whose original was corrupted is accepted)
+    assert "cmd:stale" not in late["twin"]["drop_reasons"], late["twin"]["drop_reasons"]
     assert prompt["twin"]["lockstep_resends"] == prompt["car"]["command_repeats"] == 0
     assert late["twin"]["wall_s"] >= 30 * 0.25  # the frames were late
 

@@ -113,7 +113,9 @@ def test_the_twin_refuses_commands_for_frames_it_never_sent():
         inbox.sent(seq)
     assert inbox.offer(2**40, 0, (0.0, 0.0), 0) == "unsent"
     assert inbox.offer(1, 0, (0.1, 0.2), 0) is None and inbox.offer(2, 0, (0.1, 0.2), 0) is None
-    assert inbox.offer(2, 0, (0.1, 0.2), 0) == "stale"
+    assert inbox.offer(2, 0, (0.1, 0.2), 0) == "duplicate" and inbox.duplicates == 1  # the car's repeat: no drop
+    assert inbox.offer(2, 0, (0.9, 0.2), 0) == "stale" and inbox.cmd == (0.1, 0.2)  # another answer to frame 2
+    assert inbox.offer(1, 0, (0.1, 0.2), 0) == "stale"  # an older frame's, reordered
     inbox.sent(3)
     assert inbox.offer(3, 0, (0.3, 0.2), 0) is None and inbox.cmd == (0.3, 0.2)
 

@@ -32,6 +32,9 @@ class CommandInbox:
         self.new = False
         self.is_stop = False
         """The newest command is the car's watchdog stop (it answers no frame)."""
+        self.duplicates = 0
+        """Copies of the command in hand (the car repeats its last one when a lock-step frame is resent or its
+        answer is late): not a drop, nothing was lost or refused."""
         self.sent_wall: dict[int, int] = {}
         self.last_sent = -1
         """The newest frame sent: a command cannot answer a later one."""
@@ -51,8 +54,11 @@ class CommandInbox:
         with self.cond:
             if ref > self.last_sent:
                 return "unsent"  # answers a frame that never went out: forged, or from another session
+            if 0 <= ref == self.ref and cmd == self.cmd:
+                self.duplicates += 1
+                return "duplicate"  # the car's repeat of the command in hand (lock-step: one lost is made good)
             if 0 <= ref <= self.ref:
-                return "stale"  # a duplicate or an old, reordered command
+                return "stale"  # an old, reordered command, or another one for the frame already answered
             if ref >= 0:
                 self.ref = ref
                 sent = self.sent_wall.get(ref)

@@ -125,7 +125,7 @@ class TwinNode:
         if got is None:
             return
         refused = self.inbox.offer(meta.ref, meta.compute_us, got[:2], now)
-        if refused:
+        if refused and refused != "duplicate":
             self.drops.drop("cmd", refused)
 
     def _on_inputs(self, sample, meta) -> None:
@@ -271,7 +271,7 @@ class TwinNode:
     def _finish(self, ended: str, lockstep_timeouts: int, wall_s: float) -> dict:
         out = self.core.summary()
         out.update({"ended": ended, "clock": self.node.clock, "wall_s": wall_s, "lockstep_timeouts": lockstep_timeouts,
-                    "lockstep_resends": getattr(self.clock, "resends", 0),
+                    "lockstep_resends": getattr(self.clock, "resends", 0), "command_duplicates": self.inbox.duplicates,
                     "latency_ms": percentiles(self.inbox.latency_ms), "transport_ms": percentiles(self.inbox.transport_ms),
                     "commands": len(self.inbox.latency_ms), "frames": self.frame_seq, "scheduling": self.scheduling,
                     "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
