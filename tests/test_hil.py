@@ -193,7 +193,10 @@ def test_killed_twin_trips_the_car_watchdog_and_the_car_ends_cleanly(capsys):
     assert main(argv) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["killed"]["process"] == "twin" and res["exit_codes"]["car"] == 0
-    assert res["car"]["ended"] == "twin lost" and [w["reason"] for w in res["car"]["watchdog"]] == ["frames"]
+    trips = [w["reason"] for w in res["car"]["watchdog"]]
+    # the frames stop: the frame watchdog ends the car. On a machine with three jobs on two cores (a CI run beside a
+    # CPU hog and a HIL session) the T265's samples once fell 0.5 s behind a frame first: an odometry trip before it
+    assert res["car"]["ended"] == "twin lost" and trips[-1:] == ["frames"] and set(trips) <= {"odometry", "frames"}, trips
 
 
 def test_bad_session_arguments_are_named(capsys):
