@@ -103,10 +103,11 @@ class AlongTrack:
         k = lo + int(np.argmin(dd))
         self.index, self.s = k, float(m.s[k])
 
-    def predicted(self, stamp_s: float, speed: float, yaw: float) -> np.ndarray:
+    def predicted(self, stamp_s: float | None, speed: float | None, yaw: float) -> np.ndarray:
         """The position at ``stamp_s``: the last sample's, carried on trapezoidally between its velocity and
-        ``speed`` along ``yaw`` (the filter's estimate now), without folding it in (the next sample does)."""
-        if self.last is None or not 0 < stamp_s - self.last[0] < 1.0:
+        ``speed`` along ``yaw`` (the filter's estimate now), without folding it in (the next sample does).
+        Without a stamp or a speed: the last sample's."""
+        if stamp_s is None or speed is None or self.last is None or not 0 < stamp_s - self.last[0] < 1.0:
             return self.xy
         dt = stamp_s - self.last[0]
         return self.xy + 0.5 * dt * np.array([self.last[1] + speed * math.cos(yaw), self.last[2] + speed * math.sin(yaw)])
@@ -183,8 +184,7 @@ class MapAidedInputs:
         estimated speed and heading; else the drift-corrected T265 position."""
         if self.along is None or self.along.xy is None:
             return x, y
-        px, py = self.along.predicted(stamp_s, speed, t265_yaw) if stamp_s is not None and speed is not None \
-            else self.along.xy
+        px, py = self.along.predicted(stamp_s, speed, t265_yaw)
         return px + self.across[0], py + self.across[1]
 
     def _from_map(self, x: float, y: float, yaw: float, k: int, d_m: float, phi_m: float) -> tuple:
