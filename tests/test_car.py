@@ -63,6 +63,26 @@ def test_negative_throttle_brakes_when_moving_and_reverses_when_stopped():
         assert st.vx < -0.2  # stopped, then reversed
 
 
+def test_an_episode_that_ended_braking_leaves_no_brake_on_the_next():
+    """restoreState restores the bodies, not the joints' motors: a brake held at the end of one episode once
+    stayed on through the next (a HIL car at full throttle crawled at 0.5 m/s for 13 episodes)."""
+    def drive(w):
+        w.restore()
+        st = w.reset_car(0, 0, 0)
+        for _ in range(60):
+            st = w.step(0.0, 1.0)
+        return st
+
+    with World() as w:
+        w.configure_road(0.6)
+        fresh = drive(w)
+        for _ in range(5):
+            w.step(0.3, -1.0)  # braking when the episode ends
+        again = drive(w)
+    assert fresh.vx > 2.0
+    assert again == fresh  # bit for bit: nothing of the brake is left
+
+
 def test_low_friction_patch_lowers_the_grip_under_the_wheels():
     with World() as w:
         w.configure_road(0.6, [FrictionPatch(1.0, 0.0, 0.3, 0.1, "oil")])

@@ -154,8 +154,8 @@ class JetRacerBody:
             linkParentIndices=parents, linkJointTypes=joint_types, linkJointAxis=axes,
             physicsClientId=c)
         for j in range(6):  # free wheels and knuckles: no default motors, no damping
-            pb.setJointMotorControl2(body, j, pb.VELOCITY_CONTROL, force=0, physicsClientId=c)
             pb.changeDynamics(body, j, linearDamping=0, angularDamping=0, physicsClientId=c)
+        _free_joints(c, body)
         pb.changeDynamics(body, -1, linearDamping=0, angularDamping=0, physicsClientId=c)
         for w in WHEELS:
             pb.changeDynamics(body, w, rollingFriction=0.0, spinningFriction=0.0, physicsClientId=c)
@@ -190,7 +190,12 @@ class JetRacerBody:
         self._steer_sent = None  # resetJointState leaves the knuckles' motor targets where they were: send anew
 
     def reset_commands(self) -> None:
-        """Forget servo position, drive torques and tyre friction (after a state restore)."""
+        """Forget servo position, drive torques, brakes and tyre friction (after a state restore).
+
+        ``restoreState`` restores positions, velocities and contacts, not the joints' motors: brakes held when an
+        episode ended would stay on through the next one (a car at full throttle crawling at 0.5 m/s, until its
+        next brake released them), so every motor is freed as at construction."""
+        _free_joints(self.client, self.body)
         self._steer_target = 0.0
         self._steer_sent = None
         self._torques = None
@@ -280,6 +285,12 @@ class JetRacerBody:
         vx = lin[0] * cy + lin[1] * sy
         vy = -lin[0] * sy + lin[1] * cy
         return CarState(pos[0], pos[1], yaw, vx, vy, ang[2], up_z, -self._steer_target)
+
+
+def _free_joints(client: int, body: int) -> None:
+    """No motor on any wheel or knuckle (PyBullet gives each joint a velocity motor by default)."""
+    pb.setJointMotorControlArray(body, list(range(6)), pb.VELOCITY_CONTROL, targetVelocities=[0.0] * 6,
+                                 forces=[0.0] * 6, physicsClientId=client)
 
 
 def _ackermann(delta: float, wheelbase: float, track: float) -> tuple[float, float]:
