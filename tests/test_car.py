@@ -66,8 +66,9 @@ def test_negative_throttle_brakes_when_moving_and_reverses_when_stopped():
 def test_an_episode_that_ended_braking_leaves_no_brake_on_the_next():
     """restoreState restores the bodies, not the joints' motors: a brake held at the end of one episode once
     stayed on through the next (a HIL car at full throttle crawled at 0.5 m/s for 13 episodes)."""
-    def drive(w):
-        w.restore()
+    def drive(w, restore=True):
+        if restore:
+            w.restore()
         st = w.reset_car(0, 0, 0)
         for _ in range(60):
             st = w.step(0.0, 1.0)
@@ -79,8 +80,12 @@ def test_an_episode_that_ended_braking_leaves_no_brake_on_the_next():
         for _ in range(5):
             w.step(0.3, -1.0)  # braking when the episode ends
         again = drive(w)
+        for _ in range(5):
+            w.step(0.3, -1.0)
+        put_back = drive(w, restore=False)  # a replay's start mid-session: no brake either
     assert fresh.vx > 2.0
     assert again == fresh  # bit for bit: nothing of the brake is left
+    assert put_back.vx == pytest.approx(fresh.vx, rel=0.02)
 
 
 def test_low_friction_patch_lowers_the_grip_under_the_wheels():

@@ -188,6 +188,8 @@ class JetRacerBody:
             pb.resetJointState(self.body, j, angle, wv, physicsClientId=c)
         self._steer_target = -steer_rad  # the servo's target is kept in JetRacer's sign (+ right)
         self._steer_sent = None  # resetJointState leaves the knuckles' motor targets where they were: send anew
+        _free_joints(c, self.body)  # ... and the brakes on: a new start has none
+        self._braking = False
 
     def reset_commands(self) -> None:
         """Forget servo position, drive torques, brakes and tyre friction (after a state restore).
