@@ -9,7 +9,9 @@ on it through a clock:
   which) and steps without a command only once the car has been gone ``timeout_s`` of wall time
   (the failsafe then acts).
 * :class:`RealtimeClock` steps at the end of each control period, wall-clock paced, with the
-  newest command however early it came.
+  newest command however early it came. A twin that fell behind the wall (a slow render or physics
+  step, a loaded machine) does not catch up in a burst of frames the car could not answer: its clock
+  slips by the lateness, and the summary counts the slips.
 """
 
 from __future__ import annotations
@@ -122,11 +124,27 @@ class LockstepClock:
 class RealtimeClock:
     timeouts = 0  # a real-time twin never waits for an answer
 
-    def __init__(self, start: float):
+    def __init__(self, start: float, slip: bool = True):
         self.start = start
+        self.slip = slip
+        """Whether a late period moves the clock's origin (True) or the twin catches up by stepping at once until it
+        is on time again (False: the frames of the stall go out back to back, sim time runs ahead of the car)."""
+        self.slips = 0
+        """Periods that began after their deadline (by more than a millisecond)."""
+        self.slipped_s = 0.0
+        """Their lateness in all: how much later than the wall clock the session ended."""
+        self.max_late_s = 0.0
 
     def wait(self, inbox: CommandInbox, seq: int, steps: int, dt: float) -> tuple[float, float] | None:
         deadline = self.start + (steps + 1) * dt
+        late = time.monotonic() - deadline
+        if late > 1e-3:
+            self.slips += 1
+            self.slipped_s += late
+            self.max_late_s = max(self.max_late_s, late)
+            if self.slip:
+                self.start += late
+                deadline += late
         with inbox.cond:
             while (left := deadline - time.monotonic()) > 0:
                 inbox.cond.wait(left)

@@ -165,7 +165,7 @@ def run_session(twin, node, car, session: SessionConfig, faults: list[FaultSpec]
     car_cmd = py + ["car", *car_link] + to_argv(car)
     for f in faults:
         (twin_cmd if f.key in TWIN_KEYS else car_cmd).extend(_fault_argv(f))
-    t0 = time.monotonic()
+    t0, cpu0 = time.monotonic(), cpu_times()
     children: list[_Child] = []
     killed = None
     try:
@@ -205,7 +205,32 @@ def run_session(twin, node, car, session: SessionConfig, faults: list[FaultSpec]
     if twin_s is None and car_s is None:
         raise RuntimeError(f"neither process wrote a summary (twin exit {twin_rc}: {twin_p.error_line()}; "
                            f"car exit {car_rc}: {car_p.error_line()})")
-    return merge(twin_s, car_s, twin_rc, car_rc, killed, tmp)
+    out = merge(twin_s, car_s, twin_rc, car_rc, killed, tmp)
+    out["machine"] = machine_load(cpu0, cpu_times())
+    return out
+
+
+def cpu_times() -> list[int] | None:
+    """The machine's CPU time counters (/proc/stat's first line: user nice system idle iowait irq softirq steal),
+    or None where there is no /proc."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return None
+
+
+def machine_load(before: list[int] | None, after: list[int] | None) -> dict | None:
+    """How busy the machine was over a session, in % of all its CPU time: ``busy`` (everything but idle and I/O
+    wait) and ``steal`` (time the hypervisor gave to other guests: on a shared VM a real-time session can lose
+    whole periods to it, whatever it does itself)."""
+    if not before or not after or len(before) < 8 or len(after) < 8:
+        return None
+    d = [b - a for a, b in zip(before, after)]
+    total = sum(d)
+    if total <= 0:
+        return None
+    return {"busy_pct": round(100 * (total - d[3] - d[4]) / total, 1), "steal_pct": round(100 * d[7] / total, 1)}
 
 
 def merge(twin_s, car_s, twin_rc, car_rc, killed, tmp) -> dict:

@@ -272,6 +272,9 @@ class TwinNode:
         out = self.core.summary()
         out.update({"ended": ended, "clock": self.node.clock, "wall_s": wall_s, "lockstep_timeouts": lockstep_timeouts,
                     "lockstep_resends": getattr(self.clock, "resends", 0), "command_duplicates": self.inbox.duplicates,
+                    "realtime_slips": getattr(self.clock, "slips", 0),
+                    "realtime_slipped_s": round(getattr(self.clock, "slipped_s", 0.0), 4),
+                    "realtime_max_late_ms": round(getattr(self.clock, "max_late_s", 0.0) * 1e3, 2),
                     "latency_ms": percentiles(self.inbox.latency_ms), "transport_ms": percentiles(self.inbox.transport_ms),
                     "commands": len(self.inbox.latency_ms), "frames": self.frame_seq, "scheduling": self.scheduling,
                     "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
