@@ -131,6 +131,9 @@ def test_commands_stop_then_the_twin_failsafe_brakes_within_0_2_s():
     t = res["twin"]
     assert res["exit_codes"]["twin"] == 0 and t["failsafe_trips"] >= 1
     assert t["wall_s"] >= 0.95 * t["sim_s"]  # real time: the twin keeps the wall clock, however fast the car answers
+    # ... less what it slipped when it fell behind (never caught up in a burst); the machine's load is reported
+    assert t["sim_s"] + t["realtime_slipped_s"] - 0.05 <= t["wall_s"] <= t["sim_s"] + t["realtime_slipped_s"] + 1.0
+    assert set(res["machine"]) == {"busy_pct", "steal_pct"} and 0 <= res["machine"]["steal_pct"] <= 100
     first = t["failsafe"][0]
     # commands flowed until the stop (1.5 s of frame stamps): the last answer arrived within this session's own
     # slowest camera->command latency and one period of it (a loaded car answers a frame a few periods late),
