@@ -65,6 +65,7 @@ def test_a_stalled_twin_slips_its_clock_instead_of_bursting(monkeypatch):
     assert gaps[5:] == pytest.approx([DT] * 6)  # then a period a frame again: every frame can be answered
     assert clock.slips == 1 and clock.slipped_s == pytest.approx(0.2 - DT)
     assert clock.max_late_s == pytest.approx(0.2 - DT)
+    assert clock.log == [(pytest.approx(5 * DT, abs=1e-3), pytest.approx((0.2 - DT) * 1e3, abs=0.1))]
 
 
 def test_without_slipping_the_twin_catches_up_in_a_burst(monkeypatch):

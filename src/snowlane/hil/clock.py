@@ -134,6 +134,8 @@ class RealtimeClock:
         self.slipped_s = 0.0
         """Their lateness in all: how much later than the wall clock the session ended."""
         self.max_late_s = 0.0
+        self.log: list[tuple[float, float]] = []
+        """The first 50 slips: (sim time of the period, lateness in ms)."""
 
     def wait(self, inbox: CommandInbox, seq: int, steps: int, dt: float) -> tuple[float, float] | None:
         deadline = self.start + (steps + 1) * dt
@@ -142,6 +144,8 @@ class RealtimeClock:
             self.slips += 1
             self.slipped_s += late
             self.max_late_s = max(self.max_late_s, late)
+            if len(self.log) < 50:
+                self.log.append((round(steps * dt, 3), round(late * 1e3, 1)))
             if self.slip:
                 self.start += late
                 deadline += late

@@ -100,6 +100,7 @@ class TwinCore:
         self.episode_split: int | None = None
         """Where in ``poses`` the samples of a new episode begin (None: all of this episode)."""
         self._new_episode()
+        self.env.renderer()  # the first route's road texture (~1 s) now, not in the first period of a real-time clock
         self.env.world.trace = []  # the car after every physics step, for the T265
         self.poses = self._poses([(0.0, self._pose_now())], include_start=True)
 

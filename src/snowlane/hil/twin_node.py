@@ -275,6 +275,7 @@ class TwinNode:
                     "realtime_slips": getattr(self.clock, "slips", 0),
                     "realtime_slipped_s": round(getattr(self.clock, "slipped_s", 0.0), 4),
                     "realtime_max_late_ms": round(getattr(self.clock, "max_late_s", 0.0) * 1e3, 2),
+                    "realtime_slip_log": getattr(self.clock, "log", []),
                     "latency_ms": percentiles(self.inbox.latency_ms), "transport_ms": percentiles(self.inbox.transport_ms),
                     "commands": len(self.inbox.latency_ms), "frames": self.frame_seq, "scheduling": self.scheduling,
                     "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
