@@ -186,6 +186,14 @@ def test_bad_inputs_say_what_is_wrong(tmp_path, drives, capsys):
     assert "error" in capsys.readouterr().err
     assert main(["fine-tune", "ddpg", "--data", str(drives), "--method", "magic"]) == 2
     assert "unknown fine-tuning method 'magic'" in capsys.readouterr().err
+    # the recordings say their car perceived without the desnowing net: fine-tuning for a desnowing car is refused
+    from snowlane.transfer.dataset import load
+
+    said = load(drives, frames=False).car_desnowed()
+    assert said and not any(said.values())
+    assert main(["fine-tune", "ddpg", "--data", str(drives), "--out", str(tmp_path / "o"), "--desnow"]) == 2
+    err = capsys.readouterr().err
+    assert "driven without the desnowing net" in err and "--no-desnow" in err
 
 
 def test_a_policy_of_another_observation_space_is_refused():

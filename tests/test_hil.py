@@ -12,7 +12,7 @@ from snowlane.hil.faults import parse_fault
 from snowlane.hil.session import SessionConfig, run_session
 from snowlane.hil.twin import TwinConfig, TwinCore, run_inprocess
 from snowlane.hil.twin_node import TwinNodeConfig
-from snowlane.logs.reader import info, read_session, read_truth
+from snowlane.logs.reader import info, read_messages, read_session, read_truth
 from snowlane.logs.rerun_log import rrd_entities
 
 TWIN = TwinConfig(town="alder", seed=700_000_123, duration_s=2.0, camera_size=128)
@@ -109,12 +109,12 @@ def test_a_lockstep_session_waits_out_a_slow_twin_and_makes_good_lost_messages()
     assert late["twin"]["wall_s"] >= 30 * 0.25  # the frames were late
 
 
-def test_a_car_relaxes_its_frame_watchdog_only_when_it_and_the_twin_both_run_lock_step():
+def test_a_car_relaxes_its_frame_watchdog_only_when_told_lock_step_and_the_twin_does_not_say_real_time():
     from snowlane.hil.car import CarNode
 
     node = CarNode.__new__(CarNode)  # the decision alone, no link
-    for told, twin_says, relaxed in ((True, "lockstep", True), (True, "realtime", False), (True, None, False),
-                                     (False, "lockstep", False)):
+    for told, twin_says, relaxed in ((True, "lockstep", True), (True, "realtime", False), (True, None, True),
+                                     (False, "lockstep", False), (False, None, False)):
         node.cfg, node.twin_state = dataclasses.replace(CAR, lockstep=told), {"clock": twin_says} if twin_says else {}
         assert node._lockstep() is relaxed, (told, twin_says)
     for told, twin_says, wait in ((True, "lockstep", LOCKSTEP_WAIT_S), (True, None, LOCKSTEP_WAIT_S),
@@ -228,6 +228,10 @@ def test_a_session_under_a_profile_records_what_the_car_saw_and_keeps_the_profil
     assert b"jetracer-tatami" in truth_bytes and b"steer_asymmetry" in truth_bytes and b"/cmd/applied" in truth_bytes
     s = read_session(tmp_path / "session.mcap")
     assert sum(len(e) for e in s.episodes) >= 80
+    # how the car ran, for whoever fine-tunes on the file: its policy, inputs and whether it desnowed
+    car_meta = read_messages(tmp_path / "session.mcap", set()).metadata["car"]
+    assert {k: car_meta[k] for k in ("policy", "inputs", "desnow")} == {
+        "policy": CAR.policy, "inputs": CAR.inputs, "desnow": str(CAR.desnow)}
     # frame arrival to command, as the car's file tells it: its compute time, a few ms here
     lat = np.concatenate([e.latency_ms for e in s.episodes])
     assert 0.0 < np.nanmedian(lat) < 100.0, np.nanmedian(lat)

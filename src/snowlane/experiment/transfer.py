@@ -164,7 +164,8 @@ def run_cell(cell: dict) -> dict:
         run_identify(data, IdentifyConfig(out=calibrated, minutes=cell["minutes"]), None)
     ft = fine_tune(data, FineTuneConfig(
         policy=policy, out=str(folder), method=method, minutes_cap=cell["minutes"], calibrated=calibrated,
-        centerline_weights=cfg.centerline_weights, camera_calibration=cfg.camera_calibration, steps=cfg.steps,
+        centerline_weights=cfg.centerline_weights, camera_calibration=cfg.camera_calibration, desnow=CAR_DESNOWS,
+        steps=cfg.steps,
         eval_every=min(FineTuneConfig.eval_every, cfg.steps), seed=cell["seed"], progress=False,
         inputs=cfg.fine_tune_inputs, from_scratch=row in BASELINES, bc_alpha=0.0 if row == "bc-scratch" else -1.0,
         critic_warmup=0 if row == "bc-scratch" else min(FineTuneConfig.critic_warmup, cfg.steps // 3)))

@@ -340,7 +340,8 @@ class CarNode:
 
         s = self.stack.stats
         out = {"node": "car", "state": state, "policy": self.cfg.policy, "policy_sha256": self.policy_hash,
-               "inputs": self.cfg.inputs, "engine": self.cfg.engine, "frames": s.frames, "skipped_stale": s.skipped_stale,
+               "inputs": self.cfg.inputs, "desnow": self.cfg.desnow, "engine": self.cfg.engine, "frames": s.frames,
+               "skipped_stale": s.skipped_stale,
                "compute_ms": percentiles(s.compute_ms), "watchdog_trips": len(self.stack.watchdog.trips),
                "watchdog": self.stack.watchdog.tripped, "drops": dict(self.drops)}
         self.status_pub.put(codec.encode_status(out), codec.attachment(s.frames, time.time_ns(), sender=self.sender))
@@ -430,9 +431,12 @@ class CarNode:
 
     def _lockstep(self) -> bool:
         """Whether frames are waited for as long as the twin lives: only when this car was started for a lock-step
-        session (``--lockstep``) and the twin's own status says it runs that clock. A car on hardware (no twin) or
-        facing a real-time twin keeps its frame watchdog on the wall clock, whatever it was told."""
-        return self.cfg.lockstep and self.twin_state.get("clock") == "lockstep"
+        session (``--lockstep``) and the twin's own status does not say it runs real time. A car facing a real-time
+        twin keeps its frame watchdog on the wall clock, whatever it was told; one whose twin is gone trips it (the
+        supervisor's ``peers.lost``). Before the twin's first status (sent before its first frame, and every second)
+        a lock-step car waits as well: a loaded twin's second frame can come 0.5 s after the first, and a stop then
+        made a lock-step session differ from its in-process run."""
+        return self.cfg.lockstep and self.twin_state.get("clock", "lockstep") == "lockstep"
 
     def _wait_s(self, realtime_s: float) -> float:
         """How long to wait for a frame's T265 samples or a route's map: :data:`LOCKSTEP_WAIT_S` for a car started

@@ -362,7 +362,8 @@ def encode_status(status: dict) -> bytes:
 
 
 STATUS_FIELDS: dict[str, type | tuple] = {
-    "node": str, "state": str, "clock": str, "policy": str, "engine": str, "policy_sha256": str, "inputs": str, "watchdog": (str, type(None)),
+    "node": str, "state": str, "clock": str, "policy": str, "engine": str, "policy_sha256": str, "inputs": str,
+    "desnow": bool, "watchdog": (str, type(None)),
     "frames": int, "skipped_stale": int, "watchdog_trips": int, "episode": int, "departure": int, "collision": int,
     "stall": int, "goal": int, "t": float, "v": float, "d": float, "car_alive": bool, "failsafe": bool,
     "drops": "counts", "compute_ms": "numbers", "latency_ms": "numbers"}

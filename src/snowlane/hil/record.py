@@ -130,7 +130,7 @@ def record_inprocess(twin: TwinConfig, car: CarNodeConfig, folder: Path, progres
     node = {"car_id": car.car_id, "clock": "lockstep", "transport": "inprocess", "record": str(folder)}
     seen, truth_meta = session_metadata(core, node)
     rec = TwinRecording(str(folder), seen, core, truth_meta, rrd=rrd)
-    rec.rec.mcap.main.w.add_metadata("car", {"policy": car.policy, "inputs": car.inputs, "excite": str(car.excite),
+    rec.rec.mcap.main.w.add_metadata("car", {"policy": car.policy, "inputs": car.inputs, "desnow": str(car.desnow), "excite": str(car.excite),
                                               "car_id": car.car_id})
     steps = int(round(twin.duration_s / core.dt))
     view = CarView()

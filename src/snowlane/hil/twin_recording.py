@@ -104,7 +104,7 @@ class TwinRecording:
             rec.event("failsafe", core.t, **core.failsafe_trips[-1])
         if car.get("policy") and not self.car_meta_written:
             self.car_meta_written = True
-            rec.mcap.main.w.add_metadata("car", {k: str(car.get(k, "")) for k in ("policy", "policy_sha256", "inputs")})
+            rec.mcap.main.w.add_metadata("car", {k: str(car.get(k, "")) for k in ("policy", "policy_sha256", "inputs", "desnow")})
         trips = int(car.get("watchdog_trips") or 0)
         if trips > self.car_trips:
             rec.event("watchdog", core.t, reason=car.get("watchdog"), trips=trips)

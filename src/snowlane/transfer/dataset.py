@@ -119,6 +119,16 @@ class Dataset:
     report: Report
     metadata: list[dict]
     """Each recording's session metadata (town, seeds, car id): what a user knows of their drives."""
+    cars: list[dict] = field(default_factory=list)
+    """Each recording's car-stack metadata (policy, inputs, desnow; what the car wrote, as strings)."""
+
+    def car_desnowed(self) -> dict[str, bool]:
+        """Whether the car's pipeline desnowed its frames, for each recording that says (older ones do not)."""
+        out = {}
+        for f, car in zip(self.report.files, self.cars):
+            if car.get("desnow") in ("True", "False"):
+                out[f["path"]] = car["desnow"] == "True"
+        return out
 
     @property
     def minutes(self) -> float:
@@ -221,7 +231,7 @@ def car_id_of(meta: dict[str, dict[str, str]]) -> str:
 def load(paths, car_id: str | None = None, max_gap_s: float = 0.5, frames: bool = True) -> Dataset:
     """Every recording under ``paths``. Recordings of another car than ``car_id`` (default: the first one's)
     are skipped and reported; ``frames=False`` keeps no JPEG bytes (identification needs only stamps)."""
-    report, drives, metas = Report(), [], []
+    report, drives, metas, cars = Report(), [], [], []
     for path in recordings(paths):
         try:
             raw = read_messages(path, {m.ODOM, m.CMD_SENT, m.INPUTS, m.REWARD, m.EVENTS, m.CAMERA})
@@ -238,8 +248,9 @@ def load(paths, car_id: str | None = None, max_gap_s: float = 0.5, frames: bool 
         got, row = _drives(path, raw, max_gap_s, frames)
         drives += got
         metas.append(raw.metadata.get("snowlane", {}))
+        cars.append(raw.metadata.get("car", {}))
         report.add(path=str(path), car_id=cid, **row)
-    return Dataset(drives, report, metas)
+    return Dataset(drives, report, metas, cars)
 
 
 def _episodes(raw):

@@ -95,6 +95,10 @@ class FineTuneConfig:
     """Adapted centreline weights ('snowlane fine-tune perception') for the policy's inputs in the twin."""
     camera_calibration: str = ""
     """The car camera's calibration: AR-CADPG's recorded frames are rectified to the twin's camera, as on the car."""
+    desnow: bool = False
+    """The car's pipeline runs the desnowing net (``hil car --desnow``): re-perceive the recorded frames and give the
+    policy its perceived inputs in the twin through it, as on the car. Recordings say how their car ran; one that
+    says otherwise is an error."""
     reperceive: bool = True
     """With adapted perception (centerline_weights and/or camera_calibration), recompute the recorded steps'
     d, phi, c0..c3 from their frames with it, so the policy learns on the inputs it will get (v stays as recorded)."""
@@ -244,16 +248,26 @@ def recorded_replay(agent, drives: list[Drive], observe: RecordedObservations, s
     return replay
 
 
-def reperceive(drives: list[Drive], centerline_weights: str, camera_calibration: str) -> None:
+def reperceive(drives: list[Drive], centerline_weights: str, camera_calibration: str, desnow: bool = False) -> None:
     """Replace each answered step's d, phi, c0..c3 by what the adapted pipeline sees in its frame."""
     from snowlane.perception.pipeline import PerceptionPipeline
 
-    pipe = PerceptionPipeline(centerline_weights=centerline_weights, desnow=False, threads=1,
+    pipe = PerceptionPipeline(centerline_weights=centerline_weights, desnow=desnow, threads=1,
                               camera_calibration=camera_calibration)
     for d in drives:
         for i in np.flatnonzero(d.has_frame):
             p = pipe(d.frame(int(i)))
             d.inputs[i] = obs_contract.state_vector(p.lateral_m, p.heading_rad, float(d.inputs[i][2]), p.coefficients)
+
+
+def check_desnow(ds, desnow: bool) -> None:
+    """A ValueError when a recording's car ran its pipeline otherwise than ``desnow`` says (inputs perceived through
+    another pipeline than the one the policy is fine-tuned for)."""
+    other = [path for path, d in ds.car_desnowed().items() if d != desnow]
+    if other:
+        ran = "with" if not desnow else "without"
+        raise ValueError(f"{len(other)} recording(s) were driven {ran} the desnowing net, e.g. {other[0]}: pass "
+                         f"{'--desnow' if not desnow else '--no-desnow'} to fine-tune for that car's pipeline")
 
 
 def split_drives(ds: Dataset, holdout: float, seed: int) -> tuple[list[Drive], list[Drive]]:
@@ -413,7 +427,7 @@ def twin_env_factory(cfg: FineTuneConfig, loaded, profile_path: str, ranges_path
                              town=town, width=loaded.image_size, height=loaded.image_size, reality=profile_path,
                              randomize=ranges_path if randomize else "", map_in_junctions=perceived or modelled,
                              perceived_kinematics=image and perceived, centerline_weights=cfg.centerline_weights,
-                             desnow=False, max_episode_s=max_s)
+                             desnow=cfg.desnow, max_episode_s=max_s)
         env = ModelledPerception(env, error_model) if modelled else env
         return ActionHistoryObservation(env, history) if history else env
     return make
@@ -507,11 +521,12 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     ds = load(data)
+    check_desnow(ds, cfg.desnow)
     if cfg.minutes_cap:
         ds.drives = first_minutes(ds.drives, cfg.minutes_cap)
     if cfg.reperceive and (cfg.centerline_weights or cfg.camera_calibration):
         say("re-perceiving the recorded frames with the adapted perception")
-        reperceive(ds.drives, cfg.centerline_weights, cfg.camera_calibration)
+        reperceive(ds.drives, cfg.centerline_weights, cfg.camera_calibration, cfg.desnow)
     train, held = split_drives(ds, cfg.holdout, cfg.seed)
     observe = RecordedObservations(agent, loaded.image_size, cfg.camera_calibration)
     say(f"{len(train)} training drive(s), {len(held)} held out; building the recorded replay")
