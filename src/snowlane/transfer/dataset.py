@@ -119,16 +119,12 @@ class Dataset:
     report: Report
     metadata: list[dict]
     """Each recording's session metadata (town, seeds, car id): what a user knows of their drives."""
-    cars: list[dict] = field(default_factory=list)
-    """Each recording's car-stack metadata (policy, inputs, desnow; what the car wrote, as strings)."""
+    cars: dict[str, dict] = field(default_factory=dict)
+    """Each read recording's car-stack metadata by its path (policy, inputs, desnow: what the car wrote, as strings)."""
 
     def car_desnowed(self) -> dict[str, bool]:
         """Whether the car's pipeline desnowed its frames, for each recording that says (older ones do not)."""
-        out = {}
-        for f, car in zip(self.report.files, self.cars):
-            if car.get("desnow") in ("True", "False"):
-                out[f["path"]] = car["desnow"] == "True"
-        return out
+        return {path: car["desnow"] == "True" for path, car in self.cars.items() if car.get("desnow") in ("True", "False")}
 
     @property
     def minutes(self) -> float:
@@ -231,7 +227,7 @@ def car_id_of(meta: dict[str, dict[str, str]]) -> str:
 def load(paths, car_id: str | None = None, max_gap_s: float = 0.5, frames: bool = True) -> Dataset:
     """Every recording under ``paths``. Recordings of another car than ``car_id`` (default: the first one's)
     are skipped and reported; ``frames=False`` keeps no JPEG bytes (identification needs only stamps)."""
-    report, drives, metas, cars = Report(), [], [], []
+    report, drives, metas, cars = Report(), [], [], {}
     for path in recordings(paths):
         try:
             raw = read_messages(path, {m.ODOM, m.CMD_SENT, m.INPUTS, m.REWARD, m.EVENTS, m.CAMERA})
@@ -248,7 +244,7 @@ def load(paths, car_id: str | None = None, max_gap_s: float = 0.5, frames: bool 
         got, row = _drives(path, raw, max_gap_s, frames)
         drives += got
         metas.append(raw.metadata.get("snowlane", {}))
-        cars.append(raw.metadata.get("car", {}))
+        cars[str(path)] = raw.metadata.get("car", {})
         report.add(path=str(path), car_id=cid, **row)
     return Dataset(drives, report, metas, cars)
 
