@@ -88,6 +88,7 @@ def test_faults_in_recordings_are_reported_and_skipped_never_fatal(tmp_path):
     assert rows["c"]["clock_jumps"] == 1 and rows["c"]["drives"] == 2  # split at the jump, both halves kept
     assert list(rows["d"]["skipped"]) == ["another car ('another-car', not 'jetracer')"] and rows["d"]["minutes"] == 0
     assert rows["e"]["torn"] and 0 < rows["e"]["transitions"] < 59
+    assert {p.split("/")[-2] for p in ds.cars} == {"a", "b", "c", "e"}  # each read recording's car, by its path
     with pytest.raises(ValueError, match="ground-truth file"):
         load(good.with_name("session.truth.mcap"))
     (tmp_path / "empty").mkdir()
