@@ -433,7 +433,7 @@ class CarNode:
         """Whether frames are waited for as long as the twin lives: only when this car was started for a lock-step
         session (``--lockstep``) and the twin's own status does not say it runs real time. A car facing a real-time
         twin keeps its frame watchdog on the wall clock, whatever it was told; one whose twin is gone trips it (the
-        supervisor's ``peers.lost``). Before the twin's first status (sent before its first frame, and every second)
+        supervisor's ``peers.lost``). Before the twin's first status (sent after its first step, then every second)
         a lock-step car waits as well: a loaded twin's second frame can come 0.5 s after the first, and a stop then
         made a lock-step session differ from its in-process run."""
         return self.cfg.lockstep and self.twin_state.get("clock", "lockstep") == "lockstep"

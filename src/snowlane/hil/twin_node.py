@@ -217,7 +217,6 @@ class TwinNode:
         quiet_gc()
         self.scheduling = realtime(self.node.rt_priority)
         time.sleep(0.2)  # let the car's subscriptions settle
-        self._status("starting")  # the car knows the clock before the first frame
         self._publish_map()
         clock = self.clock = make_clock(self.node.clock, self.node.lockstep_timeout_s,
                                         lambda: self.peers.is_alive("car"), self._resend)
