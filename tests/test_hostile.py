@@ -52,6 +52,54 @@ def test_a_sender_that_really_skipped_ahead_is_followed_again_after_confirm_s():
     assert out[0] == "jump" and out[-1] is None and out.index(None) == 15  # 0.5 s of the new run
 
 
+def test_a_number_forged_ahead_before_the_first_real_one_is_outlived_by_the_real_stream():
+    clock = FakeClock()
+    g = codec.SequenceGuard(max_jump=90, confirm_below_s=1.0, clock=clock)
+    assert g.check(1, 2**40) is None  # the forger got in first: its number is the sender's last
+    out = []
+    for k in range(40):  # the real frames, 20 Hz from 0
+        clock.t = 0.05 * k
+        out.append(g.check(1, k))
+    assert out[:20] == ["stale"] * 20 and out[20:] == [None] * 20  # followed again after 1 s of an in-order run
+    assert g.check(1, 2**40 + 1) == "jump"  # and the forger's numbers are now the ones far ahead
+
+
+def test_lock_step_resends_of_one_frame_re_anchor_a_poisoned_guard():
+    clock = FakeClock()
+    g = codec.SequenceGuard(max_jump=90, clock=clock)
+    g.check(1, 2**40)
+    got = []
+    for k in range(4):  # the twin waits for an answer and resends its frame every 0.5 s
+        clock.t = 0.5 * k
+        got.append(g.check(1, 0))
+    assert got == ["stale", "stale", None, "stale"] and g.check(1, 1) is None
+
+
+def test_old_frames_replayed_while_the_real_stream_waits_in_lock_step_are_never_adopted():
+    clock = FakeClock()
+    g = codec.SequenceGuard(max_jump=90, clock=clock)
+    for s in range(500):
+        g.check(1, s)
+    for i in range(400):  # a replay of old frames at 100 Hz; the twin resends frame 499 every 0.5 s
+        clock.t = 0.01 * i
+        assert g.check(1, 5 + i) == "stale"
+        if i % 50 == 49:
+            assert g.check(1, 499) == "stale"
+    assert g.check(1, 500) is None  # the car's answer came: the real stream goes on
+
+
+def test_a_resend_of_the_last_number_ends_a_run_forged_ahead():
+    clock = FakeClock()
+    g = codec.SequenceGuard(max_jump=90, confirm_s=0.5, clock=clock)
+    g.check(1, 10)
+    for i in range(100):  # a forged run far ahead at 100 Hz while the lock-step twin resends frame 10 every 0.4 s
+        clock.t = 0.01 * i
+        assert g.check(1, 2**40 + i) == "jump"
+        if i % 40 == 39:
+            assert g.check(1, 10) == "stale"
+    assert g.check(1, 11) is None
+
+
 def test_status_documents_keep_only_known_fields_of_the_right_type():
     d = codec.DropCounter()
     ok = {"state": "running", "policy": "stanley", "watchdog": None, "watchdog_trips": 2, "drops": {"cmd:stale": 3},

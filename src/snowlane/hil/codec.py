@@ -74,16 +74,28 @@ class SequenceGuard:
     ``stale``; one more than ``max_jump`` ahead is a ``jump``: dropped. A sender that really skipped ahead
     (an outage longer than ``max_jump`` messages) is followed again once a run continuing the jump has
     lasted ``confirm_s`` with no in-order message in between; while the real stream keeps coming, any
-    in-order message ends such a run. So messages forged far ahead, one or a burst, never make the real
-    stream look stale."""
+    in-order message (or a lock-step resend of the last one) ends such a run. So messages forged far ahead,
+    one or a burst, never make the real stream look stale.
 
-    def __init__(self, max_jump: int, confirm: int = 3, confirm_s: float = 0.5, max_senders: int = 16, clock=None):
+    The mirror case: a number forged far ahead *before* the sender's first genuine message (or a sender
+    that restarted its numbering) leaves the real stream below the last accepted number. A run of
+    numbers below it that goes on in order (a lock-step resend of the same number counts) for
+    ``confirm_below_s`` with nothing at or above the last number in between is followed again. Replayed
+    old messages cannot use this while the real stream flows, or waits in lock-step (it resends its last
+    frame every 0.5 s, within ``confirm_below_s``). What no guard without authentication can stop is a forger
+    who keeps sending in order, in the real sender's name, from before its first message: Zenoh's access
+    control and TLS are the tool for that (docs/hil.md)."""
+
+    def __init__(self, max_jump: int, confirm: int = 3, confirm_s: float = 0.5, max_senders: int = 16, clock=None,
+                 confirm_below_s: float = 1.0):
         import time
 
         self.max_jump, self.confirm, self.confirm_s, self.max_senders = max_jump, confirm, confirm_s, max_senders
+        self.confirm_below_s = confirm_below_s
         self.clock = clock or time.monotonic
         self.last: dict[int, int] = {}
         self._run: dict[int, tuple[int, int, float]] = {}  # sender -> (last number of a run far ahead, length, start)
+        self._below: dict[int, tuple[int, int, float]] = {}  # the same for a run below the last number
 
     def check(self, sender: int, seq: int) -> str | None:
         """None: accepted (and remembered); otherwise the drop reason."""
@@ -93,28 +105,39 @@ class SequenceGuard:
                 return "senders"
             self.last[sender] = seq
             return None
-        if seq <= last:
+        if seq == last:  # a resend (lock-step) or a replay: the stream at the last number is alive
+            self._run.pop(sender, None)
+            self._below.pop(sender, None)
             return "stale"
+        if seq < last:
+            return None if self._confirmed(self._below, sender, seq, self.confirm_below_s) else "stale"
         if seq - last <= self.max_jump:
             self.last[sender] = seq
             self._run.pop(sender, None)
+            self._below.pop(sender, None)
             return None
+        return None if self._confirmed(self._run, sender, seq, self.confirm_s) else "jump"
+
+    def _confirmed(self, runs: dict, sender: int, seq: int, confirm_s: float) -> bool:
+        """Extend ``sender``'s run in ``runs`` by ``seq``; True (and ``seq`` adopted) once it has lasted."""
         now = self.clock()
-        run_last, n, start = self._run.get(sender, (None, 0, now))
-        if run_last is not None and 0 < seq - run_last <= self.max_jump:
+        run_last, n, start = runs.get(sender, (None, 0, now))
+        if run_last is not None and 0 <= seq - run_last <= self.max_jump:
             n += 1
         else:
             n, start = 1, now
-        if n >= self.confirm and now - start >= self.confirm_s:
+        if n >= self.confirm and now - start >= confirm_s:
             self.last[sender] = seq
             self._run.pop(sender, None)
-            return None
-        self._run[sender] = (seq, n, start)
-        return "jump"
+            self._below.pop(sender, None)
+            return True
+        runs[sender] = (seq, n, start)
+        return False
 
     def forget(self, sender: int) -> None:
         self.last.pop(sender, None)
         self._run.pop(sender, None)
+        self._below.pop(sender, None)
 
 
 class DropCounter(Counter):
