@@ -140,6 +140,25 @@ def test_estimator_wraps_the_yaw_residual_across_pi():
     assert kf.speed == pytest.approx(1.0, abs=0.05)  # forward speed, heading west at 1 m/s
 
 
+def test_estimator_fuses_a_sample_that_arrives_after_the_frame_at_its_own_time():
+    """The T265's latency: a frame stamped after samples still on their way. The look at the frame's time changes
+    nothing, the samples are fused when they come, and the pose at each frame is where the car was then (the filter
+    used to be moved to the frame's time, and a quarter of tatami's samples were then folded in 4-9 ms late)."""
+    kf = SpeedPoseEstimator()
+    kf.set_throttle(1.0 / kf.k)
+    worst = 0.0
+    for k in range(600):  # 1 m/s along x, 200 Hz, each frame stamped 8 ms after the newest sample in hand
+        t = k * 0.005
+        kf.update(T265Pose(t, t, 0.0, 0.0, 1.0, 0.0, 0.0, 3))
+        if k % 7 == 3 and k > 100:
+            (x, y, _), v = kf.at(t + 0.008)
+            worst = max(worst, abs(x - (t + 0.008)), abs(v - 1.0))
+    assert kf.updates == 599 and kf.late == 0 and kf.t == pytest.approx(2.995)
+    assert worst < 1e-3
+    kf.update(T265Pose(2.0, 2.0, 0.0, 0.0, 1.0, 0.0, 0.0, 3))  # out of order: older than the last sample fused
+    assert kf.late == 1 and kf.updates == 599 and kf.pose[0] == pytest.approx(2.995, abs=1e-3)
+
+
 def test_estimator_turns_with_the_steering_it_sent_through_a_t265_gap():
     """An S-bend driven through a 0.25 s T265 gap: the yaw follows the commands (delayed and lagged as the
     servo does), not the yaw rate of the last sample, and a car whose lock differs from the nominal model's
@@ -155,7 +174,7 @@ def test_estimator_turns_with_the_steering_it_sent_through_a_t265_gap():
             t = k * dt
             if k % 7 == 0:  # ~30 Hz frames: steer left, then right from 0.9 s (the second corner)
                 steering = -0.6 if t < 0.9 else 0.6
-                kf.predict_to(t)
+                kf.at(t)  # the stack's look at the frame's time: nothing changes
                 if told:
                     kf.set_steering(steering, t)
                 sent.append((t, steering))
@@ -167,8 +186,7 @@ def test_estimator_turns_with_the_steering_it_sent_through_a_t265_gap():
             if not gap[0] <= t < gap[1]:
                 kf.update(T265Pose(t, v * t, 0.0, yaw, v * math.cos(yaw), v * math.sin(yaw), rate, 3))
             else:
-                kf.predict_to(t)
-                errors.append(abs(kf.pose[2] - yaw))
+                errors.append(abs(kf.at(t)[0][2] - yaw))
         return max(errors)
 
     nominal, mismatched, untold = drive(0.44), drive(0.44 * 1.15), drive(0.44, told=False)

@@ -510,7 +510,7 @@ class CarNode:
             out = self._status("done")
         out.update({"ended": ended, "policy": self.cfg.policy, "watchdog": self.stack.watchdog.trips[:20],
                     "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
-                    "kf_updates": self.stack.kf.updates, "kf_skipped": self.stack.kf.skipped,
+                    "kf_updates": self.stack.kf.updates, "kf_skipped": self.stack.kf.skipped, "kf_late": self.stack.kf.late,
                     "odometry_waits_timed_out": self.odometry.timeouts, "command_repeats": self.actuators.repeats,
                     "scheduling": self.scheduling,
                     "stage_ms": {k: percentiles(v) for k, v in self.stack.stats.stage_ms.items()},

@@ -30,6 +30,8 @@ from filterpy.kalman import update as kf_update
 from snowlane.real.devices import T265Pose
 
 _H = np.eye(4)
+MAX_STEP_S = 0.01
+"""The longest prediction step: the T265's 200 Hz samples are one step each, a gap of 0.25 s is 25."""
 
 
 class SpeedPoseEstimator:
@@ -51,7 +53,7 @@ class SpeedPoseEstimator:
         self.t: float | None = None
         self.throttle = 0.0
         self.yaw_rate = 0.0
-        self.updates = self.skipped = 0
+        self.updates = self.skipped = self.late = 0
 
     def reset(self) -> None:
         self.initialised = False
@@ -86,10 +88,27 @@ class SpeedPoseEstimator:
     def _turn(self, wheel: float, v: float) -> float:
         return -v * math.tan(self.max_steer * max(-1.0, min(1.0, wheel))) / self.wheelbase
 
+    def at(self, t: float) -> tuple[tuple[float, float, float], float]:
+        """Pose and speed predicted to ``t`` (a frame's stamp), the filter left as it is: its state stays at its last
+        T265 sample, so a sample stamped before the frame but arriving after it (the T265's latency: a quarter of
+        the samples on tatami, 4-9 ms) is still fused at its own time, not folded in as if it were the frame's."""
+        kept = self.x, self.P, self.t, self.wheel
+        self.predict_to(t)
+        out = self.pose, self.speed
+        self.x, self.P, self.t, self.wheel = kept
+        return out
+
     def predict_to(self, t: float) -> None:
+        """Predict the state to ``t`` in steps of at most ``MAX_STEP_S`` (a T265 gap is integrated as the frames
+        through it would have been, each step with the command then at the wheels)."""
         if not self.initialised or self.t is None or t <= self.t:
             return
-        dt = t - self.t
+        n = max(1, math.ceil((t - self.t) / MAX_STEP_S - 1e-9))
+        t0, dt = self.t, (t - self.t) / n
+        for i in range(1, n + 1):
+            self._step(t0 + i * dt if i < n else t, dt)
+
+    def _step(self, t: float, dt: float) -> None:
         self.t = t
         x, y, yaw, v = (float(val) for val in self.x)
         c, s = math.cos(yaw), math.sin(yaw)
@@ -114,6 +133,9 @@ class SpeedPoseEstimator:
             self.P = self.r_base * 4
             self.initialised, self.t = True, pose.stamp_s
             self.yaw_rate, self.rate_ref = pose.yaw_rate, self._turn(self.wheel, speed)
+            return
+        if pose.stamp_s < self.t:  # older than the last sample fused: out of order
+            self.late += 1
             return
         self.predict_to(pose.stamp_s)
         self.yaw_rate, self.rate_ref = pose.yaw_rate, self._turn(self.wheel, float(self.x[3]))

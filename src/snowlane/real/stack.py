@@ -138,15 +138,14 @@ class CarStack:
         t0 = time.perf_counter()
         self.last_seq = frame.seq
         self.watchdog.frame(now)
-        self.kf.predict_to(frame.stamp_s)
-        v = self.kf.speed
+        pose, v = self.kf.at(frame.stamp_s)
         if self.policy is None:  # link benchmark: answer at once
             steering, throttle = 0.0, 0.0
         else:
             p = self.last_perceived = self.pipeline(frame.image)
             d, phi, coef, from_map = p.lateral_m, p.heading_rad, p.coefficients, False
             if self.map_aid is not None and self.kf.initialised:  # no pose yet: no place on the map either
-                d, phi, coef, from_map = self.map_aid(self.kf.pose, d, phi, coef, stamp_s=frame.stamp_s, speed=v)
+                d, phi, coef, from_map = self.map_aid(pose, d, phi, coef, stamp_s=frame.stamp_s, speed=v)
             inputs = self.last_inputs = obs_contract.state_vector(d, phi, v, coef)
             obs = self._observation(p, frame.image, inputs)
             t_policy = time.perf_counter()
@@ -199,8 +198,7 @@ class CarStack:
 
     def stop(self, now: float, stamp_s: float = 0.0) -> Command:
         """Wheels straight, brake while moving, then neutral (JetRacer: negative throttle at rest reverses)."""
-        self.kf.predict_to(stamp_s)
-        throttle = -1.0 if self.kf.speed > 0.1 else 0.0
+        throttle = -1.0 if self.kf.at(stamp_s)[1] > 0.1 else 0.0
         self.kf.set_throttle(0.0)
         self.kf.set_steering(0.0, stamp_s)
         self.limiter.reset()
