@@ -14,7 +14,8 @@ demo: $(VENV)/.installed
 	$(VENV)/bin/snowlane demo
 
 # two workers (pytest-xdist), each test file on one worker so its module fixtures are built once:
-# ~11 min on 2 cores (a fresh clone: 449 passed in 671 s, plus ~2 min of install)
+# ~22 min on 2 cores (session 25, a fresh clone: 494 passed in 1 346 s, plus ~4 min of install; the learning tests of
+# identify, fine-tune and agents are most of it)
 test: $(VENV)/.installed
 	$(PY) -m pytest -q -n 2 --dist loadfile
 
