@@ -112,9 +112,7 @@ class SequenceGuard:
         if seq < last:
             return None if self._confirmed(self._below, sender, seq, self.confirm_below_s) else "stale"
         if seq - last <= self.max_jump:
-            self.last[sender] = seq
-            self._run.pop(sender, None)
-            self._below.pop(sender, None)
+            self._adopt(sender, seq)
             return None
         return None if self._confirmed(self._run, sender, seq, self.confirm_s) else "jump"
 
@@ -127,12 +125,16 @@ class SequenceGuard:
         else:
             n, start = 1, now
         if n >= self.confirm and now - start >= confirm_s:
-            self.last[sender] = seq
-            self._run.pop(sender, None)
-            self._below.pop(sender, None)
+            self._adopt(sender, seq)
             return True
         runs[sender] = (seq, n, start)
         return False
+
+    def _adopt(self, sender: int, seq: int) -> None:
+        """``seq`` is the sender's last number now; no run, ahead or below, is pending."""
+        self.last[sender] = seq
+        self._run.pop(sender, None)
+        self._below.pop(sender, None)
 
     def forget(self, sender: int) -> None:
         self.last.pop(sender, None)
