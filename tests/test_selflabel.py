@@ -88,6 +88,42 @@ def test_labels_the_odometry_contradicts_are_rejected(clear_drive):
     assert labels.counts["rejected"].get("the odometry contradicts the labeller", 0) >= 30
 
 
+
+def test_only_labels_the_odometry_confirms_are_carried(clear_drive, monkeypatch):
+    """Two consecutive frames that see the same wrong lane agree with each other; carried into a stretch the
+    labeller refuses, they would label it wrongly. A label is carried only when other labelled frames confirm it."""
+    import snowlane.transfer.selflabel as sl
+    from snowlane.perception.labeller import Label
+
+    ds = load(clear_drive)
+    d = ds.drives[0]
+    true = _truth_per_frame(clear_drive, d)
+    wrong = np.array([0.12, -0.4, 0.0, 0.0])  # a lane 10 cm to the left, crossing the view
+
+    class Scripted:  # frames in order: refused up to 40 but for 20 and 21 (the wrong lane); then the truth, every
+        # third frame refused
+        def __init__(self, *a, **k):
+            self.n = -1
+
+        def label(self, image):
+            self.n += 1
+            if self.n in (20, 21):
+                return Label(wrong, "ok")
+            return Label(true[self.n], "ok") if self.n > 40 and self.n % 3 else Label(None, "left marking not visible")
+
+    monkeypatch.setattr(sl, "ClothoidLabeller", Scripted)
+    for keep in (True, False):
+        labels = self_label(ds, SelfLabelConfig(keep_unconfirmed=keep))
+        row = {int(i): k for k, i in enumerate(np.flatnonzero(d.has_frame))}
+        err = np.abs(labels.coefficients[:, 0] - true[[row[int(i)] for i in labels.index], 0])
+        carried = labels.index[labels.carried]
+        assert len(carried) >= 30 and carried.min() > 40  # only the confirmed labels are carried
+        e = err[labels.carried]  # the wrong lane is 10 cm off
+        assert np.median(e) < 0.01 and np.percentile(e, 90) < 0.05, e
+        own_wrong = {20, 21} & set(labels.index[~labels.carried].tolist())
+        assert own_wrong == ({20, 21} if keep else set())  # unconfirmed: kept as its own label, or refused
+        assert labels.counts["labelled"] + labels.counts["carried"] + sum(labels.counts["rejected"].values()) == 240
+
 def test_fine_tune_perception_writes_weights_the_pipeline_loads(clear_drive, tmp_path, capsys):
     from snowlane.cli import main
     from snowlane.perception.pipeline import PerceptionPipeline

@@ -50,6 +50,16 @@ class SelfLabelConfig:
     """Refit a confirmed label to its own and its neighbours' points (see the module doc)."""
     degree: int = 2
     """Degree of the refitted and carried centrelines (2: c3 = 0; the cubic term is noise over a 1 m view)."""
+    keep_unconfirmed: bool = True
+    """Keep an own label too few neighbours can confirm (it is never carried to other frames)."""
+    max_residual_m: float = 0.02
+    """Largest RMS distance of the points from a refitted or carried label (m): beyond it the road bends more than
+    the label's polynomial can follow (the sharp turns of junctions), and the frame is not labelled from them."""
+    carried_near_m: float = 0.1
+    """A carried label needs points this close ahead of the car (m; from frames that saw the road now under it),
+    or its c0 is a parabola extrapolated back from the far field."""
+    fit_x_m: tuple[float, float] = (-0.2, 1.1)
+    """Span (m ahead of the frame) of the own and carried points a refitted or carried label is fitted to."""
 
 
 @dataclass
@@ -110,28 +120,25 @@ def self_label(ds: Dataset, cfg: SelfLabelConfig = SelfLabelConfig(), camera: Ca
         poses = d.t265_at(d.frame_stamp[idx] - cfg.camera_latency_s)[:, :3]
         pose_of = {int(i): poses[k] for k, i in enumerate(idx)}
         stamp = {int(i): float(d.frame_stamp[i]) for i in idx}
-        labelled = np.array(sorted(own))
+        status = _confirm(own, pose_of, stamp, xs, cfg)
+        carriers = np.array(sorted(j for j, v in status.items() if v == "confirmed"))
         for i in idx:
             i = int(i)
-            near = labelled[(np.abs(np.array([stamp[j] for j in labelled]) - stamp[i]) <= cfg.window_s)
-                            & (labelled != i)] if len(labelled) else labelled
+            near = carriers[(np.abs(np.array([stamp[j] for j in carriers]) - stamp[i]) <= cfg.window_s)
+                            & (carriers != i)] if len(carriers) else carriers
             carried = [_move(_points(own[int(j)], xs), pose_of[int(j)], pose_of[i]) for j in near]
             if i in own:
-                if len(carried) >= cfg.min_neighbours:
-                    preds = [np.interp(CHECK_X, p[:, 0], p[:, 1], left=np.nan, right=np.nan) for p in carried]
-                    mine = np.polynomial.polynomial.polyval(CHECK_X, own[i])
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore", RuntimeWarning)  # no neighbour reaches a check distance
-                        dev = np.nanmedian(np.abs(np.nanmedian(np.array(preds), axis=0) - mine))
-                    if np.isfinite(dev) and dev > cfg.tolerance_m:
-                        _reject(counts, "the odometry contradicts the labeller")
-                        continue
-                    if cfg.fuse:
-                        pts = np.concatenate([_points(own[i], xs), *carried])
-                        pts = pts[(pts[:, 0] >= cfg.x_range[0] - 0.4) & (pts[:, 0] <= cfg.x_range[1] + 0.1)]
-                        _accept(out, counts, n, i, _fit(pts, cfg.degree), False)
-                        continue
-                _accept(out, counts, n, i, own[i], False)
+                if status[i] == "contradicted":
+                    _reject(counts, "the odometry contradicts the labeller")
+                elif status[i] == "unconfirmed" and not cfg.keep_unconfirmed:
+                    _reject(counts, "too few labelled neighbours to confirm it")
+                elif status[i] == "confirmed" and cfg.fuse and carried:
+                    pts = np.concatenate([_points(own[i], xs), *carried])
+                    pts = pts[(pts[:, 0] >= cfg.fit_x_m[0]) & (pts[:, 0] <= cfg.fit_x_m[1])]
+                    coef = _fit(pts, cfg.degree)
+                    _accept(out, counts, n, i, coef if _residual(pts, coef) <= cfg.max_residual_m else own[i], False)
+                else:
+                    _accept(out, counts, n, i, own[i], False)
                 continue
             if len(carried) < cfg.min_neighbours:
                 _reject(counts, "too few labelled neighbours")
@@ -141,14 +148,21 @@ def self_label(ds: Dataset, cfg: SelfLabelConfig = SelfLabelConfig(), camera: Ca
                 warnings.simplefilter("ignore", RuntimeWarning)  # a check distance only one neighbour reaches
                 spread = np.nanmax(np.nanstd(preds, axis=0)) if np.isfinite(preds).any() else np.inf
             pts = np.concatenate(carried)
-            pts = pts[(pts[:, 0] >= cfg.x_range[0] - 0.4) & (pts[:, 0] <= cfg.x_range[1] + 0.1)]
+            pts = pts[(pts[:, 0] >= cfg.fit_x_m[0]) & (pts[:, 0] <= cfg.fit_x_m[1])]
             if not np.isfinite(spread) or spread > cfg.tolerance_m:
                 _reject(counts, "its neighbours' labels disagree once carried here")
                 continue
             if len(pts) < 12 or pts[:, 0].max() - pts[:, 0].min() < 0.6 * (cfg.x_range[1] - cfg.x_range[0]):
                 _reject(counts, "the carried labels do not span the look-ahead")
                 continue
-            _accept(out, counts, n, i, _fit(pts, cfg.degree), True)
+            if pts[:, 0].min() > cfg.carried_near_m:
+                _reject(counts, "no carried label reaches the road under the car")
+                continue
+            coef = _fit(pts, cfg.degree)
+            if _residual(pts, coef) > cfg.max_residual_m:
+                _reject(counts, "the carried labels bend more than one curve can follow")
+                continue
+            _accept(out, counts, n, i, coef, True)
         if progress:
             progress(f"  drive {n + 1}/{len(ds.drives)}: {counts['labelled']} labelled, {counts['carried']} carried")
     coef = np.array(out["coef"], float).reshape(-1, 4)
@@ -241,6 +255,32 @@ def add_labels(labels: SelfLabels, extra: SelfLabels, name: str) -> SelfLabels:
     counts = {**labels.counts, name: int(new.sum())}
     return SelfLabels(drive[order], index[order], np.concatenate([labels.coefficients, extra.coefficients[new]])[order],
                       np.concatenate([labels.carried, np.ones(int(new.sum()), bool)])[order], counts)
+
+
+def _confirm(own: dict, pose_of: dict, stamp: dict, xs: np.ndarray, cfg: SelfLabelConfig) -> dict[int, str]:
+    """Each own label's standing with the odometry: 'confirmed' (at least ``min_neighbours`` labelled neighbours,
+    carried here, agree with it), 'contradicted' (they disagree) or 'unconfirmed' (too few neighbours to tell).
+    Only confirmed labels are carried to other frames: consecutive frames that see the same wrong lane agree with
+    each other, and carried to a stretch the labeller refuses, two of them made its labels 15 cm off."""
+    labelled = np.array(sorted(own))
+    times = np.array([stamp[j] for j in labelled])
+    status = {}
+    for i in labelled:
+        near = labelled[(np.abs(times - stamp[int(i)]) <= cfg.window_s) & (labelled != i)]
+        if len(near) < cfg.min_neighbours:
+            status[int(i)] = "unconfirmed"
+            continue
+        preds = [np.interp(CHECK_X, p[:, 0], p[:, 1], left=np.nan, right=np.nan)
+                 for p in (_move(_points(own[int(j)], xs), pose_of[int(j)], pose_of[int(i)]) for j in near)]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # no neighbour reaches a check distance
+            dev = np.nanmedian(np.abs(np.nanmedian(np.array(preds), axis=0) - np.polynomial.polynomial.polyval(CHECK_X, own[int(i)])))
+        status[int(i)] = "contradicted" if np.isfinite(dev) and dev > cfg.tolerance_m else "confirmed"
+    return status
+
+
+def _residual(pts: np.ndarray, coef: np.ndarray) -> float:
+    return float(np.sqrt(np.mean((np.polynomial.polynomial.polyval(pts[:, 0], coef) - pts[:, 1]) ** 2)))
 
 
 def _fit(pts: np.ndarray, degree: int) -> np.ndarray:
