@@ -130,7 +130,7 @@ def test_fine_tune_perception_writes_weights_the_pipeline_loads(clear_drive, tmp
 
     out = tmp_path / "centerline.pt"
     assert main(["fine-tune", "perception", str(clear_drive), "--out", str(out), "--steps", "20", "--every", "1",
-                 "--rehearsal", "12", "--twin-check", "24", "--twin-tolerance", "0"]) == 0
+                 "--rehearsal", "12", "--twin-check", "24", "--twin-tolerance", "0", "--shift-m", "0.08"]) == 0
     text = capsys.readouterr().out
     assert "labelled" in text and "carried" in text and "twin check frames" in text
     report = json.loads((tmp_path / "centerline.report.json").read_text())
@@ -256,3 +256,28 @@ def test_hindsight_labels_fill_the_frames_the_labeller_leaves_out(clear_drive, t
     own = self_label(ds, SelfLabelConfig())
     merged = add_labels(own, own, "again")
     assert merged.counts["again"] == 0 and len(merged) == len(own)
+
+
+def test_a_view_moved_sideways_and_turned_matches_the_twin_rendered_there():
+    """The viewpoint augmentation: a frame re-seen from 6 cm to the left and 0.07 rad turned is the frame the twin
+    renders from there (on the ground, where the old view saw it), and its label is the truth there."""
+    import math
+
+    from snowlane.transfer.perception import shifted_views
+
+    env = LaneKeepingEnv(width=224, height=224, snow="none", hidden_markers=0, town="maple", low_friction_patches=0)
+    env.reset(seed=3)
+    for _ in range(60):
+        env.step(np.array([0.0, 0.3]))
+    x, y, yaw = env.state.x, env.state.y, env.state.yaw
+    before, coef = env.camera_image(snowy=False).copy(), env.coefficients().copy()
+    dy, dyaw = 0.06, 0.07
+    env.place(x - math.sin(yaw) * dy, y + math.cos(yaw) * dy, yaw + dyaw)
+    there, truth = env.camera_image(snowy=False).copy(), env.coefficients().copy()
+    env.close()
+    moved, label = shifted_views(before[None], coef[None], np.array([dy]), np.array([dyaw]))
+    assert np.max(np.abs(P.polyval([0.0, 0.5, 1.0], label[0]) - P.polyval([0.0, 0.5, 1.0], truth))) < 0.002
+    ground = slice(120, 224)  # below the horizon, where the markings are
+    err = np.abs(moved[0][ground].astype(int) - there[ground].astype(int)).mean()
+    assert err < 0.35 * np.abs(before[ground].astype(int) - there[ground].astype(int)).mean()  # measured 6.3 vs 23.6
+    assert np.array_equal(moved[0][:60], before[:60])  # the sky is kept

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 import torch
 
+from snowlane.contract.camera import CameraConfig
 from snowlane.perception.centerline import SHIPPED_WEIGHTS, _augment, lateral_offsets, load_centerline, loss_fn, predict, to_tensor
 from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW_WEIGHTS
 from snowlane.perception.desnow import load_desnow
@@ -78,6 +79,12 @@ class PerceptionTuneConfig:
     camera_calibration: str = ""
     """The car camera's calibration ('snowlane camera calibrate'): frames are labelled and learnt as the twin's
     camera would see them, and the weights are then for a pipeline given the same calibration."""
+    shift_m: float = 0.0
+    """Views moved sideways (up to this, m) and turned (up to ``shift_yaw_rad``) for half the recorded frames of a
+    batch, their labels moved with them (:func:`shifted_views`): a manual driver keeps the car near the centre,
+    and a net that only sees that learns to report it (0: off)."""
+    shift_yaw_rad: float = 0.08
+    """Largest turn of a moved view (rad)."""
     hindsight: bool = False
     """Also label the frames the labeller and the carried labels leave out (curves, junctions) by hindsight: the
     starting weights' near-field centreline at the car's later frames, carried back by the T265
@@ -96,6 +103,9 @@ class PerceptionTuneConfig:
             raise ValueError(f"l2sp must be >= 0, not {self.l2sp}")
         if self.rehearsal < 0 or self.twin_check < 0 or not (0 <= self.twin_tolerance < 10):
             raise ValueError("rehearsal and twin_check must be >= 0, twin_tolerance in [0, 10)")
+        if not (0 <= self.shift_m <= 0.2 and 0 <= self.shift_yaw_rad <= 0.3):
+            raise ValueError(f"shift_m must be in [0, 0.2] m and shift_yaw_rad in [0, 0.3] rad, "
+                             f"not {self.shift_m} and {self.shift_yaw_rad}")
 
 
 LAYERS = ("all", "encoder", "early", "stem")
@@ -158,6 +168,36 @@ def trainable(model, layers: str) -> list:
             if isinstance(mod, torch.nn.modules.batchnorm._BatchNorm):
                 mod.momentum = 0.0  # running statistics stay the twin's
     return [p for p in model.parameters() if id(p) in keep]
+
+
+SHIFT_X = np.linspace(0.0, 1.5, 16)
+"""Where a moved view's label is sampled and refitted (m ahead: the contract's look-ahead)."""
+
+
+def shifted_views(images: np.ndarray, coef: np.ndarray, dy: np.ndarray, dyaw: np.ndarray,
+                  camera: CameraConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The twin camera's frames ``images`` (N, H, W, 3) as seen by a car ``dy`` (m, left) beside and ``dyaw`` (rad,
+    left) turned from where it was, and their centreline labels ``coef`` (N, 4) in that car's frame.
+
+    The road is flat, so the ground maps exactly (a homography from the old view's ground to the new one's); what
+    is above the horizon is kept as it was (sky, far away); pixels the old view did not see repeat its border.
+    This is the viewpoint augmentation of ALVINN (Pomerleau 1989) and PilotNet (Bojarski et al. 2016)."""
+    n, h, w = images.shape[:3]
+    cam = camera or CameraConfig(width=w, height=h)
+    g0 = cam.ground_homography(0.0, 0.0, 0.0)
+    sky = ~np.isfinite(cam.row_ground_depth())
+    sky[: int(np.argmax(~sky)) + 2] = True  # the rows just under the horizon map from far away: keep them too
+    out, labels = images.copy(), np.empty_like(coef, dtype=np.float64)
+    for k in range(n):
+        g1 = cam.ground_homography(0.0, float(dy[k]), float(dyaw[k]))
+        warped = cv2.warpPerspective(images[k], g1 @ np.linalg.inv(g0), (w, h), flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REPLICATE)
+        out[k, ~sky] = warped[~sky]
+        y = np.polynomial.polynomial.polyval(SHIFT_X, coef[k])
+        c, s = math.cos(dyaw[k]), math.sin(dyaw[k])
+        px, py = SHIFT_X, y - dy[k]
+        labels[k] = np.polynomial.polynomial.polyfit(c * px + s * py, -s * px + c * py, 3)
+    return out, labels.astype(coef.dtype)
 
 
 def _inputs(frames: list[np.ndarray], size: int, desnow) -> np.ndarray:
@@ -276,6 +316,12 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
             n_twin = min(cfg.batch - 1, max(1, round(cfg.batch * cfg.rehearsal_share)))
             i, j = rng.integers(len(tx), size=cfg.batch - n_twin), rng.integers(len(rx), size=n_twin)
             xb, yb = np.concatenate([tx[i], rx[j]]), torch.cat([yt[i], ry[j]])
+        if cfg.shift_m > 0:  # half the recorded frames seen from beside and turned, their labels moved with them
+            m = (len(i) + 1) // 2
+            xb, yb = xb.copy(), yb.clone()
+            xb[:m], moved = shifted_views(xb[:m], yb[:m].numpy(), rng.uniform(-cfg.shift_m, cfg.shift_m, m),
+                                          rng.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, m))
+            yb[:m] = torch.as_tensor(moved)
         loss = loss_fn(model, _augment(to_tensor(xb), gen), yb)
         if cfg.l2sp > 0:
             loss = loss + cfg.l2sp * sum(((p - p0) ** 2).sum() for p, p0 in zip(params, start_params))

@@ -9,7 +9,12 @@ the T265 poses of the two frames and a cubic is fitted to the points of all neig
 
 The odometry also checks the labeller: a frame's own label that disagrees with what its
 neighbours' labels say once carried here (by more than ``tolerance_m`` at the look-ahead) is
-rejected, as is a carried label whose neighbours disagree among themselves. A label the odometry
+rejected, as is a carried label whose neighbours disagree among themselves. Only labels the
+odometry confirms are carried (two consecutive frames that see the same wrong lane agree with
+each other, and nothing else checks them); a carried label needs points from frames that saw the
+road now under the car (``carried_near_m``: a parabola extrapolated back from the far field put c0
+on sharp curves 6–7 cm outward), and one curve must follow its points (``max_residual_m``: not
+the sharp turns of junctions). A label the odometry
 confirms is refitted to its own points and its neighbours' together (``fuse``): earlier frames saw
 the road now under the car, so c0 is measured there rather than extrapolated. Only what the car
 recorded is used: frames, their stamps, T265 samples (and, when the camera is calibrated, its
