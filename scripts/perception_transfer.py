@@ -2,6 +2,7 @@
 
 Usage: python scripts/perception_transfer.py --train REC --test REC --twin REC --camera CAL --out DIR
        [--minutes 5] [--steps 800] [--twin-check 600] [--twin-tolerance 0.1] [--layers early] [--rehearsal-share 0.75] [--seed 0]
+       python scripts/perception_transfer.py --label-quality REC --camera CAL   (the self-labels of REC, scored)
 
 REC folders come from 'snowlane record'; CAL from 'snowlane camera capture' + 'snowlane camera calibrate'
 of the same reality. --train is what the fine-tuning reads (never its truth), --test held-out drives of
@@ -50,23 +51,38 @@ def score(weights: str, frames, coef) -> dict:
     return scores(predict(model, _inputs(frames, int(model.input_hw[0]), None)), coef)
 
 
-def label_quality(rec: str, rectify, camera) -> dict:
-    """How good the self-labels are (on the held-out reality drives, whose truth we have)."""
+BANDS = {"right, sharp": (-np.inf, -0.3), "right": (-0.3, -0.08), "straight": (-0.08, 0.08), "left": (0.08, 0.3),
+         "left, sharp": (0.3, np.inf)}
+"""Road curvature 2 c2 of the true centreline (1/m; < 0: bending right)."""
+
+
+def label_quality(rec: str, rectify, camera, every: int = 3) -> dict:
+    """How good the self-labels are (on drives whose truth we have): offset RMSE and mean error at 0, 0.5 and 1 m
+    ahead, for the labeller's own labels and the carried ones, over all frames and per band of road curvature."""
     ds = load(rec)
-    lab = self_label(ds, SelfLabelConfig(every=3), camera=camera, transform=rectify)
+    lab = self_label(ds, SelfLabelConfig(every=every), camera=camera, transform=rectify)
     err = {False: [], True: []}
+    bend = {False: [], True: []}
     for n, i, c, carried in zip(lab.drive, lab.index, lab.coefficients, lab.carried):
         d = ds.drives[n]
         lane = _truth_cache(d.source).get(int(d.step[i]), {}).get("lane", {})
         if "c0" in lane:
             g = [lane[f"c{k}"] for k in range(4)]
             err[bool(carried)].append(P.polyval([0.0, 0.5, 1.0], c) - P.polyval([0.0, 0.5, 1.0], g))
+            bend[bool(carried)].append(2 * g[2])
     out = {"frames": lab.counts["frames"], "labelled": lab.counts["labelled"], "carried": lab.counts["carried"],
            "rejected": lab.counts["rejected"]}
+    at = ("0", "0.5", "1")
     for carried, e in err.items():
-        e = np.array(e).reshape(-1, 3)
-        out["carried" if carried else "labeller"] = {
-            "n": len(e), "offset_rmse_m": dict(zip(("0", "0.5", "1"), np.sqrt((e ** 2).mean(0)).tolist())) if len(e) else None}
+        e, k = np.array(e).reshape(-1, 3), np.array(bend[carried])
+        row = {"n": len(e), "offset_rmse_m": dict(zip(at, np.sqrt((e ** 2).mean(0)).tolist())) if len(e) else None,
+               "bands": {}}
+        for name, (lo, hi) in BANDS.items():
+            b = e[(k >= lo) & (k < hi)]
+            if len(b):
+                row["bands"][name] = {"n": len(b), "offset_rmse_m": dict(zip(at, np.sqrt((b ** 2).mean(0)).tolist())),
+                                      "mean_error_m": dict(zip(at, b.mean(0).tolist()))}
+        out["carried" if carried else "labeller"] = row
     return out
 
 
@@ -85,8 +101,9 @@ def mean_offset(s: dict) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--label-quality", metavar="REC", help="only score the self-labels of REC (with --camera) and exit")
     for k in ("--train", "--test", "--twin", "--camera", "--out"):
-        ap.add_argument(k, required=True)
+        ap.add_argument(k, required=k == "--camera")
     d = PerceptionTuneConfig()  # the command's own defaults, so the script scores what users get
     for name in ("minutes", "steps", "lr", "l2sp", "rehearsal", "twin_check", "layers", "rehearsal_share", "seed",
                  "twin_tolerance"):
@@ -94,6 +111,14 @@ def main() -> None:
         ap.add_argument("--" + name.replace("_", "-"), type=type(value), default=value)
     ap.add_argument("--hindsight", action=argparse.BooleanOptionalAction, default=d.hindsight)
     a = ap.parse_args()
+    if a.label_quality:
+        rectify = TwinView(CameraCalibration.load(a.camera))
+        first = next(load(a.label_quality).frames())[2]
+        print(json.dumps(label_quality(a.label_quality, rectify, rectify.rectifier(first.shape[1], first.shape[0]).target,
+                                       every=1), indent=1))
+        return
+    if not (a.train and a.test and a.twin and a.out):
+        ap.error("--train, --test, --twin and --out are needed (or --label-quality REC)")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     real, real_coef = truth_frames(a.test)
