@@ -82,7 +82,8 @@ class PerceptionTuneConfig:
     shift_m: float = 0.0
     """Views moved sideways (up to this, m) and turned (up to ``shift_yaw_rad``) for half the recorded frames of a
     batch, their labels moved with them (:func:`shifted_views`): a manual driver keeps the car near the centre,
-    and a net that only sees that learns to report it (0: off)."""
+    and a net that only sees that learns to report it (0: off). The move assumes the twin's camera: frames
+    rectified by ``camera_calibration``."""
     shift_yaw_rad: float = 0.08
     """Largest turn of a moved view (rad)."""
     hindsight: bool = False
