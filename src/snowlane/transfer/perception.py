@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from snowlane.contract.camera import CameraConfig
+from snowlane.contract.lane import to_vehicle_frame
 from snowlane.perception.centerline import SHIPPED_WEIGHTS, _augment, lateral_offsets, load_centerline, loss_fn, predict, to_tensor
 from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW_WEIGHTS
 from snowlane.perception.desnow import load_desnow
@@ -194,10 +195,9 @@ def shifted_views(images: np.ndarray, coef: np.ndarray, dy: np.ndarray, dyaw: np
         warped = cv2.warpPerspective(images[k], g1 @ np.linalg.inv(g0), (w, h), flags=cv2.INTER_LINEAR,
                                      borderMode=cv2.BORDER_REPLICATE)
         out[k, ~sky] = warped[~sky]
-        y = np.polynomial.polynomial.polyval(SHIFT_X, coef[k])
-        c, s = math.cos(dyaw[k]), math.sin(dyaw[k])
-        px, py = SHIFT_X, y - dy[k]
-        labels[k] = np.polynomial.polynomial.polyfit(c * px + s * py, -s * px + c * py, 3)
+        vx, vy = to_vehicle_frame(SHIFT_X, np.polynomial.polynomial.polyval(SHIFT_X, coef[k]), 0.0, float(dy[k]),
+                                  float(dyaw[k]))
+        labels[k] = np.polynomial.polynomial.polyfit(vx, vy, 3)
     return out, labels.astype(coef.dtype)
 
 
