@@ -51,6 +51,28 @@ def test_bad_network_input_is_dropped_and_counted_never_raised():
     assert d.per_key() == {"cmd": 2, "t265/odom": 1}
 
 
+def test_a_stamp_out_of_its_stream_is_refused_until_the_stream_really_moved():
+    wall = [0.0]
+    gate = codec.StampGate(1.0, 1.0, confirm=3, confirm_s=0.5, clock=lambda: wall[0])
+    assert gate.check(7, 10.0) is None and gate.check(7, 10.5) is None  # in order, a 0.5 s gap
+    assert gate.check(7, 9.8) is None and gate.last[7] == 10.5  # a late one within the window: the newest stays
+    assert gate.check(7, 2.0**31) == "stamp" and gate.check(7, -5.0) == "stamp"  # a flipped bit either way
+    assert gate.check(7, 10.51) is None  # the stream goes on
+    for k in range(5):  # a burst continuing a jump, all at once: refused however long
+        assert gate.check(7, 100.0 + 0.005 * k) == "stamp"
+    assert gate.check(8, 500.0) is None  # another sender has its own stream
+    wall[0] = 1.0  # the device restarted its clock: a run in order, lasting, is followed again
+    verdicts = []
+    for k in range(3):
+        wall[0] += 0.3
+        verdicts.append(gate.check(7, 0.1 * k))
+    assert verdicts == ["stamp", "stamp", None] and gate.last[7] == pytest.approx(0.2)
+    wall[0] += 1.0  # a lock-step resend of one refused message counts for its run
+    assert [gate.check(7, 50.0) for _ in range(2)] == ["stamp", "stamp"]
+    wall[0] += 0.6
+    assert gate.check(7, 50.0) is None
+
+
 def test_keys_live_under_the_car_id():
     k = Keys("car_7")
     assert k.camera == "snowlane/car_7/camera/image" and k.alive("twin", 255) == "snowlane/car_7/alive/twin/00000000000000ff"
@@ -161,11 +183,14 @@ def test_car_devices_keep_the_newest_frame_and_every_t265_sample_in_order():
         time.sleep(0.1)
         assert cam.recv(0.05) is None  # refused on arrival: nothing waits
         for seq in range(2**40, 2**40 + 10):  # a burst forged far ahead, then the real next frame
-            pub_c.put(codec.encode_image(img, 9.0), attachment=codec.attachment(seq, 0, episode=1))
+            pub_c.put(codec.encode_image(img, 0.35), attachment=codec.attachment(seq, 0, episode=1))
+        for seq in range(5, 15):  # a burst in order but stamped an hour ahead (or a corrupted stamp)
+            pub_c.put(codec.encode_image(img, 3600.0 + seq), attachment=codec.attachment(seq, 0, episode=1))
         pub_c.put(codec.encode_image(img + 4, 0.4), attachment=codec.attachment(4, 0, episode=1))
         time.sleep(0.2)
         meta, frame = cam.recv(1.0)  # the real frame was not pushed out
         assert frame.seq == 4 and frame.image[0, 0, 0] == 4 and drops["camera/image:jump"] == 10
+        assert drops["camera/image:stamp"] == 10
         cam.wake()  # wake unblocks recv and is no frame
         assert cam.recv() is None
         assert drops["camera/image:stale"] == 1 and drops["t265/odom:stale"] == 1

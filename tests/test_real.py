@@ -131,6 +131,25 @@ def test_estimator_tracks_speed_through_noise():
     assert kf.skipped == 1
 
 
+def test_estimator_work_is_bounded_whatever_the_stamp():
+    """A stamp an hour ahead (a corrupted message, a device glitch) cost one 10 ms prediction step per 10 ms up to
+    it, with the car's lock held: the car stopped answering. The filter looks at most MAX_GAP_S ahead and starts
+    afresh from a sample after a longer gap."""
+    from snowlane.real.estimator import MAX_GAP_S, MAX_STEP_S
+
+    kf = SpeedPoseEstimator()
+    kf.set_throttle(1.0 / kf.k)
+    for k in range(100):
+        kf.update(T265Pose(k * 0.005, k * 0.005, 0.0, 0.0, 1.0, 0.0, 0.0, 3))
+    steps, step = [], kf._step
+    kf._step = lambda t, dt: (steps.append(t), step(t, dt))
+    (x, _, _), _ = kf.at(3600.0)
+    assert x == pytest.approx(0.495 + MAX_GAP_S, abs=0.05) and kf.t == pytest.approx(0.495)
+    kf.update(T265Pose(3600.0, 7.0, 1.0, 0.5, 1.0, 0.0, 0.0, 3))
+    assert len(steps) <= MAX_GAP_S / MAX_STEP_S + 1  # 360 000 steps before
+    assert kf.restarts == 1 and kf.t == 3600.0 and kf.pose == pytest.approx((7.0, 1.0, 0.5))
+
+
 def test_estimator_wraps_the_yaw_residual_across_pi():
     kf = SpeedPoseEstimator()
     for k in range(50):  # heading west, the measured yaw alternating between +pi and -pi

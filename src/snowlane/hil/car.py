@@ -51,6 +51,9 @@ POSE_JUMP = 400
 """T265 samples (2 s at 200 Hz) likewise."""
 EPISODE_JUMP = 8
 """Episodes a message may claim beyond the car's current one (a forged episode number is refused)."""
+STAMP_JUMP_S = 1.0
+"""Device seconds a frame's or T265 sample's stamp may jump from its stream's newest, either way, before it must
+be confirmed (codec.StampGate): three times the T265 emulation's longest gap (0.3 s), 30 frame periods."""
 
 
 class ZenohCamera(NewestReader):
@@ -60,7 +63,7 @@ class ZenohCamera(NewestReader):
 
     def __init__(self, session, key: str, drops: codec.DropCounter, accept=None):
         super().__init__(session, key, drops, "camera/image", codec.decode_image, accept=accept,
-                         guard=codec.SequenceGuard(FRAME_JUMP))
+                         guard=codec.SequenceGuard(FRAME_JUMP), stamps=codec.StampGate(STAMP_JUMP_S, STAMP_JUMP_S))
 
 
 class ZenohOdometry(ChannelReader):
@@ -71,7 +74,7 @@ class ZenohOdometry(ChannelReader):
 
     def __init__(self, session, key: str, drops: codec.DropCounter, capacity: int = 2000, accept=None):
         super().__init__(session, key, drops, "t265/odom", codec.decode_pose, capacity, accept=accept,
-                         guard=codec.SequenceGuard(POSE_JUMP))
+                         guard=codec.SequenceGuard(POSE_JUMP), stamps=codec.StampGate(STAMP_JUMP_S, STAMP_JUMP_S))
         self.lock = threading.Condition()
         self.queue: deque[tuple[int, T265Pose]] = deque(maxlen=capacity)
         self.last_seq = 0
@@ -495,8 +498,11 @@ class CarNode:
                     break
         except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop the car, write the summary, then end
             interrupted, ended = True, "interrupted"
-            with self.lock:
-                self.actuators.write(self.stack.stop(time.monotonic(), self.last_frame_stamp))
+            if self.lock.acquire(timeout=1.0):  # a worker stuck with the lock must not keep the car from ending
+                try:
+                    self.actuators.write(self.stack.stop(time.monotonic(), self.last_frame_stamp))
+                finally:
+                    self.lock.release()
         finally:
             self.stopping.set()
             for reader in (self.camera, self.odometry, self.track):
@@ -511,6 +517,7 @@ class CarNode:
         out.update({"ended": ended, "policy": self.cfg.policy, "watchdog": self.stack.watchdog.trips[:20],
                     "drops": self.drops.per_key(), "drop_reasons": dict(self.drops),
                     "kf_updates": self.stack.kf.updates, "kf_skipped": self.stack.kf.skipped, "kf_late": self.stack.kf.late,
+                    "kf_restarts": self.stack.kf.restarts,
                     "odometry_waits_timed_out": self.odometry.timeouts, "command_repeats": self.actuators.repeats,
                     "scheduling": self.scheduling,
                     "stage_ms": {k: percentiles(v) for k, v in self.stack.stats.stage_ms.items()},

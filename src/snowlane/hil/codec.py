@@ -12,7 +12,9 @@ Decoders return None for a message to drop and count why: ``decode`` (not CDR of
 ``size`` (wrong image size or array length), ``nonfinite`` (NaN/inf), ``range`` (a command out
 of [-1, 1]), ``attachment`` (missing or malformed), ``field`` (a status document field of the wrong
 type), ``layout`` (a map the fast decoder cannot read). They never raise on network input, and their
-work is bounded by the message size, which each checks first.
+work is bounded by the message size, which each checks first. A :class:`StampGate` drops a frame or T265
+sample whose header stamp jumps out of its stream (``stamp``): a finite stamp an hour ahead is as bad as a
+NaN to a filter that integrates up to it.
 """
 
 from __future__ import annotations
@@ -140,6 +142,53 @@ class SequenceGuard:
         self.last.pop(sender, None)
         self._run.pop(sender, None)
         self._below.pop(sender, None)
+
+
+class StampGate:
+    """The device time of one key's messages (their header stamps), judged per sender. A stamp more than
+    ``max_ahead_s`` after the sender's newest accepted one, or more than ``max_behind_s`` before it, is a
+    ``stamp`` drop: a corrupted or forged stamp, which would otherwise send the car's filter integrating to it
+    (an hour ahead: 360 000 steps with the lock held) or make every real sample after it look late. A stream
+    that really jumped (a device restarted, an outage longer than ``max_ahead_s``) is followed again once a run
+    of ``confirm`` messages continuing the jump in order has lasted ``confirm_s`` with no message of the old
+    stream in between (as :class:`SequenceGuard` does for numbers: a burst forged at once never re-anchors it).
+    A lock-step resend of the refused message counts, so a refused frame is answered after a few resends, not
+    never."""
+
+    def __init__(self, max_ahead_s: float, max_behind_s: float, confirm: int = 3, confirm_s: float = 0.5,
+                 max_senders: int = 16, clock=None):
+        import time
+
+        self.max_ahead_s, self.max_behind_s, self.confirm, self.confirm_s = max_ahead_s, max_behind_s, confirm, confirm_s
+        self.max_senders = max_senders
+        self.clock = clock or time.monotonic
+        self.last: dict[int, float] = {}
+        self._run: dict[int, tuple[float, int, float]] = {}  # sender -> (last stamp of the run, length, wall start)
+
+    def check(self, sender: int, stamp: float) -> str | None:
+        """None: accepted (the sender's newest stamp moves to it if later); otherwise the drop reason."""
+        last = self.last.get(sender)
+        if last is None:
+            if len(self.last) >= self.max_senders:
+                return "senders"
+            self.last[sender] = stamp
+            return None
+        if last - self.max_behind_s <= stamp <= last + self.max_ahead_s:
+            self.last[sender] = max(last, stamp)
+            self._run.pop(sender, None)
+            return None
+        now = self.clock()
+        run_last, n, start = self._run.get(sender, (None, 0, now))
+        if run_last is not None and 0.0 <= stamp - run_last <= self.max_ahead_s:
+            n += 1
+        else:
+            n, start = 1, now
+        if n >= self.confirm and now - start >= self.confirm_s:
+            self.last[sender] = stamp
+            self._run.pop(sender, None)
+            return None
+        self._run[sender] = (stamp, n, start)
+        return "stamp"
 
 
 class DropCounter(Counter):

@@ -152,12 +152,15 @@ class SampleCheck:
     """``check(sample) -> (meta, message) | None``: a sample without a valid attachment, from a sender that
     ``accept(sender)`` refuses (``sender``), that ``decode(payload, seq, drops)`` (one of the codec's decoders)
     refuses, or (with a :class:`~snowlane.hil.codec.SequenceGuard`) out of order per sender (``stale``,
-    ``jump``) is dropped and counted under ``name``; anything else raised is an ``error`` drop. Never raises on
-    network input."""
+    ``jump``) is dropped and counted under ``name``; so (with a :class:`~snowlane.hil.codec.StampGate`) is one
+    whose header stamp jumps out of the sender's stream (``stamp``), before the sequence guard sees it (so a
+    lock-step resend of the same message, intact, is not ``stale``); anything else raised is an ``error`` drop.
+    Never raises on network input."""
 
-    def __init__(self, drops, name: str, decode, accept=None, guard: codec.SequenceGuard | None = None):
+    def __init__(self, drops, name: str, decode, accept=None, guard: codec.SequenceGuard | None = None,
+                 stamps: codec.StampGate | None = None):
         self.drops, self.name, self._decode_payload = drops, name, decode
-        self.accept, self.guard = accept, guard
+        self.accept, self.guard, self.stamps = accept, guard, stamps
 
     def __call__(self, sample):
         try:
@@ -169,6 +172,11 @@ class SampleCheck:
                 self.drops.drop(self.name, "sender")
                 return None
             msg = self._decode_payload(bytes(sample.payload), meta.seq, self.drops)
+            if msg is not None and self.stamps is not None:
+                refused = self.stamps.check(meta.sender, msg.stamp_s)
+                if refused:
+                    self.drops.drop(self.name, refused)
+                    return None
             if msg is not None and self.guard is not None:
                 refused = self.guard.check(meta.sender, meta.seq)
                 if refused:
@@ -188,10 +196,10 @@ class ChannelReader:
     streams whose every sample counts (T265 odometry, 200 Hz); a flood can push samples out of the ring."""
 
     def __init__(self, session, key: str, drops, name: str, decode, capacity: int, accept=None,
-                 guard: codec.SequenceGuard | None = None):
+                 guard: codec.SequenceGuard | None = None, stamps: codec.StampGate | None = None):
         self.sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
         self._wake = session.declare_publisher(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
-        self.decode = SampleCheck(drops, name, decode, accept, guard)
+        self.decode = SampleCheck(drops, name, decode, accept, guard, stamps)
         self.drops = drops
 
     def recv(self):
@@ -209,8 +217,8 @@ class NewestReader:
     :meth:`wake`: None)."""
 
     def __init__(self, session, key: str, drops, name: str, decode, accept=None,
-                 guard: codec.SequenceGuard | None = None):
-        self.check = SampleCheck(drops, name, decode, accept, guard)
+                 guard: codec.SequenceGuard | None = None, stamps: codec.StampGate | None = None):
+        self.check = SampleCheck(drops, name, decode, accept, guard, stamps)
         self.cond = threading.Condition()
         self._newest, self._woken = None, False
         self.sub = session.declare_subscriber(key, self._arrive)

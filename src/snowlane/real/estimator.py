@@ -32,6 +32,11 @@ from snowlane.real.devices import T265Pose
 _H = np.eye(4)
 MAX_STEP_S = 0.01
 """The longest prediction step: the T265's 200 Hz samples are one step each, a gap of 0.25 s is 25."""
+MAX_GAP_S = 2.0
+"""The longest stretch the filter integrates open loop. A sample later than that after the last one fused
+starts the filter afresh from it (``restarts``): dead reckoning over seconds is no estimate, and a stamp far
+ahead (a device glitch, a corrupted message) must not cost a step per 10 ms up to it. A pose asked for
+further ahead (:meth:`SpeedPoseEstimator.at`) is the one ``MAX_GAP_S`` ahead."""
 
 
 class SpeedPoseEstimator:
@@ -53,7 +58,7 @@ class SpeedPoseEstimator:
         self.t: float | None = None
         self.throttle = 0.0
         self.yaw_rate = 0.0
-        self.updates = self.skipped = self.late = 0
+        self.updates = self.skipped = self.late = self.restarts = 0
 
     def reset(self) -> None:
         self.initialised = False
@@ -100,9 +105,11 @@ class SpeedPoseEstimator:
 
     def predict_to(self, t: float) -> None:
         """Predict the state to ``t`` in steps of at most ``MAX_STEP_S`` (a T265 gap is integrated as the frames
-        through it would have been, each step with the command then at the wheels)."""
+        through it would have been, each step with the command then at the wheels), and at most ``MAX_GAP_S``
+        ahead."""
         if not self.initialised or self.t is None or t <= self.t:
             return
+        t = min(t, self.t + MAX_GAP_S)
         n = max(1, math.ceil((t - self.t) / MAX_STEP_S - 1e-9))
         t0, dt = self.t, (t - self.t) / n
         for i in range(1, n + 1):
@@ -128,6 +135,9 @@ class SpeedPoseEstimator:
         if not np.all(np.isfinite(z)):
             self.skipped += 1
             return
+        if self.initialised and pose.stamp_s - self.t > MAX_GAP_S:
+            self.restarts += 1
+            self.initialised = False
         if not self.initialised:
             self.x = z.copy()
             self.P = self.r_base * 4
