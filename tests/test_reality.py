@@ -257,3 +257,31 @@ def test_reality_cli_show_json_round_trips_and_frame_writes_a_png(tmp_path, caps
     assert img is not None and img.shape[1] == 2 * 96 + 8
     left, right = img[30:, :96].astype(int), img[30:, 104:].astype(int)
     assert np.abs(left - right).mean() > 20  # the profile's camera and track look different
+
+
+def test_the_fused_actuator_emulator_equals_its_composed_models_bit_for_bit():
+    """ActuatorEmulator.apply inlines DeadTime, RateLimit, FirstOrderLag, Backlash, Offset and the chains' clips (the
+    twin calls it at the physics rate); the composed models are the reference, over random commands, irregular
+    steps and profiles with each part off in turn."""
+    import dataclasses
+
+    from snowlane.sim.emulated import ActuatorProfile
+
+    rng = np.random.default_rng(3)
+    base = ActuatorProfile(steering_offset=0.04, servo_backlash=0.05)
+    for profile in (base, dataclasses.replace(base, servo_rate=0.0), dataclasses.replace(base, servo_tau_s=0.0),
+                    dataclasses.replace(base, esc_tau_s=0.0, dead_time_s=0.0),
+                    dataclasses.replace(base, dead_time_s=0.031, servo_backlash=0.0, steering_offset=-0.9)):
+        em = ActuatorEmulator(profile, 1 / 90)
+        dead, servo, esc = em.reference_chain(1 / 90)
+        t, got, ref = 0.0, [], []
+        cmd = (0.0, 0.0)
+        for k in range(600):
+            if k % 3 == 0:  # a new command each control period, sometimes the same again
+                cmd = cmd if rng.random() < 0.2 else tuple(float(v) for v in rng.uniform(-1, 1, 2))
+            got.append(em.apply(*cmd, t))
+            s, th = dead(cmd, t)
+            ref.append((servo(s, t), esc(th, t)))
+            t += 1 / 90 if rng.random() < 0.9 else float(rng.uniform(0.001, 0.05))
+        assert got == ref, profile
+        assert len({g[0] for g in got}) > 100  # the servo moved

@@ -121,6 +121,10 @@ class JetRacerBody:
         """Seconds driven since the body was built (battery sag)."""
         hl, ht = params.wheelbase_m / 2, params.track_m / 2
         self._wheel_local = np.array([[hl, ht], [hl, -ht], [-hl, ht], [-hl, -ht]])
+        p = params
+        self._rolling_n = p.rolling_resistance * (p.mass_kg + 4 * p.wheel_mass_kg) * 9.81
+        """The rolling resistance force (N); :meth:`apply`'s constants are computed once: a reality profile's
+        servo and ESC call it at the physics rate."""
 
     def _build(self) -> int:
         p, c = self.p, self.client
@@ -219,11 +223,12 @@ class JetRacerBody:
         """Set joint targets and motor torques held for the next ``dt`` seconds."""
         p, c, b = self.p, self.client, self.body
         # servo: slew-rate-limited road-wheel angle, Ackermann split between the knuckles
-        target = min(max(steering, -1.0), 1.0) * p.max_steer_rad
+        target = (-1.0 if steering < -1.0 else 1.0 if steering > 1.0 else steering) * p.max_steer_rad
         if p.steer_asymmetry:  # JetRacer: steering < 0 turns left
             target *= 1.0 + (0.5 if target < 0 else -0.5) * p.steer_asymmetry
         step = p.steer_rate_rad_s * dt
-        self._steer_target += min(max(target - self._steer_target, -step), step)
+        move = target - self._steer_target
+        self._steer_target += -step if move < -step else step if move > step else move
         delta = self._steer_target
         # JetRacer: steering +1 is full right, i.e. a negative (clockwise) road-wheel angle
         if delta != self._steer_sent:  # PyBullet keeps a motor's target: an unchanged one is not re-sent
@@ -232,35 +237,34 @@ class JetRacerBody:
                                          forces=(5.0, 5.0), positionGains=(0.5, 0.5), physicsClientId=c)
             self._steer_sent = delta
         # drive: DC motor (force falls linearly to zero at free speed) through an open differential
-        rear_speed = self.rear_speed()
-        throttle = min(max(throttle, -1.0), 1.0)
+        wheels = pb.getJointStates(b, _REAR, physicsClientId=c)  # rear_speed(), inlined
+        rear_speed = -0.5 * (wheels[0][1] + wheels[1][1]) * p.wheel_radius_m
+        throttle = -1.0 if throttle < -1.0 else 1.0 if throttle > 1.0 else throttle
         if p.esc_deadband and abs(throttle) < p.esc_deadband:
             throttle = 0.0
         if p.battery_sag_per_min:  # the body's driving time is not reset between episodes: a session's battery
             self.driven_s += dt
             throttle *= max(1.0 - p.battery_sag_per_min * self.driven_s / 60.0, 0.2)
-        r = p.wheel_radius_m
+        r, stall = p.wheel_radius_m, p.stall_force_n
         if throttle >= 0.0:
-            force = p.stall_force_n * (throttle - rear_speed / p.max_speed_mps)
-            force = min(max(force, -p.stall_force_n), p.stall_force_n)
+            force = stall * (throttle - rear_speed / p.max_speed_mps)
+            force = -stall if force < -stall else stall if force > stall else force
             brake = 0.0
         elif rear_speed > 0.05:  # negative throttle while moving forward brakes
             force, brake = 0.0, -throttle * p.brake_force_n
         else:  # ... and reverses when stopped
-            force = p.stall_force_n * (throttle * p.reverse_speed_mps / p.max_speed_mps
-                                       - rear_speed / p.max_speed_mps)
-            force = min(max(force, -p.stall_force_n), p.stall_force_n)
+            force = stall * (throttle * p.reverse_speed_mps / p.max_speed_mps - rear_speed / p.max_speed_mps)
+            force = -stall if force < -stall else stall if force > stall else force
             brake = 0.0
         if p.rolling_resistance and abs(rear_speed) > 0.01:  # against the motion, through the drive
-            total = p.mass_kg + 4 * p.wheel_mass_kg
-            force -= math.copysign(p.rolling_resistance * total * 9.81, rear_speed)
+            force -= math.copysign(self._rolling_n, rear_speed)
         self._torques = None
         if p.drive == "rear":  # open differential: equal torque on both rear wheels
             self._torques = (-force * r / 2,) * 2
         else:  # locked: all wheels held at one speed (the understeering case)
             v = p.max_speed_mps * throttle / r
             pb.setJointMotorControlArray(b, list(WHEELS), pb.VELOCITY_CONTROL, targetVelocities=[-v] * 4,
-                                         forces=[p.stall_force_n * r / 4] * 4, physicsClientId=c)
+                                         forces=[stall * r / 4] * 4, physicsClientId=c)
         if brake > 0.0:  # brakes on all wheels: velocity motors towards zero with limited torque
             pb.setJointMotorControlArray(b, list(WHEELS), pb.VELOCITY_CONTROL, targetVelocities=[0.0] * 4,
                                          forces=[brake * r / 4] * 4, physicsClientId=c)

@@ -151,17 +151,36 @@ class ActuatorProfile:
 
 
 class ActuatorEmulator:
-    """Raw servo/ESC channel values in -> the steering and throttle the twin's car executes."""
+    """Raw servo/ESC channel values in -> the steering and throttle the twin's car executes.
+
+    The models are those above, in this order: both channels through one :class:`DeadTime`, then the servo
+    through :class:`RateLimit` (when ``servo_rate`` > 0), :class:`FirstOrderLag`, :class:`Backlash` and
+    :class:`Offset`, and the ESC through its :class:`FirstOrderLag`, each clipped to [-1, 1] as a :class:`Chain`
+    clips. They are fused into one method here (the twin calls it at the physics rate, three times a period:
+    the chain of calls was 80 % of what a reality profile adds to a state step); ``reference_chain`` builds the
+    composed models, and a test holds the two equal bit for bit."""
 
     def __init__(self, profile: ActuatorProfile, step_s: float = 0.0):
         """``step_s``: the interval at which the twin calls it (its physics step)."""
         profile.validate()
         p = self.profile = profile
+        DeadTime(p.dead_time_s)  # its argument check
+        self._delay, self._early = p.dead_time_s, (step_s / 2 if p.dead_time_s >= step_s / 2 else 0.0)
+        self._queue: deque[tuple[float, tuple[float, float]]] = deque()
+        self._out = (0.0, 0.0)
+        self._rate, self._servo_tau, self._esc_tau = p.servo_rate, p.servo_tau_s, p.esc_tau_s
+        self._half, self._offset = p.servo_backlash / 2, p.steering_offset
+        self._t = None
+        self._dt, self._servo_decay, self._esc_decay = None, 1.0, 1.0
+        self._rate_y = self._lag_y = self._back_y = self._esc_y = 0.0
+
+    def reference_chain(self, step_s: float = 0.0) -> tuple[DeadTime, Chain, Chain]:
+        """The same emulator as composed models, fresh: (dead time, servo chain, ESC chain)."""
+        p = self.profile
         rate = (RateLimit(p.servo_rate),) if p.servo_rate > 0 else ()
-        # both channels share one dead time (one queue of (steering, throttle) pairs), then each its own chain
-        self.dead_time = DeadTime(p.dead_time_s, initial=(0.0, 0.0), step_s=step_s)
-        self.servo = Chain(*rate, FirstOrderLag(p.servo_tau_s), Backlash(p.servo_backlash), Offset(p.steering_offset))
-        self.esc = Chain(FirstOrderLag(p.esc_tau_s))
+        return (DeadTime(p.dead_time_s, initial=(0.0, 0.0), step_s=step_s),
+                Chain(*rate, FirstOrderLag(p.servo_tau_s), Backlash(p.servo_backlash), Offset(p.steering_offset)),
+                Chain(FirstOrderLag(p.esc_tau_s)))
 
     def __call__(self, servo: float, esc: float, t: float) -> tuple[float, float]:
         """Raw channel values (the car's calibration applied) -> executed steering and throttle."""
@@ -169,8 +188,33 @@ class ActuatorEmulator:
 
     def apply(self, steering: float, throttle: float, t: float) -> tuple[float, float]:
         """JetRacer steering and throttle in [-1, 1] -> what the servo and the ESC execute."""
-        steering, throttle = self.dead_time((steering, throttle), t)
-        return self.servo(steering, t), self.esc(throttle, t)
+        q, u = self._queue, (steering, throttle)
+        if u != (q[-1][1] if q else self._out):  # DeadTime: an input equal to the last one is not queued
+            q.append((t, u))
+        due = t - self._delay + self._early + 1e-9
+        while q and q[0][0] <= due:
+            self._out = q.popleft()[1]
+        s, th = self._out
+        dt = 0.0 if self._t is None else t - self._t
+        self._t = t
+        if dt != self._dt:  # the lags' decay for this step length (the twin's steps repeat)
+            self._dt = dt
+            self._servo_decay = math.exp(-dt / self._servo_tau) if self._servo_tau else 1.0
+            self._esc_decay = math.exp(-dt / self._esc_tau) if self._esc_tau else 1.0
+        if self._rate > 0:  # RateLimit
+            step = self._rate * dt
+            lo, hi = self._rate_y - step, self._rate_y + step
+            s = self._rate_y = min(max(s, lo), hi)
+        if self._servo_tau:  # FirstOrderLag
+            s = self._lag_y = s + (self._lag_y - s) * self._servo_decay
+        if s > self._back_y + self._half:  # Backlash
+            self._back_y = s - self._half
+        elif s < self._back_y - self._half:
+            self._back_y = s + self._half
+        s = min(max(self._back_y + self._offset, -1.0), 1.0)  # Offset, then the chain's clip
+        if self._esc_tau:
+            th = self._esc_y = th + (self._esc_y - th) * self._esc_decay
+        return s, min(max(th, -1.0), 1.0)
 
 
 @dataclass(frozen=True)

@@ -169,13 +169,16 @@ class World:
         dt = self.physics.physics_dt_s
         if self.trace is not None:
             self.trace.clear()
+        car, client, trace = self.car, self.client, self.trace
+        apply, hold, step = car.apply, car.hold, pb.stepSimulation  # looked up once: the loop runs at 90 Hz
         for i in range(self.substeps):
             if actuate is not None:
-                self.car.apply(*actuate(i * dt), dt)
-            self.car.hold()
-            pb.stepSimulation(physicsClientId=self.client)
-            if self.trace is not None and i < self.substeps - 1:  # the last one is the state returned below
-                self.trace.append((self.time_s + (i + 1) * dt, self.car.state()))
+                s, th = actuate(i * dt)
+                apply(s, th, dt)
+            hold()
+            step(physicsClientId=client)
+            if trace is not None and i < self.substeps - 1:  # the last one is the state returned below
+                trace.append((self.time_s + (i + 1) * dt, car.state()))
         self.time_s += self.physics.control_dt_s
         st = self.car.state()
         self._update_tyres(st)  # tyre friction follows the patch under each wheel, once per period
