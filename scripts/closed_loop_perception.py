@@ -6,7 +6,10 @@ Usage: python scripts/closed_loop_perception.py [--policy stanley] [--reality je
 
 It drives as `snowlane eval POLICY --inputs perceived+map --no-desnow` does (the map inside junctions, which are left
 out of the figures) and prints, per band, the mean and RMS offset error and the gain (the slope of the error against
-the true offset: 0 a perception that follows the car's offset, -1 one that always reports the car centred).
+the true offset: 0 a perception that follows the car's offset, -1 one that always reports the car centred). The last
+``--tail-s`` seconds of a route that ends in a departure (the car leaving the lane, offsets of 10-20 cm that no
+frame of a lane-keeping drive shows) are left out of the bands and summarised apart as ``leaving``: with them in, a
+handful of frames decide the slope.
 """
 
 import argparse
@@ -45,7 +48,7 @@ def drive(policy: str, route: int, a) -> np.ndarray:
 
 
 def bands(rows: np.ndarray) -> dict:
-    true, seen, kappa, junction = rows.T
+    true, seen, kappa, junction = rows.T[:4]
     err, out = seen - true, {}
     for name, (lo, hi) in CURVES.items():
         m = (junction == 0) & (kappa >= lo) & (kappa < hi)
@@ -65,12 +68,28 @@ def main() -> None:
     ap.add_argument("--max-route-s", type=float, default=30.0)
     ap.add_argument("--centerline-weights", default="")
     ap.add_argument("--camera-calibration", default="")
+    ap.add_argument("--tail-s", type=float, default=1.0)
     ap.add_argument("--out", default="")
     a = ap.parse_args()
     runs = [drive(a.policy, k, a) for k in range(a.routes)]
-    rows = np.concatenate([r for r, _ in runs])
+    tail = int(round(a.tail_s * 30))  # control steps at 30 Hz
+    kept = [r[:-tail] if e == "departure" and tail else r for r, e in runs]
+    leaving = [r[-tail:] for r, e in runs if e == "departure" and tail]
+    rows = np.concatenate(kept)
     res = {"policy": a.policy, "reality": a.reality, "routes": a.routes, "seeds": [EVALUATION_SEED_BASE + k for k in range(a.routes)],
-           "departures": sum(e == "departure" for _, e in runs), "bands": bands(rows)}
+           "departures": sum(e == "departure" for _, e in runs), "tail_s": a.tail_s, "bands": bands(rows),
+           "with_the_tails": bands(np.concatenate([r for r, _ in runs]))}
+    if leaving:
+        lv = np.concatenate(leaving)
+        res["leaving"] = {"n": len(lv), "true_offset_mean_m": float(lv[:, 0].mean()),
+                          "perceived_offset_mean_m": float(lv[:, 1].mean()),
+                          "true_offset_at_start_m": float(np.mean([r[0, 0] for r in leaving]))}
+        print(f"leaving (last {a.tail_s:.1f} s of {len(leaving)} departed routes): true offset mean "
+              f"{res['leaving']['true_offset_mean_m'] * 100:+.1f} cm (at its start "
+              f"{res['leaving']['true_offset_at_start_m'] * 100:+.1f} cm), perceived "
+              f"{res['leaving']['perceived_offset_mean_m'] * 100:+.1f} cm")
+    for name, b in res["with_the_tails"].items():
+        print(f"with the tails: {name:13s} gain {b['gain']:+.2f}")
     for name, b in res["bands"].items():
         print(f"{name:13s} n={b['n']:5d}  offset error mean {b['mean_error_m'] * 100:+.1f} cm, RMS {b['rms_error_m'] * 100:.1f} cm, "
               f"gain {b['gain']:+.2f} (true offset RMS {b['true_offset_rms_m'] * 100:.1f} cm)")

@@ -281,3 +281,47 @@ def test_a_view_moved_sideways_and_turned_matches_the_twin_rendered_there():
     err = np.abs(moved[0][ground].astype(int) - there[ground].astype(int)).mean()
     assert err < 0.35 * np.abs(before[ground].astype(int) - there[ground].astype(int)).mean()  # measured 6.3 vs 23.6
     assert np.array_equal(moved[0][:60], before[:60])  # the sky is kept
+
+
+def test_a_view_bent_into_a_curve_moves_each_ground_row_by_the_bend_and_its_label_with_it():
+    """The curvature augmentation: the frame of a straight road, bent by curvature k, is the same ground with every
+    point X ahead moved k/2 X^2 sideways. Checked in an independent bird's-eye warp (the labeller's grid): each row's
+    best lateral match against the unbent row is that shift; the label's c2 moves by k/2 and nothing else does."""
+    from snowlane.contract.camera import CameraConfig, project_ground
+    from snowlane.perception.labeller import ClothoidLabeller
+    from snowlane.transfer.perception import bend_source, bent_views
+
+    cam = CameraConfig(width=224, height=224)
+    ground = np.array([[x, y] for x in (0.4, 0.8, 1.3) for y in (-0.1, 0.0, 0.12)])
+    for bend in (0.2, -0.3):  # bend_source undoes the bend: (X, Y + b X^2) comes from (X, Y)
+        moved = project_ground(cam, (0.0, 0.0, 0.0), ground + np.c_[np.zeros(len(ground)), bend * ground[:, 0] ** 2])
+        src = np.stack(bend_source(cam, bend, moved[:, 0], moved[:, 1]), axis=1)
+        assert np.allclose(src, project_ground(cam, (0.0, 0.0, 0.0), ground), atol=1e-6)
+    env = LaneKeepingEnv(width=224, height=224, snow="none", hidden_markers=0, town="maple", low_friction_patches=0)
+    env.reset(seed=3)
+    for _ in range(60):
+        env.step(np.array([0.0, 0.3]))
+    before, coef = env.camera_image(snowy=False).copy(), env.coefficients().copy()
+    env.close()
+    k = 0.6
+    bent, label = bent_views(before[None], coef[None], np.array([k]), cam)
+    assert np.allclose(label[0], coef + [0.0, 0.0, k / 2, 0.0], atol=1e-6)
+    assert np.array_equal(bent[0][:60], before[:60])  # the sky is kept
+    lab = ClothoidLabeller(cam)
+    a, b = lab.birdseye(before).mean(axis=2), lab.birdseye(bent[0]).mean(axis=2)
+    cell = lab.cfg.cell_m
+    checked = 0
+    for r, x in enumerate(lab.xs):
+        row_a, row_b = a[r] - a[r].mean(), b[r] - b[r].mean()
+        if x < 0.4 or x > 1.0 or row_a.std() < 5:  # rows with markings in view
+            continue
+        # the grid's column 0 is the leftmost: a point moved left by k/2 x^2 is that many cells to the left
+        expected = -(k / 2) * x ** 2 / cell
+        shifts = np.arange(int(expected) - 15, int(expected) + 16)  # within half a lane: the lines repeat beyond
+        score = [np.dot(row_a[max(0, -s):len(row_a) - max(0, s)], row_b[max(0, s):len(row_b) - max(0, -s)])
+                 / (len(row_a) - abs(s)) for s in shifts]
+        assert abs(shifts[int(np.argmax(score))] - expected) <= 1.0, (x, expected)  # within a cell (1 cm)
+        if abs(expected) >= 8:  # and the rows did move: unshifted they disagree
+            assert max(score) > 2 * np.dot(row_a, row_b) / len(row_a), x
+        checked += 1
+    assert checked >= 5

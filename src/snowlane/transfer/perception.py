@@ -87,6 +87,10 @@ class PerceptionTuneConfig:
     rectified by ``camera_calibration``."""
     shift_yaw_rad: float = 0.08
     """Largest turn of a moved view (rad)."""
+    bend: float = 0.0
+    """The same half of the recorded frames also bent into curves of up to this curvature (1/m), their labels bent
+    with them (:func:`bent_views`), before any shift (0: off): the labelled frames of a reality are mostly straight
+    road, the car leaves the lane on its curves. Assumes the twin's camera, as ``shift_m`` does."""
     hindsight: bool = False
     """Also label the frames the labeller and the carried labels leave out (curves, junctions) by hindsight: the
     starting weights' near-field centreline at the car's later frames, carried back by the T265
@@ -105,6 +109,8 @@ class PerceptionTuneConfig:
             raise ValueError(f"l2sp must be >= 0, not {self.l2sp}")
         if self.rehearsal < 0 or self.twin_check < 0 or not (0 <= self.twin_tolerance < 10):
             raise ValueError("rehearsal and twin_check must be >= 0, twin_tolerance in [0, 10)")
+        if not 0 <= self.bend <= 1.0:
+            raise ValueError(f"bend must be in [0, 1] 1/m, not {self.bend}")
         if not (0 <= self.shift_m <= 0.2 and 0 <= self.shift_yaw_rad <= 0.3):
             raise ValueError(f"shift_m must be in [0, 0.2] m and shift_yaw_rad in [0, 0.3] rad, "
                              f"not {self.shift_m} and {self.shift_yaw_rad}")
@@ -198,6 +204,48 @@ def shifted_views(images: np.ndarray, coef: np.ndarray, dy: np.ndarray, dyaw: np
         vx, vy = to_vehicle_frame(SHIFT_X, np.polynomial.polynomial.polyval(SHIFT_X, coef[k]), 0.0, float(dy[k]),
                                   float(dyaw[k]))
         labels[k] = np.polynomial.polynomial.polyfit(vx, vy, 3)
+    return out, labels.astype(coef.dtype)
+
+
+def bend_source(cam: CameraConfig, bend: float, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where, in a frame of the ground as it is, the pixels ``(u, v)`` of the same view with the ground bent by
+    ``bend`` lie: a ground point X ahead of the car (m) is moved ``bend * X**2`` to the left, so a road straight
+    ahead becomes one of curvature ``2 * bend`` (1/m) from the car on. Pixels above the horizon map to themselves."""
+    h = cam.ground_homography(0.0, 0.0, 0.0)
+    g = np.linalg.inv(h) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    ground = g[2] != 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x, y = g[0] / g[2], g[1] / g[2]
+    ahead = ground & (x > 0) & np.isfinite(x)
+    src = h @ np.stack([x, y - bend * x ** 2, np.ones(u.size)])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        us, vs = src[0] / src[2], src[1] / src[2]
+    us, vs = np.where(ahead, us, u.ravel()), np.where(ahead, vs, v.ravel())
+    return us.reshape(u.shape), vs.reshape(v.shape)
+
+
+def bent_views(images: np.ndarray, coef: np.ndarray, curvature: np.ndarray,
+               camera: CameraConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The twin camera's frames ``images`` (N, H, W, 3) with the road ahead bent by ``curvature`` (1/m, + left), and
+    their centreline labels ``coef`` (N, 4) bent with it (``c2 += curvature / 2``, exactly: every ground point X
+    ahead moves ``curvature / 2 * X**2`` sideways, :func:`bend_source`).
+
+    A reality's labelled frames come mostly from straight road (the labeller refuses most curves); bent, they are
+    curves in the reality's own look. The bend keeps the lateral spacing at each distance, so the lane narrows by
+    ``cos(atan(curvature * X))`` measured across it: on a curve of 0.5 /m 3 % at 0.5 m, 20 % at 1.5 m. Above the horizon the
+    frame is kept (sky, far away); pixels the old view did not see repeat its border."""
+    n, h, w = images.shape[:3]
+    cam = camera or CameraConfig(width=w, height=h)
+    sky = ~np.isfinite(cam.row_ground_depth())
+    sky[: int(np.argmax(~sky)) + 2] = True  # as in shifted_views
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    out, labels = images.copy(), np.array(coef, dtype=np.float64, copy=True)
+    for k in range(n):
+        us, vs = bend_source(cam, float(curvature[k]) / 2, u, v)
+        warped = cv2.remap(images[k], us.astype(np.float32), vs.astype(np.float32), cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+        out[k, ~sky] = warped[~sky]
+        labels[k, 2] += float(curvature[k]) / 2
     return out, labels.astype(coef.dtype)
 
 
@@ -317,12 +365,16 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
             n_twin = min(cfg.batch - 1, max(1, round(cfg.batch * cfg.rehearsal_share)))
             i, j = rng.integers(len(tx), size=cfg.batch - n_twin), rng.integers(len(rx), size=n_twin)
             xb, yb = np.concatenate([tx[i], rx[j]]), torch.cat([yt[i], ry[j]])
-        if cfg.shift_m > 0:  # half the recorded frames seen from beside and turned, their labels moved with them
-            m = (len(i) + 1) // 2
+        if cfg.shift_m > 0 or cfg.bend > 0:  # half the recorded frames bent into curves, seen from beside and turned,
+            m = (len(i) + 1) // 2              # their labels moved with them
             xb, yb = xb.copy(), yb.clone()
-            xb[:m], moved = shifted_views(xb[:m], yb[:m].numpy(), rng.uniform(-cfg.shift_m, cfg.shift_m, m),
-                                          rng.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, m))
-            yb[:m] = torch.as_tensor(moved)
+            if cfg.bend > 0:
+                xb[:m], moved = bent_views(xb[:m], yb[:m].numpy(), rng.uniform(-cfg.bend, cfg.bend, m))
+                yb[:m] = torch.as_tensor(moved)
+            if cfg.shift_m > 0:
+                xb[:m], moved = shifted_views(xb[:m], yb[:m].numpy(), rng.uniform(-cfg.shift_m, cfg.shift_m, m),
+                                              rng.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, m))
+                yb[:m] = torch.as_tensor(moved)
         loss = loss_fn(model, _augment(to_tensor(xb), gen), yb)
         if cfg.l2sp > 0:
             loss = loss + cfg.l2sp * sum(((p - p0) ** 2).sum() for p, p0 in zip(params, start_params))
