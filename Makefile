@@ -15,9 +15,9 @@ demo: $(VENV)/.installed
 
 # two workers (pytest-xdist), each test file on one worker so its module fixtures are built once:
 # ~22 min on 2 cores (session 25, a fresh clone: 494 passed in 1 346 s, plus ~4 min of install; the learning tests of
-# identify, fine-tune and agents are most of it)
+# identify, fine-tune and agents are most of it; the 25 slowest tests are listed at the end)
 test: $(VENV)/.installed
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=25
 
 # one process (~16 min here): for a debugger, or a machine where two workers do not fit
 test-serial: $(VENV)/.installed
