@@ -130,11 +130,13 @@ def test_fine_tune_perception_writes_weights_the_pipeline_loads(clear_drive, tmp
 
     out = tmp_path / "centerline.pt"
     assert main(["fine-tune", "perception", str(clear_drive), "--out", str(out), "--steps", "20", "--every", "1",
-                 "--rehearsal", "12", "--twin-check", "24", "--twin-tolerance", "0", "--shift-m", "0.08"]) == 0
+                 "--rehearsal", "12", "--twin-check", "24", "--twin-tolerance", "0", "--shift-m", "0.08",
+                 "--bend", "0.4"]) == 0
     text = capsys.readouterr().out
     assert "labelled" in text and "carried" in text and "twin check frames" in text
     report = json.loads((tmp_path / "centerline.report.json").read_text())
     assert report["frames_labelled"] > 0
+    assert report["held_out_moved_frames"] == report["held_out_frames"] > 0  # scored as recorded and moved
     # what is kept is the best on the held-out recorded frames among those no worse on the twin check frames,
     # over all of them and in each band of road curvature
     twin, bands = report["twin_check_error_m"], report["twin_check_bands_m"]

@@ -81,10 +81,11 @@ class PerceptionTuneConfig:
     """The car camera's calibration ('snowlane camera calibrate'): frames are labelled and learnt as the twin's
     camera would see them, and the weights are then for a pipeline given the same calibration."""
     shift_m: float = 0.0
-    """Views moved sideways (up to this, m) and turned (up to ``shift_yaw_rad``) for half the recorded frames of a
-    batch, their labels moved with them (:func:`shifted_views`): a manual driver keeps the car near the centre,
-    and a net that only sees that learns to report it (0: off). The move assumes the twin's camera: frames
-    rectified by ``camera_calibration``."""
+    """Views moved sideways (up to this, m) and turned (up to ``shift_yaw_rad``) for half the recorded and half the
+    rehearsed twin frames of a batch, their labels moved with them (:func:`shifted_views`): a driver keeps the car
+    near the centre, and a net that only sees that learns to report it (0: off). The held-out and twin check frames
+    are then scored as they are and moved (a fixed draw), so the weights kept are ones that follow the offset. The
+    move assumes the twin's camera: frames rectified by ``camera_calibration``."""
     shift_yaw_rad: float = 0.08
     """Largest turn of a moved view (rad)."""
     bend: float = 0.0
@@ -249,6 +250,15 @@ def bent_views(images: np.ndarray, coef: np.ndarray, curvature: np.ndarray,
     return out, labels.astype(coef.dtype)
 
 
+def _with_moved(x: np.ndarray, y, cfg: PerceptionTuneConfig, seed: int):
+    """Frames and labels followed by a copy of each moved by a fixed draw of ``shift_m`` and ``shift_yaw_rad``."""
+    r = np.random.default_rng(seed)
+    y = np.asarray(y)
+    mx, my = shifted_views(x, y, r.uniform(-cfg.shift_m, cfg.shift_m, len(x)),
+                           r.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, len(x)))
+    return np.concatenate([x, mx]), np.concatenate([y, my]).astype(y.dtype)
+
+
 def _inputs(frames: list[np.ndarray], size: int, desnow) -> np.ndarray:
     """Frames as the DCNN sees them in the pipeline: resized (and desnowed)."""
     out = np.stack([f if f.shape[:2] == (size, size) else cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA)
@@ -331,6 +341,11 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
         say(f"rendering {cfg.twin_check} other twin frames to measure the forgetting on")
         frames, cy = rehearsal_frames(cfg.twin_check, size, CHECK_SEED + cfg.seed)
         cx = _inputs(list(frames), size, desnow) if desnow is not None else frames
+    held_out_recorded = len(vx)
+    if cfg.shift_m > 0:  # score the weights on the frames moved too: a driver's frames are near the centre, and
+        vx, vy = _with_moved(vx, vy, cfg, cfg.seed + 1)  # weights that report the car centred score well on them
+        if cx is not None:
+            cx, cy = _with_moved(cx, cy, cfg, cfg.seed + 2)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     model.train()
@@ -375,6 +390,12 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
                 xb[:m], moved = shifted_views(xb[:m], yb[:m].numpy(), rng.uniform(-cfg.shift_m, cfg.shift_m, m),
                                               rng.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, m))
                 yb[:m] = torch.as_tensor(moved)
+                if len(xb) > len(i):  # and half the rehearsed twin frames (a wandering driver's, near the centre too)
+                    r0, r1 = len(i), len(i) + (len(xb) - len(i) + 1) // 2
+                    xb[r0:r1], moved = shifted_views(xb[r0:r1], yb[r0:r1].numpy(),
+                                                     rng.uniform(-cfg.shift_m, cfg.shift_m, r1 - r0),
+                                                     rng.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, r1 - r0))
+                    yb[r0:r1] = torch.as_tensor(moved)
         loss = loss_fn(model, _augment(to_tensor(xb), gen), yb)
         if cfg.l2sp > 0:
             loss = loss + cfg.l2sp * sum(((p - p0) ** 2).sum() for p, p0 in zip(params, start_params))
@@ -399,7 +420,8 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(model.state_dict(), out)
     report = {"weights": str(out), "labels": c, "frames_labelled": int(len(labels)), "train_frames": int(len(tx)),
-              "held_out_frames": int(len(vx)), "held_out_label_error_m": {"before": first.recorded, "after": kept.recorded},
+              "held_out_frames": held_out_recorded,
+              "held_out_moved_frames": int(len(vx) - held_out_recorded), "held_out_label_error_m": {"before": first.recorded, "after": kept.recorded},
               "twin_check_error_m": {"before": first.twin, "after": kept.twin} if cx is not None else None,
               "twin_check_bands_m": {"before": list(first.bands), "after": list(kept.bands),
                                      "abs_c2_edges": curvature_edges(cy)} if cx is not None else None,
