@@ -273,7 +273,9 @@ def test_forged_and_oversized_messages_leave_the_car_driving():
     twin_drops, car_drops = res["twin"]["drop_reasons"], res["car"]["drop_reasons"]
     assert twin_drops.get("cmd:unsent") == 1 and twin_drops.get("status/car:field") == 2
     assert twin_drops.get("cmd:sender") == 1 and "cmd:stale" not in twin_drops
-    assert car_drops.get("t265/odom:jump") == 1 and car_drops.get("camera/image:jump") == 10
+    # forged far ahead in number (and stamped at 0 s: once the sim has run a second, the stamp gate drops them first)
+    assert car_drops.get("t265/odom:jump", 0) + car_drops.get("t265/odom:stamp", 0) == 1
+    assert car_drops.get("camera/image:jump", 0) + car_drops.get("camera/image:stamp", 0) == 10
     assert car_drops.get("map:size") == 1 and car_drops.get("status/twin:sender") == 1
     assert "camera/image:stale" not in car_drops and "t265/odom:stale" not in car_drops
     assert res["twin"]["commands"] >= 295  # every frame of the 10 s (300) but the start was answered
