@@ -13,11 +13,12 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 demo: $(VENV)/.installed
 	$(VENV)/bin/snowlane demo
 
-# two workers (pytest-xdist), each test file on one worker so its module fixtures are built once:
+# two workers (pytest-xdist), each test file on one worker so its module fixtures are built once (tests/conftest.py
+# groups them; test_finetune.py is dealt into two groups, its four repair runs were ~1 000 s on one worker):
 # ~22 min on 2 cores (session 25, a fresh clone: 494 passed in 1 346 s, plus ~4 min of install; the learning tests of
 # identify, fine-tune and agents are most of it; the 25 slowest tests are listed at the end)
 test: $(VENV)/.installed
-	$(PY) -m pytest -q -n 2 --dist loadfile --durations=25
+	$(PY) -m pytest -q -n 2 --dist loadgroup --durations=25
 
 # one process (~16 min here): for a debugger, or a machine where two workers do not fit
 test-serial: $(VENV)/.installed

@@ -37,3 +37,23 @@ def synthetic_recording(path, car_id="jetracer", corrupt=False, jump_at=None, st
                                        sequence=k)
         rec.end_episode(t, "duration")
     return path
+
+
+SPLIT_FILES = {"tests/test_finetune.py": 2}
+"""Files whose tests are dealt into this many xdist groups (the rest: one group per file)."""
+
+
+def pytest_collection_modifyitems(config, items):
+    """For ``make test`` (``-n 2 --dist loadgroup``): each test file is one xdist group, so its module fixtures are
+    built once (as ``--dist loadfile`` did), except the files of :data:`SPLIT_FILES`, whose tests are dealt in turn
+    into that many groups: test_finetune.py's four repair runs took ~1 000 s on one worker (session 28's
+    ``--durations``); split, each half builds the module's fixtures (~70 s) and the two workers share the runs."""
+    dealt: dict[str, int] = {}
+    for item in items:
+        path = item.nodeid.split("::")[0]
+        group = path
+        if path in SPLIT_FILES:
+            k = dealt.get(path, 0)
+            dealt[path] = k + 1
+            group = f"{path}#{k % SPLIT_FILES[path]}"
+        item.add_marker(pytest.mark.xdist_group(group))
