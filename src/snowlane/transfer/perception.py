@@ -183,6 +183,13 @@ SHIFT_X = np.linspace(0.0, 1.5, 16)
 """Where a moved view's label is sampled and refitted (m ahead: the contract's look-ahead)."""
 
 
+def _sky_rows(cam: CameraConfig) -> np.ndarray:
+    """Rows a ground warp keeps as they are: above the horizon, and the two just under it (they map from far away)."""
+    sky = ~np.isfinite(cam.row_ground_depth())
+    sky[: int(np.argmax(~sky)) + 2] = True
+    return sky
+
+
 def shifted_views(images: np.ndarray, coef: np.ndarray, dy: np.ndarray, dyaw: np.ndarray,
                   camera: CameraConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The twin camera's frames ``images`` (N, H, W, 3) as seen by a car ``dy`` (m, left) beside and ``dyaw`` (rad,
@@ -194,8 +201,7 @@ def shifted_views(images: np.ndarray, coef: np.ndarray, dy: np.ndarray, dyaw: np
     n, h, w = images.shape[:3]
     cam = camera or CameraConfig(width=w, height=h)
     g0 = cam.ground_homography(0.0, 0.0, 0.0)
-    sky = ~np.isfinite(cam.row_ground_depth())
-    sky[: int(np.argmax(~sky)) + 2] = True  # the rows just under the horizon map from far away: keep them too
+    sky = _sky_rows(cam)
     out, labels = images.copy(), np.empty_like(coef, dtype=np.float64)
     for k in range(n):
         g1 = cam.ground_homography(0.0, float(dy[k]), float(dyaw[k]))
@@ -237,8 +243,7 @@ def bent_views(images: np.ndarray, coef: np.ndarray, curvature: np.ndarray,
     frame is kept (sky, far away); pixels the old view did not see repeat its border."""
     n, h, w = images.shape[:3]
     cam = camera or CameraConfig(width=w, height=h)
-    sky = ~np.isfinite(cam.row_ground_depth())
-    sky[: int(np.argmax(~sky)) + 2] = True  # as in shifted_views
+    sky = _sky_rows(cam)
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     out, labels = images.copy(), np.array(coef, dtype=np.float64, copy=True)
     for k in range(n):
@@ -250,12 +255,16 @@ def bent_views(images: np.ndarray, coef: np.ndarray, curvature: np.ndarray,
     return out, labels.astype(coef.dtype)
 
 
+def _moved(x: np.ndarray, y, rng, cfg: PerceptionTuneConfig):
+    """:func:`shifted_views` of ``x`` with moves drawn from ``rng`` within ``shift_m`` and ``shift_yaw_rad``."""
+    return shifted_views(x, np.asarray(y), rng.uniform(-cfg.shift_m, cfg.shift_m, len(x)),
+                         rng.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, len(x)))
+
+
 def _with_moved(x: np.ndarray, y, cfg: PerceptionTuneConfig, seed: int):
-    """Frames and labels followed by a copy of each moved by a fixed draw of ``shift_m`` and ``shift_yaw_rad``."""
-    r = np.random.default_rng(seed)
+    """Frames and labels followed by a copy of each moved by a fixed draw (:func:`_moved`)."""
     y = np.asarray(y)
-    mx, my = shifted_views(x, y, r.uniform(-cfg.shift_m, cfg.shift_m, len(x)),
-                           r.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, len(x)))
+    mx, my = _moved(x, y, np.random.default_rng(seed), cfg)
     return np.concatenate([x, mx]), np.concatenate([y, my]).astype(y.dtype)
 
 
@@ -386,16 +395,11 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
             if cfg.bend > 0:
                 xb[:m], moved = bent_views(xb[:m], yb[:m].numpy(), rng.uniform(-cfg.bend, cfg.bend, m))
                 yb[:m] = torch.as_tensor(moved)
-            if cfg.shift_m > 0:
-                xb[:m], moved = shifted_views(xb[:m], yb[:m].numpy(), rng.uniform(-cfg.shift_m, cfg.shift_m, m),
-                                              rng.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, m))
-                yb[:m] = torch.as_tensor(moved)
-                if len(xb) > len(i):  # and half the rehearsed twin frames (a wandering driver's, near the centre too)
-                    r0, r1 = len(i), len(i) + (len(xb) - len(i) + 1) // 2
-                    xb[r0:r1], moved = shifted_views(xb[r0:r1], yb[r0:r1].numpy(),
-                                                     rng.uniform(-cfg.shift_m, cfg.shift_m, r1 - r0),
-                                                     rng.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, r1 - r0))
-                    yb[r0:r1] = torch.as_tensor(moved)
+            if cfg.shift_m > 0:  # and half the rehearsed twin frames (a wandering driver's, near the centre too)
+                for part in (slice(0, m), slice(len(i), len(i) + (len(xb) - len(i) + 1) // 2)):
+                    if part.stop > part.start:
+                        xb[part], moved = _moved(xb[part], yb[part].numpy(), rng, cfg)
+                        yb[part] = torch.as_tensor(moved)
         loss = loss_fn(model, _augment(to_tensor(xb), gen), yb)
         if cfg.l2sp > 0:
             loss = loss + cfg.l2sp * sum(((p - p0) ** 2).sum() for p, p0 in zip(params, start_params))
