@@ -265,7 +265,7 @@ def test_a_view_moved_sideways_and_turned_matches_the_twin_rendered_there():
     renders from there (on the ground, where the old view saw it), and its label is the truth there."""
     import math
 
-    from snowlane.transfer.perception import shifted_views
+    from snowlane.perception.views import shifted_views
 
     env = LaneKeepingEnv(width=224, height=224, snow="none", hidden_markers=0, town="maple", low_friction_patches=0)
     env.reset(seed=3)
@@ -291,7 +291,7 @@ def test_a_view_bent_into_a_curve_moves_each_ground_row_by_the_bend_and_its_labe
     best lateral match against the unbent row is that shift; the label's c2 moves by k/2 and nothing else does."""
     from snowlane.contract.camera import CameraConfig, project_ground
     from snowlane.perception.labeller import ClothoidLabeller
-    from snowlane.transfer.perception import bend_source, bent_views
+    from snowlane.perception.views import bend_source, bent_views
 
     cam = CameraConfig(width=224, height=224)
     ground = np.array([[x, y] for x in (0.4, 0.8, 1.3) for y in (-0.1, 0.0, 0.12)])

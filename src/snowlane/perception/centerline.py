@@ -30,6 +30,7 @@ from snowlane.contract.files import load_torch, state_dict_error
 from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW
 from snowlane.perception.desnow import load_desnow
 from snowlane.perception.figures import RunLog
+from snowlane.perception.views import shifted_views
 
 SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "centerline.pt"
 """Trained by ``snowlane perception train centerline`` (see README); loaded with ``weights_only=True``."""
@@ -198,6 +199,13 @@ class CenterlineTrainConfig:
     """Seed of init, batches and augmentation."""
     eval_every: int = 250
     """Validation offset RMSE every this many steps (the best checkpoint is kept)."""
+    shift_m: float = 0.0
+    """Half of each batch re-seen from a car up to this far (m) beside and ``shift_yaw_rad`` turned from where the
+    frame was taken, its labels moved with it (``perception/views.py``), and the validation
+    frames scored as they are and moved (a fixed draw): a wandering driver stays near the centre and nearly parallel
+    to the road, so a net trained on its frames alone reads offsets and heading errors short (0: off)."""
+    shift_yaw_rad: float = 0.12
+    """Largest turn of a moved view (rad)."""
 
     def validate(self) -> None:
         if self.inputs not in ("raw", "desnowed", "both"):
@@ -206,6 +214,9 @@ class CenterlineTrainConfig:
             raise ValueError("steps and eval_every must be >= 1 and batch >= 2")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"lr must be a positive number, got {self.lr}")
+        if not (0 <= self.shift_m <= 0.2 and 0 <= self.shift_yaw_rad <= 0.3):
+            raise ValueError(f"shift_m must be in [0, 0.2] m and shift_yaw_rad in [0, 0.3] rad, "
+                             f"not {self.shift_m} and {self.shift_yaw_rad}")
 
 
 def _augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
@@ -239,6 +250,11 @@ def train_centerline(cfg: CenterlineTrainConfig, progress: bool = True) -> dict:
         labels = np.concatenate([ys, ys]) if cfg.inputs == "both" else ys
     else:
         pool, labels = xs, ys
+    if cfg.shift_m > 0:  # the validation frames as they are, then each moved by a fixed draw
+        vrng = np.random.default_rng(cfg.seed + 1)
+        mx, my = shifted_views(vx, vy, vrng.uniform(-cfg.shift_m, cfg.shift_m, len(vx)),
+                               vrng.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, len(vx)))
+        vx, vy = np.concatenate([vx, mx]), np.concatenate([vy, my])
     model = CenterlineNet(input_size=xs.shape[1])
     model.label_mean.copy_(torch.as_tensor(ys.mean(0)))
     model.label_std.copy_(torch.as_tensor(ys.std(0) + 1e-6))
@@ -247,10 +263,14 @@ def train_centerline(cfg: CenterlineTrainConfig, progress: bool = True) -> dict:
 
     log = RunLog(out, cfg.steps, "centerline", progress)
     best, t0 = math.inf, time.time()
-    labels_t = torch.as_tensor(labels)
     for step in range(1, cfg.steps + 1):
         i = rng.integers(len(pool), size=cfg.batch)
-        loss = loss_fn(model, _augment(to_tensor(pool[i]), gen), labels_t[i])
+        xb, yb = pool[i], labels[i]
+        if cfg.shift_m > 0:
+            m = cfg.batch // 2
+            xb[:m], yb[:m] = shifted_views(xb[:m], yb[:m], rng.uniform(-cfg.shift_m, cfg.shift_m, m),
+                                           rng.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, m))
+        loss = loss_fn(model, _augment(to_tensor(xb), gen), torch.as_tensor(yb))
         opt.zero_grad()
         loss.backward()
         opt.step()
