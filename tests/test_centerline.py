@@ -76,6 +76,35 @@ def test_training_fits_its_data_and_writes_figures(small_dataset, tmp_path, caps
     assert res["best_val_offset_rmse_m"] > 0
 
 
+def test_training_with_moved_views_moves_half_of_each_batch_and_scores_moved_frames(small_dataset, tmp_path,
+                                                                                   monkeypatch):
+    import snowlane.perception.centerline as cl
+
+    calls, scored = [], []
+    real_views, real_scores = cl.shifted_views, cl.scores
+
+    def views(images, coef, dy, dyaw, camera=None):
+        calls.append((len(images), float(np.abs(dy).max()), float(np.abs(dyaw).max())))
+        return real_views(images, coef, dy, dyaw, camera)
+
+    def counted(pred, truth, rows=None, seed=0):
+        scored.append(len(truth))
+        return real_scores(pred, truth, rows, seed)
+
+    monkeypatch.setattr(cl, "shifted_views", views)
+    monkeypatch.setattr(cl, "scores", counted)
+    val = len(load_split(small_dataset, "val")[0])
+    cl.train_centerline(cl.CenterlineTrainConfig(dataset=str(small_dataset), out=str(tmp_path), inputs="raw", steps=3,
+                                                 batch=8, eval_every=3, shift_m=0.05, shift_yaw_rad=0.1),
+                        progress=False)
+    assert calls[0] == (val, pytest.approx(0.05, abs=0.02), pytest.approx(0.1, abs=0.05))  # the validation draw
+    assert [c[0] for c in calls[1:]] == [4, 4, 4]  # half of each of the 3 batches
+    assert all(c[1] <= 0.05 and c[2] <= 0.1 for c in calls)
+    assert scored == [2 * val]  # scored as they are and moved
+    with pytest.raises(ValueError, match="shift_m"):
+        cl.CenterlineTrainConfig(shift_m=0.5).validate()
+
+
 @pytest.mark.slow
 def test_shipped_networks_on_an_unseen_town(small_dataset, tmp_path, capsys):
     assert SHIPPED_WEIGHTS.exists() and SHIPPED_WEIGHTS.stat().st_size < 5e6
