@@ -205,3 +205,59 @@ def test_the_drive_model_is_the_esc_and_motor_stepped_sample_by_sample():
             v = max(v + h * (dv - (drag if v > 0.01 else 0.0)), 0.0)
             assert got[w, j] == pytest.approx(v, abs=1e-12), (w, j)
     assert got[0, -1] > 0.25 and got[1, -1] < 0.5  # one window sped up from rest, the other slowed from 1.2 m/s
+
+
+def _random_windows(idm, seed: int):
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(seed)
+    stamps = np.arange(600) / 30
+    action = np.stack([np.repeat(rng.uniform(-1, 1, 40), 15), np.repeat(rng.choice([-0.3, 0.0, 0.1, 0.4], 40), 15)],
+                      axis=1)
+    drive = SimpleNamespace(cmd_stamp=stamps, period_s=1 / 30, action=action)
+    k = int(round(2.0 * idm.GRID_HZ))
+    return [idm._Window(drive, t0, np.array([t0 + 0.5, t0 + 1.2]), np.zeros(2), np.full(k, v0))
+            for t0, v0 in ((1.0, 0.0), (7.5, 1.2), (12.0, 2.0))]
+
+
+def test_a_batch_of_parameter_sets_gives_each_sets_own_model_output_bit_for_bit():
+    """The fits' finite differences simulate all perturbed sets in one batch: each set's output must be the
+    single-set call's, for both models, with the stock twin's response after them fixed or fitted per set."""
+    from snowlane.transfer import identify as idm
+
+    wins = _random_windows(idm, 4)
+    rng = np.random.default_rng(5)
+    steer = np.array([rng.uniform(lo, hi, 4) for lo, hi in zip(*idm.STEER_BOUNDS)])  # (7, 4)
+    steer[3, 0] = 0.0  # no play, and a set without a lag
+    steer[1, 1] = 0.0
+    posts = (None, (0.01, 0.02, 6.0), (rng.uniform(0, 0.1, 4), np.array([0.0, 0.01, 0.02, 0.05]),
+                                        np.array([0.0, 3.0, 6.0, 30.0])))
+    for post in posts:
+        batch = idm.steer_model(wins, steer, post)
+        for b in range(4):
+            one = post if post is None or np.ndim(post[0]) == 0 else tuple(float(x[b]) for x in post)
+            assert np.array_equal(batch[b], idm.steer_model(wins, steer[:, b], one))
+    drive = np.array([rng.uniform(lo, hi, 3) for lo, hi in zip(*idm.DRIVE_BOUNDS)])
+    drive[0, 2] = 0.0
+    for post in ((0.0, 0.03), (0.0, np.array([0.0, 0.02, 0.1]))):
+        batch = idm.drive_model(wins, drive, 0.05, post)
+        for b in range(3):
+            one = (0.0, float(np.atleast_1d(post[1])[b % np.size(post[1])]))
+            assert np.array_equal(batch[b], idm.drive_model(wins, drive[:, b], 0.05, one))
+
+
+def test_the_batched_jacobian_is_scipys_forward_difference():
+    """Steps, one-sided near a bound and at zero, as least_squares(jac='2-point', diff_step=1e-3) takes them."""
+    from scipy.optimize._numdiff import approx_derivative
+
+    from snowlane.transfer import identify as idm
+
+    wins = _random_windows(idm, 6)
+    fun, _ = idm._objective(wins, lambda p: idm.drive_model(wins, p, 0.05, (0.0, 0.02)))
+    lo, hi = (np.array(b) for b in idm.DRIVE_BOUNDS)
+    jac = fun.jacobian(idm.DRIVE_BOUNDS, 1e-3)
+    for x in (np.array([0.1, 0.05, 4.0, 3.0, 0.2, 0.1]), hi - 1e-6, lo + 1e-6, np.array([0.0, 0.0, 1.0, 1.0, 0.0, 0.0])):
+        want = approx_derivative(fun, x, method="2-point", rel_step=1e-3, bounds=(lo, hi))
+        assert np.allclose(jac(x), want, rtol=1e-9, atol=1e-12)
+        fun(x)  # with the residuals at x cached, as least_squares calls them
+        assert np.allclose(jac(x), want, rtol=1e-9, atol=1e-12)

@@ -217,9 +217,10 @@ def _sampler(windows: list[_Window], k: int):
     index, frac = np.concatenate(index), np.concatenate(frac)
 
     def sample(model: np.ndarray) -> np.ndarray:
-        flat = model.ravel()
-        lo = flat[index]
-        return lo + (flat[index + 1] - lo) * frac
+        """(W, K) -> (n,); a batch (B, W, K) -> (B, n)."""
+        flat = model.reshape(model.shape[:-2] + (-1,))
+        lo = flat[..., index]
+        return lo + (flat[..., index + 1] - lo) * frac
     return sample
 
 
@@ -235,38 +236,67 @@ RATE_GUESS_FACTOR = 2.0
 """A best-guessed servo rate is randomised over [fit / factor, fit * factor] by fine-tuning."""
 
 
-def steer_model(windows: list[_Window], p: np.ndarray, post: tuple[float, float, float] | None = None) -> np.ndarray:
-    """Yaw rate (W, K) the grey-box steering model gives for parameters ``p`` (see STEER_PARAMS). ``post``: the
-    stock twin's own dead time, lag and road-wheel slew (rad/s) after the gain (its fit on the stock replay)."""
+def params(*fields) -> np.ndarray:
+    """A model's parameter vector from scalars and rows: (k,) for one set, (k, B) for a batch of B sets (what a
+    fit's finite differences evaluate at once, :func:`_objective`)."""
+    return np.array(np.broadcast_arrays(*[np.asarray(f, dtype=float) for f in fields]))
+
+
+def _per_set(x) -> np.ndarray:
+    """A parameter (a scalar or one value per set) as a (B, 1) column against a (B, W) state."""
+    return np.asarray(x, dtype=float).reshape(-1, 1)
+
+
+def _lag_factor(tau, h: float) -> np.ndarray:
+    """exp(-h / tau) per set, 0 where there is no lag."""
+    return np.array([math.exp(-h / t) if t > 1e-4 else 0.0 for t in np.atleast_1d(np.asarray(tau, dtype=float))])
+
+
+def _commands(windows: list[_Window], column: int, delay) -> np.ndarray:
+    """(B, W, K) :func:`_delayed` for each set's delay."""
+    return np.stack([_delayed(windows, column, float(d)) for d in np.atleast_1d(delay)])
+
+
+def _batched(p: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """A model's (B, W, K) output as the caller asked: (W, K) for one parameter vector."""
+    return out[0] if np.ndim(p) == 1 else out
+
+
+def steer_model(windows: list[_Window], p: np.ndarray, post: tuple | None = None) -> np.ndarray:
+    """Yaw rate (W, K) the grey-box steering model gives for parameters ``p`` (see STEER_PARAMS); for a batch of
+    sets ``p`` (7, B) (:func:`params`), (B, W, K). ``post``: the stock twin's own dead time, lag and road-wheel slew
+    (rad/s) after the gain (its fit on the stock replay; scalars or one per set)."""
     T, tau, rate, play, offset, gain, asym = p
     T0, tau0, slew0 = post or (0.0, 0.0, 0.0)
     h = 1.0 / GRID_HZ
-    u = _delayed(windows, 0, T + T0)
-    a = math.exp(-h / tau) if tau > 1e-4 else 0.0
-    a0 = math.exp(-h / tau0) if tau0 > 1e-4 else 0.0
-    step, step0 = rate * h, slew0 * h
-    y_rate = u[:, 0].copy()
+    u = _commands(windows, 0, np.atleast_1d(T) + T0)  # (B, W, K)
+    a, a0 = _per_set(_lag_factor(tau, h)), _per_set(_lag_factor(tau0, h))
+    step, step0 = _per_set(rate) * h, _per_set(slew0) * h
+    half, offset, gain = _per_set(play) / 2, _per_set(offset), _per_set(gain)
+    right, left = 1 + 0.5 * _per_set(asym), 1 - 0.5 * _per_set(asym)
+    slewing = step0 > 0
+    y_rate = u[:, :, 0].copy()
     y_lag = y_rate.copy()
     y_bl = y_rate.copy()
     wheel = wheel_lag = None
-    u = u.T.copy()  # (K, W): one row a step (np.minimum/maximum: np.clip's wrapper costs more than the step)
+    u = np.moveaxis(u, 2, 0).copy()  # (K, B, W): one slice a step (np.minimum/maximum: np.clip's wrapper costs more)
     out = np.empty_like(u)
     for k in range(len(u)):
         y_rate = y_rate + np.minimum(np.maximum(u[k] - y_rate, -step), step)
         y_lag = y_rate + (y_lag - y_rate) * a
-        y_bl = np.minimum(np.maximum(y_bl, y_lag - play / 2), y_lag + play / 2)  # the backlash's dead zone
+        y_bl = np.minimum(np.maximum(y_bl, y_lag - half), y_lag + half)  # the backlash's dead zone
         s = np.minimum(np.maximum(y_bl + offset, -1.0), 1.0)
-        target = s * gain * np.where(s < 0, 1 + 0.5 * asym, 1 - 0.5 * asym)  # JetRacer: + steers right
+        target = s * gain * np.where(s < 0, right, left)  # JetRacer: + steers right
         if post is None:
             out[k] = target
             continue
         if wheel is None:
             wheel, wheel_lag = target.copy(), target.copy()
-        wheel = wheel + np.minimum(np.maximum(target - wheel, -step0), step0) if slew0 > 0 else target
+        wheel = np.where(slewing, wheel + np.minimum(np.maximum(target - wheel, -step0), step0), target)
         wheel_lag = wheel + (wheel_lag - wheel) * a0
         out[k] = wheel_lag
     v = np.array([w.speed_grid for w in windows])
-    return -v * np.tan(out.T) / WHEELBASE_M
+    return _batched(p, -v * np.tan(np.moveaxis(out, 0, 2)) / WHEELBASE_M)
 
 
 # ---------------------------------------------------------------------------- drive model
@@ -284,24 +314,26 @@ def _lag(u: np.ndarray, a: float) -> np.ndarray:
     return y
 
 
-def drive_model(windows: list[_Window], p: np.ndarray, dead_time: float, post: tuple[float, float] | None = None) -> np.ndarray:
-    """Forward speed (W, K) from each window's measured starting speed, for parameters ``p`` (DRIVE_PARAMS);
-    ``post``: the stock twin's own dead time and lag (its fit on the stock replay). The dead band is a steep
-    smooth step (a hard one gives the fit no gradient). The ESC's lags, dead band and battery sag are computed
-    for the whole grid at once; only the speed, which feeds back, is stepped."""
+def drive_model(windows: list[_Window], p: np.ndarray, dead_time: float, post: tuple | None = None) -> np.ndarray:
+    """Forward speed (W, K) from each window's measured starting speed, for parameters ``p`` (DRIVE_PARAMS); for a
+    batch of sets ``p`` (6, B) (:func:`params`), (B, W, K). ``post``: the stock twin's own dead time and lag (its
+    fit on the stock replay; scalars or one per set). The dead band is a steep smooth step (a hard one gives the
+    fit no gradient). The ESC's lags, dead band and battery sag are computed for the whole grid at once; only
+    the speed, which feeds back, is stepped."""
     tau, band, accel, vmax, drag, sag = p
     T0, tau0 = post or (0.0, 0.0)
     h = 1.0 / GRID_HZ
-    u = _delayed(windows, 1, dead_time + T0)
-    a = math.exp(-h / tau) if tau > 1e-4 else 0.0
-    a0 = math.exp(-h / tau0) if tau0 > 1e-4 else 0.0
-    y0 = _lag(_lag(u, a), a0)
-    t_abs = np.array([w.t0 for w in windows])[:, None] + h * np.arange(u.shape[1])
-    gate = 0.5 * (1 + np.tanh((np.abs(y0) - band) / DEADBAND_EDGE))
-    thr = (y0 * gate * np.maximum(1 - sag * t_abs / 60.0, 0.2)).T.copy()  # (K, W): one row a step
+    u = _commands(windows, 1, dead_time + np.atleast_1d(T0))
+    u = np.broadcast_to(u, (max(len(u), np.size(tau)),) + u.shape[1:])
+    a, a0 = _lag_factor(tau, h), _lag_factor(tau0, h)
+    y0 = np.stack([_lag(_lag(u[b], a[b % len(a)]), a0[b % len(a0)]) for b in range(len(u))])  # (B, W, K)
+    t_abs = np.array([w.t0 for w in windows])[:, None] + h * np.arange(u.shape[2])
+    gate = 0.5 * (1 + np.tanh((np.abs(y0) - _per_set(band)[:, :, None]) / DEADBAND_EDGE))
+    thr = np.moveaxis(y0 * gate * np.maximum(1 - _per_set(sag)[:, :, None] * t_abs / 60.0, 0.2), 2, 0).copy()  # (K, B, W)
     brake = BRAKE_MPS2 * thr
     reverse = thr < 0
-    v = np.array([w.speed_grid[0] for w in windows])
+    accel, vmax, drag = _per_set(accel), _per_set(vmax), _per_set(drag)
+    v = np.broadcast_to(np.array([w.speed_grid[0] for w in windows]), thr.shape[1:]).copy()
     out = np.empty_like(thr)
     for k in range(len(thr)):
         motor = accel * np.minimum(np.maximum(thr[k] - v / vmax, -1.0), 1.0)
@@ -309,7 +341,7 @@ def drive_model(windows: list[_Window], p: np.ndarray, dead_time: float, post: t
         dv = np.where(braking, brake[k], motor) - drag * (v > 0.01)
         v = np.maximum(v + h * dv, 0.0)
         out[k] = v
-    return out.T
+    return _batched(p, np.moveaxis(out, 0, 2))
 
 
 DEADBAND_EDGE = 0.004
@@ -321,7 +353,8 @@ def _fit(fun, x0, bounds, names, n_eff_of):
     """least_squares with a 95 % interval from the Jacobian, widened for correlated residuals (a plain squared
     loss: a robust soft_l1 was tried and did not help the dead time on the four emulated cars)."""
     x0 = np.clip(x0, np.array(bounds[0]) + 1e-6, np.array(bounds[1]) - 1e-6)
-    res = optimize.least_squares(fun, x0, bounds=bounds, x_scale="jac", diff_step=1e-3, max_nfev=200)
+    jac = fun.jacobian(bounds, 1e-3) if isinstance(fun, Residuals) else "2-point"
+    res = optimize.least_squares(fun, x0, jac=jac, bounds=bounds, x_scale="jac", diff_step=1e-3, max_nfev=200)
     r = res.fun
     n, k = len(r), len(x0)
     dof = max(n - k, 1)
@@ -449,7 +482,40 @@ def _objective(wins: list[_Window], simulate):
     y = np.concatenate([w.y_meas for w in wins])
     scale = max(float(np.std(y)), 1e-3)
     sample = _sampler(wins, len(wins[0].speed_grid))
-    return (lambda p: (sample(simulate(p)) - y) / scale), scale
+    return Residuals(lambda p: (sample(simulate(p)) - y) / scale), scale
+
+
+class Residuals:
+    """``residuals(p)`` of a fit, and :meth:`jacobian`: scipy's forward differences (``diff_step``, one-sided
+    away from a bound, as ``least_squares(jac='2-point')`` takes them) with every perturbed set simulated in one
+    batch (the models step all sets together: one Python loop over time instead of one per parameter)."""
+
+    def __init__(self, fun):
+        self.fun, self.last = fun, None
+
+    def __call__(self, p: np.ndarray) -> np.ndarray:
+        r = self.fun(p)
+        self.last = (np.array(p, dtype=float), r)
+        return r
+
+    def jacobian(self, bounds, diff_step: float):
+        lo, hi = (np.asarray(b, dtype=float) for b in bounds)
+
+        def jac(x: np.ndarray) -> np.ndarray:
+            sign = np.where(x >= 0, 1.0, -1.0)
+            step = diff_step * sign * np.abs(x)
+            step = np.where((x + step) - x == 0, np.finfo(float).eps ** 0.5 * sign * np.maximum(1.0, np.abs(x)), step)
+            out = (x + step < lo) | (x + step > hi)
+            fits = np.abs(step) <= np.maximum(x - lo, hi - x)
+            step = np.where(out & fits, -step, step)
+            toward_hi = (hi - x >= x - lo) & ~fits
+            step = np.where(toward_hi, hi - x, np.where(~fits & ~toward_hi, lo - x, step))
+            sets = x[:, None] + np.diag(step)  # (k, k): column j moves parameter j
+            have = self.last is not None and np.array_equal(self.last[0], x)
+            f = self.fun(sets if have else np.concatenate([x[:, None], sets], axis=1))
+            f0, moved = (self.last[1], f) if have else (f[0], f[1:])
+            return ((moved - f0) / (sets.diagonal() - x)[:, None]).T
+        return jac
 
 
 def _stock_steering(stock, spans, cfg):
@@ -458,8 +524,7 @@ def _stock_steering(stock, spans, cfg):
     wins = _windows(stock, spans, 3.0, 0.5, "steer", cfg.min_speed_mps)
     if len(wins) < 5:
         return None
-    fun, _ = _objective(wins, lambda q: steer_model(wins, np.array([0.0, 0.0, 1e6, 0.0, 0.0, q[3], 0.0]),
-                                                    (q[0], q[1], q[2])))
+    fun, _ = _objective(wins, lambda q: steer_model(wins, params(0.0, 0.0, 1e6, 0.0, 0.0, q[3], 0.0), (q[0], q[1], q[2])))
 
     best, _, _ = _fit(fun, np.array([0.01, 0.01, 6.0, 0.44]), ([0.0, 0.0, 0.5, 0.1], [0.1, 0.1, 30.0, 0.9]),
                       STOCK_STEER, _n_eff)
@@ -487,7 +552,7 @@ def _stock_drive_fit(stock, spans):
     wins = _windows(stock, spans, 2.0, 0.0, "speed", 0.0)
     if len(wins) < 5:
         return None
-    fun, _ = _objective(wins, lambda q: drive_model(wins, np.array([0.0, 0.0, q[1], q[2], q[3], 0.0]), 0.0, (0.0, q[0])))
+    fun, _ = _objective(wins, lambda q: drive_model(wins, params(0.0, 0.0, q[1], q[2], q[3], 0.0), 0.0, (0.0, q[0])))
 
     best, _, _ = _fit(fun, np.array([0.02, 4.0, 4.0, 0.0]), ([0.0, 0.5, 0.5, -0.5], [0.3, 15.0, 10.0, 2.0]),
                       STOCK_DRIVE, _n_eff)
@@ -506,13 +571,13 @@ def _steering(drives, spans, cfg, post=None):
     #    lands the dead time 5-15 ms short on the emulated cars), so dead time and lag come from this fit
     lo, hi = STEER_BOUNDS
     free = [0, 1, 3, 4, 5, 6]  # all but the rate
-    full = lambda q, rate: np.array([q[0], q[1], rate, q[2], q[3], q[4], q[5]])  # noqa: E731
+    full = lambda q, rate: params(q[0], q[1], rate, q[2], q[3], q[4], q[5])  # noqa: E731
     fun, scale = _objective(wins, lambda q: steer_model(wins, full(q, NO_LIMIT), post))
     first, se1, _ = _fit(fun, np.array([T0, 0.03, 0.01, 0.0, 0.44, 0.0]), ([lo[i] for i in free], [hi[i] for i in free]),
                          tuple(STEER_PARAMS[i] for i in free), _n_eff)
     # 2. the rate limit and the rest, with the dead time and the lag held
     T, tau = first["dead_time_s"], first["servo_tau_s"]
-    fun, scale = _objective(wins, lambda q: steer_model(wins, np.array([T, tau, *q]), post))
+    fun, scale = _objective(wins, lambda q: steer_model(wins, params(T, tau, *q), post))
     second, se2, rms = _fit(fun, np.array([20.0, first["servo_backlash"], first["steering_offset"], first["max_steer_rad"],
                                            first["steer_asymmetry"]]), (lo[2:], hi[2:]), STEER_PARAMS[2:], _n_eff)
     best = {"dead_time_s": T, "servo_tau_s": tau, **second}
