@@ -71,13 +71,15 @@ def test_one_side_labels_from_the_other_marking_and_the_lane_width():
 
 def test_a_hypothesis_scores_the_best_cell_within_one_column_of_each_boundary():
     """The score's gather against its definition, cell by cell: per row the best of the columns next to the boundary
-    (none counted off the grid), averaged over rows; the weaker side plus a tenth of the stronger."""
+    (none counted off the grid), averaged over rows; the weaker side plus a tenth of the stronger; for a grid of
+    hypotheses, in meshgrid order."""
     from snowlane.contract.camera import CameraConfig
 
     lab = ClothoidLabeller(CameraConfig(width=224, height=224))
     rng = np.random.default_rng(0)
     ev = (rng.random((len(lab.xs), len(lab.ys))) * (rng.random((len(lab.xs), len(lab.ys))) > 0.7)).astype(np.float32)
-    hyps = np.column_stack([rng.uniform(-0.6, 0.6, 300), rng.uniform(-1, 1, 300), rng.uniform(-2, 2, 300)])
+    grid = [rng.uniform(-0.6, 0.6, 7), rng.uniform(-1, 1, 6), rng.uniform(-2, 2, 8)]
+    hyps = np.stack(np.meshgrid(*grid, indexing="ij"), axis=-1).reshape(-1, 3)  # the order scores come in
     rows = np.arange(0, len(lab.xs), 2)
     sides = []
     for sign in (1.0, -1.0):
@@ -87,4 +89,4 @@ def test_a_hypothesis_scores_the_best_cell_within_one_column_of_each_boundary():
         sides.append(np.mean(per_row, axis=1))
     want = np.minimum(*sides) + 0.1 * np.maximum(*sides)
     assert np.any(np.abs(col) > ev.shape[1])  # some boundaries run off the grid
-    np.testing.assert_allclose(lab._score(ev, hyps, rows), want, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(lab._score(ev, grid, rows), want, rtol=1e-12, atol=0)

@@ -129,22 +129,34 @@ class ClothoidLabeller:
         yb = y + sign * 0.5 * c.lane_width_m * np.sqrt(1 + slope ** 2)
         return (c.half_width_m - yb) / c.cell_m
 
-    def _score(self, ev: np.ndarray, hyps: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """Evidence along both boundaries of each hypothesis: per side, the mean over rows of the best cell within
-        a cell of the boundary; the hypothesis scores the weaker side plus a tenth of the stronger."""
+    def _score(self, ev: np.ndarray, grid: list[np.ndarray], rows: np.ndarray) -> np.ndarray:
+        """Evidence along both boundaries of each hypothesis of the grid ``[c0s, c1s, c2s]`` (scores in the order of
+        ``np.meshgrid(*grid, indexing="ij")``, flattened): per side, the mean over rows of the best cell within a cell
+        of the boundary; the hypothesis scores the weaker side plus a tenth of the stronger. A boundary's column is
+        ``(half_width - c0 - f(c1, c2, x)) / cell``, so the curved part ``f`` (the normal's square root) is worked out
+        once per (c1, c2) and only the offset's subtraction, the rounding and the look-up run over every hypothesis."""
+        c = self.cfg
+        c0s, c1s, c2s = (np.asarray(g, dtype=float) for g in grid)
         xs = self.xs[rows]
         n = ev.shape[1]
-        # near[:, c + 2]: the best cell among columns c-1, c, c+1 (0 outside the grid), for c in [-2, n + 1]
+        # near[r, c + 2]: the best cell among columns c-1, c, c+1 (0 outside the grid), for c in [-2, n + 1]
         padded = np.pad(ev[rows].astype(float), ((0, 0), (2, 2)))
         near = np.zeros_like(padded)
         near[:, 1:-1] = np.maximum(np.maximum(padded[:, :-2], padded[:, 1:-1]), padded[:, 2:])
+        flat = near.ravel()
+        row_start = (np.arange(len(rows)) * near.shape[1]).astype(np.intp)
+        c1, c2 = (g.reshape(-1, 1) for g in np.meshgrid(c1s, c2s, indexing="ij"))  # (P, 1), P = len(c1s) * len(c2s)
+        bend = c1 * xs + c2 * xs ** 2
+        half = 0.5 * c.lane_width_m * np.sqrt(1 + (c1 + 2 * c2 * xs) ** 2)
+        start = ((c.half_width_m - c0s) / c.cell_m + 2)[:, None, None]  # + 2: near's padding
         sides = []
         for sign in (1.0, -1.0):
-            col = np.rint(self._boundary_cols(hyps, xs, sign)).astype(int)
-            best = near[np.arange(len(rows)), np.clip(col + 2, 0, n + 3)]
-            sides.append(best.mean(axis=-1))
+            curve = (bend + sign * half) / c.cell_m  # (P, R)
+            col = np.rint(start - curve[None])  # (len(c0s), P, R)
+            np.clip(col, 0, n + 3, out=col)
+            sides.append(flat[col.astype(np.intp) + row_start].mean(axis=-1).ravel())
         lo, hi = np.minimum(*sides), np.maximum(*sides)
-        return (hi if self.cfg.one_side else lo) + 0.1 * (lo if self.cfg.one_side else hi)
+        return (hi if c.one_side else lo) + 0.1 * (lo if c.one_side else hi)
 
     def _search(self, ev: np.ndarray) -> tuple[np.ndarray, float]:
         """The best centreline parabola (c0, c1, c2), from a coarse grid refined around its best, and how well the
@@ -154,7 +166,7 @@ class ClothoidLabeller:
         grid = [np.arange(-c.max_offset_m, c.max_offset_m + 1e-9, 0.02), np.linspace(-0.6, 0.6, 25),
                 np.linspace(-1.5, 1.5, 13)]
         hyps = np.stack(np.meshgrid(*grid, indexing="ij"), axis=-1).reshape(-1, 3)
-        score = self._score(ev, hyps, rows)
+        score = self._score(ev, grid, rows)
         k = int(np.argmax(score))
         at = hyps[:, 0] + 0.6 * hyps[:, 1] + 0.36 * hyps[:, 2]
         elsewhere = np.abs(at - at[k]) >= 0.08
@@ -163,25 +175,21 @@ class ClothoidLabeller:
         fine = [best[0] + np.linspace(-0.02, 0.02, 9), best[1] + np.linspace(-0.05, 0.05, 11),
                 best[2] + np.linspace(-0.25, 0.25, 11)]
         hyps = np.stack(np.meshgrid(*fine, indexing="ij"), axis=-1).reshape(-1, 3)
-        return hyps[np.argmax(self._score(ev, hyps, rows))], rival
+        return hyps[np.argmax(self._score(ev, fine, rows))], rival
 
     def _side_samples(self, ev: np.ndarray, hyp: np.ndarray, sign: float) -> tuple[np.ndarray, np.ndarray]:
-        """(x, y) of the evidence peak per row within ``search_m`` of the hypothesised boundary."""
+        """(x, y) of the evidence peak per row within ``search_m`` of the hypothesised boundary: the evidence-weighted
+        mean column of the cells within the window, in rows where any of them shows evidence."""
         c = self.cfg
-        col = self._boundary_cols(hyp[None], self.xs, sign)[0]
+        centre = np.rint(self._boundary_cols(hyp[None], self.xs, sign)[0]).astype(np.intp)
         win = int(round(c.search_m / c.cell_m))
-        xs, ys = [], []
-        for r, cf in enumerate(col):
-            lo, hi = max(int(round(cf)) - win, 0), min(int(round(cf)) + win + 1, ev.shape[1])
-            if hi <= lo:
-                continue
-            seg = ev[r, lo:hi]
-            if seg.max(initial=0) <= 0:
-                continue
-            w = seg / seg.sum()
-            xs.append(self.xs[r])
-            ys.append(c.half_width_m - float(np.dot(w, np.arange(lo, hi))) * c.cell_m)
-        return np.asarray(xs), np.asarray(ys)
+        cols = centre[:, None] + np.arange(-win, win + 1)  # (rows, window)
+        inside = (cols >= 0) & (cols < ev.shape[1])
+        seg = np.where(inside, ev[np.arange(len(cols))[:, None], np.clip(cols, 0, ev.shape[1] - 1)], 0)
+        total = seg.sum(axis=1)
+        seen = total > 0
+        mean_col = (seg[seen] * cols[seen]).sum(axis=1) / total[seen]
+        return self.xs[seen], c.half_width_m - mean_col * c.cell_m
 
     def label(self, image: np.ndarray) -> Label:
         c = self.cfg
