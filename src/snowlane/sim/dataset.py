@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,12 +58,21 @@ class DatasetConfig:
     car far off the centreline, where a controller needs them most."""
     seed: int = 0
     """Generator seed (episode seeds per split derive from it)."""
+    view_shift_m: float = 0.0
+    """Each sample rendered from a camera up to this far (m) beside the car as it drives, its labels at that pose
+    (0: off). The driver keeps the car nearly parallel to the road; a net that never sees a heading error or a
+    larger offset reads them short."""
+    view_yaw_rad: float = 0.0
+    """Each sample's camera turned by up to this (rad) from the car's heading (0: off)."""
 
     def validate(self) -> None:
         if self.snowy < 0 or self.sunny < 0 or self.snowy + self.sunny == 0:
             raise ValueError("need a positive number of snowy + sunny samples")
         if self.size < 16 or self.every < 1 or self.per_episode < 1:
             raise ValueError("size must be >= 16 and every, per_episode >= 1")
+        if not (0 <= self.view_shift_m <= 0.2 and 0 <= self.view_yaw_rad <= 0.4):
+            raise ValueError(f"view_shift_m must be in [0, 0.2] m and view_yaw_rad in [0, 0.4] rad, "
+                             f"not {self.view_shift_m} and {self.view_yaw_rad}")
 
 
 def generate(cfg: DatasetConfig, progress: bool = True) -> dict:
@@ -142,6 +152,24 @@ def rehearsal_frames(n: int, size: int, seed: int = 0, progress=None) -> tuple[n
     return np.stack([r["snowy"] for r in rows]), np.stack([r["coef"] for r in rows])
 
 
+def _view_pose(x: float, y: float, yaw: float, rng, cfg: DatasetConfig) -> tuple[float, float, float] | None:
+    """The camera's pose for a sample: the car's, moved sideways and turned by a draw within the config's limits
+    (None: the car's own, and nothing drawn, when both are 0)."""
+    if cfg.view_shift_m <= 0 and cfg.view_yaw_rad <= 0:
+        return None
+    dy = float(rng.uniform(-cfg.view_shift_m, cfg.view_shift_m))
+    dyaw = float(rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad))
+    return x - dy * math.sin(yaw), y + dy * math.cos(yaw), yaw + dyaw
+
+
+def _frame(env, pose, snowy: bool) -> np.ndarray:
+    """The camera frame now, from the car (``pose`` None) or from another pose (the plain twin's camera)."""
+    if pose is None:
+        return env.camera_image(snowy=snowy)
+    img = env.renderer().render(*pose)
+    return env.snowfall.apply(img, env.steps) if snowy else img
+
+
 def _hidden_in_view(env, lookahead_m: float) -> int:
     """How many hidden marker stretches overlap the look-ahead [s, s + lookahead_m] now."""
     s = env.proj.progress_m
@@ -177,9 +205,12 @@ def _episode(env, seed, rng, cfg, split, weather, lighting, rows, out, want) -> 
         if t % (2 if in_view else cfg.every):
             continue
         st = env.state
-        coef = env.route.centerline_coefficients(st.x, st.y, st.yaw, env.proj.index, cfg.lookahead_m)
-        clean = env.camera_image(snowy=False)
-        snowy = env.camera_image(snowy=True)
+        pose = _view_pose(st.x, st.y, st.yaw, rng, cfg)
+        coef = env.route.centerline_coefficients(*(pose or (st.x, st.y, st.yaw)), env.proj.index, cfg.lookahead_m)
+        clean, snowy = _frame(env, pose, snowy=False), _frame(env, pose, snowy=True)
+        if pose is not None:  # d and phi of the camera's pose, not the car's
+            moved = env.route.project(*pose, hint=env.proj.index)
+            info = {**info, "lateral_error_m": moved.lateral_m, "heading_error_rad": moved.heading_rad}
         clean, snowy = (np.clip(im.astype(np.float32) * lighting, 0, 255).astype(np.uint8) for im in (clean, snowy))
         if out is None:  # in memory (rehearsal frames)
             rows.append({"snowy": snowy, "coef": np.asarray(coef, np.float32)})
