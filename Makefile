@@ -15,7 +15,8 @@ demo: $(VENV)/.installed
 
 # two workers (pytest-xdist), each test file on one worker so its module fixtures are built once (tests/conftest.py
 # groups them; test_finetune.py is dealt into two groups, its four repair runs were ~1 000 s on one worker):
-# ~20 min on 2 cores (session 28, a fresh clone on a quiet machine: 505 passed in 1 184 s, plus ~3 min of install; the
+# ~20 min on 2 cores (session 28, a fresh clone on a quiet machine: 505 passed in 1 184 s; session 29, a one-thread
+# niced training beside it: 509 in 1 312 s; plus ~3 min of install; the
 # learning tests of identify, fine-tune and agents are most of it; the 25 slowest tests are listed at the end)
 test: $(VENV)/.installed
 	$(PY) -m pytest -q -n 2 --dist loadgroup --durations=25
