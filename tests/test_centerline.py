@@ -79,9 +79,10 @@ def test_training_fits_its_data_and_writes_figures(small_dataset, tmp_path, caps
 def test_training_with_moved_views_moves_half_of_each_batch_and_scores_moved_frames(small_dataset, tmp_path,
                                                                                    monkeypatch):
     import snowlane.perception.centerline as cl
+    import snowlane.perception.views as pv
 
     calls, scored = [], []
-    real_views, real_scores = cl.shifted_views, cl.scores
+    real_views, real_scores = pv.shifted_views, cl.scores
 
     def views(images, coef, dy, dyaw, camera=None):
         calls.append((len(images), float(np.abs(dy).max()), float(np.abs(dyaw).max())))
@@ -91,7 +92,7 @@ def test_training_with_moved_views_moves_half_of_each_batch_and_scores_moved_fra
         scored.append(len(truth))
         return real_scores(pred, truth, rows, seed)
 
-    monkeypatch.setattr(cl, "shifted_views", views)
+    monkeypatch.setattr(pv, "shifted_views", views)
     monkeypatch.setattr(cl, "scores", counted)
     val = len(load_split(small_dataset, "val")[0])
     cl.train_centerline(cl.CenterlineTrainConfig(dataset=str(small_dataset), out=str(tmp_path), inputs="raw", steps=3,

@@ -30,7 +30,7 @@ from snowlane.contract.files import load_torch, state_dict_error
 from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW
 from snowlane.perception.desnow import load_desnow
 from snowlane.perception.figures import RunLog
-from snowlane.perception.views import shifted_views
+from snowlane.perception.views import random_shifted_views
 
 SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "centerline.pt"
 """Trained by ``snowlane perception train centerline`` (see README); loaded with ``weights_only=True``."""
@@ -251,9 +251,7 @@ def train_centerline(cfg: CenterlineTrainConfig, progress: bool = True) -> dict:
     else:
         pool, labels = xs, ys
     if cfg.shift_m > 0:  # the validation frames as they are, then each moved by a fixed draw
-        vrng = np.random.default_rng(cfg.seed + 1)
-        mx, my = shifted_views(vx, vy, vrng.uniform(-cfg.shift_m, cfg.shift_m, len(vx)),
-                               vrng.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, len(vx)))
+        mx, my = random_shifted_views(vx, vy, np.random.default_rng(cfg.seed + 1), cfg.shift_m, cfg.shift_yaw_rad)
         vx, vy = np.concatenate([vx, mx]), np.concatenate([vy, my])
     model = CenterlineNet(input_size=xs.shape[1])
     model.label_mean.copy_(torch.as_tensor(ys.mean(0)))
@@ -268,8 +266,7 @@ def train_centerline(cfg: CenterlineTrainConfig, progress: bool = True) -> dict:
         xb, yb = pool[i], labels[i]
         if cfg.shift_m > 0:
             m = cfg.batch // 2
-            xb[:m], yb[:m] = shifted_views(xb[:m], yb[:m], rng.uniform(-cfg.shift_m, cfg.shift_m, m),
-                                           rng.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, m))
+            xb[:m], yb[:m] = random_shifted_views(xb[:m], yb[:m], rng, cfg.shift_m, cfg.shift_yaw_rad)
         loss = loss_fn(model, _augment(to_tensor(xb), gen), torch.as_tensor(yb))
         opt.zero_grad()
         loss.backward()

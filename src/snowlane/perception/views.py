@@ -50,6 +50,14 @@ def shifted_views(images: np.ndarray, coef: np.ndarray, dy: np.ndarray, dyaw: np
     return out, labels.astype(coef.dtype)
 
 
+def random_shifted_views(images: np.ndarray, coef: np.ndarray, rng: np.random.Generator, shift_m: float,
+                         yaw_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`shifted_views` with each frame's move drawn from ``rng``: sideways within ``shift_m``, then turned
+    within ``yaw_rad`` (all sideways moves drawn first, then all turns)."""
+    return shifted_views(images, np.asarray(coef), rng.uniform(-shift_m, shift_m, len(images)),
+                         rng.uniform(-yaw_rad, yaw_rad, len(images)))
+
+
 def bend_source(cam: CameraConfig, bend: float, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Where, in a frame of the ground as it is, the pixels ``(u, v)`` of the same view with the ground bent by
     ``bend`` lie: a ground point X ahead of the car (m) is moved ``bend * X**2`` to the left, so a road straight

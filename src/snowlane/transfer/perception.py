@@ -31,7 +31,7 @@ from snowlane.perception.centerline import SHIPPED_WEIGHTS, _augment, lateral_of
 from snowlane.perception.desnow import SHIPPED_WEIGHTS as DESNOW_WEIGHTS
 from snowlane.perception.desnow import load_desnow
 from snowlane.perception.rectify import CameraCalibration, TwinView
-from snowlane.perception.views import bent_views, shifted_views
+from snowlane.perception.views import bent_views, random_shifted_views
 from snowlane.sim.dataset import rehearsal_frames
 from snowlane.transfer.dataset import first_minutes, load
 from snowlane.transfer.selflabel import HindsightConfig, SelfLabelConfig, add_labels, frames_of, hindsight_labels, self_label
@@ -179,9 +179,8 @@ def trainable(model, layers: str) -> list:
 
 
 def _moved(x: np.ndarray, y, rng, cfg: PerceptionTuneConfig):
-    """:func:`shifted_views` of ``x`` with moves drawn from ``rng`` within ``shift_m`` and ``shift_yaw_rad``."""
-    return shifted_views(x, np.asarray(y), rng.uniform(-cfg.shift_m, cfg.shift_m, len(x)),
-                         rng.uniform(-cfg.shift_yaw_rad, cfg.shift_yaw_rad, len(x)))
+    """:func:`~snowlane.perception.views.random_shifted_views` of ``x`` within the config's ``shift_m`` and ``shift_yaw_rad``."""
+    return random_shifted_views(x, y, rng, cfg.shift_m, cfg.shift_yaw_rad)
 
 
 def _with_moved(x: np.ndarray, y, cfg: PerceptionTuneConfig, seed: int):
