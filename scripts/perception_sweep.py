@@ -3,7 +3,7 @@ offsets and heading errors at points along the evaluation's routes of a reality 
 only), and the perceived offset and heading regressed on the true ones.
 
 Usage: python scripts/perception_sweep.py [--reality jetracer-tatami] [--routes 10] [--every-m 1.5]
-       [--centerline-weights W.pt] [--camera-calibration CAL] [--out sweep.json]
+       [--centerline-weights W.pt] [--camera-calibration CAL] [--snow light] [--hidden-markers N] [--out sweep.json]
 
 Why open loop: in a closed-loop drive the controller steers on what perception says, so the car's true offset is
 largely *made by* the perception's error (the car follows a biased reading off the centre), and the slope of the
@@ -32,8 +32,9 @@ def sweep_route(route: int, a) -> list[tuple]:
     """(true d, true phi, perceived d, perceived phi, curvature) for every pose of the grid at every point."""
     cfg = EvalConfig()
     towns = [t.strip() for t in cfg.towns.split(",")]
-    env = LaneKeepingEnv(observation="perceived", town=towns[route % len(towns)], friction=cfg.friction, snow=cfg.snow,
-                         hidden_markers=cfg.hidden_markers, reality=a.reality, camera_calibration=a.camera_calibration,
+    env = LaneKeepingEnv(observation="perceived", town=towns[route % len(towns)], friction=cfg.friction,
+                         snow=a.snow or cfg.snow, hidden_markers=cfg.hidden_markers if a.hidden_markers < 0 else a.hidden_markers,
+                         reality=a.reality, camera_calibration=a.camera_calibration,
                          centerline_weights=a.centerline_weights, desnow=False)
     env.reset(seed=EVALUATION_SEED_BASE + route)
     rows = []
@@ -73,10 +74,13 @@ def main() -> None:
     ap.add_argument("--max-m", type=float, default=30.0, help="sweep each route's first this many metres")
     ap.add_argument("--centerline-weights", default="")
     ap.add_argument("--camera-calibration", default="")
+    ap.add_argument("--snow", default="", help="snow level (default: the evaluation's, heavy)")
+    ap.add_argument("--hidden-markers", type=int, default=-1, help="hidden markers per route (default: the evaluation's)")
     ap.add_argument("--out", default="")
     a = ap.parse_args()
     rows = np.array([r for k in range(a.routes) for r in sweep_route(k, a)])
-    res = {"reality": a.reality, "routes": a.routes, "seeds": [EVALUATION_SEED_BASE + k for k in range(a.routes)],
+    res = {"reality": a.reality, "routes": a.routes, "snow": a.snow or EvalConfig().snow,
+           "seeds": [EVALUATION_SEED_BASE + k for k in range(a.routes)],
            "weights": a.centerline_weights or "shipped", "offsets_m": OFFSETS_M.tolist(), "headings_rad": HEADINGS_RAD.tolist(),
            "all": fit(rows), "bands": {}}
     for name, (lo, hi) in BANDS.items():

@@ -260,6 +260,21 @@ def test_hindsight_labels_fill_the_frames_the_labeller_leaves_out(clear_drive, t
     assert merged.counts["again"] == 0 and len(merged) == len(own)
 
 
+def test_snowed_views_are_learnt_and_scored_beside_the_recorded_ones(clear_drive, tmp_path):
+    """`fine-tune perception --snow heavy`: the held-out frames are scored as recorded and snowed (a copy of each),
+    the snowed copy reads differently (the snow is there), and an unknown level is refused by name."""
+    from snowlane.transfer.perception import PerceptionTuneConfig, fine_tune_perception
+
+    base = dict(steps=2, batch=8, every=1, rehearsal=0, twin_check=0)
+    plain = fine_tune_perception(clear_drive, PerceptionTuneConfig(out=str(tmp_path / "p.pt"), **base))
+    snowy = fine_tune_perception(clear_drive, PerceptionTuneConfig(out=str(tmp_path / "s.pt"), snow="heavy", **base))
+    assert plain["held_out_moved_frames"] == 0 and snowy["held_out_moved_frames"] == snowy["held_out_frames"] > 0
+    before = (plain["held_out_label_error_m"]["before"], snowy["held_out_label_error_m"]["before"])
+    assert before[1] != pytest.approx(before[0], rel=1e-3)  # the same start weights on more (snowed) frames
+    with pytest.raises(ValueError, match="snow must be one of light, heavy"):
+        PerceptionTuneConfig(snow="blizzard").validate()
+
+
 def test_a_view_moved_sideways_and_turned_matches_the_twin_rendered_there():
     """The viewpoint augmentation: a frame re-seen from 6 cm to the left and 0.07 rad turned is the frame the twin
     renders from there (on the ground, where the old view saw it), and its label is the truth there."""

@@ -6,7 +6,7 @@ import pytest
 from snowlane.contract.camera import CameraConfig
 from snowlane.sim.env import LaneKeepingEnv
 from snowlane.sim.route import random_route
-from snowlane.sim.snow import SnowConfig, Snowfall, hide_markers, snow_preset
+from snowlane.sim.snow import SnowConfig, Snowfall, frame_colours, hide_markers, snow_over, snow_preset, snowier
 from snowlane.sim.texture import LINE_RGB, town_texture
 from snowlane.sim.town import load_town
 
@@ -79,3 +79,45 @@ def test_bad_snow_config_is_named():
         snow_preset("blizzard")
     with pytest.raises(ValueError, match="hidden_markers"):
         SnowConfig(hidden_markers=3).validate()
+
+
+def _road_frame(size=224):
+    """A frame of the twin's camera: grey-blue sky above the horizon, brown ground, a white stripe on it."""
+    cam = CameraConfig(width=size, height=size)
+    img = np.empty((size, size, 3), np.uint8)
+    ground = np.isfinite(cam.row_ground_depth())
+    img[~ground] = (150, 170, 200)
+    img[ground] = (120, 100, 60)
+    img[ground, size // 2 - 6: size // 2 + 6] = (240, 240, 235)
+    return img, ground
+
+
+def test_frame_colours_are_the_grounds_whitest_pixels_and_the_sky():
+    img, _ = _road_frame()
+    snow, sky = frame_colours(img, CameraConfig(width=224, height=224))
+    assert np.allclose(snow, (240, 240, 235)) and np.allclose(sky, (150, 170, 200))
+
+
+def test_snow_laid_over_a_frame_covers_the_ground_and_not_the_sky():
+    """Cover only (no flakes, no haze): the ground whitens towards the frame's own snow colour, the sky stays; the
+    same seed lays the same snow; no strength lays none."""
+    img, ground = _road_frame()
+    cover = SnowConfig(cover=0.5, drifts=20)
+    a = snow_over(img, cover, np.random.default_rng(1))
+    assert np.array_equal(a, snow_over(img, cover, np.random.default_rng(1)))
+    assert not np.array_equal(a, snow_over(img, cover, np.random.default_rng(2)))
+    assert np.array_equal(a[~ground], img[~ground])
+    brown = np.array([120.0, 100.0, 60.0])
+    now = a[ground].astype(float).reshape(-1, 3)
+    assert now[:, 2].mean() > brown[2] + 40  # blue rises towards white on a brown road
+    near = a[-20:].astype(float)[..., 2].mean(axis=1)
+    assert np.all(near > brown[2] + 20)  # the cover reaches the bottom of the frame (the car's bonnet)
+    assert np.array_equal(snow_over(img, snowier(snow_preset("heavy"), 0.0), np.random.default_rng(1)), img)
+
+
+def test_snow_laid_over_a_frame_whitens_more_with_strength():
+    img, ground = _road_frame()
+    heavy = snow_preset("heavy")
+    white = [(snow_over(img, snowier(heavy, s), np.random.default_rng(3))[ground].min(axis=-1) > 200).mean()
+             for s in (0.0, 0.5, 1.0)]
+    assert white[0] < white[1] < white[2]

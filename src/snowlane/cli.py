@@ -16,6 +16,7 @@ import inspect
 import json
 import math
 import os
+import re
 import shlex
 import signal
 import sys
@@ -118,10 +119,19 @@ def _nested_type(f: dataclasses.Field):
     return factory if factory is not dataclasses.MISSING and dataclasses.is_dataclass(factory) else None
 
 
+_ROLE = re.compile(r":(?:func|class|mod|data|meth|attr):`~?(?:[\w.]*\.)?([\w]+)`")
+"""A reST cross-reference (``:func:`~a.b.name```) in a docstring; ``--help`` shows its name as plain text."""
+
+
+def help_text(doc: str) -> str:
+    """A field's docstring as ``--help`` shows it: reST roles as their names, ``code`` marks dropped, % escaped."""
+    return _ROLE.sub(lambda m: m.group(1), doc).replace("``", "'").strip().replace("%", "%%")
+
+
 def _field_docs(cls) -> dict[str, str]:
     """Each field's docstring (the string literal under it), for ``--help``."""
     body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
-    return {a.target.id: str(b.value.value).strip().replace("%", "%%") for a, b in zip(body, body[1:])
+    return {a.target.id: help_text(str(b.value.value)) for a, b in zip(body, body[1:])
             if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)}
 
 

@@ -221,3 +221,69 @@ def cover_road(img: np.ndarray, frame: TextureFrame, route: Route, town: Town, c
         s0, s1 = _route_stretch(route, rng, length)
         draw_polyline(img, frame, route.path.slice(s0, s1).offset(-w / 2).points(), SNOW_RGB, 3 * LINE_WIDTH_M)
         remaining -= length
+
+
+SNOW_OVER_GRID_M = 0.02
+"""Texel of the ground-plane mask :func:`snow_over` lays (m): the cover's noise and drifts are built on the ground
+at the texture's cover resolution (:func:`cover_road`'s half-resolution mask) and then seen through the camera."""
+
+
+def frame_colours(image: np.ndarray, camera: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(snow, airlight) RGB of a frame as its own camera renders them: the mean of the ground's brightest 1 % of
+    pixels (snow and lane paint: the whitest things on a road) and the mean of the rows above the horizon (the
+    frame's own haze colour; the snow colour where the frame shows no sky)."""
+    ground = np.isfinite(camera.row_ground_depth())
+    px = image[ground].reshape(-1, 3).astype(np.float32)
+    lum = px @ np.array([0.299, 0.587, 0.114], np.float32)
+    snow = px[lum >= np.quantile(lum, 0.99)].mean(axis=0)
+    sky = image[~ground].reshape(-1, 3).astype(np.float32)
+    return snow, (sky.mean(axis=0) if len(sky) else snow)
+
+
+def snow_over(image: np.ndarray, cfg: SnowConfig, rng: np.random.Generator, camera: CameraConfig | None = None,
+              route_m: float = 40.0) -> np.ndarray:
+    """More snow laid over a frame a camera has already taken (a car's recorded frame, rectified to the twin's
+    camera): the cover, drifts and haze of ``cfg`` and one frame of its falling flakes, in the frame's own
+    colours (:func:`frame_colours`), so the same model that snows the twin's roads snows a reality's frames.
+
+    The cover is built on the ground plane (an even layer of ``cfg.cover`` broken by smooth noise, as
+    :func:`cover_road` lays it, plus the drifts a frame's stretch of road would hold: ``cfg.drifts`` per
+    ``route_m`` metres of route) and seen through the camera's ground homography, so it thins and shrinks with
+    distance as snow on the road does; the rows above the horizon get haze and flakes only. The road geometry is
+    unchanged: a frame's centreline label stays its label. Tyre tracks and buried edge lines are not laid (where
+    the road's lanes and edges are is not known from a frame)."""
+    cfg.validate()
+    h, w = image.shape[:2]
+    cam = replace(camera or CameraConfig(), width=w, height=h)
+    snow_rgb, sky_rgb = frame_colours(image, cam)
+    img = image.copy()
+    t = SNOW_OVER_GRID_M
+    if cfg.cover > 0 or cfg.drifts > 0:
+        half_w = min(cam.far_m * math.tan(math.radians(cam.hfov_deg) / 2), 6.0)
+        rows, cols = int(cam.far_m / t), int(2 * half_w / t)
+        mask = np.full((rows, cols), cfg.cover, np.float32)
+        noise = cv2.GaussianBlur(rng.random((rows, cols)).astype(np.float32), (0, 0), 6)
+        mask *= np.clip(1.0 + 0.6 * (noise - noise.mean()) / (noise.std() + 1e-6), 0.2, 1.4)
+        for _ in range(int(rng.poisson(cfg.drifts * cam.far_m / 3.0 / route_m))):  # drifts near enough to show
+            x, y = rng.uniform(0.2, cam.far_m / 3.0), rng.uniform(-1.5, 1.5)
+            axes = (max(1, int(rng.uniform(0.2, 0.6) / t)), max(1, int(rng.uniform(0.1, 0.3) / t)))
+            cv2.ellipse(mask, (int((half_w - y) / t), int((cam.far_m - x) / t)), axes,
+                        float(rng.uniform(60, 120)), 0, 360, 1.0, -1)
+        mask = cv2.GaussianBlur(mask, (0, 0), 1.0)
+        # mask pixel (col, row) -> ground (x forward, y left) -> image
+        grid = np.array([[0.0, -t, cam.far_m], [-t, 0.0, half_w], [0.0, 0.0, 1.0]])
+        alpha = cv2.warpPerspective(mask, cam.ground_homography(0.0, 0.0, 0.0) @ grid, (w, h), flags=cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        alpha[~np.isfinite(cam.row_ground_depth())] = 0.0
+        alpha = np.clip(alpha, 0.0, 1.0)[..., None]
+        img = (img * (1.0 - alpha) + snow_rgb * alpha + 0.5).clip(0, 255).astype(np.uint8)
+    flakes = replace(cfg, haze_rgb=tuple(int(c) for c in sky_rgb), flake_brightness=float(snow_rgb.mean()) / 255.0)
+    fall = Snowfall(flakes, cam, int(rng.integers(2 ** 31)))
+    return fall.apply(img, int(rng.integers(1000)))
+
+
+def snowier(cfg: SnowConfig, strength: float) -> SnowConfig:
+    """``cfg`` scaled by ``strength`` in [0, 1]: cover, drift count, haze and flake density (0: no snow added)."""
+    return replace(cfg, cover=cfg.cover * strength, drifts=int(round(cfg.drifts * strength)),
+                   haze_beta=cfg.haze_beta * strength, flake_density=cfg.flake_density * strength,
+                   flake_layers=cfg.flake_layers if strength > 0 else 0)

@@ -33,6 +33,7 @@ from snowlane.perception.desnow import load_desnow
 from snowlane.perception.rectify import CameraCalibration, TwinView
 from snowlane.perception.views import bent_views, random_shifted_views
 from snowlane.sim.dataset import rehearsal_frames
+from snowlane.sim.snow import SNOW_LEVELS, snow_over, snow_preset, snowier
 from snowlane.transfer.dataset import first_minutes, load
 from snowlane.transfer.selflabel import HindsightConfig, SelfLabelConfig, add_labels, frames_of, hindsight_labels, self_label
 
@@ -91,6 +92,12 @@ class PerceptionTuneConfig:
     """The same half of the recorded frames also bent into curves of up to this curvature (1/m), their labels bent
     with them (:func:`bent_views`), before any shift (0: off): the labelled frames of a reality are mostly straight
     road, the car leaves the lane on its curves. Assumes the twin's camera, as ``shift_m`` does."""
+    snow: str = ""
+    """Lay up to this snow level's cover, drifts, haze and flakes (``light`` or ``heavy``; '' off) over half the
+    recorded frames of each batch, each at a random strength (:func:`~snowlane.sim.snow.snow_over`, in the frame's
+    own colours; labels unchanged): a car's labelled frames come from the weather it was recorded in, mostly a
+    lighter snow than the one it must drive in, since the labeller needs the markings. The held-out frames are then
+    scored as recorded and snowed (a fixed draw). Assumes the twin's camera, as ``shift_m`` does."""
     hindsight: bool = False
     """Also label the frames the labeller and the carried labels leave out (curves, junctions) by hindsight: the
     starting weights' near-field centreline at the car's later frames, carried back by the T265
@@ -111,6 +118,8 @@ class PerceptionTuneConfig:
             raise ValueError("rehearsal and twin_check must be >= 0, twin_tolerance in [0, 10)")
         if not 0 <= self.bend <= 1.0:
             raise ValueError(f"bend must be in [0, 1] 1/m, not {self.bend}")
+        if self.snow and self.snow not in SNOW_LEVELS[1:]:
+            raise ValueError(f"snow must be one of {', '.join(SNOW_LEVELS[1:])} (or empty: off), not {self.snow!r}")
         if not (0 <= self.shift_m <= 0.2 and 0 <= self.shift_yaw_rad <= 0.3):
             raise ValueError(f"shift_m must be in [0, 0.2] m and shift_yaw_rad in [0, 0.3] rad, "
                              f"not {self.shift_m} and {self.shift_yaw_rad}")
@@ -188,6 +197,12 @@ def _with_moved(x: np.ndarray, y, cfg: PerceptionTuneConfig, seed: int):
     y = np.asarray(y)
     mx, my = _moved(x, y, np.random.default_rng(seed), cfg)
     return np.concatenate([x, mx]), np.concatenate([y, my]).astype(y.dtype)
+
+
+def _snowed(x: np.ndarray, rng, level: str) -> np.ndarray:
+    """Each frame of ``x`` with up to ``level``'s snow laid over it, at a strength drawn uniformly in [0, 1]."""
+    cfg = snow_preset(level)
+    return np.stack([snow_over(f, snowier(cfg, float(rng.uniform())), rng) for f in x])
 
 
 def _inputs(frames: list[np.ndarray], size: int, desnow) -> np.ndarray:
@@ -277,6 +292,8 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
         vx, vy = _with_moved(vx, vy, cfg, cfg.seed + 1)  # weights that report the car centred score well on them
         if cx is not None:
             cx, cy = _with_moved(cx, cy, cfg, cfg.seed + 2)
+    if cfg.snow:  # and as snowed: weights that read only the recording's weather score well on it
+        vx, vy = np.concatenate([vx, _snowed(vx, np.random.default_rng(cfg.seed + 3), cfg.snow)]), np.concatenate([vy, vy])
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     model.train()
@@ -322,6 +339,10 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
                     if part.stop > part.start:
                         xb[part], moved = _moved(xb[part], yb[part].numpy(), rng, cfg)
                         yb[part] = torch.as_tensor(moved)
+        if cfg.snow:  # half the recorded frames (after any move: the snow lies on the road as seen)
+            m = (len(i) + 1) // 2
+            xb = xb.copy()
+            xb[:m] = _snowed(xb[:m], rng, cfg.snow)
         loss = loss_fn(model, _augment(to_tensor(xb), gen), yb)
         if cfg.l2sp > 0:
             loss = loss + cfg.l2sp * sum(((p - p0) ** 2).sum() for p, p0 in zip(params, start_params))
@@ -347,7 +368,8 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
     torch.save(model.state_dict(), out)
     report = {"weights": str(out), "labels": c, "frames_labelled": int(len(labels)), "train_frames": int(len(tx)),
               "held_out_frames": held_out_recorded,
-              "held_out_moved_frames": int(len(vx) - held_out_recorded), "held_out_label_error_m": {"before": first.recorded, "after": kept.recorded},
+              "held_out_moved_frames": int(len(vx) - held_out_recorded),  # moved and/or snowed copies
+              "held_out_label_error_m": {"before": first.recorded, "after": kept.recorded},
               "twin_check_error_m": {"before": first.twin, "after": kept.twin} if cx is not None else None,
               "twin_check_bands_m": {"before": list(first.bands), "after": list(kept.bands),
                                      "abs_c2_edges": curvature_edges(cy)} if cx is not None else None,
