@@ -13,12 +13,12 @@ from snowlane.logs.recorder import truth_path
 from snowlane.sim.reality import load_profile
 from snowlane.transfer.identify import IdentifyConfig, identify
 
-MINUTES = 3.0
+MINUTES = 2.0
 
 
 @pytest.fixture(scope="module")
 def tatami(tmp_path_factory):
-    """Three minutes of an emulated driver with the identification signal on jetracer-tatami; the truth file is
+    """Two minutes of an emulated driver with the identification signal on jetracer-tatami; the truth file is
     deleted, so nothing below can have read it."""
     folder = tmp_path_factory.mktemp("tatami")
     cfg = RecordConfig(reality="jetracer-tatami", manual=True, excite=True, desnow=False, minutes=MINUTES, progress=False)
