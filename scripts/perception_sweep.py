@@ -3,7 +3,8 @@ offsets and heading errors at points along the evaluation's routes of a reality 
 only), and the perceived offset and heading regressed on the true ones.
 
 Usage: python scripts/perception_sweep.py [--reality jetracer-tatami] [--routes 10] [--every-m 1.5]
-       [--centerline-weights W.pt] [--camera-calibration CAL] [--snow light] [--hidden-markers N] [--out sweep.json]
+       [--centerline-weights W.pt] [--camera-calibration CAL] [--snow light] [--hidden-markers N] [--labeller]
+       [--out sweep.json]
 
 Why open loop: in a closed-loop drive the controller steers on what perception says, so the car's true offset is
 largely *made by* the perception's error (the car follows a biased reading off the centre), and the slope of the
@@ -19,7 +20,10 @@ import math
 
 import numpy as np
 
+from snowlane.contract.camera import CameraConfig
 from snowlane.eval.protocol import EVALUATION_SEED_BASE, EvalConfig
+from snowlane.perception.centerline import pose_from_coefficients
+from snowlane.perception.labeller import ClothoidLabeller
 from snowlane.sim.env import LaneKeepingEnv
 
 OFFSETS_M = np.linspace(-0.08, 0.08, 5)
@@ -29,7 +33,8 @@ BANDS = {"right curves": (-np.inf, -0.3), "straight-ish": (-0.3, 0.3), "left cur
 
 
 def sweep_route(route: int, a) -> list[tuple]:
-    """(true d, true phi, perceived d, perceived phi, curvature) for every pose of the grid at every point."""
+    """(true d, true phi, perceived d, perceived phi, curvature, labeller d, labeller phi) for every pose of the grid
+    at every point (the labeller's NaN where it refuses the frame, or without ``--labeller``)."""
     cfg = EvalConfig()
     towns = [t.strip() for t in cfg.towns.split(",")]
     env = LaneKeepingEnv(observation="perceived", town=towns[route % len(towns)], friction=cfg.friction,
@@ -37,7 +42,7 @@ def sweep_route(route: int, a) -> list[tuple]:
                          reality=a.reality, camera_calibration=a.camera_calibration,
                          centerline_weights=a.centerline_weights, desnow=False)
     env.reset(seed=EVALUATION_SEED_BASE + route)
-    rows = []
+    rows, labeller = [], None
     for s in np.arange(a.every_m, min(env.route.length - 1.5, a.max_m), a.every_m):
         x0, y0, yaw0 = env.route.path.at(float(s))
         env.place(x0, y0, yaw0)
@@ -50,12 +55,20 @@ def sweep_route(route: int, a) -> list[tuple]:
                 env.steps += 1  # a new frame: fresh snowfall and camera noise
                 info = env._info(None, {})
                 p = env.pipeline(env.camera_image(snowy=True))
-                rows.append((info["lateral_error_m"], info["heading_error_rad"], p.lateral_m, p.heading_rad, kappa))
+                ld = lphi = math.nan
+                if a.labeller:  # what fine-tune perception's labels say of the same frame, as the DCNN sees it
+                    img = p.rectified if p.rectified is not None else env.camera_image(snowy=True)
+                    labeller = labeller or ClothoidLabeller(CameraConfig(width=img.shape[1], height=img.shape[0]))
+                    lab = labeller.label(img)
+                    if lab.ok:
+                        ld, lphi = pose_from_coefficients(lab.coefficients)
+                rows.append((info["lateral_error_m"], info["heading_error_rad"], p.lateral_m, p.heading_rad, kappa, ld, lphi))
     env.close()
     return rows
 
 
 def fit(rows: np.ndarray) -> dict:
+    rows = rows[np.isfinite(rows[:, 2])]
     d, phi, pd, pphi = rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3]
     a = np.c_[d, phi, np.ones(len(d))]
     cd, *_ = np.linalg.lstsq(a, pd, rcond=None)
@@ -76,6 +89,8 @@ def main() -> None:
     ap.add_argument("--camera-calibration", default="")
     ap.add_argument("--snow", default="", help="snow level (default: the evaluation's, heavy)")
     ap.add_argument("--hidden-markers", type=int, default=-1, help="hidden markers per route (default: the evaluation's)")
+    ap.add_argument("--labeller", action="store_true",
+                    help="also fit the clothoid labeller's reading of each frame (fine-tune perception's labels)")
     ap.add_argument("--out", default="")
     a = ap.parse_args()
     rows = np.array([r for k in range(a.routes) for r in sweep_route(k, a)])
@@ -87,7 +102,10 @@ def main() -> None:
         m = (rows[:, 4] >= lo) & (rows[:, 4] < hi)
         if m.sum() >= 3 * len(OFFSETS_M) * len(HEADINGS_RAD):
             res["bands"][name] = fit(rows[m])
-    for name, b in [("all", res["all"]), *res["bands"].items()]:
+    if a.labeller:
+        res["labeller"] = fit(rows[:, [0, 1, 5, 6]])
+        res["labeller"]["accepted"] = float(np.isfinite(rows[:, 5]).mean())
+    for name, b in [("all", res["all"]), *res["bands"].items(), *(("labeller", res["labeller"]),) * a.labeller]:
         print(f"{name:13s} n={b['n']:5d}  perceived d = {b['d_gain']:.2f} d {b['d_from_phi_m_per_rad']:+.3f} phi "
               f"{b['d_bias_m'] * 100:+.1f} cm (residual {b['d_residual_rms_m'] * 100:.1f} cm; error RMS "
               f"{b['d_error_rms_m'] * 100:.1f} cm)   perceived phi = {b['phi_gain']:.2f} phi")
