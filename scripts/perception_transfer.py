@@ -106,7 +106,7 @@ def main() -> None:
         ap.add_argument(k, required=k == "--camera")
     d = PerceptionTuneConfig()  # the command's own defaults, so the script scores what users get
     for name in ("minutes", "steps", "lr", "l2sp", "rehearsal", "twin_check", "layers", "rehearsal_share", "seed",
-                 "twin_tolerance"):
+                 "twin_tolerance", "shift_m", "shift_yaw_rad", "bend", "snow"):
         value = getattr(d, name)
         ap.add_argument("--" + name.replace("_", "-"), type=type(value), default=value)
     ap.add_argument("--hindsight", action=argparse.BooleanOptionalAction, default=d.hindsight)
@@ -133,7 +133,8 @@ def main() -> None:
     cfg = PerceptionTuneConfig(out=weights, minutes=a.minutes, steps=a.steps, lr=a.lr, rehearsal=a.rehearsal,
                                rehearsal_share=a.rehearsal_share, layers=a.layers, twin_check=a.twin_check,
                                twin_tolerance=a.twin_tolerance, camera_calibration=a.camera, seed=a.seed, l2sp=a.l2sp,
-                               hindsight=a.hindsight)
+                               hindsight=a.hindsight, shift_m=a.shift_m, shift_yaw_rad=a.shift_yaw_rad, bend=a.bend,
+                               snow=a.snow)
     tune = fine_tune_perception(a.train, cfg, progress=print)
     sim = str(SHIPPED_WEIGHTS)
     rows = {"reality, raw frames, sim-trained": score(sim, real, real_coef),

@@ -234,7 +234,8 @@ def test_l2sp_keeps_the_learning_layers_near_the_sim_trained_weights(clear_drive
     for l2sp in (0.0, 100.0):
         out = tmp_path / f"l2sp-{l2sp}.pt"
         fine_tune_perception(clear_drive, PerceptionTuneConfig(out=str(out), steps=20, batch=16, every=1, rehearsal=0,
-                                                               twin_check=0, l2sp=l2sp, lr=1e-3))
+                                                               twin_check=0, l2sp=l2sp, lr=1e-3,
+                                                               layers="early"))
         now = trainable(load_centerline(out), "early")
         moved[l2sp] = sum(float(((p.detach() - q) ** 2).sum()) for p, q in zip(now, start))
     assert 0 < moved[100.0] < 0.5 * moved[0.0], moved
@@ -265,7 +266,7 @@ def test_snowed_views_are_learnt_and_scored_beside_the_recorded_ones(clear_drive
     the snowed copy reads differently (the snow is there), and an unknown level is refused by name."""
     from snowlane.transfer.perception import PerceptionTuneConfig, fine_tune_perception
 
-    base = dict(steps=2, batch=8, every=1, rehearsal=0, twin_check=0)
+    base = dict(steps=2, batch=8, every=1, rehearsal=0, twin_check=0, shift_m=0.0)
     plain = fine_tune_perception(clear_drive, PerceptionTuneConfig(out=str(tmp_path / "p.pt"), **base))
     snowy = fine_tune_perception(clear_drive, PerceptionTuneConfig(out=str(tmp_path / "s.pt"), snow="heavy", **base))
     assert plain["held_out_moved_frames"] == 0 and snowy["held_out_moved_frames"] == snowy["held_out_frames"] > 0
