@@ -70,7 +70,7 @@ class PerceptionTuneConfig:
     """Which layers learn: 'all', 'encoder' (the convolutions and their fusion; the head that maps features to
     coefficients keeps the twin's geometry), 'early' (the first two convolution stages: appearance only) or 'stem'
     (the first stage alone). With moved views, 'all' reads the car's offset on tatami best (docs/transfer.md)."""
-    rehearsal_share: float = 0.25
+    rehearsal_share: float = 0.75
     """The share of each batch that is rehearsed twin frames."""
     twin_check: int = 600
     """Other twin frames (drawn apart from the rehearsal's) on which the forgetting is measured (0: not measured)."""
