@@ -53,11 +53,11 @@ class PerceptionTuneConfig:
     steps: int = 800
     batch: int = 32
     lr: float = 3e-4
-    l2sp: float = 0.0
+    l2sp: float = 30.0
     """Weight of L2-SP's penalty (Li et al. 2018): ``l2sp * sum((w - w_start)^2)`` over the layers that learn, which
-    keeps them near the sim-trained weights they started from (0: none). Session 18's default was 30 (with 'early'
-    layers): it scored better on held-out frames of a centred drive and read half the car's offset on tatami;
-    the twin check below is what guards the start's skill now (docs/transfer.md, session 30)."""
+    keeps them near the sim-trained weights they started from (0: none; 30 closed more of tatami's gap over three
+    seeds than 0 and keeps the twin's frames within 10 %; for driving, 0 with 'all' layers and moved views reads
+    the car's offset better and forgets more of the twin: docs/transfer.md, session 30)."""
     seed: int = 0
     every: int = 2
     """Label every this many frames (neighbouring frames are nearly the same picture)."""
@@ -66,10 +66,11 @@ class PerceptionTuneConfig:
     rehearsal: int = 6000
     """Labelled twin frames rendered for rehearsal (0: none): every batch is part recorded frames, part twin
     frames (``rehearsal_share``), so the network learns the reality without forgetting the twin."""
-    layers: str = "all"
+    layers: str = "early"
     """Which layers learn: 'all', 'encoder' (the convolutions and their fusion; the head that maps features to
-    coefficients keeps the twin's geometry), 'early' (the first two convolution stages: appearance only) or 'stem'
-    (the first stage alone). With moved views, 'all' reads the car's offset on tatami best (docs/transfer.md)."""
+    coefficients keeps the twin's geometry), 'early' (the first two convolution stages: appearance only; closes the
+    most of tatami's error on held-out frames within the twin's 10 %) or 'stem' (the first stage alone). With moved
+    views, 'all' reads the car's offset on tatami best (docs/transfer.md, session 30)."""
     rehearsal_share: float = 0.75
     """The share of each batch that is rehearsed twin frames."""
     twin_check: int = 600
@@ -81,13 +82,13 @@ class PerceptionTuneConfig:
     camera_calibration: str = ""
     """The car camera's calibration ('snowlane camera calibrate'): frames are labelled and learnt as the twin's
     camera would see them, and the weights are then for a pipeline given the same calibration."""
-    shift_m: float = 0.08
+    shift_m: float = 0.0
     """Views moved sideways (up to this, m) and turned (up to ``shift_yaw_rad``) for half the recorded and half the
     rehearsed twin frames of a batch, their labels moved with them (:func:`shifted_views`): a driver keeps the car
     near the centre, and a net that only sees that learns to report it (0: off). The held-out and twin check frames
     are then scored as they are and moved (a fixed draw), so the weights kept are ones that follow the offset. The
     move assumes the twin's camera: frames rectified by ``camera_calibration``."""
-    shift_yaw_rad: float = 0.1
+    shift_yaw_rad: float = 0.08
     """Largest turn of a moved view (rad)."""
     bend: float = 0.0
     """The same half of the recorded frames also bent into curves of up to this curvature (1/m), their labels bent
