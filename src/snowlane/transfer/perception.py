@@ -99,7 +99,8 @@ class PerceptionTuneConfig:
     recorded frames of each batch, each at a random strength (:func:`~snowlane.sim.snow.snow_over`, in the frame's
     own colours; labels unchanged): a car's labelled frames come from the weather it was recorded in, mostly a
     lighter snow than the one it must drive in, since the labeller needs the markings. The held-out frames are then
-    scored as recorded and snowed (a fixed draw). Assumes the twin's camera, as ``shift_m`` does."""
+    scored as recorded and snowed (a fixed draw). Assumes the twin's camera, as ``shift_m`` does. Measured on tatami:
+    no gain (the adapted net reads heavy snow nearly as it reads light; docs/transfer.md, session 30)."""
     hindsight: bool = False
     """Also label the frames the labeller and the carried labels leave out (curves, junctions) by hindsight: the
     starting weights' near-field centreline at the car's later frames, carried back by the T265
