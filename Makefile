@@ -15,7 +15,7 @@ demo: $(VENV)/.installed
 
 # two workers (pytest-xdist), each test file on one worker so its module fixtures are built once (tests/conftest.py
 # groups them; test_finetune.py is dealt into two groups, its four repair runs were ~1 000 s on one worker):
-# ~20 min on 2 cores (session 28, a fresh clone on a quiet machine: 505 passed in 1 184 s; session 29, a one-thread
+# ~12 min on 2 quiet cores (session 30, a fresh clone on a quiet machine: 513 passed in 676 s; session 29, a one-thread
 # niced training beside it: 509 in 1 312 s; plus ~3 min of install; the
 # learning tests of identify, fine-tune and agents are most of it; the 25 slowest tests are listed at the end)
 test: $(VENV)/.installed
