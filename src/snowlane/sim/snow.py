@@ -184,6 +184,12 @@ def hide_markers(img: np.ndarray, frame: TextureFrame, route: Route, town: Town,
     return removed
 
 
+def _noisy_cover(shape: tuple[int, int], cover: float, rng: np.random.Generator) -> np.ndarray:
+    """An even snow cover ``cover`` (0..1) broken by smooth noise (6 cells across), as a float32 mask."""
+    noise = cv2.GaussianBlur(rng.random(shape).astype(np.float32), (0, 0), 6)
+    return np.full(shape, cover, np.float32) * np.clip(1.0 + 0.6 * (noise - noise.mean()) / (noise.std() + 1e-6), 0.2, 1.4)
+
+
 def cover_road(img: np.ndarray, frame: TextureFrame, route: Route, town: Town, cfg: SnowConfig,
                rng: np.random.Generator) -> None:
     """Lay snow on the texture in place: an even cover with tyre tracks, drifts, buried edges."""
@@ -192,9 +198,7 @@ def cover_road(img: np.ndarray, frame: TextureFrame, route: Route, town: Town, c
     rows, cols = img.shape[:2]
     q = 2  # the cover mask is built at half resolution and smoothed up
     small = replace(frame, texel_m=frame.texel_m * q, shape=(rows // q + 1, cols // q + 1))
-    mask = np.full(small.shape, cfg.cover, np.float32)
-    noise = cv2.GaussianBlur(rng.random(small.shape).astype(np.float32), (0, 0), 6)
-    mask *= np.clip(1.0 + 0.6 * (noise - noise.mean()) / (noise.std() + 1e-6), 0.2, 1.4)
+    mask = _noisy_cover(small.shape, cfg.cover, rng)
     w = town.lane_width_m
     track = 0.16  # wheel track of passing cars (m)
     for lane in town.lanes:  # tyre tracks: bare asphalt where wheels run
@@ -261,9 +265,7 @@ def snow_over(image: np.ndarray, cfg: SnowConfig, rng: np.random.Generator, came
     if cfg.cover > 0 or cfg.drifts > 0:
         half_w = min(cam.far_m * math.tan(math.radians(cam.hfov_deg) / 2), 6.0)
         rows, cols = int(cam.far_m / t), int(2 * half_w / t)
-        mask = np.full((rows, cols), cfg.cover, np.float32)
-        noise = cv2.GaussianBlur(rng.random((rows, cols)).astype(np.float32), (0, 0), 6)
-        mask *= np.clip(1.0 + 0.6 * (noise - noise.mean()) / (noise.std() + 1e-6), 0.2, 1.4)
+        mask = _noisy_cover((rows, cols), cfg.cover, rng)
         for _ in range(int(rng.poisson(cfg.drifts * cam.far_m / 3.0 / route_m))):  # drifts near enough to show
             x, y = rng.uniform(0.2, cam.far_m / 3.0), rng.uniform(-1.5, 1.5)
             axes = (max(1, int(rng.uniform(0.2, 0.6) / t)), max(1, int(rng.uniform(0.1, 0.3) / t)))
