@@ -331,8 +331,8 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
             n_twin = min(cfg.batch - 1, max(1, round(cfg.batch * cfg.rehearsal_share)))
             i, j = rng.integers(len(tx), size=cfg.batch - n_twin), rng.integers(len(rx), size=n_twin)
             xb, yb = np.concatenate([tx[i], rx[j]]), torch.cat([yt[i], ry[j]])
-        if cfg.shift_m > 0 or cfg.bend > 0:  # half the recorded frames bent into curves, seen from beside and turned,
-            m = (len(i) + 1) // 2              # their labels moved with them
+        if cfg.shift_m > 0 or cfg.bend > 0 or cfg.snow:  # half the recorded frames bent into curves, seen from beside
+            m = (len(i) + 1) // 2                         # and turned (their labels moved with them), and snowed
             xb, yb = xb.copy(), yb.clone()
             if cfg.bend > 0:
                 xb[:m], moved = bent_views(xb[:m], yb[:m].numpy(), rng.uniform(-cfg.bend, cfg.bend, m))
@@ -342,10 +342,8 @@ def fine_tune_perception(paths, cfg: PerceptionTuneConfig = PerceptionTuneConfig
                     if part.stop > part.start:
                         xb[part], moved = _moved(xb[part], yb[part].numpy(), rng, cfg)
                         yb[part] = torch.as_tensor(moved)
-        if cfg.snow:  # half the recorded frames (after any move: the snow lies on the road as seen)
-            m = (len(i) + 1) // 2
-            xb = xb.copy()
-            xb[:m] = _snowed(xb[:m], rng, cfg.snow)
+            if cfg.snow:  # after any move: the snow lies on the road as seen
+                xb[:m] = _snowed(xb[:m], rng, cfg.snow)
         loss = loss_fn(model, _augment(to_tensor(xb), gen), yb)
         if cfg.l2sp > 0:
             loss = loss + cfg.l2sp * sum(((p - p0) ** 2).sum() for p, p0 in zip(params, start_params))
