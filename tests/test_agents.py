@@ -557,3 +557,37 @@ def test_caps_terms_make_the_actor_less_sensitive_to_input_noise_and_to_the_next
     assert t2 < 0.5 * t0, (t0, t2)
     with pytest.raises(ValueError, match="smooth_sigma"):
         preset("ddpg", smooth_spatial=1.0, smooth_sigma=0.0)
+
+
+def test_caps_terms_smooth_the_recurrent_actor_along_its_windows():
+    """AR-RDPG's CAPS: the temporal term over consecutive steps of a replayed window, the spatial one over the
+    window re-encoded from noisy observations; each makes its own difference smaller."""
+    torch.set_num_threads(1)
+    env = Target1D()
+    rb = ReplayBuffer(2000, ObsSpec.from_space(env.observation_space), 1, seed=0)
+    _fill(rb, env, 600, np.random.default_rng(0))
+    gen = torch.Generator().manual_seed(7)
+    probe = rb.sample_sequences(64, 10, torch.device("cpu"))
+    noise = torch.randn(probe.vector.shape, generator=gen)
+
+    def trained(**caps):
+        agent = make_agent(preset("ar-rdpg", actor_lr=1e-3, critic_lr=1e-3, batch_size=16, burn_in=2,
+                                  sequence_length=8, **caps), env.observation_space, env.action_space, seed=0)
+        agent.fit_normalizer(rb)
+        outs = [agent.update(rb) for _ in range(150)]
+        enc, actor = agent.nets["encoder"], agent.nets["actor"]
+        with torch.no_grad():
+            obs = agent.norm(probe.vector)
+            a = actor(enc(obs)[0])
+            noisy = actor(enc(obs + 0.2 * noise)[0])
+            real = probe.mask > 0  # (B, L): step t real, so observations t and t + 1 are
+            temporal = (a[:, 1:] - a[:, :-1]).abs()[..., 0][real].mean().item()
+            spatial = (a - noisy)[:, :-1].abs()[..., 0][real].mean().item()
+        return spatial, temporal, outs[-1]
+
+    s0, t0, out0 = trained()
+    s1, _, out1 = trained(smooth_spatial=3000.0, smooth_sigma=0.2)  # measured: 0.0036 against 0.048
+    _, t2, out2 = trained(smooth_temporal=3000.0)  # 0.0035 against 0.083
+    assert "smoothness" not in out0 and out1["smoothness"] >= 0 and out2["smoothness"] >= 0
+    assert s1 < 0.3 * s0, (s0, s1)
+    assert t2 < 0.3 * t0, (t0, t2)

@@ -118,8 +118,6 @@ class AgentConfig:
         if min(self.smooth_temporal, self.smooth_spatial) < 0 or self.smooth_sigma <= 0:
             raise ValueError("smooth_temporal and smooth_spatial must be >= 0 and smooth_sigma > 0, got "
                              f"{self.smooth_temporal}, {self.smooth_spatial}, {self.smooth_sigma}")
-        if (self.smooth_temporal or self.smooth_spatial) and self.encoder == "recurrent":
-            raise ValueError("the CAPS smoothness terms are built for the feed-forward agents, not the recurrent one")
         if self.aux_road < 0:
             raise ValueError(f"aux_road must be >= 0, got {self.aux_road}")
         if self.aux_road and self.encoder != "cnn-attention":

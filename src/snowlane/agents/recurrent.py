@@ -9,7 +9,9 @@ Each update samples windows of ``burn_in + sequence_length`` steps from single e
    starts from a zero state, which is exact at an episode's start);
 2. run it over the window with gradient, and the target encoder over the whole window;
 3. TD loss, actor and adversary losses over the window's real steps only (padding past the
-   episode's end is masked), exactly as in :mod:`snowlane.agents.feedforward`.
+   episode's end is masked), exactly as in :mod:`snowlane.agents.feedforward`, with CAPS's smoothness
+   terms when asked for (``_smoothness``: consecutive steps of the window, and the window re-encoded from
+   noisy observations).
 
 While acting, the state is reset at every episode start (``initial_state``).
 """
@@ -38,6 +40,7 @@ class RecurrentAgent(AgentBase):
             raise ValueError("the recurrent agent reads vector observations (use the perceived or state mode)")
         encoder = RecurrentEncoder(self.spec.vector_dim, cfg.recurrent_hidden, cfg.recurrent_cell)
         self._build(encoder)
+        self.gen = torch.Generator().manual_seed(seed)  # CAPS's input noise
 
     def initial_state(self):
         """Hidden state for a new episode (zeros)."""
@@ -56,6 +59,29 @@ class RecurrentAgent(AgentBase):
         a = self._explore(a)
         abar = self.nets["adversary"](h)[0].cpu().numpy() if self.cfg.adversary else None
         return robust.executed_action(a, abar, self.cfg.alpha, self.cfg.mixing, self.rng), state
+
+    def _smoothness(self, obs, state, h, pi, mask, term) -> torch.Tensor:
+        """CAPS (Mysore et al. 2021) over windows: ``smooth_temporal |mu(h_t) - mu(h_t+1)|^2`` on the window's
+        consecutive real steps (not across a termination), plus ``smooth_spatial |mu(h_t) - mu(h~_t)|^2``, h~ the
+        encoder's features of the same window (after the same burn-in state) with N(0, smooth_sigma) added to
+        each normalised observation (its own commands, where the observation holds them, stay exact): a servo
+        that slews slower than the policy asks follows a smooth policy, and an input error of that size moves
+        the action little. Masked means; the features carry no gradient (the actor reads the encoder detached)."""
+        cfg, n = self.cfg, self.nets
+        total = pi.new_zeros(())
+        if cfg.smooth_temporal:
+            pair = mask * (1.0 - term.to(mask.dtype))
+            nxt = n["actor"](h[:, 1:].detach())
+            total = total + cfg.smooth_temporal * masked_mean(((pi - nxt) ** 2).sum(-1), pair)
+        if cfg.smooth_spatial:
+            burn = cfg.burn_in
+            with torch.no_grad():
+                noise = torch.randn(obs[:, burn:].shape, generator=self.gen).to(obs.device)
+                noise[..., obs.shape[-1] - self.action_dim * cfg.action_history:] = 0
+                noisy, _ = n["encoder"](obs[:, burn:] + cfg.smooth_sigma * noise, state)
+            other = n["actor"](noisy[:, :-1])
+            total = total + cfg.smooth_spatial * masked_mean(((pi - other) ** 2).sum(-1), mask)
+        return total
 
     def update(self, replay: ReplayBuffer) -> dict[str, float]:
         cfg, n = self.cfg, self.nets
@@ -101,6 +127,10 @@ class RecurrentAgent(AgentBase):
         elif b.behaviour is not None:  # fine-tuning on recorded commands: stay near them (TD3+BC)
             actor_loss = robust.behaviour_regularised(actor_loss, pi, act, b.behaviour, cfg.bc_alpha, mask)
         actor_loss = masked_mean(actor_loss, mask)
+        if cfg.smooth_temporal or cfg.smooth_spatial:
+            smooth = self._smoothness(obs, state, h, pi, mask, term)
+            actor_loss = actor_loss / actor_loss.abs().detach().clamp_min(1e-6) + smooth
+            out["smoothness"] = smooth.item()
         self._step("actor", actor_loss)
         out["actor_loss"] = actor_loss.item()
         if adv and self.updates % cfg.adversary_every == 0:

@@ -128,6 +128,13 @@ class FineTuneConfig:
     """Hold the actor near the policy it started as, on every sampled state (TD3+BC's term with the start policy's
     actions where no command was recorded; ``bc_alpha`` weighs it): the policy moves only where the critic's
     gradient outweighs the anchor, and does not follow a freshly fitted critic away from what it could do."""
+    smooth_temporal: float = -1.0
+    """CAPS's temporal smoothness weight in the actor's loss while fine-tuning (AgentConfig.smooth_temporal;
+    negative: the policy's own, 0 for the shipped ones): the policy is asked for alike commands at consecutive
+    steps, which a servo that slews slower than a jittery policy asks for can follow (docs/transfer.md)."""
+    smooth_spatial: float = -1.0
+    """CAPS's spatial weight (AgentConfig.smooth_spatial; negative: the policy's own): an input error of the
+    agent's smooth_sigma moves the command little."""
     actor_lr: float = 2e-5
     """Actor and adversary learning rate while fine-tuning (the paper's; from scratch: the policy's own)."""
     encoder_lr: float = 2e-5
@@ -547,6 +554,9 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
                 g["lr"] = cfg.encoder_lr
     if cfg.bc_alpha >= 0:
         agent.cfg = dataclasses.replace(agent.cfg, bc_alpha=cfg.bc_alpha)
+    for name in ("smooth_temporal", "smooth_spatial"):
+        if getattr(cfg, name) >= 0:
+            agent.cfg = dataclasses.replace(agent.cfg, **{name: getattr(cfg, name)})
     if cfg.anchor:
         if cfg.from_scratch:
             raise ValueError("--anchor holds a trained policy near itself: it has no meaning with --from-scratch")
