@@ -86,9 +86,10 @@ class TrainConfig:
     car's: the centreline DCNN on the snowy frame without desnowing, the route map inside junctions; for ar-cadpg its
     d and phi), so it learns on the errors it will drive with."""
     smooth_temporal: float = 0.0
-    """Feed-forward agents: CAPS's temporal smoothness weight (AgentConfig.smooth_temporal; 0: off)."""
+    """CAPS's temporal smoothness weight (AgentConfig.smooth_temporal; 0: off): consecutive observations (AR-RDPG:
+    consecutive steps of its replayed windows) asking for alike commands."""
     smooth_spatial: float = 0.0
-    """Feed-forward agents: CAPS's spatial smoothness weight, an input error of --smooth-sigma moving the action
+    """CAPS's spatial smoothness weight, an input error of --smooth-sigma moving the action
     little (AgentConfig.smooth_spatial; 0: off)."""
     smooth_sigma: float = 0.1
     """CAPS's spatial noise, in the normaliser's standard deviations."""
