@@ -45,10 +45,13 @@ policies: $(VENV)/.installed
 dr-policies: $(VENV)/.installed
 	scripts/train_dr_policies.sh
 
-car-policies: $(VENV)/.installed  # ddpg-car: three seeds through jetracer-stock with an action history, the best by validation
+car-policies: $(VENV)/.installed  # ddpg-car, ar-rdpg-car: three seeds each through jetracer-stock with an action history, the best by validation
 	scripts/train_car_policies.sh ddpg 0 & scripts/train_car_policies.sh ddpg 1 & wait
 	scripts/train_car_policies.sh ddpg 2
 	$(PY) scripts/ship_best_seed.py ddpg-car runs/train/ddpg-car-s0 runs/train/ddpg-car-s1 runs/train/ddpg-car-s2
+	scripts/train_car_policies.sh ar-rdpg 0 & scripts/train_car_policies.sh ar-rdpg 1 & wait
+	scripts/train_car_policies.sh ar-rdpg 2
+	$(PY) scripts/ship_best_seed.py ar-rdpg-car runs/train/ar-rdpg-car-s0 runs/train/ar-rdpg-car-s1 runs/train/ar-rdpg-car-s2
 
 road-policies: $(VENV)/.installed  # ar-cadpg-road: AR-CADPG with road-pretrained, fixed eyes; three seeds, the best by validation
 	scripts/train_road_policies.sh 0 & scripts/train_road_policies.sh 1 & wait

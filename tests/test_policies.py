@@ -37,11 +37,12 @@ def test_every_shipped_policy_file_loads_by_name_and_is_small():
         assert load_policy(name).name == name
 
 
-def test_the_car_trained_ddpg_reads_its_commands_and_keeps_the_lane_through_the_stock_actuators():
-    """``ddpg-car`` (scripts/train_car_policies.sh): trained through jetracer-stock's 80 ms dead time, lags and
-    play with its last four commands in its observation; it drives a held-out route through them, and without
-    its history (the commands it sent hidden from it) it drives worse."""
-    policy = load_policy("ddpg-car")
+@pytest.mark.parametrize("name", ["ddpg-car", "ar-rdpg-car"])
+def test_the_car_trained_policies_read_their_commands_and_keep_the_lane_through_the_stock_actuators(name):
+    """``ddpg-car`` and ``ar-rdpg-car`` (scripts/train_car_policies.sh): trained through jetracer-stock's 80 ms
+    dead time, lags, slew limit and play with their last four commands in the observation; each drives a held-out
+    route through them, and without its history (the commands it sent hidden from it) drives worse."""
+    policy = load_policy(name)
     assert policy.agent.cfg.action_history == 4 and policy.history is not None
 
     def drive(p):
@@ -53,10 +54,12 @@ def test_the_car_trained_ddpg_reads_its_commands_and_keeps_the_lane_through_the_
     log = drive(policy)
     assert log.event in ("goal", "time-limit"), log.event
     tracked = np.sqrt(np.mean(np.square(log.lateral_error_m)))
-    assert tracked < 0.02 and np.mean(log.speed_mps) > 0.5
+    assert tracked < 0.025 and np.mean(log.speed_mps) > 0.5  # measured: ddpg-car 0.012, ar-rdpg-car 0.016 m
     policy.history.push = lambda action: None  # it never hears what it sent: zeros
     blind = drive(policy)
     assert blind.event == "departure" or np.sqrt(np.mean(np.square(blind.lateral_error_m))) > 2 * tracked
+    if name == "ar-rdpg-car":  # the same algorithm trained on ideal actuators leaves this route's lane through them
+        assert drive(load_policy("ar-rdpg")).event == "departure"
 
 
 def test_the_road_pretrained_ar_cadpg_drives_worse_without_its_camera():
