@@ -133,8 +133,11 @@ class FineTuneConfig:
     negative: the policy's own, 0 for the shipped ones): the policy is asked for alike commands at consecutive
     steps, which a servo that slews slower than a jittery policy asks for can follow (docs/transfer.md)."""
     smooth_spatial: float = -1.0
-    """CAPS's spatial weight (AgentConfig.smooth_spatial; negative: the policy's own): an input error of the
-    agent's smooth_sigma moves the command little."""
+    """CAPS's spatial weight (AgentConfig.smooth_spatial; negative: the policy's own): an input error of
+    smooth_sigma moves the command little."""
+    smooth_sigma: float = -1.0
+    """CAPS's spatial noise in the normaliser's standard deviations (AgentConfig.smooth_sigma; negative: the
+    policy's own, 0.1)."""
     actor_lr: float = 2e-5
     """Actor and adversary learning rate while fine-tuning (the paper's; from scratch: the policy's own)."""
     encoder_lr: float = 2e-5
@@ -178,6 +181,11 @@ class FineTuneConfig:
                              f"{self.perception_error_labels!r}")
         if self.steps < 1 or self.eval_every < 1 or self.eval_routes < 0 or not self.utd > 0:
             raise ValueError("steps and eval_every must be >= 1, eval_routes >= 0 and utd > 0")
+        if self.smooth_sigma == 0 or not all(math.isfinite(x) for x in (self.smooth_temporal, self.smooth_spatial,
+                                                                           self.smooth_sigma)):
+            raise ValueError("smooth_temporal, smooth_spatial and smooth_sigma must be finite, and smooth_sigma not 0 "
+                             f"(negative: the policy's own), got {self.smooth_temporal}, {self.smooth_spatial}, "
+                             f"{self.smooth_sigma}")
         if not (self.encoder_lr >= 0 and math.isfinite(self.encoder_lr)):
             raise ValueError(f"encoder_lr must be >= 0, not {self.encoder_lr}")
         if not 0 < self.share <= 1 or not 0 <= self.holdout < 1 or self.minutes_cap < 0 or self.narrow < 0:
@@ -554,8 +562,8 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
                 g["lr"] = cfg.encoder_lr
     if cfg.bc_alpha >= 0:
         agent.cfg = dataclasses.replace(agent.cfg, bc_alpha=cfg.bc_alpha)
-    for name in ("smooth_temporal", "smooth_spatial"):
-        if getattr(cfg, name) >= 0:
+    for name in ("smooth_temporal", "smooth_spatial", "smooth_sigma"):
+        if getattr(cfg, name) >= 0:  # (validate refuses a sigma of 0)
             agent.cfg = dataclasses.replace(agent.cfg, **{name: getattr(cfg, name)})
     if cfg.anchor:
         if cfg.from_scratch:
