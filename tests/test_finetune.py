@@ -194,6 +194,8 @@ def test_bad_inputs_say_what_is_wrong(tmp_path, drives, capsys):
     assert main(["fine-tune", "ddpg", "--data", str(drives), "--out", str(tmp_path / "o"), "--desnow"]) == 2
     err = capsys.readouterr().err
     assert "driven without the desnowing net" in err and "--no-desnow" in err
+    assert main(["fine-tune", "ar-rdpg", "--data", str(drives), "--smooth-sigma", "0"]) == 2
+    assert "smooth_sigma not 0" in capsys.readouterr().err
 
 
 def test_a_policy_of_another_observation_space_is_refused():
