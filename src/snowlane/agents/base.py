@@ -32,6 +32,8 @@ class AgentBase:
         self.device = torch.device(device)
         self.rng = np.random.default_rng(seed)
         torch.manual_seed(seed)
+        self.gen = torch.Generator().manual_seed(seed)
+        """The updates' own draws (augmentation, CAPS's input noise)."""
         self.norm = Normalizer(self.spec.vector_dim)
         self.noise = make_noise(cfg.noise, self.action_dim, cfg.noise_sigma, self.rng)
         self.updates = 0
@@ -43,6 +45,13 @@ class AgentBase:
         self.anchor: dict[str, nn.Module] | None = None
         """A frozen copy of the encoder and actor (:meth:`set_anchor`): while set, the actor also stays near what
         that policy does on every sampled state (TD3+BC's term, with its actions where no command was recorded)."""
+
+    def _caps_noise(self, like: torch.Tensor) -> torch.Tensor:
+        """N(0, 1) shaped like a batch of normalised observation vectors, zero on the agent's own past commands
+        (its action history, the last entries: known exactly), for CAPS's spatial term."""
+        noise = torch.randn(like.shape, generator=self.gen).to(like.device)
+        noise[..., like.shape[-1] - self.action_dim * self.cfg.action_history:] = 0
+        return noise
 
     def set_anchor(self, source: "AgentBase | None" = None) -> None:
         """Anchor the actor to ``source``'s policy (default: this one as it is now; fine-tuning a trained policy,

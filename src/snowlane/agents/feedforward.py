@@ -76,7 +76,6 @@ class FeedForwardAgent(AgentBase):
         if cfg.freeze_visual:  # fitted by agents.pretrain, then fixed: the critic's gradient stops at the fusion
             for p in encoder.visual_parameters() + list(self.nets["road"].parameters()):
                 p.requires_grad_(False)
-        self.gen = torch.Generator().manual_seed(seed)
 
     def initial_state(self):
         return None
@@ -159,9 +158,7 @@ class FeedForwardAgent(AgentBase):
                                                                   augment=False)))
             if cfg.smooth_spatial:
                 v = self.norm(b.vector)
-                noise = torch.randn(v.shape, generator=self.gen).to(v.device)
-                noise[:, v.shape[1] - self.action_dim * cfg.action_history:] = 0  # its own commands: known exactly
-                pairs.append((cfg.smooth_spatial, n["encoder"](b.image, v + cfg.smooth_sigma * noise)))
+                pairs.append((cfg.smooth_spatial, n["encoder"](b.image, v + cfg.smooth_sigma * self._caps_noise(v))))
         a = n["actor"](z)
         return sum(w * ((a - n["actor"](other)) ** 2).sum(-1).mean() for w, other in pairs)
 

@@ -40,7 +40,6 @@ class RecurrentAgent(AgentBase):
             raise ValueError("the recurrent agent reads vector observations (use the perceived or state mode)")
         encoder = RecurrentEncoder(self.spec.vector_dim, cfg.recurrent_hidden, cfg.recurrent_cell)
         self._build(encoder)
-        self.gen = torch.Generator().manual_seed(seed)  # CAPS's input noise
 
     def initial_state(self):
         """Hidden state for a new episode (zeros)."""
@@ -76,9 +75,8 @@ class RecurrentAgent(AgentBase):
         if cfg.smooth_spatial:
             burn = cfg.burn_in
             with torch.no_grad():
-                noise = torch.randn(obs[:, burn:].shape, generator=self.gen).to(obs.device)
-                noise[..., obs.shape[-1] - self.action_dim * cfg.action_history:] = 0
-                noisy, _ = n["encoder"](obs[:, burn:] + cfg.smooth_sigma * noise, state)
+                window = obs[:, burn:]
+                noisy, _ = n["encoder"](window + cfg.smooth_sigma * self._caps_noise(window), state)
             other = n["actor"](noisy[:, :-1])
             total = total + cfg.smooth_spatial * masked_mean(((pi - other) ** 2).sum(-1), mask)
         return total

@@ -560,11 +560,9 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
         for g in agent.optims["critic"].param_groups:
             if g.get("name") == "encoder":
                 g["lr"] = cfg.encoder_lr
-    if cfg.bc_alpha >= 0:
-        agent.cfg = dataclasses.replace(agent.cfg, bc_alpha=cfg.bc_alpha)
-    for name in ("smooth_temporal", "smooth_spatial", "smooth_sigma"):
-        if getattr(cfg, name) >= 0:  # (validate refuses a sigma of 0)
-            agent.cfg = dataclasses.replace(agent.cfg, **{name: getattr(cfg, name)})
+    # the agent settings a run may override (negative: the policy's own; validate refuses a sigma of 0)
+    given = {k: getattr(cfg, k) for k in ("bc_alpha", "smooth_temporal", "smooth_spatial", "smooth_sigma")}
+    agent.cfg = dataclasses.replace(agent.cfg, **{k: v for k, v in given.items() if v >= 0})
     if cfg.anchor:
         if cfg.from_scratch:
             raise ValueError("--anchor holds a trained policy near itself: it has no meaning with --from-scratch")
