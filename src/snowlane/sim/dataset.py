@@ -164,10 +164,7 @@ def _view_pose(x: float, y: float, yaw: float, rng, cfg: DatasetConfig) -> tuple
 
 def _frame(env, pose, snowy: bool) -> np.ndarray:
     """The camera frame now, from the car (``pose`` None) or from another pose (the plain twin's camera)."""
-    if pose is None:
-        return env.camera_image(snowy=snowy)
-    img = env.renderer().render(*pose)
-    return env.snowfall.apply(img, env.steps) if snowy else img
+    return env.camera_image(snowy=snowy) if pose is None else env.twin_frame(*pose, snowy=snowy)
 
 
 def _hidden_in_view(env, lookahead_m: float) -> int:

@@ -419,15 +419,18 @@ class LaneKeepingEnv(gym.Env):
         Under a reality profile it is what the real camera delivers: the scene its latency ago, through
         its lens and sensor, and on a dropped frame the previous one again."""
         if self.lens is None:
-            st = self.state
-            img = self.renderer().render(st.x, st.y, st.yaw)
-            return self.snowfall.apply(img, self.steps) if snowy else img
+            return self.twin_frame(self.state.x, self.state.y, self.state.yaw, snowy)
         key = (self.steps, snowy)
         if key not in self._frames:  # one delivered frame per step, however often it is asked for
             self._frames = {k: v for k, v in self._frames.items() if k[0] == self.steps}
             self._frames[key] = self._real_frame(snowy)
         self.frame_dropped = self._frames[key][1]
         return self._frames[key][0]
+
+    def twin_frame(self, x: float, y: float, yaw: float, snowy: bool = True) -> np.ndarray:
+        """The plain twin's camera frame from a pose (no profile's lens or sensor), with this step's snowfall."""
+        img = self.renderer().render(x, y, yaw)
+        return self.snowfall.apply(img, self.steps) if snowy else img
 
     def _real_frame(self, snowy: bool) -> tuple[np.ndarray, bool]:
         c, prng = self.profile.camera, self.camera_rng
