@@ -92,6 +92,42 @@ def test_a_new_episode_starts_the_t265_where_the_car_is():
         core.close()
 
 
+def test_no_sample_of_the_old_route_reaches_the_new_one_through_the_t265s_latency(tmp_path):
+    """Under a T265 with output latency, the samples still on their way when a route ends are the old episode's
+    (delivered before the split). One of them delivered after it started the car's along-track position on the
+    old route: 10 m off, and a HIL session under jetracer-tatami departed 13 times a minute after its first route."""
+    import dataclasses
+
+    from snowlane.hil.twin import TwinConfig, TwinCore
+    from snowlane.sim.reality import TATAMI
+
+    profile = dataclasses.replace(TATAMI, t265=dataclasses.replace(TATAMI.t265, latency_s=0.05, gap_rate_hz=0.0))
+    (tmp_path / "late.json").write_text(profile.to_json())
+    core = TwinCore(TwinConfig(town="alder", seed=700_000_010, duration_s=30.0, camera_size=64,
+                               reality=str(tmp_path / "late.json")))
+    try:
+        t_end, before = None, []
+        for _ in range(600):
+            before = [p for p in core.poses]
+            core.step((1.0 * -0.65, 0.6 * 0.8))  # full lock: the car leaves the lane within seconds
+            if core.episode == 1:
+                t_end = core.t
+                break
+        assert t_end is not None and core.episode_split is not None
+        old, new = core.poses[:core.episode_split], core.poses[core.episode_split:]
+        assert old and max(p.stamp_s for p in old) > t_end - 0.01  # the old route's samples up to its end
+        assert all(p.stamp_s >= t_end - 1e-9 for p in new)
+        start = core.env.state
+        later = list(new)
+        for _ in range(6):  # 0.2 s at rest: the new route's samples arrive, 50 ms late
+            core.step((0.0, 0.0))
+            later += core.poses
+        assert len(later) > 10 and before  # (the old route delivered samples before its end too)
+        assert max(np.hypot(p.x - start.x, p.y - start.y) for p in later) < 0.03
+    finally:
+        core.close()
+
+
 def _bend(radius=1.0, straight_m=2.0, n=2000):
     """A straight, then a 90-degree left turn of ``radius``, then a straight (points every ~2.5 mm)."""
     s = np.linspace(0.0, straight_m, n // 2)

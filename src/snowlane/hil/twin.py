@@ -190,7 +190,9 @@ class TwinCore:
                 self.events[info["event"]] += 1
             if info["event"] == "departure" and self.env.town.in_junction((info["x"], info["y"]), 0.5)[0]:
                 self.departures_at_junctions += 1
-            ended = self._poses(knots)  # the old episode's last samples, before the tracker is re-initialised
+            ended = self._poses(knots)  # the old episode's last samples, before the tracker is re-initialised,
+            ended += self._pending  # with those still on their way (the T265's latency): the car is put back, and
+            self._pending = []  # a sample of the old route delivered in the new one would start it there
             self._new_episode()  # (after them: else the jump to the new start would count as distance for drift)
             self.poses = ended + self._poses([(self.t, self._pose_now())], include_start=True)
             self.episode_split = len(ended)
