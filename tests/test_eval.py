@@ -207,3 +207,25 @@ def test_a_controller_object_runs_the_same_protocol_as_its_name():
     by_name, by_object = evaluate_policy(cfg), evaluate_controller(cfg, make_policy("stanley"))
     assert [r["rmse_m"] for r in by_object["per_route"]] == [r["rmse_m"] for r in by_name["per_route"]]
     assert by_object["seeds"] == by_name["seeds"] == [EVALUATION_SEED_BASE, EVALUATION_SEED_BASE + 1]
+
+
+def test_the_car_stack_drives_the_protocols_routes_and_stops_where_each_ends():
+    """--inputs car: route k is an in-process HIL session on the protocol's route k (same town and route as the
+    env's), stopped at the route's end."""
+    from snowlane.experiment.car_eval import car_route
+
+    cfg = EvalConfig(policy="stanley", routes=1, max_route_s=3.0, workers=1, inputs="car")
+    env_row = evaluate_policy(EvalConfig(policy="stanley", routes=1, max_route_s=3.0, workers=1))["per_route"][0]
+    row = car_route(cfg, 0)
+    assert (row["town"], row["seed"]) == (env_row["town"], env_row["seed"])
+    assert row["route_length_m"] == pytest.approx(env_row["route_length_m"])  # the same route
+    assert row["event"] == "time-limit" and row["steps"] == 90 and row["distance_m"] > 1.0
+    assert row["rmse_m"] < 0.05
+    parked = car_route(EvalConfig(policy="none", routes=1, max_route_s=20.0, workers=1, inputs="car"), 0)
+    assert parked["event"] == "stall" and parked["stall"] == 1 and parked["steps"] < 300  # stopped at the stall
+    assert main(["eval", "stanley", "--inputs", "car", "--routes", "1", "--max-route-s", "1", "--workers", "1",
+                 "--json"]) == 0
+    assert main(["eval", "stanley", "--inputs", "car", "--routes", "1", "--test-alpha", "0.1"]) == 2
+    for bad in ({"test_alpha": 0.1}, {"record": "runs/x"}, {"dead_time_s": 0.1}, {"image": "black"}):
+        with pytest.raises(ValueError, match="--inputs car"):
+            EvalConfig(inputs="car", **bad).validate()

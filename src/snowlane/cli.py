@@ -167,7 +167,13 @@ def _show_drive(s: dict) -> str:
 
 
 def _eval(p: Parsed) -> dict:
-    res = evaluate_policy(p[EvalConfig])
+    cfg = p[EvalConfig]
+    if cfg.inputs == "car":
+        from snowlane.experiment.car_eval import evaluate_on_car
+
+        res = evaluate_on_car(cfg)
+    else:
+        res = evaluate_policy(cfg)
     if not p.per_route:
         res.pop("per_route")
     return res

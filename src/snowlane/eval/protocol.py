@@ -27,6 +27,9 @@ from snowlane.sim.reality import load_profile
 from snowlane.sim.town import TOWN_NAMES
 from snowlane.sim.wrappers import IMAGE_ABLATIONS, ActionDeadTime, ImageAblation, RandomActionPerturbation
 
+INPUTS = ("truth", "perceived", "perceived+map", "modelled", "car")
+"""What ``--inputs`` may name (see :attr:`EvalConfig.inputs`)."""
+
 
 @dataclass(frozen=True)
 class EvalConfig:
@@ -59,7 +62,9 @@ class EvalConfig:
     (desnowing + centreline DCNN on the snowy camera frame, d and phi derived from the cubic) or
     'perceived+map' (perceived, but the route map inside junctions, where the camera cannot see
     which way the route turns) or 'modelled' (the truth turned into what a car's perception reports, by the
-    perception error model of ``--perception-error``, fitted on its recorded frames; the map inside junctions)."""
+    perception error model of ``--perception-error``, fitted on its recorded frames; the map inside junctions) or
+    'car' (the car's own stack drives each route, as in a HIL session: the HIL twin's T265, servo and ESC, and the
+    car's perception, filter, map aid and curve speed limit)."""
     perception_error: str = ""
     """--inputs modelled: the perception error model (JSON, ``snowlane.transfer.perception_error``)."""
     record: str = ""
@@ -92,8 +97,14 @@ class EvalConfig:
             raise ValueError(f"dead_time_s must be >= 0, got {self.dead_time_s}")
         if self.image not in IMAGE_ABLATIONS:
             raise ValueError(f"image must be one of {', '.join(IMAGE_ABLATIONS)}, got {self.image!r}")
-        if self.inputs not in ("truth", "perceived", "perceived+map", "modelled"):
-            raise ValueError(f"inputs must be 'truth', 'perceived', 'perceived+map' or 'modelled', got {self.inputs!r}")
+        if self.inputs not in INPUTS:
+            raise ValueError(f"inputs must be one of {', '.join(map(repr, INPUTS))}, got {self.inputs!r}")
+        if self.inputs == "car":
+            for name, off in (("test_alpha", 0.0), ("dead_time_s", 0.0), ("record", ""), ("image", "camera"),
+                              ("hide_kinematics", False)):
+                if getattr(self, name) != off:
+                    raise ValueError(f"--inputs car: {name.replace('_', '-')} is not available (the car stack drives "
+                                     f"as on the car; record a HIL session instead)")
         if (self.inputs == "modelled") != bool(self.perception_error):
             raise ValueError("--inputs modelled needs --perception-error FILE, and --perception-error needs --inputs modelled")
         if self.perception_error:
@@ -174,7 +185,9 @@ def _observation_mode(cfg: EvalConfig, policy) -> str:
 def _worker(args) -> list[dict]:
 
     torch.set_num_threads(1)
-    cfg, ks = args
+    cfg, ks, route = args
+    if route is not None:  # another driver of the routes (the car's stack: snowlane.experiment.car_eval)
+        return [route(cfg, k) for k in ks]
     policy = make_policy(cfg.policy)
     return [_run_route(cfg, k, policy) for k in ks]
 
@@ -205,8 +218,10 @@ def t_interval(values) -> tuple[float, float]:
     return float(v.mean() - half), float(v.mean() + half)
 
 
-def evaluate_policy(cfg: EvalConfig) -> dict:
-    """Run the protocol and aggregate; routes in parallel.
+def evaluate_policy(cfg: EvalConfig, route=None) -> dict:
+    """Run the protocol and aggregate; routes in parallel. ``route(cfg, k) -> dict``, when given, drives route
+    ``k`` instead of the env (a module-level function: it goes to the worker processes), with :func:`_run_route`'s
+    keys.
 
     ``cfg.policy`` may list several checkpoints (comma-separated, e.g. the same algorithm trained
     with different seeds): each runs the same routes, and the result adds per-checkpoint rows and
@@ -214,7 +229,7 @@ def evaluate_policy(cfg: EvalConfig) -> dict:
     """
     names = [n.strip() for n in cfg.policy.split(",") if n.strip()]
     if len(names) > 1:
-        parts = [evaluate_policy(replace(cfg, policy=n)) for n in names]
+        parts = [evaluate_policy(replace(cfg, policy=n), route) for n in names]
         pooled = aggregate(cfg, [r for part in parts for r in part["per_route"]])
         pooled["checkpoints"] = names
         pooled["per_checkpoint"] = [{k: part[k] for k in ("policy", "rmse_m", "nrmse", "std_m", "completion",
@@ -227,14 +242,16 @@ def evaluate_policy(cfg: EvalConfig) -> dict:
             pooled[k] = float(np.mean([part[k] for part in parts]))
         return pooled
     cfg.validate()
-    _observation_mode(cfg, make_policy(cfg.policy))  # fail fast (unknown name, bad checkpoint) before forking
+    policy = make_policy(cfg.policy)  # fail fast (unknown name, bad checkpoint) before forking
+    if route is None:
+        _observation_mode(cfg, policy)
     workers = cfg.workers or os.cpu_count() or 1
     chunks = [list(range(i, cfg.routes, workers)) for i in range(min(workers, cfg.routes))]
     if workers == 1:
-        per_route = _worker((cfg, list(range(cfg.routes))))
+        per_route = _worker((cfg, list(range(cfg.routes)), route))
     else:
         with ProcessPoolExecutor(max_workers=len(chunks)) as pool:
-            per_route = [r for part in pool.map(_worker, [(cfg, c) for c in chunks]) for r in part]
+            per_route = [r for part in pool.map(_worker, [(cfg, c, route) for c in chunks]) for r in part]
     per_route.sort(key=lambda r: r["route"])
     return aggregate(cfg, per_route)
 

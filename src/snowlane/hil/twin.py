@@ -180,7 +180,9 @@ class TwinCore:
         self.distance_m += abs(info["speed_mps"]) * self.dt
         truth = {"x": info["x"], "y": info["y"], "yaw": info["yaw"], "v": info["speed_mps"],
                  "d": info["lateral_error_m"], "phi": info["heading_error_rad"], "steering_applied": self.applied[0],
-                 "throttle_applied": self.applied[1], "episode": float(self.episode), "event": info["event"]}
+                 "throttle_applied": self.applied[1], "episode": float(self.episode), "event": info["event"],
+                 "progress_m": info["progress_m"], "route_length_m": info["route_length_m"],
+                 "lane_width_m": info["lane_width_m"]}
         after = self._pose_now()
         h = self.env.config.physics.physics_dt_s
         knots = [(self.t - self.dt, before)] + [(self.t - self.dt + (i + 1) * h, _world_pose(st))
@@ -228,7 +230,8 @@ def _world_pose(st) -> np.ndarray:
 def run_inprocess(core: TwinCore, stack, steps: int, after_step=None) -> list[dict]:
     """The same session without Zenoh: every message still goes through the codecs (for the
     lock-step equivalence test, quick local runs and ``snowlane record``). ``after_step(truth, frame,
-    frame_stamp, true_coef, stack)`` sees each period once it ran (frame None: the camera dropped it)."""
+    frame_stamp, true_coef, stack)`` sees each period once it ran (frame None: the camera dropped it); a true
+    answer from it ends the run there."""
     drops = codec.DropCounter()
     episode = -1
     truths = []
@@ -253,6 +256,6 @@ def run_inprocess(core: TwinCore, stack, steps: int, after_step=None) -> list[di
             servo, esc = stack.servo_esc(cmd)
             got = codec.decode_command(codec.encode_command(servo, esc, cmd.stamp_s), drops)
             truths.append(core.step(got[:2]))
-        if after_step is not None:
-            after_step(truths[-1], image, stamp, coef, stack)
+        if after_step is not None and after_step(truths[-1], image, stamp, coef, stack):
+            break
     return truths
