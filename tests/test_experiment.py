@@ -90,3 +90,18 @@ def test_every_row_is_scored_with_the_pipeline_the_car_recorded_and_fine_tuned_w
     assert [type(c).__name__ for c in seen] == ["RecordConfig", "EvalConfig", "EvalConfig"]
     assert [c.desnow for c in seen] == [False, False, False]
     assert seen[1].centerline_weights == "adapted.pt" and seen[2].centerline_weights == ""
+
+
+def test_the_experiment_scores_on_the_car_stack_when_asked(capsys):
+    from dataclasses import replace
+
+    from snowlane.eval.protocol import EvalConfig, evaluate_policy
+    from snowlane.experiment.car_eval import evaluate_on_car
+    from snowlane.experiment.transfer import _score
+
+    assert main(["transfer", "experiment", "--inputs", "modelled"]) == 2
+    assert "inputs must be one of" in capsys.readouterr().err
+    car = _score(ExperimentConfig(routes=1, max_route_s=2.0, inputs="car"), "stanley", "twin", adapted=False)
+    same = EvalConfig(policy="stanley", routes=1, max_route_s=2.0, reality="twin", workers=1, desnow=False)
+    assert car["rmse_m"] == evaluate_on_car(replace(same, inputs="car"))["rmse_m"]
+    assert car["rmse_m"] != evaluate_policy(replace(same, inputs="perceived+map"))["rmse_m"]  # not the env's drive

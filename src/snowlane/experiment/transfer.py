@@ -37,6 +37,7 @@ import numpy as np
 
 from snowlane.agents.registry import checkpoint_path
 from snowlane.eval.protocol import EvalConfig, evaluate_policy
+from snowlane.experiment.car_eval import evaluate_on_car
 from snowlane.hil.car import CarNodeConfig
 from snowlane.hil.record import RecordConfig, record
 from snowlane.plotting import pyplot
@@ -73,7 +74,8 @@ class ExperimentConfig:
     """Fine-tuning env steps (twin, hybrid) or updates (offline and the baselines); the rest of each fine-tuning is
     'snowlane fine-tune''s defaults (its scoring on held-out routes and the policy it keeps included)."""
     inputs: str = "perceived+map"
-    """What the policies read in the scoring: the car's inputs."""
+    """What the policies read in the scoring: the car's inputs ('perceived+map', in the env) or 'car' (each route
+    driven by the car's own stack, as ``snowlane eval --inputs car``)."""
     fine_tune_inputs: str = FineTuneConfig.inputs
     """What the policy reads while fine-tuning in the calibrated twin ('snowlane fine-tune --inputs'): 'perceived'
     (the car's pipeline on the twin's frames), 'truth' (fast) or 'modelled'."""
@@ -121,12 +123,18 @@ class ExperimentConfig:
         if self.driver not in ("policy", "manual"):
             raise ValueError(f"driver must be 'policy' or 'manual', got {self.driver!r}")
 
+        if self.inputs not in SCORED_INPUTS:
+            raise ValueError(f"inputs must be one of {', '.join(SCORED_INPUTS)}, got {self.inputs!r}")
         if self.fine_tune_inputs not in INPUTS:
             raise ValueError(f"fine_tune_inputs must be one of {', '.join(INPUTS)}, got {self.fine_tune_inputs!r}")
         load_profile(self.reality)
         for p in policies:
             if not checkpoint_path(p).exists():
                 raise ValueError(f"policy {p!r}: no such shipped policy or checkpoint")
+
+
+SCORED_INPUTS = ("perceived+map", "car", "perceived", "truth")
+"""What the scoring may feed the policies (``snowlane eval --inputs``; 'modelled' needs a model of the reality)."""
 
 
 # ---------------------------------------------------------------------------- cells
@@ -136,10 +144,11 @@ CAR_DESNOWS = CarNodeConfig.desnow
 def _score(cfg: ExperimentConfig, policy: str, reality: str, adapted: bool = True) -> dict:
     """Evaluation routes of ``reality``; ``adapted``: with the experiment's perception (else the twin's own). The car's
     pipeline, as recorded and fine-tuned: no desnowing (and 'fine-tune perception' adapts the DCNN on raw frames)."""
-    r = evaluate_policy(EvalConfig(policy=policy, routes=cfg.routes, reality=reality, inputs=cfg.inputs,
-                                   max_route_s=cfg.max_route_s, workers=1, desnow=CAR_DESNOWS,
-                                   centerline_weights=cfg.centerline_weights if adapted else "",
-                                   camera_calibration=cfg.camera_calibration if adapted else ""))
+    ecfg = EvalConfig(policy=policy, routes=cfg.routes, reality=reality, inputs=cfg.inputs,
+                      max_route_s=cfg.max_route_s, workers=1, desnow=CAR_DESNOWS,
+                      centerline_weights=cfg.centerline_weights if adapted else "",
+                      camera_calibration=cfg.camera_calibration if adapted else "")
+    r = evaluate_on_car(ecfg) if cfg.inputs == "car" else evaluate_policy(ecfg)
     return {k: r[k] for k in ("rmse_m", "departures", "departures_per_km", "completion", "distance_km", "mean_speed_mps")} | \
         {"rmse_ci95": r["ci95"]["rmse_m"]}
 
