@@ -157,18 +157,24 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
     info = log.last_info
     at_junction = bool(env.town.in_junction((info["x"], info["y"]), 0.5)[0])
     env.close()
-    lat, speed, steer, trunc = log.lateral_error_m, log.speed_mps, log.steering, log.event == "time-limit"
-    return {"route": index, "seed": seed, "town": info["town"], **lateral_metrics(lat, info["lane_width_m"]),
-            "distance_m": float(info["progress_m"]), "route_length_m": float(info["route_length_m"]),
-            "completion": float(info["progress_m"] / info["route_length_m"]),
-            "departure": int(info["event"] == "departure"),
-            "departure_at_junction": int(info["event"] == "departure" and at_junction),
-            "collision": int(info["event"] == "collision"),
-            "stall": int(info["event"] == "stall"),
+    trunc = log.event == "time-limit"
+    return route_row(index, seed, info, info["event"] or ("time-limit" if trunc else None), at_junction,
+                     log.lateral_error_m, log.speed_mps, log.steering)
+
+
+def route_row(index: int, seed: int, last: dict, event: str | None, at_junction: bool, lateral, speed,
+              steering) -> dict:
+    """One route's result: ``last`` has the route's final town, lane width, progress, length and position; the
+    arrays are per step."""
+    lat, steer = np.asarray(lateral, float), np.asarray(steering, float)
+    return {"route": index, "seed": seed, "town": last["town"], **lateral_metrics(lat, last["lane_width_m"]),
+            "distance_m": float(last["progress_m"]), "route_length_m": float(last["route_length_m"]),
+            "completion": float(last["progress_m"] / last["route_length_m"]),
+            "departure": int(event == "departure"), "departure_at_junction": int(event == "departure" and at_junction),
+            "collision": int(event == "collision"), "stall": int(event == "stall"),
             "mean_speed_mps": float(np.mean(speed)),
             "steering_smoothness": float(np.sqrt(np.mean(np.diff(steer) ** 2))) if len(steer) > 1 else 0.0,
-            "steps": len(lat), "event": info["event"] or ("time-limit" if trunc else None),
-            "x": info["x"], "y": info["y"]}
+            "steps": len(lat), "event": event, "x": last["x"], "y": last["y"]}
 
 
 def _observation_mode(cfg: EvalConfig, policy) -> str:

@@ -10,17 +10,14 @@ map aid at junctions, sharp curves and refused perceptions, the curve speed limi
 
 from __future__ import annotations
 
-import numpy as np
-
-from snowlane.contract.metrics import lateral_metrics
-from snowlane.eval.protocol import EvalConfig, evaluate_policy
+from snowlane.eval.protocol import EvalConfig, evaluate_policy, route_row
 from snowlane.hil.car import CarNodeConfig, build_stack
 from snowlane.hil.twin import TwinConfig, TwinCore, run_inprocess
 from snowlane.seeds import EVALUATION_SEED_BASE
 
 
 def car_route(cfg: EvalConfig, k: int) -> dict:
-    """Route ``k`` of the protocol, driven by the car stack; the keys of ``snowlane.eval.protocol._run_route``."""
+    """Route ``k`` of the protocol, driven by the car stack (:func:`snowlane.eval.protocol.route_row`'s keys)."""
     towns = [t.strip() for t in cfg.towns.split(",")]
     index = cfg.seed_offset + k
     seed = EVALUATION_SEED_BASE + index
@@ -37,18 +34,9 @@ def car_route(cfg: EvalConfig, k: int) -> dict:
         town = core.env.town.name
     finally:
         core.close()
-    last = truths[-1]
-    lat = np.array([t["d"] for t in truths])
-    steer = np.array([t["steering_applied"] for t in truths])
-    event = last["event"] or "time-limit"
-    return {"route": index, "seed": seed, "town": town, **lateral_metrics(lat, last["lane_width_m"]),
-            "distance_m": float(last["progress_m"]), "route_length_m": float(last["route_length_m"]),
-            "completion": float(last["progress_m"] / last["route_length_m"]),
-            "departure": int(event == "departure"), "departure_at_junction": int(event == "departure" and at_junction),
-            "collision": int(event == "collision"), "stall": int(event == "stall"),
-            "mean_speed_mps": float(np.mean([t["v"] for t in truths])),
-            "steering_smoothness": float(np.sqrt(np.mean(np.diff(steer) ** 2))) if len(steer) > 1 else 0.0,
-            "steps": len(truths), "event": event, "x": last["x"], "y": last["y"]}
+    last = {**truths[-1], "town": town}
+    return route_row(index, seed, last, last["event"] or "time-limit", at_junction, [t["d"] for t in truths],
+                     [t["v"] for t in truths], [t["steering_applied"] for t in truths])
 
 
 def evaluate_on_car(cfg: EvalConfig) -> dict:
