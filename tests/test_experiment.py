@@ -79,7 +79,7 @@ def test_every_row_is_scored_with_the_pipeline_the_car_recorded_and_fine_tuned_w
     from snowlane.experiment import transfer as tx
 
     seen = []
-    monkeypatch.setattr(tx, "evaluate_policy", lambda c: seen.append(c) or {
+    monkeypatch.setattr(tx, "evaluate", lambda c: seen.append(c) or {
         "rmse_m": 0.1, "departures": 0, "departures_per_km": 0.0, "completion": 1.0, "distance_km": 0.1,
         "mean_speed_mps": 1.0, "ci95": {"rmse_m": [0.1, 0.1]}})
     monkeypatch.setattr(tx, "record", lambda c: seen.append(c))

@@ -31,7 +31,7 @@ from snowlane.agents.config import ALGORITHMS
 from snowlane.agents.curves import plot_training
 from snowlane.agents.train import TrainConfig, train
 from snowlane.eval.drive import DriveConfig, drive
-from snowlane.eval.protocol import EvalConfig, evaluate_policy, format_table
+from snowlane.eval.protocol import EvalConfig, format_table
 from snowlane.eval.sweep import SweepConfig, run_sweeps
 from snowlane.eval.table import TableConfig, make_table
 from snowlane.experiment.transfer import ExperimentConfig, format_experiment, run_experiment
@@ -167,13 +167,9 @@ def _show_drive(s: dict) -> str:
 
 
 def _eval(p: Parsed) -> dict:
-    cfg = p[EvalConfig]
-    if cfg.inputs == "car":
-        from snowlane.experiment.car_eval import evaluate_on_car
+    from snowlane.experiment.car_eval import evaluate
 
-        res = evaluate_on_car(cfg)
-    else:
-        res = evaluate_policy(cfg)
+    res = evaluate(p[EvalConfig])
     if not p.per_route:
         res.pop("per_route")
     return res

@@ -117,11 +117,10 @@ class EvalConfig:
 
 def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
 
-    towns = [t.strip() for t in cfg.towns.split(",")]
-    index = cfg.seed_offset + k
+    town, index, seed = route_place(cfg, k)
     obs_mode = _observation_mode(cfg, policy)
     size = getattr(policy, "image_size", 64)
-    env = LaneKeepingEnv(observation=obs_mode, town=towns[index % len(towns)], friction=cfg.friction, snow=cfg.snow,
+    env = LaneKeepingEnv(observation=obs_mode, town=town, friction=cfg.friction, snow=cfg.snow,
                          hidden_markers=cfg.hidden_markers, width=size, height=size,
                          max_episode_s=cfg.max_route_s, map_in_junctions=cfg.inputs in ("perceived+map", "modelled"),
                          perceived_kinematics=cfg.inputs in ("perceived", "perceived+map") and obs_mode == "image",
@@ -142,7 +141,6 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
         wrapped = ActionDeadTime(wrapped, cfg.dead_time_s)
     if cfg.test_alpha > 0:
         wrapped = RandomActionPerturbation(wrapped, cfg.test_alpha, seed=EVALUATION_SEED_BASE + index)
-    seed = EVALUATION_SEED_BASE + index
     recorder = None
     if cfg.record:
 
@@ -160,6 +158,13 @@ def _run_route(cfg: EvalConfig, k: int, policy) -> dict:
     trunc = log.event == "time-limit"
     return route_row(index, seed, info, info["event"] or ("time-limit" if trunc else None), at_junction,
                      log.lateral_error_m, log.speed_mps, log.steering)
+
+
+def route_place(cfg: EvalConfig, k: int) -> tuple[str, int, int]:
+    """Route ``k``'s town, index (``k`` after ``seed_offset``) and env seed."""
+    towns = [t.strip() for t in cfg.towns.split(",")]
+    index = cfg.seed_offset + k
+    return towns[index % len(towns)], index, EVALUATION_SEED_BASE + index
 
 
 def route_row(index: int, seed: int, last: dict, event: str | None, at_junction: bool, lateral, speed,
@@ -226,7 +231,7 @@ def t_interval(values) -> tuple[float, float]:
 
 def evaluate_policy(cfg: EvalConfig, route=None) -> dict:
     """Run the protocol and aggregate; routes in parallel. ``route(cfg, k) -> dict``, when given, drives route
-    ``k`` instead of the env (a module-level function: it goes to the worker processes), with :func:`_run_route`'s
+    ``k`` instead of the env (a module-level function: it goes to the worker processes), with :func:`route_row`'s
     keys.
 
     ``cfg.policy`` may list several checkpoints (comma-separated, e.g. the same algorithm trained

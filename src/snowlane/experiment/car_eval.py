@@ -10,18 +10,15 @@ map aid at junctions, sharp curves and refused perceptions, the curve speed limi
 
 from __future__ import annotations
 
-from snowlane.eval.protocol import EvalConfig, evaluate_policy, route_row
+from snowlane.eval.protocol import EvalConfig, evaluate_policy, route_place, route_row
 from snowlane.hil.car import CarNodeConfig, build_stack
 from snowlane.hil.twin import TwinConfig, TwinCore, run_inprocess
-from snowlane.seeds import EVALUATION_SEED_BASE
 
 
 def car_route(cfg: EvalConfig, k: int) -> dict:
     """Route ``k`` of the protocol, driven by the car stack (:func:`snowlane.eval.protocol.route_row`'s keys)."""
-    towns = [t.strip() for t in cfg.towns.split(",")]
-    index = cfg.seed_offset + k
-    seed = EVALUATION_SEED_BASE + index
-    twin = TwinConfig(town=towns[index % len(towns)], seed=seed, duration_s=cfg.max_route_s, snow=cfg.snow,
+    town, index, seed = route_place(cfg, k)
+    twin = TwinConfig(town=town, seed=seed, duration_s=cfg.max_route_s, snow=cfg.snow,
                       friction=cfg.friction, hidden_markers=cfg.hidden_markers, reality=cfg.reality)
     car = CarNodeConfig(policy=cfg.policy, centerline_weights=cfg.centerline_weights,
                         camera_calibration=cfg.camera_calibration, desnow=cfg.desnow)
@@ -31,10 +28,10 @@ def car_route(cfg: EvalConfig, k: int) -> dict:
         truths = run_inprocess(core, stack, int(round(cfg.max_route_s / core.dt)),
                                after_step=lambda truth, *_: core.episode > 0)  # the route ended: stop there
         at_junction = core.departures_at_junctions > 0
-        town = core.env.town.name
+        name = core.env.town.name
     finally:
         core.close()
-    last = {**truths[-1], "town": town}
+    last = {**truths[-1], "town": name}
     return route_row(index, seed, last, last["event"] or "time-limit", at_junction, [t["d"] for t in truths],
                      [t["v"] for t in truths], [t["steering_applied"] for t in truths])
 
@@ -42,3 +39,8 @@ def car_route(cfg: EvalConfig, k: int) -> dict:
 def evaluate_on_car(cfg: EvalConfig) -> dict:
     """:func:`snowlane.eval.protocol.evaluate_policy` with every route driven by the car stack."""
     return evaluate_policy(cfg, route=car_route)
+
+
+def evaluate(cfg: EvalConfig) -> dict:
+    """The protocol as ``cfg.inputs`` asks: through the car stack for 'car', else in the env."""
+    return evaluate_on_car(cfg) if cfg.inputs == "car" else evaluate_policy(cfg)

@@ -36,8 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from snowlane.agents.registry import checkpoint_path
-from snowlane.eval.protocol import EvalConfig, evaluate_policy
-from snowlane.experiment.car_eval import evaluate_on_car
+from snowlane.eval.protocol import EvalConfig
+from snowlane.experiment.car_eval import evaluate
 from snowlane.hil.car import CarNodeConfig
 from snowlane.hil.record import RecordConfig, record
 from snowlane.plotting import pyplot
@@ -148,7 +148,7 @@ def _score(cfg: ExperimentConfig, policy: str, reality: str, adapted: bool = Tru
                       max_route_s=cfg.max_route_s, workers=1, desnow=CAR_DESNOWS,
                       centerline_weights=cfg.centerline_weights if adapted else "",
                       camera_calibration=cfg.camera_calibration if adapted else "")
-    r = evaluate_on_car(ecfg) if cfg.inputs == "car" else evaluate_policy(ecfg)
+    r = evaluate(ecfg)
     return {k: r[k] for k in ("rmse_m", "departures", "departures_per_km", "completion", "distance_km", "mean_speed_mps")} | \
         {"rmse_ci95": r["ci95"]["rmse_m"]}
 
