@@ -1,5 +1,6 @@
 """snowlane transfer experiment: the grid of cells, the gap closed, the table and the figure."""
 
+import dataclasses
 import json
 
 import pytest
@@ -26,6 +27,37 @@ def test_a_tiny_grid_runs_end_to_end(tmp_path, driver):
     assert (tmp_path / "cells" / "ddpg-offline-m0.15-s0" / "policy.pt").exists()
     recorded = tmp_path / "data" / ("manual-s0" if driver == "manual" else "ddpg-s0") / "session-000" / "session.mcap"
     assert recorded.exists()  # who drove: the policy, or the (emulated) person
+    again = run_experiment(dataclasses.replace(cfg, workers=2))  # the same grid: every cell read back, none recomputed
+    assert all(c["cached"] for c in again["cells"])
+    assert json.dumps(again["rows"], default=float) == json.dumps(r["rows"], default=float)  # NaN-safe equality
+
+
+def test_a_cell_is_recomputed_only_when_what_it_depends_on_changes(monkeypatch, tmp_path):
+    import snowlane.experiment.transfer as tx
+
+    calls = []
+
+    def compute(cell, folder):
+        calls.append(cell["row"])
+        return {"rmse_m": 0.01 * len(calls), "wall_s": 1.0}
+
+    monkeypatch.setattr(tx, "_compute_cell", compute)
+    base = dataclasses.asdict(ExperimentConfig(out=str(tmp_path)))
+    cell = {"config": base, "policy": "ar-rdpg", "row": "twin", "minutes": 5.0, "seed": 0, "data": "d"}
+    first = tx.run_cell(cell)
+    assert tx.run_cell(cell) == {**first, "cached": True} and calls == ["twin"]
+    # a wider grid around the same cell (more minutes, seeds, methods, workers) reads it back
+    wider = {**cell, "config": {**base, "minutes": "1,2,5", "seeds": 5, "method": "twin,hybrid", "workers": 2}}
+    assert tx.run_cell(wider)["rmse_m"] == first["rmse_m"] and len(calls) == 1
+    # what the cell computes from does not: the scoring routes, the fine-tuning steps, its data
+    for changed in ({**cell, "config": {**base, "routes": 3}}, {**cell, "config": {**base, "steps": 10}},
+                    {**cell, "data": "other"}):
+        assert "cached" not in tx.run_cell(changed)
+    assert len(calls) == 4
+    (tx.cell_folder(cell) / "result.json").write_text("{not json")  # a damaged store is recomputed, not fatal
+    assert "cached" not in tx.run_cell(cell) and len(calls) == 5
+    assert tx.cell_folder(cell).name == "ar-rdpg-twin-m5-s0"
+    assert tx.cell_folder({**cell, "row": "twin (ideal)", "minutes": 0.0, "seed": -1}).name == "ar-rdpg-twin-(ideal)"
 
 
 def test_the_gap_closed_and_its_interval_over_seeds():

@@ -19,8 +19,9 @@ row drives the twin with the twin's own perception; every other row uses the exp
 perception, camera calibration, when given). Cells run in local processes (``workers``), or on a Ray cluster
 (``--ray ADDRESS``; ``pip install snowlane[cluster]``).
 
-Files in ``out``: ``data/s<seed>/`` (recordings), ``cells/<row>-m<m>-s<seed>/`` (identification,
-fine-tuned policy, its report), ``experiment.json`` and ``gap_closed.png``.
+Files in ``out``: ``data/<policy>-s<seed>/`` (recordings), ``cells/<policy>-<row>[-m<m>-s<seed>]/`` (identification,
+fine-tuned policy, its report, and ``result.json``: a rerun of the same command, or of a grid extended by minutes,
+seeds or methods, reads the cells it already has), ``experiment.json`` and ``gap_closed.png``.
 """
 
 from __future__ import annotations
@@ -153,17 +154,52 @@ def _score(cfg: ExperimentConfig, policy: str, reality: str, adapted: bool = Tru
         {"rmse_ci95": r["ci95"]["rmse_m"]}
 
 
+GRID_FIELDS = ("policy", "method", "baselines", "minutes", "seeds", "out", "workers", "ray", "progress")
+"""Config fields that say which cells to run, not what one cell computes: a cell's stored result survives them."""
+
+
+def _fingerprint(cell: dict) -> dict:
+    """What a cell's result depends on: its own row, policy, minutes, seed and data, and every config field that is
+    not one of ``GRID_FIELDS``."""
+    return {**{k: v for k, v in cell.items() if k != "config"},
+            "config": {k: v for k, v in cell["config"].items() if k not in GRID_FIELDS}}
+
+
+def cell_folder(cell: dict) -> Path:
+    name = cell["row"] if cell["seed"] < 0 else f"{cell['row']}-m{cell['minutes']:g}-s{cell['seed']}"
+    return Path(cell["config"]["out"]) / "cells" / f"{Path(cell['policy']).stem}-{name}".replace(" ", "-")
+
+
 def run_cell(cell: dict) -> dict:
-    """One cell (a plain dict in and out: it travels to worker processes and Ray tasks)."""
+    """One cell (a plain dict in and out: it travels to worker processes and Ray tasks). A cell whose
+    ``result.json`` in its folder was computed from the same fingerprint is read back, not recomputed: an interrupted
+    grid resumes, and a grid extended by minutes, seeds or methods runs only its new cells."""
+    folder = cell_folder(cell)
+    stored = folder / "result.json"
+    if stored.exists():
+        try:
+            got = json.loads(stored.read_text())
+        except (OSError, ValueError):
+            got = {}
+        if got.get("fingerprint") == json.loads(json.dumps(_fingerprint(cell), default=float)):
+            return {**cell, **got["result"], "cached": True}
+    result = _compute_cell(cell, folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = stored.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"fingerprint": _fingerprint(cell), "result": result}, indent=1, default=float))
+    tmp.replace(stored)
+    return {**cell, **result}
+
+
+def _compute_cell(cell: dict, folder: Path) -> dict:
     cfg = ExperimentConfig(**cell["config"])
     t0 = time.time()
     row, policy = cell["row"], cell["policy"]
     if row in ("zero-shot", "domain-randomised"):
-        return {**cell, **_score(cfg, cell["checkpoint"], cfg.reality), "wall_s": round(time.time() - t0, 1)}
+        return {**_score(cfg, cell["checkpoint"], cfg.reality), "wall_s": round(time.time() - t0, 1)}
     if row == "twin (ideal)":
         # the ideal: the sim policy where it was trained, with the perception trained there
-        return {**cell, **_score(cfg, cell["checkpoint"], "twin", adapted=False), "wall_s": round(time.time() - t0, 1)}
-    folder = Path(cfg.out) / "cells" / f"{Path(policy).stem}-{row}-m{cell['minutes']:g}-s{cell['seed']}"
+        return {**_score(cfg, cell["checkpoint"], "twin", adapted=False), "wall_s": round(time.time() - t0, 1)}
     folder.mkdir(parents=True, exist_ok=True)
     data = cell["data"]
     method = "offline" if row in BASELINES else row
@@ -178,8 +214,7 @@ def run_cell(cell: dict) -> dict:
         eval_every=min(FineTuneConfig.eval_every, cfg.steps), seed=cell["seed"], progress=False,
         inputs=cfg.fine_tune_inputs, from_scratch=row in BASELINES, bc_alpha=0.0 if row == "bc-scratch" else -1.0,
         critic_warmup=0 if row == "bc-scratch" else min(FineTuneConfig.critic_warmup, cfg.steps // 3)))
-    return {**cell, **_score(cfg, ft["out"], cfg.reality), "fine_tune_wall_s": ft["wall_s"],
-            "wall_s": round(time.time() - t0, 1)}
+    return {**_score(cfg, ft["out"], cfg.reality), "fine_tune_wall_s": ft["wall_s"], "wall_s": round(time.time() - t0, 1)}
 
 
 def _cells(cfg: ExperimentConfig, data: dict) -> list[dict]:
@@ -224,7 +259,7 @@ def _map(cfg: ExperimentConfig, cells: list[dict], say) -> list[dict]:
         for k, c in enumerate(cells):
             res.append(run_cell(c))
             say(f"  cell {k + 1}/{len(cells)}: {c['row']} m={c['minutes']:g} seed {c['seed']}: "
-                f"RMSE {res[-1]['rmse_m']:.4f} m ({res[-1]['wall_s']:.0f} s)")
+                f"RMSE {res[-1]['rmse_m']:.4f} m ({res[-1]['wall_s']:.0f} s{', stored' if res[-1].get('cached') else ''})")
         return res
     with ProcessPoolExecutor(cfg.workers) as pool:
         return list(pool.map(run_cell, cells))
