@@ -82,9 +82,9 @@ class ExperimentConfig:
     (the car's pipeline on the twin's frames), 'truth' (fast) or 'modelled'."""
     driver: str = "policy"
     """Who drives the recorded minutes: 'policy' (the sim policy itself) or 'manual' (a person with a gamepad; here the
-    emulated driver). On jetracer-tatami the sim policy leaves the lane every few metres, so its drives barely
-    excite the car: identified from them, the calibrated twin was wrong (dead time +20 ms, no drive fit) and
-    fine-tuning in it made the policy worse, where the same fine-tuning on 5 manual minutes helped
+    emulated driver). Recordings before session 32's fix of the twin's T265 latency left the lane every few metres
+    after their first route, and the twin identified from them was wrong (dead time +20 ms, no drive fit); since,
+    5 minutes of AR-RDPG driving tatami (with --excite) give 10-11 drives and a dead time of 79-87 ms for 80
     (docs/transfer.md)."""
     excite: bool = True
     """Superimpose the identification signal on the recorded drives (record --excite: the dead time and lags need
