@@ -264,8 +264,15 @@ def test_a_policy_with_an_action_history_fine_tunes_in_the_calibrated_twin(drive
     too, and the result is a policy of the same kind."""
     r = fine_tune(drives, FineTuneConfig(policy="ddpg-car", out=str(tmp_path), method="twin", calibrated="twin",
                                          inputs="truth", steps=300, eval_every=300, critic_warmup=100, eval_routes=1,
-                                         eval_max_s=6.0, progress=False, seed=1))
+                                         eval_max_s=6.0, progress=False, seed=1, save_scored=True))
     assert r["before"]["failures"] == 0 and r["after"]["failures"] == 0 and r["after"]["metres"] > 4
+    # --save-scored: every scored policy, the input's included, in the shipped format; the kept one is policy.pt's
+    scored = {int(f.stem.split("-")[1]): torch.load(f, weights_only=True) for f in (tmp_path / "scored").glob("step-*.pt")}
+    assert sorted(scored) == [h["step"] for h in r["history"]] == [0, 300]
+    kept, start = torch.load(r["out"], weights_only=True), torch.load(load_agent("ddpg-car").path, weights_only=True)
+    same = lambda a, b: all(torch.equal(a["nets"]["actor"][k], b["nets"]["actor"][k]) for k in a["nets"]["actor"])  # noqa: E731
+    assert same(scored[0], start) and same(scored[r["kept"]["step"]], kept)
+    assert not same(scored[300], start)  # the actor moved in 300 steps
     assert r["after"]["offline_command_gap_steering"] < 0.5  # scored on the recordings with their commands as history
     policy = load_policy(str(tmp_path / "policy.pt"))
     assert policy.agent.cfg.action_history == 4 and policy.agent.spec.vector_dim == 7 + 8

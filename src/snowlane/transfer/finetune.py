@@ -157,6 +157,9 @@ class FineTuneConfig:
     """Which policy the run returns: 'best', the one that scored best on the held-out routes (fewest closed-loop
     failures, then the highest car-side reward; the policy before fine-tuning competes, so a run never returns one
     that scored worse than its input), or 'last'. Without closed-loop scoring (offline, no twin) it is the last."""
+    save_scored: bool = False
+    """Also write every scored policy, the input's included, as ``scored/step-<N>.pt`` (the shipped format): to drive
+    the candidates on the car and choose by what it does there, not by the twin's ranking."""
     eval_routes: int = 3
     """Held-out routes driven closed loop in the calibrated twin at each scoring (0: offline scores only)."""
     eval_max_s: float = 20.0
@@ -614,10 +617,16 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
     history = [{"step": start, **before}]
     best = BestPolicy()  # ranked whatever --keep says: the report names the best step either way
     best.offer(agent, start, before)
+    if cfg.save_scored:
+        (out / "scored").mkdir(exist_ok=True)
+        _save(agent, out / "scored" / f"step-{start}.pt", ck, start, with_training=False)
 
     def scored(a, step: int, **extra) -> dict:
         history.append({"step": step, **score(a), **extra})
         best.offer(a, step, history[-1])
+        if cfg.save_scored:
+            (out / "scored").mkdir(exist_ok=True)
+            _save(a, out / "scored" / f"step-{step}.pt", ck, step, with_training=False)
         return history[-1]
     agent.train_mode(True)
     warm = CriticWarmup(agent.updates + (0 if cfg.resume else cfg.critic_warmup))
