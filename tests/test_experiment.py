@@ -137,3 +137,31 @@ def test_the_experiment_scores_on_the_car_stack_when_asked(capsys):
     same = EvalConfig(policy="stanley", routes=1, max_route_s=2.0, reality="twin", workers=1, desnow=False)
     assert car["rmse_m"] == evaluate_on_car(replace(same, inputs="car"))["rmse_m"]
     assert car["rmse_m"] != evaluate_policy(replace(same, inputs="perceived+map"))["rmse_m"]  # not the env's drive
+
+
+def test_the_stored_cells_of_grids_run_into_one_folder_read_as_one_table(monkeypatch, tmp_path, capsys):
+    import snowlane.experiment.transfer as tx
+
+    rmse = {"zero-shot": 0.10, "twin (ideal)": 0.02, "twin": 0.06, "hybrid": 0.04}
+    monkeypatch.setattr(tx, "_compute_cell", lambda cell, folder: {
+        "rmse_m": rmse[cell["row"]] + 0.001 * max(cell["seed"], 0), "rmse_ci95": [0.0, 1.0], "departures_per_km": 1.0,
+        "completion": 0.9, "wall_s": 2.0})
+    conf = dataclasses.asdict(ExperimentConfig(out=str(tmp_path)))
+    base = {"config": conf, "policy": "ar-rdpg", "minutes": 0.0, "seed": -1}
+    first = [{**base, "row": "zero-shot"}, {**base, "row": "twin (ideal)"}] + \
+        [{**base, "row": "twin", "minutes": m, "seed": s, "data": "d"} for m in (1.0, 5.0) for s in (0, 1)]
+    second = [{**base, "row": "hybrid", "minutes": 5.0, "seed": s, "data": "d"} for s in (0, 1)]  # another grid, later
+    for c in [*second, *first]:
+        tx.run_cell(c)
+    table = tx.stored_table(str(tmp_path))
+    rows = [(r["row"], r["minutes"], r["seeds"]) for r in table["rows"]]
+    assert rows == [("zero-shot", 0, 1), ("twin (ideal)", 0, 1), ("twin", 1, 2), ("twin", 5, 2), ("hybrid", 5, 2)]
+    hybrid = table["rows"][-1]
+    assert hybrid["gap_closed"] == pytest.approx((0.10 - 0.0405) / (0.10 - 0.02))  # seeds' mean RMSE 0.0405
+    assert (tmp_path / "gap_closed.png").stat().st_size > 0
+    assert main(["transfer", "table", str(tmp_path)]) == 0 and "8 stored cells" in capsys.readouterr().out
+    # a cell of the same policy scored otherwise is named, not averaged in
+    tx.run_cell({**second[0], "seed": 2, "config": {**conf, "routes": 3}})
+    with pytest.raises(ValueError, match="different routes"):
+        tx.stored_table(str(tmp_path))
+    assert main(["transfer", "table", str(tmp_path / "none")]) == 2 and "no stored cells" in capsys.readouterr().err

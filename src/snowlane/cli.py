@@ -34,7 +34,7 @@ from snowlane.eval.drive import DriveConfig, drive
 from snowlane.eval.protocol import EvalConfig, format_table
 from snowlane.eval.sweep import SweepConfig, run_sweeps
 from snowlane.eval.table import TableConfig, make_table
-from snowlane.experiment.transfer import ExperimentConfig, format_experiment, run_experiment
+from snowlane.experiment.transfer import ExperimentConfig, format_experiment, run_experiment, stored_table
 from snowlane.hil.bench import HilBenchConfig, bench_hil
 from snowlane.hil.car import CarNode, CarNodeConfig
 from snowlane.hil.export import ExportConfig, export_onnx, format_export
@@ -376,6 +376,11 @@ COMMANDS: dict[str, Command] = {
         lambda p: run_experiment(p[ExperimentConfig],
                                  None if p.json else (lambda msg: print(msg, file=sys.stderr, flush=True))),
         (ExperimentConfig,), format_experiment),
+    "transfer table": Command(
+        "the table and figure of every cell stored in an experiment folder (grids run one after another into it)",
+        lambda p: stored_table(p.folder, p.policy), show=format_experiment,
+        args=(Arg(("folder",), {"help": "the experiment's --out folder"}),
+              Arg(("--policy",), {"default": "", "help": "only these policies' rows (comma-separated)"}))),
     "reality show": Command("print a reality profile (--json: the profile file's schema, to save and edit)",
                             lambda p: load_profile(p.name).to_dict(), show=lambda d: format_profile(profile_from_dict(d)),
                             args=(Arg(("name",), {"help": "twin, jetracer-tatami, random:<seed> or a profile file"}),)),

@@ -332,6 +332,49 @@ def run_experiment(cfg: ExperimentConfig, progress=None) -> dict:
     return res
 
 
+def stored_table(folder: str, policy: str = "") -> dict:
+    """The table and figure of every cell stored under ``folder``/cells (``snowlane transfer table``): grids run one
+    after another into one folder (more minutes for one method, baselines at one size) read as one experiment.
+    ``policy``: only that policy's rows (comma-separated names; empty: all). Cells of one policy that disagree on a
+    setting (another reality, scoring or step count) are refused, naming it: their rows would not compare."""
+    root = Path(folder)
+    files = sorted((root / "cells").glob("*/result.json"))
+    if not files:
+        raise ValueError(f"{folder}: no stored cells (cells/*/result.json); run 'snowlane transfer experiment --out {folder}'")
+    wanted = {q.strip() for q in policy.split(",") if q.strip()}
+    results, settings = [], {}
+    for f in files:
+        try:
+            got = json.loads(f.read_text())
+            cell, result = got["fingerprint"], got["result"]
+            key, conf = (cell["policy"], cell["row"], cell["minutes"], cell["seed"]), cell["config"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{f}: not a stored cell ({type(e).__name__}: {e})") from None
+        if wanted and cell["policy"] not in wanted:
+            continue
+        first = settings.setdefault(cell["policy"], (f, conf))
+        differ = sorted(k for k in set(conf) | set(first[1]) if conf.get(k) != first[1].get(k))
+        if differ:
+            raise ValueError(f"{f} and {first[0]} were computed with different {', '.join(differ)}: "
+                             f"put grids that differ there in folders of their own")
+        results.append({**{k: cell[k] for k in ("policy", "row", "minutes", "seed")}, "key": key, **result})
+    for p in dict.fromkeys(r["policy"] for r in results):
+        missing = {"zero-shot", "twin (ideal)"} - {r["row"] for r in results if r["policy"] == p}
+        if missing:
+            raise ValueError(f"{folder}: {p} has no stored {' or '.join(sorted(missing))} row, which G needs")
+    if not results:
+        raise ValueError(f"{folder}: no stored cells of {policy}")
+    order = ["zero-shot", "twin (ideal)", "domain-randomised", *METHODS, *BASELINES]
+    results.sort(key=lambda r: (r["policy"], order.index(r["row"]) if r["row"] in order else len(order), r["row"],
+                                r["minutes"], r["seed"]))
+    rows = summarise(results)
+    conf = next(iter(settings.values()))[1]
+    cell_s = float(sum(r["wall_s"] for r in results))
+    return {"reality": conf["reality"], "rows": rows, "cells": results, "figure": _figure(root / "gap_closed.png", rows),
+            "cell_s": cell_s, "title": f"{len(results)} stored cells in {conf['reality']} ({cell_s:.0f} s of cell time)",
+            "settings": {p: c for p, (_, c) in settings.items()}}
+
+
 def _figure(path: Path, rows: list[dict]) -> str:
     """G against minutes of data, one line per method: on the lateral RMSE and on departures per km (a car that
     leaves the lane early has a small RMSE, so both are shown)."""
@@ -366,7 +409,7 @@ def _figure(path: Path, rows: list[dict]) -> str:
 
 
 def format_experiment(r: dict) -> str:
-    lines = [f"transfer experiment in {r['reality']} ({r['wall_s']:.0f} s)",
+    lines = [r.get("title") or f"transfer experiment in {r['reality']} ({r['wall_s']:.0f} s)",
              "| policy | row | minutes | seeds | lateral RMSE (m) [95 % CI] | departures/km | route completion | "
              "G on RMSE [95 % CI] | G on departures/km [95 % CI] | wall s/cell |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
