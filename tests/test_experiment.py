@@ -56,6 +56,13 @@ def test_a_cell_is_recomputed_only_when_what_it_depends_on_changes(monkeypatch, 
     assert len(calls) == 4
     (tx.cell_folder(cell) / "result.json").write_text("{not json")  # a damaged store is recomputed, not fatal
     assert "cached" not in tx.run_cell(cell) and len(calls) == 5
+    # a store written before a setting existed reads as that setting's default, and only as that
+    stored = tx.cell_folder(cell) / "result.json"
+    old = json.loads(stored.read_text())
+    del old["fingerprint"]["config"]["keep_by"]
+    stored.write_text(json.dumps(old))
+    assert tx.run_cell(cell)["cached"] and len(calls) == 5
+    assert "cached" not in tx.run_cell({**cell, "config": {**base, "keep_by": "lateral"}}) and len(calls) == 6
     assert tx.cell_folder(cell).name == "ar-rdpg-twin-m5-s0"
     assert tx.cell_folder({**cell, "row": "twin (ideal)", "minutes": 0.0, "seed": -1}).name == "ar-rdpg-twin-(ideal)"
 
@@ -85,6 +92,8 @@ def test_bad_experiment_arguments_are_named(capsys):
     assert "driver must be" in capsys.readouterr().err
     assert main(["transfer", "experiment", "--fine-tune-inputs", "dreams"]) == 2
     assert "fine_tune_inputs must be one of" in capsys.readouterr().err
+    assert main(["transfer", "experiment", "--keep-by", "luck"]) == 2
+    assert "keep_by must be one of" in capsys.readouterr().err
 
 
 @pytest.mark.slow

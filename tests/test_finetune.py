@@ -257,6 +257,17 @@ def test_the_best_scored_policy_is_kept_and_restored():
     nudge(0.9)
     best.restore(agent)
     assert best.step == 300 and float(actor[0].detach()) == pytest.approx(0.4)
+    # by the perceived lateral RMS: among policies with as few failures that drove 90 % of the input's metres
+    lat = BestPolicy("lateral")
+    score = lambda rms, metres, failures=0, reward=100.0: {"car_reward": reward, "failures": failures,  # noqa: E731
+                                                             "perceived_lateral_rms_m": rms, "metres": metres}
+    assert lat.offer(agent, 0, score(0.04, 50.0))
+    assert lat.offer(agent, 1, score(0.03, 46.0, reward=10.0))  # lower RMS wins, whatever the reward
+    assert not lat.offer(agent, 2, score(0.01, 44.0))  # crawled: under 90 % of the input's 50 m
+    assert not lat.offer(agent, 3, score(0.02, 60.0, failures=1))  # a failure loses first
+    assert lat.offer(agent, 4, score(0.029, 55.0)) and lat.step == 4
+    with pytest.raises(ValueError, match="keep_by must be one of"):
+        BestPolicy("luck")
 
 
 def test_a_policy_with_an_action_history_fine_tunes_in_the_calibrated_twin(drives, tmp_path):

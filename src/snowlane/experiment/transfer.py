@@ -80,6 +80,8 @@ class ExperimentConfig:
     fine_tune_inputs: str = FineTuneConfig.inputs
     """What the policy reads while fine-tuning in the calibrated twin ('snowlane fine-tune --inputs'): 'perceived'
     (the car's pipeline on the twin's frames), 'truth' (fast) or 'modelled'."""
+    keep_by: str = FineTuneConfig.keep_by
+    """How each fine-tuning ranks its scored policies ('snowlane fine-tune --keep-by': 'reward' or 'lateral')."""
     driver: str = "policy"
     """Who drives the recorded minutes: 'policy' (the sim policy itself) or 'manual' (a person with a gamepad; here the
     emulated driver). Recordings before session 32's fix of the twin's T265 latency left the lane every few metres
@@ -119,8 +121,10 @@ class ExperimentConfig:
             raise ValueError(f"minutes must be in (0, 60], got {minutes}")
         if not 1 <= self.seeds <= 20 or self.routes < 1 or self.workers < 1 or self.steps < 1:
             raise ValueError("seeds must be in [1, 20]; routes, workers and steps >= 1")
-        from snowlane.transfer.finetune import INPUTS
+        from snowlane.transfer.finetune import INPUTS, KEEP_BY
 
+        if self.keep_by not in KEEP_BY:
+            raise ValueError(f"keep_by must be one of {', '.join(KEEP_BY)}, got {self.keep_by!r}")
         if self.driver not in ("policy", "manual"):
             raise ValueError(f"driver must be 'policy' or 'manual', got {self.driver!r}")
 
@@ -160,9 +164,12 @@ GRID_FIELDS = ("policy", "method", "baselines", "minutes", "seeds", "out", "work
 
 def _fingerprint(cell: dict) -> dict:
     """What a cell's result depends on: its own row, policy, minutes, seed and data, and every config field that is
-    not one of ``GRID_FIELDS``."""
-    return {**{k: v for k, v in cell.items() if k != "config"},
-            "config": {k: v for k, v in cell["config"].items() if k not in GRID_FIELDS}}
+    not one of ``GRID_FIELDS``. A field that a stored fingerprint lacks (a setting added since) reads as its default,
+    which computes what the code before it did."""
+    defaults = {k: v for k, v in dataclasses.asdict(ExperimentConfig()).items() if k not in GRID_FIELDS}
+    return json.loads(json.dumps({**{k: v for k, v in cell.items() if k != "config"},
+                                  "config": {**defaults, **{k: v for k, v in cell["config"].items()
+                                                            if k not in GRID_FIELDS}}}, default=float))
 
 
 def cell_folder(cell: dict) -> Path:
@@ -181,7 +188,8 @@ def run_cell(cell: dict) -> dict:
             got = json.loads(stored.read_text())
         except (OSError, ValueError):
             got = {}
-        if got.get("fingerprint") == json.loads(json.dumps(_fingerprint(cell), default=float)):
+        if isinstance(got, dict) and isinstance(got.get("fingerprint"), dict) and \
+                _fingerprint(got["fingerprint"]) == _fingerprint(cell):
             return {**cell, **got["result"], "cached": True}
     result = _compute_cell(cell, folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -213,7 +221,8 @@ def _compute_cell(cell: dict, folder: Path) -> dict:
         steps=cfg.steps,
         eval_every=min(FineTuneConfig.eval_every, cfg.steps), seed=cell["seed"], progress=False,
         inputs=cfg.fine_tune_inputs, from_scratch=row in BASELINES, bc_alpha=0.0 if row == "bc-scratch" else -1.0,
-        critic_warmup=0 if row == "bc-scratch" else min(FineTuneConfig.critic_warmup, cfg.steps // 3)))
+        critic_warmup=0 if row == "bc-scratch" else min(FineTuneConfig.critic_warmup, cfg.steps // 3),
+        keep_by=cfg.keep_by))
     return {**_score(cfg, ft["out"], cfg.reality), "fine_tune_wall_s": ft["wall_s"], "wall_s": round(time.time() - t0, 1)}
 
 
@@ -346,7 +355,7 @@ def stored_table(folder: str, policy: str = "") -> dict:
     for f in files:
         try:
             got = json.loads(f.read_text())
-            cell, result = got["fingerprint"], got["result"]
+            cell, result = _fingerprint(got["fingerprint"]), got["result"]
             key, conf = (cell["policy"], cell["row"], cell["minutes"], cell["seed"]), cell["config"]
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise ValueError(f"{f}: not a stored cell ({type(e).__name__}: {e})") from None

@@ -157,6 +157,10 @@ class FineTuneConfig:
     """Which policy the run returns: 'best', the one that scored best on the held-out routes (fewest closed-loop
     failures, then the highest car-side reward; the policy before fine-tuning competes, so a run never returns one
     that scored worse than its input), or 'last'. Without closed-loop scoring (offline, no twin) it is the last."""
+    keep_by: str = "reward"
+    """How 'best' ranks the scored policies after their failures: 'reward' (the car-side reward) or 'lateral' (the
+    perceived lateral RMS, among those that drove at least 90 % of the input's metres; docs/transfer.md, session 33:
+    on tatami it tracked the lateral RMSE the car then drove where the reward did not)."""
     save_scored: bool = False
     """Also write every scored policy, the input's included, as ``scored/step-<N>.pt`` (the shipped format): to drive
     the candidates on the car and choose by what it does there, not by the twin's ranking."""
@@ -177,6 +181,8 @@ class FineTuneConfig:
             raise ValueError(f"inputs must be one of {', '.join(INPUTS)}, got {self.inputs!r}")
         if self.keep not in KEEP:
             raise ValueError(f"keep must be one of {', '.join(KEEP)}, got {self.keep!r}")
+        if self.keep_by not in KEEP_BY:
+            raise ValueError(f"keep_by must be one of {', '.join(KEEP_BY)}, got {self.keep_by!r}")
         if self.perception_error and self.inputs != "modelled":
             raise ValueError("a perception error model is used with --inputs modelled only")
         if self.perception_error_labels not in ERROR_LABELS:
@@ -453,21 +459,34 @@ def twin_env_factory(cfg: FineTuneConfig, loaded, profile_path: str, ranges_path
 
 # ---------------------------------------------------------------------------- the run
 KEEP = ("best", "last")
+KEEP_BY = ("reward", "lateral")
 
 
 class BestPolicy:
     """The networks as they were when they scored best on the held-out routes: fewest closed-loop failures, then
-    the highest car-side reward (scores without closed-loop figures are not ranked)."""
+    ``by`` (scores without closed-loop figures are not ranked): 'reward', the highest car-side reward, or 'lateral',
+    the lowest perceived lateral RMS among the policies that drove at least ``min_metres`` of the first one offered
+    (a policy that crawls has a small RMS over few metres; one that drove less is ranked after every one that did)."""
 
-    def __init__(self):
+    def __init__(self, by: str = "reward", min_metres: float = 0.9):
+        if by not in KEEP_BY:
+            raise ValueError(f"keep_by must be one of {', '.join(KEEP_BY)}, got {by!r}")
+        self.by, self.min_metres = by, min_metres
         self.rank: tuple | None = None
         self.step: int | None = None
         self.nets: dict | None = None
+        self.metres: float | None = None
 
     def offer(self, agent, step: int, score: dict) -> bool:
         if score.get("car_reward") is None:
             return False
-        rank = (int(score.get("failures", 0)), -float(score["car_reward"]))
+        if self.by == "reward":
+            rank = (int(score.get("failures", 0)), -float(score["car_reward"]))
+        else:
+            metres = float(score.get("metres", 0.0))
+            self.metres = metres if self.metres is None else self.metres
+            short = metres < self.min_metres * self.metres
+            rank = (int(score.get("failures", 0)), short, float(score["perceived_lateral_rms_m"]))
         if self.rank is not None and rank >= self.rank:  # ties keep the earlier (less moved) policy
             return False
         self.rank, self.step = rank, step
@@ -615,7 +634,7 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
     say("scoring the policy before fine-tuning")
     before = score(agent, "before")
     history = [{"step": start, **before}]
-    best = BestPolicy()  # ranked whatever --keep says: the report names the best step either way
+    best = BestPolicy(cfg.keep_by)  # ranked whatever --keep says: the report names the best step either way
     best.offer(agent, start, before)
     if cfg.save_scored:
         (out / "scored").mkdir(exist_ok=True)
