@@ -56,13 +56,15 @@ def test_a_cell_is_recomputed_only_when_what_it_depends_on_changes(monkeypatch, 
     assert len(calls) == 4
     (tx.cell_folder(cell) / "result.json").write_text("{not json")  # a damaged store is recomputed, not fatal
     assert "cached" not in tx.run_cell(cell) and len(calls) == 5
-    # a store written before a setting existed reads as that setting's default, and only as that
+    # a store written before a setting existed reads as what the code computed then (keep_by: the reward), only as that
+    by_reward = {**cell, "config": {**base, "keep_by": "reward"}}
+    tx.run_cell(by_reward)
     stored = tx.cell_folder(cell) / "result.json"
     old = json.loads(stored.read_text())
     del old["fingerprint"]["config"]["keep_by"]
     stored.write_text(json.dumps(old))
-    assert tx.run_cell(cell)["cached"] and len(calls) == 5
-    assert "cached" not in tx.run_cell({**cell, "config": {**base, "keep_by": "lateral"}}) and len(calls) == 6
+    assert tx.run_cell(by_reward)["cached"] and len(calls) == 6
+    assert "cached" not in tx.run_cell({**cell, "config": {**base, "keep_by": "lateral"}}) and len(calls) == 7
     assert tx.cell_folder(cell).name == "ar-rdpg-twin-m5-s0"
     assert tx.cell_folder({**cell, "row": "twin (ideal)", "minutes": 0.0, "seed": -1}).name == "ar-rdpg-twin-(ideal)"
 

@@ -74,7 +74,8 @@ def test_each_method_repairs_a_mistrimmed_policy(drives, mistrimmed, tmp_path, m
     assert rep["method"] == method and rep["data"]["held_out_drives"] >= 1
     # the policy returned is the one that scored best on the held-out routes, the input included
     assert rep["kept"]["keep"] == "best" and rep["kept"]["step"] in [h["step"] for h in rep["history"]]
-    assert (a["failures"], -a["car_reward"]) <= (b["failures"], -b["car_reward"])
+    assert (a["failures"], a["metres"] < 0.9 * b["metres"], a["perceived_lateral_rms_m"]) <= \
+        (b["failures"], False, b["perceived_lateral_rms_m"])  # --keep-by lateral, the default
     if kw.get("inputs") == "modelled":
         assert rep["perception_error"]["frames_labelled"] > 200
         assert (tmp_path / method / "perception_error.json").exists()

@@ -162,11 +162,16 @@ GRID_FIELDS = ("policy", "method", "baselines", "minutes", "seeds", "out", "work
 """Config fields that say which cells to run, not what one cell computes: a cell's stored result survives them."""
 
 
+BEFORE = {"keep_by": "reward"}
+"""Settings added since cells were first stored, and the value the code had before each (a stored cell without the
+field was computed with it)."""
+
+
 def _fingerprint(cell: dict) -> dict:
     """What a cell's result depends on: its own row, policy, minutes, seed and data, and every config field that is
-    not one of ``GRID_FIELDS``. A field that a stored fingerprint lacks (a setting added since) reads as its default,
-    which computes what the code before it did."""
-    defaults = {k: v for k, v in dataclasses.asdict(ExperimentConfig()).items() if k not in GRID_FIELDS}
+    not one of ``GRID_FIELDS``. A field that a stored fingerprint lacks (a setting added since) reads as what the code
+    computed before it existed (``BEFORE``), else as its default."""
+    defaults = {k: v for k, v in dataclasses.asdict(ExperimentConfig()).items() if k not in GRID_FIELDS} | BEFORE
     return json.loads(json.dumps({**{k: v for k, v in cell.items() if k != "config"},
                                   "config": {**defaults, **{k: v for k, v in cell["config"].items()
                                                             if k not in GRID_FIELDS}}}, default=float))

@@ -155,12 +155,13 @@ class FineTuneConfig:
     """Score on the held-out drives every this many steps (or updates, offline)."""
     keep: str = "best"
     """Which policy the run returns: 'best', the one that scored best on the held-out routes (fewest closed-loop
-    failures, then the highest car-side reward; the policy before fine-tuning competes, so a run never returns one
-    that scored worse than its input), or 'last'. Without closed-loop scoring (offline, no twin) it is the last."""
-    keep_by: str = "reward"
-    """How 'best' ranks the scored policies after their failures: 'reward' (the car-side reward) or 'lateral' (the
-    perceived lateral RMS, among those that drove at least 90 % of the input's metres; docs/transfer.md, session 33:
-    on tatami it tracked the lateral RMSE the car then drove where the reward did not)."""
+    failures, then ``keep_by``; the policy before fine-tuning competes, so a run never returns one that scored worse
+    than its input), or 'last'. Without closed-loop scoring (offline, no twin) it is the last."""
+    keep_by: str = "lateral"
+    """How 'best' ranks the scored policies after their failures: 'lateral' (the perceived lateral RMS, among those
+    that drove at least 90 % of the input's metres) or 'reward' (the car-side reward; the default until session 33).
+    Over 13 fine-tuned AR-RDPG policies on tatami the calibrated twin's perceived lateral RMS ranked the lateral RMSE
+    they then drove with Spearman 0.63 (p 0.02), the reward with -0.11 (p 0.72) (docs/transfer.md)."""
     save_scored: bool = False
     """Also write every scored policy, the input's included, as ``scored/step-<N>.pt`` (the shipped format): to drive
     the candidates on the car and choose by what it does there, not by the twin's ranking."""
