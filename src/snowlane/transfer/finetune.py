@@ -636,17 +636,17 @@ def fine_tune(data, cfg: FineTuneConfig = FineTuneConfig(), progress=None) -> di
     before = score(agent, "before")
     history = [{"step": start, **before}]
     best = BestPolicy(cfg.keep_by)  # ranked whatever --keep says: the report names the best step either way
-    best.offer(agent, start, before)
-    if cfg.save_scored:
-        (out / "scored").mkdir(exist_ok=True)
-        _save(agent, out / "scored" / f"step-{start}.pt", ck, start, with_training=False)
 
-    def scored(a, step: int, **extra) -> dict:
-        history.append({"step": step, **score(a), **extra})
-        best.offer(a, step, history[-1])
+    def offer(a, step: int, entry: dict) -> None:
+        best.offer(a, step, entry)
         if cfg.save_scored:
             (out / "scored").mkdir(exist_ok=True)
             _save(a, out / "scored" / f"step-{step}.pt", ck, step, with_training=False)
+    offer(agent, start, before)
+
+    def scored(a, step: int, **extra) -> dict:
+        history.append({"step": step, **score(a), **extra})
+        offer(a, step, history[-1])
         return history[-1]
     agent.train_mode(True)
     warm = CriticWarmup(agent.updates + (0 if cfg.resume else cfg.critic_warmup))
