@@ -361,7 +361,8 @@ def stored_table(folder: str, policy: str = "") -> dict:
         try:
             got = json.loads(f.read_text())
             cell, result = _fingerprint(got["fingerprint"]), got["result"]
-            key, conf = (cell["policy"], cell["row"], cell["minutes"], cell["seed"]), cell["config"]
+            conf = cell["config"]
+            row = {k: cell[k] for k in ("policy", "row", "minutes", "seed")}
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise ValueError(f"{f}: not a stored cell ({type(e).__name__}: {e})") from None
         if wanted and cell["policy"] not in wanted:
@@ -371,7 +372,7 @@ def stored_table(folder: str, policy: str = "") -> dict:
         if differ:
             raise ValueError(f"{f} and {first[0]} were computed with different {', '.join(differ)}: "
                              f"put grids that differ there in folders of their own")
-        results.append({**{k: cell[k] for k in ("policy", "row", "minutes", "seed")}, "key": key, **result})
+        results.append({**row, **result})
     for p in dict.fromkeys(r["policy"] for r in results):
         missing = {"zero-shot", "twin (ideal)"} - {r["row"] for r in results if r["policy"] == p}
         if missing:
