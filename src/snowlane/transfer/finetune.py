@@ -83,9 +83,11 @@ class FineTuneConfig:
     """The policy to fine-tune: ddpg, ar-ddpg, ar-rdpg, ar-cadpg (shipped) or a checkpoint."""
     out: str = "runs/fine-tune"
     """Output folder (policy.pt, checkpoint.pt, report.json, metrics.csv, curves.png)."""
-    method: str = "hybrid"
+    method: str = "twin"
     """'twin' (continue training in the calibrated twin), 'hybrid' (recorded + calibrated-twin transitions,
-    RLPD-style, behaviour-regularised) or 'offline' (recorded transitions only)."""
+    RLPD-style, behaviour-regularised) or 'offline' (recorded transitions only). The default is the one the
+    experiment chose: on jetracer-tatami, scored by the car's stack with 5 minutes, the twin method closed G 0.27
+    of ar-rdpg-car's gap where hybrid closed 0.04 and offline from scratch lost ground (docs/transfer.md, session 33)."""
     minutes_cap: float = 0.0
     """Use at most this many minutes of each recording (0: all)."""
     calibrated: str = ""
