@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+from pathlib import Path
 
 import pytest
 
@@ -67,6 +68,57 @@ def test_a_cell_is_recomputed_only_when_what_it_depends_on_changes(monkeypatch, 
     assert "cached" not in tx.run_cell({**cell, "config": {**base, "keep_by": "lateral"}}) and len(calls) == 7
     assert tx.cell_folder(cell).name == "ar-rdpg-twin-m5-s0"
     assert tx.cell_folder({**cell, "row": "twin (ideal)", "minutes": 0.0, "seed": -1}).name == "ar-rdpg-twin-(ideal)"
+
+
+def test_a_file_replaced_under_the_same_name_is_a_new_cell(monkeypatch, tmp_path):
+    import shutil
+
+    import snowlane.experiment.transfer as tx
+    from snowlane.agents.registry import checkpoint_path
+
+    monkeypatch.setattr(tx, "_compute_cell", lambda cell, folder: {"rmse_m": 0.05, "wall_s": 1.0})
+    pol = tmp_path / "mine.pt"
+    shutil.copy(checkpoint_path("ddpg"), pol)
+    drive = tmp_path / "rec" / "session-000" / "session.mcap"
+    drive.parent.mkdir(parents=True)
+    drive.write_bytes(b"a drive")
+    drive.with_name("session.truth.mcap").write_bytes(b"its truth")
+    cfg = ExperimentConfig(out=str(tmp_path / "tx"), policy=str(pol), method="twin", minutes="5", seeds=1)
+
+    def cells():
+        return {c["row"]: c for c in tx._cells(cfg, {(str(pol), 0): str(drive.parent.parent)})}
+
+    assert set(cells()) == {"zero-shot", "twin (ideal)", "twin", "offline-scratch", "bc-scratch"}
+    for c in cells().values():
+        assert "cached" not in tx.run_cell(c)
+    assert all(tx.run_cell(c).get("cached") for c in cells().values())
+    drive.with_name("session.truth.mcap").write_bytes(b"another truth")  # the truth is not the data
+    assert tx.run_cell(cells()["twin"]).get("cached")
+    drive.write_bytes(b"another drive")  # new data under the old name: the cells that learn from it
+    assert "cached" not in tx.run_cell(cells()["twin"]) and tx.run_cell(cells()["zero-shot"])["cached"]
+    pol.write_bytes(checkpoint_path("ar-ddpg").read_bytes())  # another policy under the same name: every cell
+    assert not any(tx.run_cell(c).get("cached") for c in cells().values())
+
+
+def test_a_recording_folder_is_reused_only_for_what_it_holds(monkeypatch, tmp_path):
+    import snowlane.experiment.transfer as tx
+
+    made = []
+
+    def fake_record(rc):
+        made.append(rc.minutes)
+        (Path(rc.out) / "session-000").mkdir(parents=True)
+        (Path(rc.out) / "session-000" / "session.mcap").write_bytes(b"drive")
+
+    monkeypatch.setattr(tx, "record", fake_record)
+    cfg = ExperimentConfig(out=str(tmp_path), reality="jetracer-tatami", policy="ddpg")
+    folder = tx._record(cfg, "ddpg", 0, 5.0)
+    assert tx._record(cfg, "ddpg", 0, 2.0) == folder and made == [5.0]  # fewer minutes: the same drives, capped
+    with pytest.raises(ValueError, match="5.0 minutes of driving .this grid needs 10"):
+        tx._record(cfg, "ddpg", 0, 10.0)
+    with pytest.raises(ValueError, match="reality 'jetracer-tatami' .this grid: 'random:3'"):
+        tx._record(dataclasses.replace(cfg, reality="random:3"), "ddpg", 0, 5.0)
+    assert made == [5.0] and (Path(folder) / "session-000" / "session.mcap").read_bytes() == b"drive"  # nothing lost
 
 
 def test_the_gap_closed_and_its_interval_over_seeds():

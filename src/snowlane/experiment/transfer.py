@@ -27,6 +27,7 @@ seeds or methods, reads the cells it already has), ``experiment.json`` and ``gap
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import time
@@ -36,13 +37,15 @@ from pathlib import Path
 
 import numpy as np
 
-from snowlane.agents.registry import checkpoint_path
+from snowlane.agents.common import file_hash
+from snowlane.agents.registry import checkpoint_path, policy_hash
 from snowlane.eval.protocol import EvalConfig
 from snowlane.experiment.car_eval import evaluate
 from snowlane.hil.car import CarNodeConfig
 from snowlane.hil.record import RecordConfig, record
 from snowlane.plotting import pyplot
 from snowlane.sim.reality import load_profile
+from snowlane.transfer.dataset import recordings
 from snowlane.transfer.finetune import METHODS, FineTuneConfig, fine_tune
 from snowlane.transfer.identify import IdentifyConfig, run_identify
 
@@ -231,31 +234,62 @@ def _compute_cell(cell: dict, folder: Path) -> dict:
     return {**_score(cfg, ft["out"], cfg.reality), "fine_tune_wall_s": ft["wall_s"], "wall_s": round(time.time() - t0, 1)}
 
 
+def _data_hash(folder: str) -> str:
+    """sha256 prefix of a data folder's recordings (names and contents, in order; never its truth files)."""
+    h = hashlib.sha256()
+    for f in recordings(folder):
+        h.update(f.relative_to(folder).as_posix().encode() + b"\0" + file_hash(f).encode())
+    return h.hexdigest()[:16]
+
+
 def _cells(cfg: ExperimentConfig, data: dict) -> list[dict]:
+    """Every cell of the grid. Each names the files it reads by content (``files``: sha256 prefixes of the
+    checkpoint, the perception files and the recordings), so a file replaced under the same name is a new cell."""
     policies, methods, minutes = cfg.lists()
     conf = dataclasses.asdict(cfg)
+    perception = {k: file_hash(conf[k]) for k in ("centerline_weights", "camera_calibration") if conf[k]}
+    data_hash = {key: _data_hash(folder) for key, folder in data.items()}
     out = []
     for p in policies:
         base = {"config": conf, "policy": p, "minutes": 0.0, "seed": -1}
-        out.append({**base, "row": "zero-shot", "checkpoint": p})
-        out.append({**base, "row": "twin (ideal)", "checkpoint": p})
+        mine = {"policy": policy_hash(p), **perception}
+        out.append({**base, "row": "zero-shot", "checkpoint": p, "files": mine})
+        out.append({**base, "row": "twin (ideal)", "checkpoint": p, "files": {"policy": mine["policy"]}})
         dr = f"{p}-dr"
         if checkpoint_path(dr).exists():
-            out.append({**base, "row": "domain-randomised", "checkpoint": dr})
+            out.append({**base, "row": "domain-randomised", "checkpoint": dr, "files": {**perception, "policy": policy_hash(dr)}})
         for row in [*methods, *(BASELINES if cfg.baselines else ())]:
             for m in minutes:
                 for s in range(cfg.seeds):
-                    out.append({**base, "row": row, "minutes": m, "seed": s, "data": data[(p, s)]})
+                    out.append({**base, "row": row, "minutes": m, "seed": s, "data": data[(p, s)],
+                                "files": {**mine, "data": data_hash[(p, s)]}})
     return out
 
 
 def _record(cfg: ExperimentConfig, policy: str, seed: int, minutes: float) -> str:
     manual = cfg.driver == "manual"
     folder = Path(cfg.out) / "data" / (f"manual-s{seed}" if manual else f"{Path(policy).stem}-s{seed}")
-    if not (folder / "session-000" / "session.mcap").exists():
-        record(RecordConfig(reality=cfg.reality, policy=policy, manual=manual, minutes=minutes, out=str(folder), seed=seed,
-                            desnow=CAR_DESNOWS, camera_calibration=cfg.camera_calibration,
-                            centerline_weights=cfg.centerline_weights, excite=cfg.excite, rrd=False, progress=False))
+    marker = folder / "recorded_by.json"
+    by = {"policy": policy, "policy_sha256": "" if manual else policy_hash(policy), "reality": cfg.reality,
+          "minutes": minutes, "excite": cfg.excite}
+    if (folder / "session-000" / "session.mcap").exists():
+        try:
+            was = json.loads(marker.read_text()) if marker.exists() else None
+        except (OSError, ValueError):
+            was = {}
+        if was is None:  # a folder from before the marker existed is taken as it is
+            return str(folder)
+        differ = sorted(k for k in by if k != "minutes" and was.get(k) != by[k])
+        if differ or not isinstance(was.get("minutes"), (int, float)) or was["minutes"] < minutes:
+            what = ", ".join(f"{k} {was.get(k)!r} (this grid: {by[k]!r})" for k in differ) or \
+                f"{was.get('minutes')} minutes of driving (this grid needs {minutes:g})"
+            raise ValueError(f"{folder} was recorded with {what}: give the grid another --out or move that folder away")
+        return str(folder)
+    record(RecordConfig(reality=cfg.reality, policy=policy, manual=manual, minutes=minutes, out=str(folder), seed=seed,
+                        desnow=CAR_DESNOWS, camera_calibration=cfg.camera_calibration,
+                        centerline_weights=cfg.centerline_weights, excite=cfg.excite, rrd=False, progress=False))
+    folder.mkdir(parents=True, exist_ok=True)
+    marker.write_text(json.dumps(by))
     return str(folder)
 
 
