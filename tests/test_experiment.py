@@ -222,7 +222,13 @@ def test_the_stored_cells_of_grids_run_into_one_folder_read_as_one_table(monkeyp
     hybrid = table["rows"][-1]
     assert hybrid["gap_closed"] == pytest.approx((0.10 - 0.0405) / (0.10 - 0.02))  # seeds' mean RMSE 0.0405
     assert (tmp_path / "gap_closed.png").stat().st_size > 0
-    assert main(["transfer", "table", str(tmp_path)]) == 0 and "8 stored cells" in capsys.readouterr().out
+    assert main(["transfer", "table", str(tmp_path)]) == 0
+    text = capsys.readouterr().out
+    assert "8 stored cells" in text and "undefined (no gap)" in text and "nan" not in text  # departures: no gap
+    assert main(["transfer", "table", str(tmp_path), "--json"]) == 0  # strict JSON: no NaN for jq to choke on
+    printed = json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"{c} in --json output"))
+    assert [r["gap_closed_departures"] for r in printed["rows"]] == [None] * 5
+    assert printed["rows"][-1]["gap_closed"] == pytest.approx(hybrid["gap_closed"])
     # a cell of the same policy scored otherwise is named, not averaged in
     tx.run_cell({**second[0], "seed": 2, "config": {**conf, "routes": 3}})
     with pytest.raises(ValueError, match="different routes"):

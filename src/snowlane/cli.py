@@ -435,6 +435,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def strict_json(value):
+    """``value`` with every NaN or infinity replaced by None: ``--json`` prints strict JSON (RFC 8259 has no NaN),
+    which ``jq`` and JavaScript read; an undefined figure (a gap closed with no gap) reads as null."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v) for v in value]
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if len(argv) > 1 and argv[0] == "fine-tune" and not argv[1].startswith("-") and argv[1] not in ("perception", "policy"):
@@ -446,7 +458,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         result = cmd.run(Parsed(args, cmd.configs))
         as_json = cmd.show is None or getattr(args, "json", False)
-        text = json.dumps(result) if as_json else cmd.show(result)
+        text = json.dumps(strict_json(result), allow_nan=False) if as_json else cmd.show(result)
         if text:  # (a command that already said everything returns "")
             print(text)
     except ValueError as e:  # bad input: a config, an argument, a file

@@ -457,6 +457,11 @@ def _figure(path: Path, rows: list[dict]) -> str:
     return str(path)
 
 
+def _g(g: float, lo: float, hi: float) -> str:
+    """A gap closed with its interval; 'undefined' where the zero-shot policy is no worse than the ideal."""
+    return f"{g:.2f} [{lo:.2f}, {hi:.2f}]" if math.isfinite(g) else "undefined (no gap)"
+
+
 def format_experiment(r: dict) -> str:
     lines = [r.get("title") or f"transfer experiment in {r['reality']} ({r['wall_s']:.0f} s)",
              "| policy | row | minutes | seeds | lateral RMSE (m) [95 % CI] | departures/km | route completion | "
@@ -467,8 +472,7 @@ def format_experiment(r: dict) -> str:
         glo, ghi = x["gap_closed_ci95"]
         dlo, dhi = x["gap_closed_departures_ci95"]
         lines.append(f"| {x['policy']} | {x['row']} | {x['minutes']:g} | {x['seeds']} | {x['rmse_m']:.4f} [{lo:.4f}, {hi:.4f}] | "
-                     f"{x['departures_per_km']:.1f} | {x['completion']:.2f} | {x['gap_closed']:.2f} [{glo:.2f}, {ghi:.2f}] | "
-                     f"{x['gap_closed_departures']:.2f} [{dlo:.2f}, {dhi:.2f}] | "
-                     f"{x['wall_s_per_cell']:.0f} |")
+                     f"{x['departures_per_km']:.1f} | {x['completion']:.2f} | {_g(x['gap_closed'], glo, ghi)} | "
+                     f"{_g(x['gap_closed_departures'], dlo, dhi)} | {x['wall_s_per_cell']:.0f} |")
     lines.append(f"figure: {r['figure']}")
     return "\n".join(lines)
