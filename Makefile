@@ -42,8 +42,8 @@ towns: $(VENV)/.installed
 policies: $(VENV)/.installed
 	scripts/train_policies.sh
 
-dr-policies: $(VENV)/.installed
-	scripts/train_dr_policies.sh
+dr-policies: $(VENV)/.installed  # ar-rdpg-dr, ar-cadpg-dr, ar-rdpg-car-dr
+	scripts/train_dr_policies.sh ar-rdpg ar-cadpg ar-rdpg-car
 
 car-policies: $(VENV)/.installed  # ddpg-car, ar-rdpg-car: three seeds each through jetracer-stock with an action history, the best by validation
 	scripts/train_car_policies.sh ddpg 0 & scripts/train_car_policies.sh ddpg 1 & wait

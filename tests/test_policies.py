@@ -37,16 +37,18 @@ def test_every_shipped_policy_file_loads_by_name_and_is_small():
         assert load_policy(name).name == name
 
 
-@pytest.mark.parametrize("name", ["ddpg-car", "ar-rdpg-car"])
-def test_the_car_trained_policies_read_their_commands_and_keep_the_lane_through_the_stock_actuators(name):
+@pytest.mark.parametrize("name,reality,bound", [("ddpg-car", "jetracer-stock", 0.025), ("ar-rdpg-car", "jetracer-stock", 0.025),
+                                                ("ar-rdpg-car-dr", "jetracer-tatami", 0.03)])
+def test_the_car_trained_policies_read_their_commands_and_keep_the_lane_through_a_cars_actuators(name, reality, bound):
     """``ddpg-car`` and ``ar-rdpg-car`` (scripts/train_car_policies.sh): trained through jetracer-stock's 80 ms
-    dead time, lags, slew limit and play with their last four commands in the observation; each drives a held-out
-    route through them, and without its history (the commands it sent hidden from it) drives worse."""
+    dead time, lags, slew limit and play with their last four commands in the observation; ``ar-rdpg-car-dr``
+    (scripts/train_dr_policies.sh ar-rdpg-car) the same through realities drawn around tatami. Each drives a held-out
+    route through a car's actuators, and without its history (the commands it sent hidden from it) drives worse."""
     policy = load_policy(name)
     assert policy.agent.cfg.action_history == 4 and policy.history is not None
 
     def drive(p):
-        env = LaneKeepingEnv(town="maple", friction=0.6, snow="heavy", max_episode_s=20.0, reality="jetracer-stock")
+        env = LaneKeepingEnv(town="maple", friction=0.6, snow="heavy", max_episode_s=20.0, reality=reality)
         log = run_episode(env, p, seed=EVALUATION_SEED_BASE + 1000)
         env.close()
         return log
@@ -54,7 +56,7 @@ def test_the_car_trained_policies_read_their_commands_and_keep_the_lane_through_
     log = drive(policy)
     assert log.event in ("goal", "time-limit"), log.event
     tracked = np.sqrt(np.mean(np.square(log.lateral_error_m)))
-    assert tracked < 0.025 and np.mean(log.speed_mps) > 0.5  # measured: ddpg-car 0.012, ar-rdpg-car 0.016 m
+    assert tracked < bound and np.mean(log.speed_mps) > 0.5  # measured: ddpg-car 0.012, ar-rdpg-car 0.016, -dr 0.021 m
     policy.history.push = lambda action: None  # it never hears what it sent: zeros
     blind = drive(policy)
     assert blind.event == "departure" or np.sqrt(np.mean(np.square(blind.lateral_error_m))) > 2 * tracked
