@@ -261,3 +261,41 @@ def test_the_batched_jacobian_is_scipys_forward_difference():
         assert np.allclose(jac(x), want, rtol=1e-9, atol=1e-12)
         fun(x)  # with the residuals at x cached, as least_squares calls them
         assert np.allclose(jac(x), want, rtol=1e-9, atol=1e-12)
+
+
+def test_the_camera_latency_is_timed_whatever_the_frame_budget_leaves_of_a_drive(monkeypatch):
+    """The camera's lag behind the T265 yaw, from a perceived heading that is the yaw 50 ms late; the 0.1-minute
+    budget (180 frames) leaves the second drive 5 frames, which must be skipped, not filtered (it raised a numpy
+    broadcast error on a real 5-minute recording of an unseen reality)."""
+    from types import SimpleNamespace
+
+    import snowlane.perception.pipeline as pipeline
+    from snowlane.transfer.identify import camera_latency
+
+    class Heading:  # the "perception": each frame is its heading already
+        def __init__(self, **kw):
+            pass
+
+        def __call__(self, frame):
+            return SimpleNamespace(heading_rad=frame)
+
+    monkeypatch.setattr(pipeline, "PerceptionPipeline", Heading)
+    rng = np.random.default_rng(0)
+
+    def drive(n_frames, t0):
+        t = t0 + np.arange(0, n_frames / 30 + 1, 1 / 200)
+        freqs, phases = rng.uniform(0.7, 3.0, 6), rng.uniform(0, 2 * np.pi, 6)
+        yaw = lambda x: 0.05 * np.sin(2 * np.pi * freqs[:, None] * x + phases[:, None]).sum(0)  # noqa: E731
+        t265 = np.zeros((len(t), 8))
+        t265[:, 0], t265[:, 4] = t, yaw(t)
+        ts = t0 + 0.5 + np.arange(n_frames) / 30
+        phi = yaw(ts - 0.05)
+        return SimpleNamespace(has_frame=np.ones(n_frames, bool), frame_stamp=ts, jpeg=[b"x"] * n_frames,
+                               frame=lambda i, phi=phi: float(phi[i]), t265=t265)
+
+    drives = [drive(175, 0.0), drive(100, 100.0)]
+    got, why = camera_latency(drives, [(-np.inf, np.inf)] * 2, minutes=0.1, jitter_s=0.0)
+    assert why is None
+    lag, lo, hi, used = got
+    assert lag == pytest.approx(0.05, abs=0.005) and lo <= lag <= hi
+    assert used == pytest.approx(174 / 30 / 60)  # the first drive alone

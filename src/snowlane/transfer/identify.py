@@ -734,10 +734,9 @@ def camera_latency(drives: list[Drive], spans, minutes: float, jitter_s: float):
     budget = int(minutes * 60 * 30)
     pairs = []
     for d, (lo, hi) in zip(drives, spans):
-        idx = [i for i in np.flatnonzero(d.has_frame) if lo <= d.frame_stamp[i] < hi]
-        if len(idx) < 60 or budget <= 0 or not d.jpeg or d.jpeg[idx[0]] is None:
+        idx = [i for i in np.flatnonzero(d.has_frame) if lo <= d.frame_stamp[i] < hi][:budget]
+        if len(idx) < 60 or not d.jpeg or d.jpeg[idx[0]] is None:  # (a drive the budget leaves a few frames of: none)
             continue
-        idx = idx[:budget]
         budget -= len(idx)
         phi = np.array([pipe(d.frame(i)).heading_rad for i in idx])
         pairs.append((d, d.frame_stamp[idx], phi))
