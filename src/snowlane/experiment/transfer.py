@@ -435,14 +435,17 @@ def _figure(path: Path, rows: list[dict]) -> str:
         if not any(np.isfinite(r[key]) for r in rows if r["minutes"] > 0):
             ax.text(0.5, 0.5, "undefined: the zero-shot policy is\nno worse than the ideal here", ha="center",
                     va="center", transform=ax.transAxes, fontsize=9)
+        colour = {}  # a policy's domain-randomised line in the colour of its first method's
         for (p, row) in dict.fromkeys((r["policy"], r["row"]) for r in rows if r["minutes"] > 0):
             pts = sorted((r["minutes"], r[key], *r[f"{key}_ci95"]) for r in rows if r["policy"] == p and r["row"] == row)
             m, g, lo, hi = (np.array(v, float) for v in zip(*pts))
-            ax.errorbar(m, g, yerr=[np.nan_to_num(g - lo), np.nan_to_num(hi - g)], marker="o", capsize=3,
-                        label=f"{p} {row}")
+            bars = ax.errorbar(m, g, yerr=[np.nan_to_num(g - lo), np.nan_to_num(hi - g)], marker="o", capsize=3,
+                               label=f"{p} {row}")
+            colour.setdefault(p, bars[0].get_color())
         for r in rows:
             if r["row"] == "domain-randomised" and np.isfinite(r[key]):
-                ax.axhline(r[key], ls="--", lw=1, color="grey", label=f"{r['policy']} domain-randomised")
+                ax.axhline(r[key], ls="--", lw=1, color=colour.get(r["policy"], "grey"),
+                           label=f"{r['policy']} domain-randomised")
         ax.axhline(0, color="k", lw=0.6)
         ax.axhline(1, color="k", lw=0.6, ls=":")
         ax.set_xlim(0, max(minutes) * 1.1 + 0.2)
