@@ -14,18 +14,19 @@ declare -A CAR_SEED=([ddpg]=1 [ar-rdpg]=1)  # the seed each shipped *-car policy
 for name in ${@:-ar-rdpg ar-cadpg}; do
   a=${name%-car}
   out="runs/train/$name-dr"
+  args=(--eval-every 2500 --eval-episodes 5 --randomize default --actor-lr 1e-4 --critic-lr 1e-3
+        --batch-size "${BATCH[$a]}" --out "$out" --no-progress)
+  resume_to=0  # then resumed to this many steps, as the shipped policy was
   if [ "$a" != "$name" ]; then
-    args=(--eval-every 2500 --eval-episodes 5 --randomize default --actor-lr 1e-4 --critic-lr 1e-3
-          --batch-size "${BATCH[$a]}" --seed "${CAR_SEED[$a]}" --action-history 4 --out "$out" --no-progress)
-    $SNOWLANE train "$a" --steps 40000 "${args[@]}"
-    $SNOWLANE train "$a" --steps 80000 "${args[@]}" --resume "$out/checkpoint.pt"
+    args+=(--seed "${CAR_SEED[$a]}" --action-history 4)
+    resume_to=80000
   else
-    $SNOWLANE train "$a" --steps 40000 --eval-every 2500 --eval-episodes 5 --randomize default \
-      --actor-lr 1e-4 --critic-lr 1e-3 --batch-size "${BATCH[$a]}" --seed 0 --out "$out" --no-progress
-    if [ "$a" = ar-rdpg ]; then  # as the shipped AR-RDPG: resumed for 20k more steps
-      $SNOWLANE train "$a" --steps 60000 --eval-every 2500 --eval-episodes 5 --randomize default --actor-lr 1e-4 \
-        --critic-lr 1e-3 --batch-size "${BATCH[$a]}" --seed 0 --out "$out" --resume "$out/checkpoint.pt" --no-progress
-    fi
+    args+=(--seed 0)
+    if [ "$a" = ar-rdpg ]; then resume_to=60000; fi
+  fi
+  $SNOWLANE train "$a" --steps 40000 "${args[@]}"
+  if [ "$resume_to" -gt 0 ]; then
+    $SNOWLANE train "$a" --steps "$resume_to" "${args[@]}" --resume "$out/checkpoint.pt"
   fi
   mkdir -p "src/snowlane/policies/$name-dr"
   cp "$out/policy.pt" "src/snowlane/policies/$name-dr.pt"
